@@ -1,0 +1,169 @@
+//! The command line: `kerb [serve]`, `kerb env …`, `kerb train`, `kerb eval`.
+
+mod env_cmd;
+mod env_render;
+mod train_cmd;
+
+use clap::{Args, Parser, Subcommand};
+use std::path::PathBuf;
+
+/// kerb: train and evaluate Double DQN agents on a fast Rust CarRacing.
+#[derive(Debug, Parser)]
+#[command(name = "kerb", version, about)]
+pub struct Cli {
+    /// What to do; without a subcommand kerb starts the service.
+    #[command(subcommand)]
+    pub command: Option<Command>,
+}
+
+/// Subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Run the HTTP training service (the default).
+    Serve(crate::service::config::ServiceConfig),
+    /// Work with the environment on its own.
+    #[command(subcommand)]
+    Env(EnvCommand),
+    /// Train an agent.
+    Train(TrainArgs),
+    /// Evaluate a checkpoint.
+    Eval(EvalArgs),
+}
+
+/// `kerb env …` subcommands.
+#[derive(Debug, Subcommand)]
+pub enum EnvCommand {
+    /// Print `seed,tiles,curbs,length` CSV for a range of track seeds.
+    Tracks(TracksArgs),
+    /// Measure steps per second (observation rendered every step) and reset time.
+    Bench(EnvBenchArgs),
+    /// Drive a simple policy and write the frame after N steps (PNG) or the episode (GIF).
+    Render(RenderArgs),
+}
+
+/// Arguments of `kerb env tracks`.
+#[derive(Debug, Args)]
+pub struct TracksArgs {
+    /// Seed range, `A..B` (B excluded) or a single seed.
+    #[arg(long, default_value = "0..10")]
+    pub seeds: String,
+}
+
+/// Arguments of `kerb env bench`.
+#[derive(Debug, Args)]
+pub struct EnvBenchArgs {
+    /// Steps to time.
+    #[arg(long, default_value_t = 20_000)]
+    pub steps: u64,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// A scripted policy for `kerb env render`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum RenderPolicy {
+    /// No controls.
+    Noop,
+    /// Uniformly random paper actions (seeded).
+    Random,
+    /// Full gas straight ahead.
+    Straight,
+}
+
+/// Arguments of `kerb env render`.
+#[derive(Debug, Args)]
+pub struct RenderArgs {
+    /// Track seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Steps to take before the frame is written.
+    #[arg(long, default_value_t = 60)]
+    pub steps: u64,
+    /// Policy to drive with.
+    #[arg(long, value_enum, default_value_t = RenderPolicy::Noop)]
+    pub policy: RenderPolicy,
+    /// Nearest-neighbour upscale factor of the written 96×96 frame.
+    #[arg(long, default_value_t = 1)]
+    pub scale: u32,
+    /// Write the final observation here (PNG).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Write the whole episode as an animated GIF here.
+    #[arg(long)]
+    pub gif: Option<PathBuf>,
+    /// Render the 600×400 video frame instead of the 96×96 observation.
+    #[arg(long)]
+    pub video: bool,
+}
+
+/// Arguments of `kerb train`.
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// Starting hyperparameter set.
+    #[arg(long, value_enum, default_value_t = crate::run::Preset::Seed)]
+    pub preset: crate::run::Preset,
+    /// Training episodes (overrides the preset).
+    #[arg(long)]
+    pub episodes: Option<u64>,
+    /// Run seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Override one hyperparameter, `key=value` (value parsed as JSON, else a string).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Output directory (episodes.csv, checkpoints).
+    #[arg(long, required_unless_present = "resume")]
+    pub out: Option<PathBuf>,
+    /// Continue a stopped run in this directory.
+    #[arg(long, conflicts_with = "out")]
+    pub resume: Option<PathBuf>,
+    /// No progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// Arguments of `kerb eval`.
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// Checkpoint file (safetensors).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// Episodes to run.
+    #[arg(long, default_value_t = 10)]
+    pub episodes: u64,
+    /// Track seed of the first episode.
+    #[arg(long, default_value_t = 1_000_000)]
+    pub seed: u64,
+    /// Episode rules.
+    #[arg(long, value_enum, default_value_t = EvalRulesArg::Standard)]
+    pub rules: EvalRulesArg,
+    /// Per-episode CSV output.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Record the first episode as an animated GIF.
+    #[arg(long)]
+    pub gif: Option<PathBuf>,
+}
+
+/// Rules selectable for evaluation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum EvalRulesArg {
+    /// The seed code's test loop.
+    SeedTest,
+    /// The full Gymnasium episode.
+    Standard,
+}
+
+/// Runs the parsed command line.
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        None => crate::service::serve(crate::service::config::ServiceConfig::from_env_and_defaults()),
+        Some(Command::Serve(config)) => crate::service::serve(config),
+        Some(Command::Env(EnvCommand::Tracks(args))) => env_cmd::tracks(&args),
+        Some(Command::Env(EnvCommand::Bench(args))) => env_cmd::bench(&args),
+        Some(Command::Env(EnvCommand::Render(args))) => env_render::render(&args),
+        Some(Command::Train(args)) => train_cmd::train(&args),
+        Some(Command::Eval(args)) => train_cmd::eval(&args),
+    }
+}
