@@ -158,7 +158,9 @@ pub enum EvalRulesArg {
 /// Runs the parsed command line.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        None => crate::service::serve(crate::service::config::ServiceConfig::from_env_and_defaults()),
+        None => {
+            crate::service::serve(crate::service::config::ServiceConfig::from_env_and_defaults())
+        }
         Some(Command::Serve(config)) => crate::service::serve(config),
         Some(Command::Env(EnvCommand::Tracks(args))) => env_cmd::tracks(&args),
         Some(Command::Env(EnvCommand::Bench(args))) => env_cmd::bench(&args),

@@ -1,15 +1,274 @@
-//! `kerb train` and `kerb eval`.
+//! `kerb train` and `kerb eval`: the runners with a progress bar and CSV files.
 
-use super::{EvalArgs, TrainArgs};
+use super::{EvalArgs, EvalRulesArg, TrainArgs};
+use crate::run::train::{TrainRequest, latest_checkpoint};
+use crate::run::{
+    CancelToken, EpisodeRecord, EpisodeRules, EvalRequest, Hyperparameters, Preset, ReturnSummary,
+    RunEvent,
+};
+use anyhow::{Context, bail};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+use serde_json::{Map, Value};
+use std::fs::{File, OpenOptions};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// What `kerb train` records about a run so `--resume` can continue it.
+#[derive(Debug, Serialize, Deserialize)]
+struct RunFile {
+    preset: Preset,
+    seed: u64,
+    hyperparameters: Hyperparameters,
+}
+
+const RUN_FILE: &str = "run.json";
+const EPISODES_CSV: &str = "episodes.csv";
 
 /// Trains from the command line.
 pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
-    let _ = args;
-    todo!()
+    let (dir, run, resume) = match &args.resume {
+        Some(dir) => (dir.clone(), read_run_file(dir)?, true),
+        None => {
+            let dir = args.out.clone().context("--out is required")?;
+            let run = new_run(args)?;
+            std::fs::create_dir_all(&dir)
+                .with_context(|| format!("Failed to create {}", dir.display()))?;
+            if latest_checkpoint(&dir).exists() {
+                bail!(
+                    "{} already holds a run; use --resume {0} to continue it",
+                    dir.display()
+                );
+            }
+            std::fs::write(dir.join(RUN_FILE), serde_json::to_vec_pretty(&run)?)
+                .context("Failed to write run.json")?;
+            (dir, run, false)
+        }
+    };
+    let request = TrainRequest {
+        hyperparameters: run.hyperparameters.clone(),
+        seed: run.seed,
+        out_dir: dir.clone(),
+        resume,
+    };
+    let episodes = run.hyperparameters.run.episodes;
+    let mut csv = EpisodeCsv::open(&dir.join(EPISODES_CSV), resume)?;
+    let bar = progress_bar(episodes, args.quiet);
+    let started = Instant::now();
+    let mut observer = |event: &RunEvent| -> anyhow::Result<()> {
+        match event {
+            RunEvent::Episode(e) => {
+                csv.write(e)?;
+                bar.set_position(e.episode + 1);
+                bar.set_message(format!(
+                    "return {:8.1}  ε {:.3}  {:6.0} steps/s",
+                    e.episodic_return,
+                    e.exploration_rate,
+                    e.steps as f64 / e.wall_time_s.max(1e-9)
+                ));
+            }
+            RunEvent::Evaluation(ev) => bar.println(format!(
+                "evaluation after {} episodes ({}): mean {:.1} ± {:.1} over {}",
+                ev.episode, ev.rules, ev.summary.mean, ev.summary.std, ev.summary.count
+            )),
+            RunEvent::Checkpoint(_) => {}
+        }
+        Ok(())
+    };
+    let cancel = cancel_on_ctrl_c()?;
+    let outcome = crate::run::train(&request, &mut observer, &cancel)?;
+    bar.finish_and_clear();
+    eprintln!(
+        "{} after {} episodes, {} env steps, {:.0} s; checkpoints in {}",
+        if outcome.cancelled { "stopped" } else { "done" },
+        outcome.episodes_done,
+        outcome.global_step,
+        started.elapsed().as_secs_f64(),
+        crate::run::train::checkpoint_dir(&dir).display()
+    );
+    Ok(())
+}
+
+fn new_run(args: &TrainArgs) -> anyhow::Result<RunFile> {
+    let mut overrides = parse_sets(&args.set)?;
+    if let Some(episodes) = args.episodes {
+        overrides.insert("episodes".into(), Value::from(episodes));
+    }
+    let hyperparameters = args.preset.resolve(&overrides)?;
+    Ok(RunFile {
+        preset: args.preset,
+        seed: args.seed,
+        hyperparameters,
+    })
+}
+
+fn read_run_file(dir: &Path) -> anyhow::Result<RunFile> {
+    let path = dir.join(RUN_FILE);
+    let bytes =
+        std::fs::read(&path).with_context(|| format!("Failed to read {}", path.display()))?;
+    serde_json::from_slice(&bytes)
+        .with_context(|| format!("{} is not a kerb run file", path.display()))
+}
+
+/// `key=value` pairs; the value is JSON if it parses as JSON, else a string.
+fn parse_sets(sets: &[String]) -> anyhow::Result<Map<String, Value>> {
+    let mut map = Map::new();
+    for set in sets {
+        let (key, raw) = set
+            .split_once('=')
+            .with_context(|| format!("--set {set}: expected KEY=VALUE"))?;
+        let value = serde_json::from_str(raw).unwrap_or_else(|_| Value::String(raw.to_string()));
+        map.insert(key.trim().to_string(), value);
+    }
+    Ok(map)
+}
+
+fn progress_bar(len: u64, quiet: bool) -> ProgressBar {
+    if quiet {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(len);
+    bar.set_style(
+        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} episodes  {msg}")
+            .expect("the template is valid")
+            .progress_chars("=> "),
+    );
+    bar
+}
+
+/// Ctrl-C sets the token, so the run stops at a step boundary with a checkpoint.
+fn cancel_on_ctrl_c() -> anyhow::Result<CancelToken> {
+    let cancel = CancelToken::new();
+    let handle = cancel.clone();
+    match ctrlc::set_handler(move || handle.cancel()) {
+        // A process that already installed one (a test calling twice) keeps the first.
+        Ok(()) | Err(ctrlc::Error::MultipleHandlers) => Ok(cancel),
+        Err(e) => Err(e).context("Failed to install the Ctrl-C handler"),
+    }
+}
+
+/// `episodes.csv`: one row per episode, the header being the record's field names. On resume,
+/// rows from episodes the checkpoint does not cover are dropped when their re-run arrives.
+struct EpisodeCsv {
+    path: PathBuf,
+    writer: csv::Writer<File>,
+    resumed: bool,
+}
+
+impl EpisodeCsv {
+    fn open(path: &Path, resume: bool) -> anyhow::Result<Self> {
+        let exists = resume && path.exists();
+        let file = OpenOptions::new()
+            .create(true)
+            .append(exists)
+            .write(true)
+            .truncate(!exists)
+            .open(path)
+            .with_context(|| format!("Failed to open {}", path.display()))?;
+        Ok(EpisodeCsv {
+            path: path.to_path_buf(),
+            writer: csv::WriterBuilder::new()
+                .has_headers(!exists)
+                .from_writer(file),
+            resumed: exists,
+        })
+    }
+
+    fn write(&mut self, record: &EpisodeRecord) -> anyhow::Result<()> {
+        if std::mem::take(&mut self.resumed) {
+            self.drop_rows_from(record.episode)?;
+        }
+        self.writer.serialize(record)?;
+        self.writer.flush()?;
+        Ok(())
+    }
+
+    /// Rewrites the file without rows for `first` and later episodes (written after the
+    /// checkpoint the run resumed from, so they are being played again).
+    fn drop_rows_from(&mut self, first: u64) -> anyhow::Result<()> {
+        let mut reader = csv::Reader::from_path(&self.path)?;
+        let kept: Vec<EpisodeRecord> = reader
+            .deserialize()
+            .collect::<Result<Vec<EpisodeRecord>, _>>()
+            .with_context(|| format!("{} is not a kerb episodes file", self.path.display()))?
+            .into_iter()
+            .filter(|r| r.episode < first)
+            .collect();
+        let mut writer = csv::Writer::from_path(&self.path)?;
+        for row in &kept {
+            writer.serialize(row)?;
+        }
+        writer.flush()?;
+        let file = OpenOptions::new().append(true).open(&self.path)?;
+        self.writer = csv::WriterBuilder::new()
+            .has_headers(false)
+            .from_writer(file);
+        Ok(())
+    }
 }
 
 /// Evaluates from the command line.
 pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
-    let _ = args;
-    todo!()
+    let rules = match args.rules {
+        EvalRulesArg::SeedTest => EpisodeRules::SeedTest,
+        EvalRulesArg::Standard => EpisodeRules::Standard,
+    };
+    let request = EvalRequest {
+        checkpoint: args.checkpoint.clone(),
+        episodes: args.episodes,
+        seed: args.seed,
+        rules,
+        max_episode_steps: match rules {
+            EpisodeRules::Standard => Some(crate::env::constants::MAX_EPISODE_STEPS),
+            _ => None,
+        },
+        record_gif: args.gif.clone(),
+    };
+    let mut writer = args
+        .out
+        .as_ref()
+        .map(|p| {
+            csv::Writer::from_path(p).with_context(|| format!("Failed to create {}", p.display()))
+        })
+        .transpose()?;
+    let mut observer = |event: &RunEvent| -> anyhow::Result<()> {
+        if let RunEvent::Episode(e) = event {
+            eprintln!(
+                "episode {:3}  seed {}  return {:8.2}  tiles {}/{}  steps {}  ({})",
+                e.episode,
+                e.seed,
+                e.episodic_return,
+                e.tiles_visited,
+                e.total_tiles,
+                e.steps,
+                e.end_reason
+            );
+            if let Some(w) = writer.as_mut() {
+                w.serialize(e)?;
+                w.flush()?;
+            }
+        }
+        Ok(())
+    };
+    let outcome = crate::run::evaluate(&request, &mut observer, &cancel_on_ctrl_c()?)?;
+    match outcome.summary {
+        Some(s) => print_summary(&s, rules),
+        None => eprintln!("no episode finished"),
+    }
+    Ok(())
+}
+
+fn print_summary(s: &ReturnSummary, rules: EpisodeRules) {
+    println!(
+        "{}",
+        serde_json::json!({
+            "rules": rules.name(),
+            "episodes": s.count,
+            "max": s.max,
+            "min": s.min,
+            "mean": s.mean,
+            "std": s.std,
+            "variance": s.variance,
+        })
+    );
 }

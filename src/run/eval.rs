@@ -1,7 +1,17 @@
-//! The evaluation runner: greedy episodes of a checkpoint on fixed seeds.
+//! The evaluation runner: greedy episodes of an agent on fixed seeds under chosen rules. Used
+//! on a checkpoint file ([`evaluate`]) and inside training ([`evaluate_agent`]).
 
-use super::{CancelToken, EpisodeRules, ReturnSummary, RunObserver};
+use super::events::EpisodeRecord;
+use super::rules::{Controller, RuleParams, Transition, play_episode};
+use super::train::{env_options, meta};
+use super::{CancelToken, EpisodeRules, Hyperparameters, ReturnSummary, RunEvent, RunObserver};
+use crate::agent::AgentConfig;
+use crate::agent::ddqn::{DdqnAgent, Decision};
+use crate::agent::preprocess::Preprocessor;
+use crate::env::{CarRacing, EnvOptions};
+use anyhow::Context;
 use std::path::PathBuf;
+use std::time::Instant;
 
 /// What to evaluate.
 #[derive(Clone, Debug)]
@@ -29,12 +39,140 @@ pub struct EvalOutcome {
     pub cancelled: bool,
 }
 
-/// Runs the evaluation, reporting each episode to `observer`.
+/// Everything an evaluation needs besides the agent.
+#[derive(Clone, Debug)]
+pub struct EvalSettings {
+    /// The agent's input pipeline.
+    pub agent: AgentConfig,
+    /// Frames per decision the agent was trained with.
+    pub action_repeat: usize,
+    /// Rules.
+    pub rules: EpisodeRules,
+    /// Env options.
+    pub env: EnvOptions,
+    /// Episodes.
+    pub episodes: u64,
+    /// Track seed of episode 0.
+    pub seed: u64,
+    /// Record the first episode's frames as a GIF here.
+    pub record_gif: Option<PathBuf>,
+}
+
+impl EvalSettings {
+    /// The periodic evaluation of a training run.
+    pub fn for_training(h: &Hyperparameters) -> Self {
+        EvalSettings {
+            agent: h.agent.clone(),
+            action_repeat: h.run.action_repeat,
+            rules: h.run.eval_rules,
+            env: EnvOptions {
+                max_episode_steps: match h.run.eval_rules {
+                    EpisodeRules::Standard => Some(crate::env::constants::MAX_EPISODE_STEPS),
+                    _ => None,
+                },
+                ..env_options(h)
+            },
+            episodes: h.run.eval_episodes,
+            seed: h.run.eval_seed,
+            record_gif: None,
+        }
+    }
+
+    fn rule_params(&self) -> RuleParams {
+        self.rules.params(self.action_repeat, false)
+    }
+}
+
+/// Evaluates the checkpoint of `request`, reporting each episode to `observer`.
 pub fn evaluate(
     request: &EvalRequest,
     observer: &mut dyn RunObserver,
     cancel: &CancelToken,
 ) -> anyhow::Result<EvalOutcome> {
-    let _ = (request, observer, cancel);
-    todo!("evaluation runner")
+    let (agent, metadata) = DdqnAgent::load(&request.checkpoint)
+        .with_context(|| format!("Failed to load {}", request.checkpoint.display()))?;
+    let trained: Option<Hyperparameters> = metadata
+        .get(meta::HYPERPARAMETERS)
+        .map(|json| serde_json::from_str(json))
+        .transpose()
+        .context("checkpoint hyperparameters are not valid JSON")?;
+    let settings = EvalSettings {
+        agent: agent.config().clone(),
+        // Weights brought from elsewhere carry no run settings: decide every frame.
+        action_repeat: trained.as_ref().map_or(1, |h| h.run.action_repeat),
+        rules: request.rules,
+        env: EnvOptions {
+            max_episode_steps: request.max_episode_steps,
+            lap_rule: trained
+                .as_ref()
+                .map_or(Default::default(), |h| h.run.lap_rule),
+            ..EnvOptions::default()
+        },
+        episodes: request.episodes,
+        seed: request.seed,
+        record_gif: request.record_gif.clone(),
+    };
+    let mut report = |record: EpisodeRecord| observer.on_event(&RunEvent::Episode(record));
+    let summary = evaluate_agent(&agent, &settings, &mut report, cancel)?;
+    Ok(EvalOutcome {
+        summary,
+        cancelled: cancel.is_cancelled(),
+    })
+}
+
+/// Plays `settings.episodes` greedy episodes, handing each record to `on_episode`. Returns the
+/// summary of the finished episodes (`None` if none finished).
+pub fn evaluate_agent(
+    agent: &DdqnAgent,
+    settings: &EvalSettings,
+    on_episode: &mut dyn FnMut(EpisodeRecord) -> anyhow::Result<()>,
+    cancel: &CancelToken,
+) -> anyhow::Result<Option<ReturnSummary>> {
+    let mut env = CarRacing::new(settings.env.clone());
+    let mut preprocessor = Preprocessor::new(&settings.agent);
+    let rules = settings.rule_params();
+    let mut returns = Vec::new();
+    let mut global_step = 0;
+    for episode in 0..settings.episodes {
+        let seed = settings.seed.wrapping_add(episode);
+        let started = Instant::now();
+        let mut recorder = match (&settings.record_gif, episode) {
+            (Some(path), 0) => Some(crate::env::picture::GifRecorder::new(path.clone())),
+            _ => None,
+        };
+        let played = play_episode(
+            &mut env,
+            &mut preprocessor,
+            &rules,
+            seed,
+            &mut Greedy(agent),
+            cancel,
+            |env| {
+                if let Some(r) = recorder.as_mut() {
+                    r.push_env_frame(env);
+                }
+            },
+        )?;
+        let Some(outcome) = played else { break };
+        if let Some(r) = recorder {
+            r.finish().context("Failed to write the replay GIF")?;
+        }
+        global_step += outcome.frames;
+        returns.push(outcome.raw_return);
+        on_episode(outcome.record(episode, seed, global_step, started.elapsed().as_secs_f64()))?;
+    }
+    Ok(ReturnSummary::of(&returns))
+}
+
+/// The evaluation controller: greedy, learns nothing.
+struct Greedy<'a>(&'a DdqnAgent);
+
+impl Controller for Greedy<'_> {
+    fn decide(&mut self, state: &[u8]) -> Decision {
+        self.0.greedy(state)
+    }
+
+    fn observe(&mut self, _: Transition<'_>) -> anyhow::Result<()> {
+        Ok(())
+    }
 }

@@ -8,10 +8,10 @@ pub mod rules;
 pub mod summary;
 pub mod train;
 
+pub use eval::{EvalOutcome, EvalRequest, evaluate};
 pub use events::{CheckpointKind, CheckpointRecord, EpisodeRecord, RunEvent, RunObserver};
 pub use presets::{ConfigError, Hyperparameters, Preset};
 pub use rules::EpisodeRules;
-pub use eval::{EvalOutcome, EvalRequest, evaluate};
 pub use summary::ReturnSummary;
 pub use train::{TrainOutcome, TrainRequest, train};
 

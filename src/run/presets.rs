@@ -262,11 +262,20 @@ impl Hyperparameters {
         check(a.learning_starts, "learning_starts", 0..=2_000_000)?;
         check(a.train_frequency, "train_frequency", 1..=10_000)?;
         check(a.n_step, "n_step", 1..=20)?;
-        check(a.target_update_interval, "target_update_interval", 1..=10_000_000)?;
+        check(
+            a.target_update_interval,
+            "target_update_interval",
+            1..=10_000_000,
+        )?;
         if let Some(norm) = a.max_grad_norm {
             check_f(norm, "max_grad_norm", 1e-6, 1e6)?;
         }
-        check_f(a.exploration_initial_eps, "exploration_initial_eps", 0.0, 1.0)?;
+        check_f(
+            a.exploration_initial_eps,
+            "exploration_initial_eps",
+            0.0,
+            1.0,
+        )?;
         check_f(a.exploration_final_eps, "exploration_final_eps", 0.0, 1.0)?;
         if a.exploration_final_eps > a.exploration_initial_eps {
             return Err(invalid(
@@ -298,11 +307,7 @@ fn check<T: PartialOrd + std::fmt::Display + Copy>(
     } else {
         Err(invalid(
             field,
-            format!(
-                "{value} is outside {}..={}",
-                range.start(),
-                range.end()
-            ),
+            format!("{value} is outside {}..={}", range.start(), range.end()),
         ))
     }
 }
@@ -357,11 +362,17 @@ mod tests {
     fn unknown_keys_and_bad_values_name_the_field() {
         let e = Preset::Seed.resolve(&map(json!({"lr": 1}))).unwrap_err();
         assert_eq!(e, ConfigError::UnknownField { field: "lr".into() });
-        let e = Preset::Seed.resolve(&map(json!({"gamma": 1.5}))).unwrap_err();
+        let e = Preset::Seed
+            .resolve(&map(json!({"gamma": 1.5})))
+            .unwrap_err();
         assert_eq!(e.field(), "gamma");
-        let e = Preset::Seed.resolve(&map(json!({"batch_size": "x"}))).unwrap_err();
+        let e = Preset::Seed
+            .resolve(&map(json!({"batch_size": "x"})))
+            .unwrap_err();
         assert_eq!(e.field(), "batch_size");
-        let e = Preset::Seed.resolve(&map(json!({"batch_size": 20000}))).unwrap_err();
+        let e = Preset::Seed
+            .resolve(&map(json!({"batch_size": 20000})))
+            .unwrap_err();
         assert_eq!(e.field(), "batch_size");
     }
 }
