@@ -10,6 +10,7 @@
 //! ```
 
 pub mod actions;
+pub mod car;
 pub mod constants;
 pub mod render;
 pub mod rng;
