@@ -11,6 +11,7 @@ use super::constants::{
     WHEEL_W,
 };
 use super::render::{CarView, Pose, WheelView};
+use super::tiles::Convex;
 use rapier2d::prelude::*;
 
 /// The speed cap Box2D imposes through `b2_maxTranslation` (2 units per 1/50 s step).
@@ -203,6 +204,8 @@ pub struct Car {
     wheels: [RigidBodyHandle; 4],
     joints: [ImpulseJointHandle; 4],
     state: [WheelState; 4],
+    /// The hull polygons in the hull frame, counter-clockwise, for overlap tests.
+    hull_local: [Convex; 4],
 }
 
 impl Car {
@@ -233,7 +236,31 @@ impl Car {
             wheels,
             joints: joints.try_into().expect("one joint per wheel"),
             state: [WheelState::default(); 4],
+            hull_local: hull_polygons().map(|poly| Convex::hull(&poly)),
         }
+    }
+
+    /// Maps body-frame points of `handle` into the world.
+    fn to_world(&self, handle: RigidBodyHandle) -> impl Fn([f64; 2]) -> [f64; 2] {
+        let body = &self.world.bodies[handle];
+        let (rot, t) = (body.rotation(), body.translation());
+        let (c, s) = (f64::from(rot.cos()), f64::from(rot.sin()));
+        let (tx, ty) = (f64::from(t.x), f64::from(t.y));
+        move |p| {
+            let [x, y] = rotate(c, s, p);
+            [x + tx, y + ty]
+        }
+    }
+
+    /// The hull's four polygons at its current pose.
+    pub(crate) fn hull_parts_world(&self) -> [Convex; 4] {
+        let f = self.to_world(self.hull);
+        self.hull_local.map(|poly| poly.map(&f))
+    }
+
+    /// Wheel i's box at its current pose, counter-clockwise.
+    pub fn wheel_world(&self, i: usize) -> [[f64; 2]; 4] {
+        WHEEL_BOX.map(self.to_world(self.wheels[i]))
     }
 
     /// Sets the steering target of the front wheels (spec §4.2; the env passes −steer).
@@ -267,7 +294,7 @@ impl Car {
     /// wheel's friction limit (400 on road, 240 on grass). Forces replace last step's.
     pub fn update(&mut self, friction_limits: [f64; 4]) {
         let hull_rot = *self.world.bodies[self.hull].rotation();
-        for i in 0..4 {
+        for (i, &friction_limit) in friction_limits.iter().enumerate() {
             let wheel = &self.world.bodies[self.wheels[i]];
             let rot = *wheel.rotation();
             let v = wheel.linvel();
@@ -285,7 +312,7 @@ impl Car {
             let forward = rotate(c, s, [0.0, 1.0]);
             let side = rotate(c, s, [1.0, 0.0]);
             let v = [f64::from(v.x), f64::from(v.y)];
-            let force = tyre_force(&mut self.state[i], friction_limits[i], forward, side, v);
+            let force = tyre_force(&mut self.state[i], friction_limit, forward, side, v);
             let body = &mut self.world.bodies[self.wheels[i]];
             body.reset_forces(false);
             body.add_force(Vector::new(force[0] as f32, force[1] as f32), true);

@@ -154,7 +154,7 @@ fn find_destination(
                 return dest;
             }
             *dest_i += 1;
-            if *dest_i % CHECKPOINTS == 0 {
+            if dest_i.is_multiple_of(CHECKPOINTS) {
                 break;
             }
         }
@@ -317,7 +317,11 @@ fn build_tile(points: &[TrackPoint], i: usize, curb: bool) -> Tile {
     Tile {
         quad,
         curb,
-        curb_colour: if i % 2 == 0 { CURB_WHITE } else { CURB_RED },
+        curb_colour: if i.is_multiple_of(2) {
+            CURB_WHITE
+        } else {
+            CURB_RED
+        },
         colour: ROAD_COLOUR.map(|c| c + stripe),
     }
 }
