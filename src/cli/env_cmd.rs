@@ -1,15 +1,234 @@
 //! `kerb env tracks` and `kerb env bench`.
+//!
+//! ```text
+//! kerb env tracks --seeds 0..200 > tracks.csv
+//! kerb env bench --steps 20000 --json
+//! ```
 
 use super::{EnvBenchArgs, TracksArgs};
+use crate::env::rng::Pcg64;
+use crate::env::track::Track;
+use crate::env::{Action, CarRacing, Controls, EnvOptions};
+use anyhow::{Context, bail};
+use std::ops::Range;
+use std::time::Instant;
+
+/// Timed repeats of each measurement; the medians are reported.
+const REPEATS: usize = 3;
+/// Resets timed per repeat.
+const RESETS: u64 = 20;
+/// Speed the scripted driver holds (units/s), slow enough to stay on most corners.
+const CRUISE_SPEED: f64 = 30.0;
+/// Centre-line points the driver looks ahead.
+const LOOK_AHEAD: usize = 6;
+
+/// Parses `A..B` (B excluded) or a single seed.
+fn parse_seeds(text: &str) -> anyhow::Result<Range<u64>> {
+    let parse = |s: &str| {
+        s.trim()
+            .parse::<u64>()
+            .with_context(|| format!("bad seed `{s}` in `{text}`"))
+    };
+    let range = match text.split_once("..") {
+        Some((a, b)) => parse(a)?..parse(b)?,
+        None => {
+            let seed = parse(text)?;
+            seed..seed.saturating_add(1)
+        }
+    };
+    if range.is_empty() {
+        bail!("seed range `{text}` is empty");
+    }
+    Ok(range)
+}
 
 /// Prints the track CSV.
 pub fn tracks(args: &TracksArgs) -> anyhow::Result<()> {
-    let _ = args;
-    todo!()
+    let seeds = parse_seeds(&args.seeds)?;
+    println!("seed,tiles,curbs,length");
+    for seed in seeds {
+        let track = Track::generate(&mut Pcg64::from_seed(seed));
+        println!(
+            "{seed},{},{},{:.6}",
+            track.tile_count(),
+            track.curb_count(),
+            track.length()
+        );
+    }
+    Ok(())
+}
+
+/// A scripted driver: steer towards the centre line a few points ahead, hold a modest speed.
+/// It keeps the car mostly on the road, so the benchmark sees realistic tile contacts.
+fn drive(env: &CarRacing) -> anyhow::Result<Action> {
+    let track = env.track()?;
+    let car = env.car_view()?;
+    let (x, y) = (car.hull.x, car.hull.y);
+    let nearest = track
+        .points
+        .iter()
+        .enumerate()
+        .min_by(|(_, a), (_, b)| {
+            let da = (a.x - x).powi(2) + (a.y - y).powi(2);
+            let db = (b.x - x).powi(2) + (b.y - y).powi(2);
+            da.total_cmp(&db)
+        })
+        .map_or(0, |(i, _)| i);
+    let target = track.points[(nearest + LOOK_AHEAD) % track.points.len()];
+    // Heading of the target in the car frame: the car's nose is +y at `angle`.
+    let (dx, dy) = (target.x - x, target.y - y);
+    let (c, s) = (car.hull.angle.cos(), car.hull.angle.sin());
+    let (lateral, ahead) = (c * dx + s * dy, -s * dx + c * dy);
+    let steer = (lateral.atan2(ahead) * 2.0).clamp(-1.0, 1.0);
+    let gas = if car.speed < CRUISE_SPEED { 0.5 } else { 0.0 };
+    let brake = if car.speed > CRUISE_SPEED * 1.3 {
+        0.3
+    } else {
+        0.0
+    };
+    Ok(Action::Continuous(Controls { steer, gas, brake }))
+}
+
+/// Steps `steps` times with the scripted driver, resetting on episode end; returns steps/s.
+fn time_steps(options: &EnvOptions, steps: u64) -> anyhow::Result<f64> {
+    let mut env = CarRacing::new(options.clone());
+    let mut seed = 0;
+    env.reset(seed);
+    let start = Instant::now();
+    for _ in 0..steps {
+        let action = drive(&env)?;
+        let step = env.step(action).context("Failed to step the env")?;
+        if step.terminated || step.truncated {
+            seed += 1;
+            env.reset(seed);
+        }
+    }
+    Ok(steps as f64 / start.elapsed().as_secs_f64())
+}
+
+/// Mean milliseconds of `RESETS` calls of `f` on seeds 0, 1, …
+fn time_ms(mut f: impl FnMut(u64)) -> f64 {
+    let start = Instant::now();
+    for seed in 0..RESETS {
+        f(seed);
+    }
+    start.elapsed().as_secs_f64() * 1e3 / RESETS as f64
+}
+
+fn median(mut values: Vec<f64>) -> f64 {
+    values.sort_by(f64::total_cmp);
+    values[values.len() / 2]
+}
+
+/// Medians of the benchmark's measurements.
+#[derive(Debug, serde::Serialize)]
+struct BenchReport {
+    steps: u64,
+    repeats: usize,
+    /// Steps/s with the observation rendered every step.
+    steps_per_sec: f64,
+    /// Steps/s without rendering.
+    physics_steps_per_sec: f64,
+    /// One `reset` (track, car, reset step, first render).
+    reset_ms: f64,
+    /// Track generation alone.
+    track_gen_ms: f64,
+}
+
+fn measure(steps: u64, render: bool) -> anyhow::Result<BenchReport> {
+    let rendered = EnvOptions::default();
+    let physics = EnvOptions {
+        render_observation: false,
+        ..EnvOptions::default()
+    };
+    let mut physics_rates = Vec::new();
+    let mut rendered_rates = Vec::new();
+    let mut resets = Vec::new();
+    let mut tracks = Vec::new();
+    for _ in 0..REPEATS {
+        physics_rates.push(time_steps(&physics, steps)?);
+        if render {
+            rendered_rates.push(time_steps(&rendered, steps)?);
+        }
+        let reset_options = if render { &rendered } else { &physics };
+        let mut env = CarRacing::new(reset_options.clone());
+        resets.push(time_ms(|seed| {
+            env.reset(seed);
+        }));
+        tracks.push(time_ms(|seed| {
+            Track::generate(&mut Pcg64::from_seed(seed));
+        }));
+    }
+    Ok(BenchReport {
+        steps,
+        repeats: REPEATS,
+        steps_per_sec: if render {
+            median(rendered_rates)
+        } else {
+            f64::NAN
+        },
+        physics_steps_per_sec: median(physics_rates),
+        reset_ms: median(resets),
+        track_gen_ms: median(tracks),
+    })
 }
 
 /// Runs the env benchmark.
 pub fn bench(args: &EnvBenchArgs) -> anyhow::Result<()> {
-    let _ = args;
-    todo!()
+    if args.steps == 0 {
+        bail!("--steps must be at least 1");
+    }
+    let report = measure(args.steps, true)?;
+    if args.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        println!(
+            "{} steps × {} repeats (medians)\n  rendered: {:.0} steps/s\n  physics only: {:.0} steps/s\n  reset: {:.3} ms\n  track generation: {:.3} ms",
+            report.steps,
+            report.repeats,
+            report.steps_per_sec,
+            report.physics_steps_per_sec,
+            report.reset_ms,
+            report.track_gen_ms
+        );
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn seed_ranges_parse() {
+        assert_eq!(parse_seeds("0..200").unwrap(), 0..200);
+        assert_eq!(parse_seeds("7").unwrap(), 7..8);
+        assert!(parse_seeds("5..5").is_err());
+        assert!(parse_seeds("a..3").is_err());
+    }
+
+    #[test]
+    fn scripted_driver_stays_mostly_on_the_road() {
+        let mut env = CarRacing::new(EnvOptions {
+            render_observation: false,
+            ..EnvOptions::default()
+        });
+        env.reset(0);
+        let mut on_road = 0;
+        for _ in 0..600 {
+            let action = drive(&env).unwrap();
+            if !env.step(action).unwrap().info.on_grass {
+                on_road += 1;
+            }
+        }
+        assert!(on_road > 500, "on road {on_road}/600");
+        assert!(env.info().unwrap().tiles_visited > 60);
+    }
+
+    #[test]
+    fn physics_benchmark_reports_positive_rates() {
+        let report = measure(200, false).unwrap();
+        assert!(report.physics_steps_per_sec > 0.0 && report.reset_ms > 0.0);
+        assert!(report.track_gen_ms > 0.0);
+    }
 }
