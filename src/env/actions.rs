@@ -125,9 +125,7 @@ mod tests {
 
     #[test]
     fn out_of_range_values_are_clamped() {
-        let c = Action::Continuous(controls(3.0, -1.0, 2.0))
-            .controls()
-            .unwrap();
+        let c = Action::Continuous(controls(3.0, -1.0, 2.0)).controls().unwrap();
         assert_eq!(c, controls(1.0, 0.0, 1.0));
     }
 
@@ -136,28 +134,16 @@ mod tests {
         let err = Action::Continuous(controls(0.0, f64::NAN, 0.0))
             .controls()
             .unwrap_err();
-        assert!(matches!(
-            err,
-            ActionError::NotFinite {
-                component: "gas",
-                ..
-            }
-        ));
+        assert!(matches!(err, ActionError::NotFinite { component: "gas", .. }));
     }
 
     #[test]
     fn discrete_indices_are_checked() {
         assert_eq!(
             Action::Paper(12).controls(),
-            Err(ActionError::OutOfRange {
-                index: 12,
-                count: 12
-            })
+            Err(ActionError::OutOfRange { index: 12, count: 12 })
         );
         assert_eq!(Action::GymDiscrete(3).controls().unwrap().gas, 0.2);
-        assert_eq!(
-            Action::Paper(4).controls().unwrap(),
-            controls(0.0, 1.0, 0.0)
-        );
+        assert_eq!(Action::Paper(4).controls().unwrap(), controls(0.0, 1.0, 0.0));
     }
 }

@@ -123,12 +123,7 @@ pub const HULL_POLYGONS_PX: [&[[f64; 2]]; 4] = [
         [-50.0, -10.0],
         [-25.0, 20.0],
     ],
-    &[
-        [-50.0, -120.0],
-        [50.0, -120.0],
-        [50.0, -90.0],
-        [-50.0, -90.0],
-    ],
+    &[[-50.0, -120.0], [50.0, -120.0], [50.0, -90.0], [-50.0, -90.0]],
 ];
 
 /// An RGB colour with float channels, truncated to integers when drawn (as the reference).
