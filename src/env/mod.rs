@@ -11,6 +11,7 @@
 
 pub mod actions;
 pub mod constants;
+pub mod picture;
 pub mod render;
 pub mod rng;
 pub mod track;

@@ -2,8 +2,26 @@
 //! (spec §8.8), and larger frames (e.g. 600×400) for videos and pictures.
 //!
 //! The renderer knows nothing of physics: the env hands it a [`Scene`] each frame.
+//!
+//! How a frame is made. The reference draws on a 1000×800 surface and box-filters it down; we
+//! map every polygon straight into output pixels (x·W/1000, y·H/800 of the flipped surface) and
+//! estimate each pixel's area coverage. A pixel a polygon covers completely simply takes the
+//! polygon's colour (a palette index), so flat areas are exact. A pixel an edge crosses keeps
+//! 16 samples on an n-rooks pattern (one per sixteenth of the pixel in each direction), each a
+//! palette index; later polygons overwrite the samples they cover, exactly as later draws
+//! overwrite surface pixels in the reference. Storing samples rather than blended colours is
+//! what keeps the seams between adjacent road tiles free of background bleed. At the end the
+//! samples are averaged and every channel loses 2 levels, as pygame's smoothscale does (§8.6).
 
-use super::constants::Colour;
+use std::cell::RefCell;
+
+use thiserror::Error;
+
+use super::constants::{
+    CAR_SIZE, Colour, FRAME_BYTES, GRASS_DIM, HULL_COLOUR, HULL_POLYGONS_PX, PLAYFIELD, SCALE,
+    STATE_H, STATE_W, TREAD_COLOUR, VIDEO_H, VIDEO_W, WHEEL_COLOUR, WHEEL_R, WHEEL_W, WINDOW_H,
+    WINDOW_W, ZOOM,
+};
 
 /// A pose in the world: position and angle (CCW radians).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -68,15 +86,1109 @@ pub struct Scene<'a> {
     pub score: f64,
 }
 
+/// Why a frame could not be drawn.
+#[derive(Debug, Error, PartialEq, Eq)]
+pub enum RenderError {
+    /// The output buffer does not hold exactly one `width`×`height` RGB frame.
+    #[error("output buffer holds {got} bytes, a {width}x{height} RGB frame needs {expected}")]
+    BufferSize {
+        /// Frame width in pixels.
+        width: usize,
+        /// Frame height in pixels.
+        height: usize,
+        /// Bytes needed (width·height·3).
+        expected: usize,
+        /// Bytes given.
+        got: usize,
+    },
+    /// A frame must have at least one pixel and at most 16384 on a side.
+    #[error("frame size {width}x{height} is outside 1..=16384 on a side")]
+    FrameSize {
+        /// Requested width.
+        width: usize,
+        /// Requested height.
+        height: usize,
+    },
+}
+
+/// The largest frame side [`Renderer::new`] accepts (keeps pixel indices and buffers sane).
+pub const MAX_FRAME_SIDE: usize = 16_384;
+
+/// Zoom in surface pixels per world unit at simulated time `t` (§8.2): the camera starts at
+/// 0.1·SCALE and reaches ZOOM·SCALE after one second.
+pub fn zoom_at(t: f64) -> f64 {
+    0.1 * SCALE * (1.0 - t).max(0.0) + ZOOM * SCALE * t.min(1.0)
+}
+
+/// A reusable rasteriser for one frame size. Holds every buffer it needs, so drawing a frame
+/// allocates nothing.
+#[derive(Clone, Debug)]
+pub struct Renderer {
+    width: usize,
+    height: usize,
+    /// Output pixels per surface pixel, horizontally and vertically.
+    scale: [f64; 2],
+    /// Output rows above the indicator bar (surface rows 0..700 after the flip).
+    world_rows: usize,
+    cover: Coverage,
+    palette: Palette,
+    /// The 400 grass squares of the lattice as (x0, y0) world corners, fixed for all tracks.
+    grass_corners: Vec<[f64; 2]>,
+}
+
+impl Renderer {
+    /// A renderer for `width`×`height` frames of the whole 1000×800 surface.
+    pub fn new(width: usize, height: usize) -> Result<Renderer, RenderError> {
+        if !(1..=MAX_FRAME_SIDE).contains(&width) || !(1..=MAX_FRAME_SIDE).contains(&height) {
+            return Err(RenderError::FrameSize { width, height });
+        }
+        let scale = [width as f64 / WINDOW_W, height as f64 / WINDOW_H];
+        let world_rows = ((BAR_TOP * scale[1]).ceil() as usize).min(height);
+        Ok(Renderer {
+            width,
+            height,
+            scale,
+            world_rows,
+            cover: Coverage::new(width, height),
+            palette: Palette::default(),
+            grass_corners: grass_lattice(),
+        })
+    }
+
+    /// The 96×96 observation renderer.
+    pub fn observation() -> Renderer {
+        Renderer::new(STATE_W, STATE_H).expect("96x96 is a valid frame size")
+    }
+
+    /// The 600×400 `rgb_array` video renderer.
+    pub fn video() -> Renderer {
+        Renderer::new(VIDEO_W, VIDEO_H).expect("600x400 is a valid frame size")
+    }
+
+    /// Frame width in pixels.
+    pub fn width(&self) -> usize {
+        self.width
+    }
+
+    /// Frame height in pixels.
+    pub fn height(&self) -> usize {
+        self.height
+    }
+
+    /// Bytes of one frame (width·height·3).
+    pub fn frame_bytes(&self) -> usize {
+        self.width * self.height * 3
+    }
+
+    /// Draws `scene` into `out` (H×W×3 RGB, row 0 at the top), which must hold exactly
+    /// [`Renderer::frame_bytes`] bytes.
+    pub fn render(&mut self, scene: &Scene<'_>, out: &mut [u8]) -> Result<(), RenderError> {
+        if out.len() != self.frame_bytes() {
+            return Err(RenderError::BufferSize {
+                width: self.width,
+                height: self.height,
+                expected: self.frame_bytes(),
+                got: out.len(),
+            });
+        }
+        self.palette.clear();
+        let black = self.palette.intern([0.0; 3]);
+        self.cover.clear(black);
+        self.draw_world(scene);
+        self.draw_indicators(&scene.car, black);
+        self.draw_score(scene.score);
+        self.cover.resolve(&self.palette, out);
+        Ok(())
+    }
+
+    /// Draws `scene` into a new buffer.
+    pub fn render_to_vec(&mut self, scene: &Scene<'_>) -> Vec<u8> {
+        let mut out = vec![0; self.frame_bytes()];
+        self.render(scene, &mut out)
+            .expect("the buffer was sized for this renderer");
+        out
+    }
+
+    /// Background, grass, road and car, in the reference's order, clipped above the bar.
+    fn draw_world(&mut self, scene: &Scene<'_>) {
+        let camera = Camera::following(&scene.car.hull, zoom_at(scene.time), self.scale);
+        let rows = 0..self.world_rows;
+
+        let p = PLAYFIELD;
+        let field = [[-p, p], [p, p], [p, -p], [-p, -p]];
+        let idx = self.palette.intern(scene.background);
+        self.fill_world(&camera, &field, idx, rows.clone());
+
+        self.draw_grass(&camera, scene.grass, rows.clone());
+
+        for poly in scene.road {
+            let idx = self.palette.intern(poly.colour);
+            self.fill_world(&camera, &poly.quad, idx, rows.clone());
+        }
+
+        self.draw_car(&camera, &scene.car, rows);
+    }
+
+    /// The lattice of lighter squares; most are culled by their centre before any corner
+    /// is transformed.
+    fn draw_grass(&mut self, camera: &Camera, colour: Colour, rows: std::ops::Range<usize>) {
+        let idx = self.palette.intern(colour);
+        let half = GRASS_DIM / 2.0;
+        let reach = half * std::f64::consts::SQRT_2 * camera.max_scale();
+        let (w, h) = (self.width as f64, rows.end as f64);
+        for i in 0..self.grass_corners.len() {
+            let [x0, y0] = self.grass_corners[i];
+            let [cu, cv] = camera.apply([x0 + half, y0 + half]);
+            if cu < -reach || cu > w + reach || cv < -reach || cv > h + reach {
+                continue;
+            }
+            let (x1, y1) = (x0 + GRASS_DIM, y0 + GRASS_DIM);
+            let square = [[x0, y0], [x1, y0], [x1, y1], [x0, y1]];
+            self.fill_world(camera, &square, idx, rows.clone());
+        }
+    }
+
+    /// Wheels 0..3 with their tread stripes, then the hull on top.
+    fn draw_car(&mut self, camera: &Camera, car: &CarView, rows: std::ops::Range<usize>) {
+        let wheel_idx = self.palette.intern(WHEEL_COLOUR);
+        let tread_idx = self.palette.intern(TREAD_COLOUR);
+        let (w, r) = (WHEEL_W, WHEEL_R);
+        let wheel_box = [[-w, r], [w, r], [w, -r], [-w, -r]];
+        for wheel in &car.wheels {
+            let body = camera.then_body(&wheel.pose);
+            self.fill_mapped(&body, &wheel_box, wheel_idx, rows.clone());
+            if let Some(stripe) = tread_stripe(wheel.phase) {
+                self.fill_mapped(&body, &stripe, tread_idx, rows.clone());
+            }
+        }
+        let hull_idx = self.palette.intern(HULL_COLOUR);
+        let body = camera.then_body(&car.hull);
+        for part in HULL_POLYGONS_PX {
+            let mut local = [[0.0; 2]; MAX_VERTICES];
+            let n = part.len().min(MAX_VERTICES);
+            for (dst, src) in local.iter_mut().zip(part.iter()) {
+                *dst = [src[0] * CAR_SIZE, src[1] * CAR_SIZE];
+            }
+            self.fill_mapped(&body, &local[..n], hull_idx, rows.clone());
+        }
+    }
+
+    /// The black strip and its bars (§8.4), in surface coordinates after the flip.
+    fn draw_indicators(&mut self, car: &CarView, black: u8) {
+        let all = 0..self.height;
+        let strip = Rect {
+            x0: 0.0,
+            y0: BAR_TOP,
+            x1: WINDOW_W,
+            y1: WINDOW_H,
+        };
+        self.fill_rect(strip, black, all.clone());
+        for bar in indicator_bars(car) {
+            let idx = self.palette.intern(bar.colour);
+            self.fill_rect(bar.rect, idx, all.clone());
+        }
+    }
+
+    /// The running reward as 4 (or more) bold seven-segment digits in the box of §8.5.
+    fn draw_score(&mut self, score: f64) {
+        let mut text = [0u8; SCORE_TEXT_MAX];
+        let len = format_score(score, &mut text);
+        let white = self.palette.intern([255.0; 3]);
+        let run = len as f64 * GLYPH_ADVANCE - (GLYPH_ADVANCE - GLYPH_W);
+        let left = SCORE_CENTRE[0] - run / 2.0;
+        let top = SCORE_CENTRE[1] - GLYPH_H / 2.0;
+        for (k, &ch) in text[..len].iter().enumerate() {
+            let x = left + k as f64 * GLYPH_ADVANCE;
+            for seg in glyph_segments(ch) {
+                let rect = Rect {
+                    x0: x + seg.x0,
+                    y0: top + seg.y0,
+                    x1: x + seg.x1,
+                    y1: top + seg.y1,
+                };
+                self.fill_rect(rect, white, 0..self.height);
+            }
+        }
+    }
+
+    /// Fills a world-space polygon, culled by its output-space bounding box.
+    fn fill_world(
+        &mut self,
+        camera: &Camera,
+        points: &[[f64; 2]],
+        idx: u8,
+        rows: std::ops::Range<usize>,
+    ) {
+        self.fill_mapped(&camera.affine, points, idx, rows);
+    }
+
+    /// Maps a polygon of up to [`MAX_VERTICES`] points to output pixels and fills it.
+    fn fill_mapped(
+        &mut self,
+        map: &Affine,
+        points: &[[f64; 2]],
+        idx: u8,
+        rows: std::ops::Range<usize>,
+    ) {
+        let mut mapped = [[0.0; 2]; MAX_VERTICES];
+        let n = points.len().min(MAX_VERTICES);
+        for (dst, &src) in mapped.iter_mut().zip(points) {
+            *dst = map.apply(src);
+        }
+        self.cover.fill_convex(&mapped[..n], idx, rows);
+    }
+
+    /// Fills an axis-aligned rectangle given in flipped surface coordinates.
+    fn fill_rect(&mut self, rect: Rect, idx: u8, rows: std::ops::Range<usize>) {
+        let [sx, sy] = self.scale;
+        let (x0, x1) = (rect.x0.min(rect.x1) * sx, rect.x0.max(rect.x1) * sx);
+        let (y0, y1) = (rect.y0.min(rect.y1) * sy, rect.y0.max(rect.y1) * sy);
+        let quad = [[x0, y0], [x1, y0], [x1, y1], [x0, y1]];
+        self.cover.fill_convex(&quad, idx, rows);
+    }
+}
+
+thread_local! {
+    static OBSERVATION: RefCell<Renderer> = RefCell::new(Renderer::observation());
+}
+
 /// Draws the 96×96 observation into `out` (H×W×3, row 0 at the top).
+///
+/// Uses a per-thread [`Renderer`], so it allocates only on a thread's first call. `out` must
+/// hold [`FRAME_BYTES`] bytes; a buffer of any other length is left untouched (use
+/// [`Renderer::render`] to get that reported as an error).
 pub fn render_observation(scene: &Scene<'_>, out: &mut [u8]) {
-    let _ = (scene, out);
-    todo!("96x96 renderer")
+    if out.len() != FRAME_BYTES {
+        return;
+    }
+    OBSERVATION.with(|renderer| {
+        let _ = renderer.borrow_mut().render(scene, out);
+    });
 }
 
 /// Draws a `width`×`height` RGB frame of the same view (the whole 1000×800 surface scaled),
-/// for videos and pictures.
+/// for videos and pictures. A size outside 1..=16384 on a side gives an empty vector.
+///
+/// Builds a fresh [`Renderer`] each call; keep one instead when drawing many frames.
 pub fn render_frame(scene: &Scene<'_>, width: usize, height: usize) -> Vec<u8> {
-    let _ = (scene, width, height);
-    todo!("large renderer")
+    match Renderer::new(width, height) {
+        Ok(mut renderer) => renderer.render_to_vec(scene),
+        Err(_) => Vec::new(),
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// Geometry: the camera and the shapes drawn in surface coordinates
+// ---------------------------------------------------------------------------------------
+
+/// Top of the indicator strip in surface rows (after the flip).
+const BAR_TOP: f64 = 700.0;
+/// Where the car sits on the flipped surface.
+const CAR_SCREEN: [f64; 2] = [WINDOW_W / 2.0, WINDOW_H * 0.75];
+/// Below this magnitude a bar is not drawn, as the reference.
+const BAR_THRESHOLD: f64 = 1e-4;
+/// Most vertices of any polygon we draw (the hull's cabin has 8).
+const MAX_VERTICES: usize = 8;
+
+/// An affine map `p ↦ M·p + t` from some plane to output pixels.
+#[derive(Clone, Copy, Debug)]
+struct Affine {
+    m: [f64; 4],
+    t: [f64; 2],
+}
+
+impl Affine {
+    fn apply(&self, [x, y]: [f64; 2]) -> [f64; 2] {
+        [
+            self.m[0] * x + self.m[1] * y + self.t[0],
+            self.m[2] * x + self.m[3] * y + self.t[1],
+        ]
+    }
+}
+
+/// World → output pixels: rotate by −hull.angle about the hull, zoom, place the hull at
+/// (500, 600) of the flipped surface, scale to the output size.
+#[derive(Clone, Copy, Debug)]
+struct Camera {
+    affine: Affine,
+}
+
+impl Camera {
+    fn following(hull: &Pose, zoom: f64, [sx, sy]: [f64; 2]) -> Camera {
+        let (sin, cos) = (-hull.angle).sin_cos();
+        // Flipping y turns the surface's y-down rotation into the world's y-up one.
+        let m = [
+            sx * zoom * cos,
+            -sx * zoom * sin,
+            -sy * zoom * sin,
+            -sy * zoom * cos,
+        ];
+        let t = [
+            sx * CAR_SCREEN[0] - (m[0] * hull.x + m[1] * hull.y),
+            sy * CAR_SCREEN[1] - (m[2] * hull.x + m[3] * hull.y),
+        ];
+        Camera {
+            affine: Affine { m, t },
+        }
+    }
+
+    fn apply(&self, p: [f64; 2]) -> [f64; 2] {
+        self.affine.apply(p)
+    }
+
+    /// The largest output pixels per world unit in any direction (for culling radii).
+    fn max_scale(&self) -> f64 {
+        let m = self.affine.m;
+        m[0].hypot(m[2]).max(m[1].hypot(m[3]))
+    }
+
+    /// Body-local → output pixels for a body at `pose`.
+    fn then_body(&self, pose: &Pose) -> Affine {
+        let (sin, cos) = pose.angle.sin_cos();
+        let m = self.affine.m;
+        let [tx, ty] = self.apply([pose.x, pose.y]);
+        Affine {
+            m: [
+                m[0] * cos + m[1] * sin,
+                -m[0] * sin + m[1] * cos,
+                m[2] * cos + m[3] * sin,
+                -m[2] * sin + m[3] * cos,
+            ],
+            t: [tx, ty],
+        }
+    }
+}
+
+/// Corners (x0, y0) of the 20×20 grass squares at even lattice indices −20, −18, …, 18.
+fn grass_lattice() -> Vec<[f64; 2]> {
+    let steps = (-20..20).step_by(2);
+    steps
+        .clone()
+        .flat_map(|ix| steps.clone().map(move |iy| [ix, iy]))
+        .map(|[ix, iy]| [GRASS_DIM * f64::from(ix), GRASS_DIM * f64::from(iy)])
+        .collect()
+}
+
+/// The wheel-local tread stripe for rolling phase `phase`, or `None` when the stripe is on
+/// the far side of the wheel (§8.3).
+fn tread_stripe(phase: f64) -> Option<[[f64; 2]; 4]> {
+    let (a1, a2) = (phase, phase + 1.2);
+    let (s1, s2) = (a1.sin(), a2.sin());
+    if s1 > 0.0 && s2 > 0.0 {
+        return None;
+    }
+    let visible = |s: f64, a: f64| if s > 0.0 { a.cos().signum() } else { a.cos() };
+    let (c1, c2) = (visible(s1, a1), visible(s2, a2));
+    let (hw, hr) = (WHEEL_W, WHEEL_R);
+    Some([[-hw, hr * c1], [hw, hr * c1], [hw, hr * c2], [-hw, hr * c2]])
+}
+
+/// An axis-aligned rectangle in flipped surface coordinates (corners in any order).
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Rect {
+    x0: f64,
+    y0: f64,
+    x1: f64,
+    y1: f64,
+}
+
+/// One indicator bar to draw.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Bar {
+    rect: Rect,
+    colour: Colour,
+}
+
+/// Bar slot width (s) and height unit (h) of §8.4.
+const BAR_SLOT: f64 = 25.0;
+const BAR_UNIT: f64 = 20.0;
+
+/// The bars of §8.4 that are visible for this car state, in the reference's order.
+fn indicator_bars(car: &CarView) -> impl Iterator<Item = Bar> {
+    let vertical = |slot: f64, quantity: f64, value: f64, colour: Colour| {
+        (quantity.abs() > BAR_THRESHOLD).then_some(Bar {
+            rect: Rect {
+                x0: slot * BAR_SLOT,
+                y0: 4.0 * BAR_UNIT + BAR_TOP - value * BAR_UNIT,
+                x1: (slot + 1.0) * BAR_SLOT,
+                y1: 4.0 * BAR_UNIT + BAR_TOP,
+            },
+            colour,
+        })
+    };
+    let horizontal = |slot: f64, quantity: f64, value: f64, colour: Colour| {
+        (quantity.abs() > BAR_THRESHOLD).then_some(Bar {
+            rect: Rect {
+                x0: slot * BAR_SLOT,
+                y0: BAR_TOP + BAR_UNIT,
+                x1: (slot + value) * BAR_SLOT,
+                y1: BAR_TOP + 3.0 * BAR_UNIT,
+            },
+            colour,
+        })
+    };
+    let w = &car.wheels;
+    let abs_front = [0.0, 0.0, 255.0];
+    let abs_rear = [51.0, 0.0, 255.0];
+    [
+        vertical(5.0, car.speed, 0.02 * car.speed, [255.0; 3]),
+        vertical(7.0, w[0].omega, 0.01 * w[0].omega, abs_front),
+        vertical(8.0, w[1].omega, 0.01 * w[1].omega, abs_front),
+        vertical(9.0, w[2].omega, 0.01 * w[2].omega, abs_rear),
+        vertical(10.0, w[3].omega, 0.01 * w[3].omega, abs_rear),
+        horizontal(
+            20.0,
+            car.steering_angle,
+            -10.0 * car.steering_angle,
+            [0.0, 255.0, 0.0],
+        ),
+        horizontal(
+            30.0,
+            car.angular_velocity,
+            -0.8 * car.angular_velocity,
+            [255.0, 0.0, 0.0],
+        ),
+    ]
+    .into_iter()
+    .flatten()
+}
+
+// ---------------------------------------------------------------------------------------
+// The score readout: our own bold seven-segment digits
+// ---------------------------------------------------------------------------------------
+
+/// Centre of the score box on the flipped surface.
+const SCORE_CENTRE: [f64; 2] = [60.0, 750.0];
+/// Glyph cell in surface pixels: ~30 px cap height and a 24 px advance, like FreeSans Bold 42.
+const GLYPH_W: f64 = 20.0;
+const GLYPH_H: f64 = 30.0;
+const GLYPH_ADVANCE: f64 = 24.0;
+const STROKE: f64 = 6.0;
+/// Longest score text we draw; larger magnitudes are clamped to it.
+const SCORE_TEXT_MAX: usize = 8;
+
+/// Segments a–g of a seven-segment cell, as rectangles relative to the glyph's top-left.
+const SEGMENTS: [Rect; 7] = {
+    let (w, h, s, mid) = (GLYPH_W, GLYPH_H, STROKE, GLYPH_H / 2.0);
+    [
+        Rect {
+            x0: 0.0,
+            y0: 0.0,
+            x1: w,
+            y1: s,
+        }, // a: top
+        Rect {
+            x0: w - s,
+            y0: 0.0,
+            x1: w,
+            y1: mid,
+        }, // b: upper right
+        Rect {
+            x0: w - s,
+            y0: mid,
+            x1: w,
+            y1: h,
+        }, // c: lower right
+        Rect {
+            x0: 0.0,
+            y0: h - s,
+            x1: w,
+            y1: h,
+        }, // d: bottom
+        Rect {
+            x0: 0.0,
+            y0: mid,
+            x1: s,
+            y1: h,
+        }, // e: lower left
+        Rect {
+            x0: 0.0,
+            y0: 0.0,
+            x1: s,
+            y1: mid,
+        }, // f: upper left
+        Rect {
+            x0: 0.0,
+            y0: mid - s / 2.0,
+            x1: w,
+            y1: mid + s / 2.0,
+        }, // g: middle
+    ]
+};
+
+/// Which segments (bit n = segment a+n) light up for a character; unknown ones are blank.
+fn glyph_bits(ch: u8) -> u8 {
+    match ch {
+        b'0' => 0b011_1111,
+        b'1' => 0b000_0110,
+        b'2' => 0b101_1011,
+        b'3' => 0b100_1111,
+        b'4' => 0b110_0110,
+        b'5' => 0b110_1101,
+        b'6' => 0b111_1101,
+        b'7' => 0b000_0111,
+        b'8' => 0b111_1111,
+        b'9' => 0b110_1111,
+        b'-' => 0b100_0000,
+        _ => 0,
+    }
+}
+
+fn glyph_segments(ch: u8) -> impl Iterator<Item = Rect> {
+    let bits = glyph_bits(ch);
+    SEGMENTS
+        .into_iter()
+        .enumerate()
+        .filter(move |(n, _)| bits & (1 << n) != 0)
+        .map(|(_, seg)| seg)
+}
+
+/// Formats the score as Gymnasium 1.4.0 does (`f"{reward:04.0f}"`: rounded half to even,
+/// zero-padded to 4 characters, sign kept on negative zero) into `buf` without allocating;
+/// returns the length. Non-finite scores show as zeros; huge ones are clamped.
+fn format_score(score: f64, buf: &mut [u8; SCORE_TEXT_MAX]) -> usize {
+    let score = if score.is_finite() { score } else { 0.0 };
+    let negative = score.is_sign_negative();
+    let max_digits = SCORE_TEXT_MAX - usize::from(negative);
+    let limit = 10f64.powi(max_digits as i32) - 1.0;
+    let mut magnitude = score.abs().round_ties_even().min(limit) as u64;
+    let min_digits = 4 - usize::from(negative);
+    let mut digits = [0u8; SCORE_TEXT_MAX];
+    let mut n = 0;
+    while n < min_digits || magnitude > 0 {
+        digits[n] = b'0' + (magnitude % 10) as u8;
+        magnitude /= 10;
+        n += 1;
+    }
+    let mut len = 0;
+    if negative {
+        buf[0] = b'-';
+        len = 1;
+    }
+    for &d in digits[..n].iter().rev() {
+        buf[len] = d;
+        len += 1;
+    }
+    len
+}
+
+// ---------------------------------------------------------------------------------------
+// Colours
+// ---------------------------------------------------------------------------------------
+
+/// Marks a pixel whose colour lives in its 16 samples; palette indices stay below it.
+const EDGE: u8 = u8::MAX;
+
+/// The frame's colours, each truncated to integers as the reference draws them.
+#[derive(Clone, Debug, Default)]
+struct Palette {
+    /// Colour as drawn on the surface.
+    raw: Vec<[u16; 3]>,
+    /// Colour after the smoothscale bias, for pixels covered by one colour.
+    biased: Vec<[u8; 3]>,
+}
+
+impl Palette {
+    fn clear(&mut self) {
+        self.raw.clear();
+        self.biased.clear();
+    }
+
+    /// The index of `colour`, added if new. A frame has a handful of colours; should a scene
+    /// bring more than 255, the extra ones share the last slot rather than fail.
+    fn intern(&mut self, colour: Colour) -> u8 {
+        let raw = colour.map(|c| u16::from(c as u8));
+        if let Some(i) = self.raw.iter().position(|&r| r == raw) {
+            return i as u8;
+        }
+        if self.raw.len() == usize::from(EDGE) {
+            return EDGE - 1;
+        }
+        self.raw.push(raw);
+        self.biased.push(raw.map(bias));
+        (self.raw.len() - 1) as u8
+    }
+}
+
+/// pygame's smoothscale makes every flat channel value v into max(v − 2, 0) (§8.6).
+fn bias(v: u16) -> u8 {
+    v.saturating_sub(2).min(255) as u8
+}
+
+// ---------------------------------------------------------------------------------------
+// Coverage: flat pixels and 16-sample edge pixels
+// ---------------------------------------------------------------------------------------
+
+/// Samples per pixel, one per sub-row.
+const SAMPLES: usize = 16;
+
+/// Horizontal sample offset of sub-row `s`: the rank-1 lattice (s, 5s mod 16), an n-rooks
+/// pattern that resolves near-horizontal and near-vertical edges (most of ours) in 17
+/// levels; its RMS coverage error on random edges is ≈ 0.03 of a pixel.
+const SAMPLE_X: [f64; SAMPLES] = {
+    let mut x = [0.0; SAMPLES];
+    let mut s = 0;
+    while s < SAMPLES {
+        x[s] = ((5 * s) % SAMPLES) as f64 / SAMPLES as f64 + 0.5 / SAMPLES as f64;
+        s += 1;
+    }
+    x
+};
+
+/// Byte masks for the 8 bits of a sample mask: bit n set → byte n is 0xFF.
+const BYTE_MASK: [u64; 256] = {
+    let mut t = [0u64; 256];
+    let mut m = 0;
+    while m < 256 {
+        let mut n = 0;
+        while n < 8 {
+            if m & (1 << n) != 0 {
+                t[m] |= 0xFF << (8 * n);
+            }
+            n += 1;
+        }
+        m += 1;
+    }
+    t
+};
+
+fn splat(idx: u8) -> u128 {
+    u128::from(idx) * (u128::MAX / 255)
+}
+
+fn expand(mask: u16) -> u128 {
+    u128::from(BYTE_MASK[usize::from(mask & 0xFF)])
+        | (u128::from(BYTE_MASK[usize::from(mask >> 8)]) << 64)
+}
+
+/// Per-pixel coverage state of one frame, plus the span scratch of the polygon being filled.
+#[derive(Clone, Debug)]
+struct Coverage {
+    width: usize,
+    height: usize,
+    /// Palette index of a pixel one colour covers completely, or [`EDGE`].
+    flat: Vec<u8>,
+    /// The 16 sample indices (one byte each) of [`EDGE`] pixels; stale elsewhere.
+    samples: Vec<u128>,
+    /// Leftmost and rightmost polygon crossing of each sub-row (16 per pixel row).
+    span_left: Vec<f64>,
+    span_right: Vec<f64>,
+}
+
+/// Which pixels of one row a polygon touches: each sub-row's sample lies inside for the
+/// columns `first[s]..=last[s]`.
+struct RowSamples {
+    first: [i32; SAMPLES],
+    last: [i32; SAMPLES],
+}
+
+impl RowSamples {
+    fn mask(&self, c: i32) -> u16 {
+        let mut mask = 0u16;
+        for s in 0..SAMPLES {
+            let inside = (self.first[s] <= c) & (c <= self.last[s]);
+            mask |= u16::from(inside) << s;
+        }
+        mask
+    }
+}
+
+impl Coverage {
+    fn new(width: usize, height: usize) -> Coverage {
+        Coverage {
+            width,
+            height,
+            flat: vec![0; width * height],
+            samples: vec![0; width * height],
+            span_left: vec![0.0; height * SAMPLES],
+            span_right: vec![0.0; height * SAMPLES],
+        }
+    }
+
+    fn clear(&mut self, idx: u8) {
+        self.flat.fill(idx);
+    }
+
+    /// Fills a convex polygon (output pixel coordinates, either winding) with palette index
+    /// `idx`, touching only `rows`.
+    fn fill_convex(&mut self, points: &[[f64; 2]], idx: u8, rows: std::ops::Range<usize>) {
+        let Some((r0, r1)) = self.visible_rows(points, rows) else {
+            return;
+        };
+        let (k0, k1) = (r0 * SAMPLES, r1 * SAMPLES);
+        self.span_left[k0..k1].fill(f64::INFINITY);
+        self.span_right[k0..k1].fill(f64::NEG_INFINITY);
+        for (i, &p) in points.iter().enumerate() {
+            let q = points[(i + 1) % points.len()];
+            self.add_edge(p, q, k0, k1);
+        }
+        for r in r0..r1 {
+            let samples = self.row_samples(r);
+            self.cover_row(r, &samples, idx);
+        }
+    }
+
+    /// The pixel rows the polygon's bounding box meets within `rows`, or `None` when it is
+    /// off the frame, empty, or not finite.
+    fn visible_rows(
+        &self,
+        points: &[[f64; 2]],
+        rows: std::ops::Range<usize>,
+    ) -> Option<(usize, usize)> {
+        let (mut xmin, mut xmax) = (f64::INFINITY, f64::NEG_INFINITY);
+        let (mut ymin, mut ymax) = (f64::INFINITY, f64::NEG_INFINITY);
+        for &[x, y] in points {
+            xmin = xmin.min(x);
+            xmax = xmax.max(x);
+            ymin = ymin.min(y);
+            ymax = ymax.max(y);
+        }
+        let finite = [xmin, xmax, ymin, ymax].iter().all(|v| v.is_finite());
+        let end = rows.end.min(self.height);
+        if !finite || xmax < 0.0 || xmin >= self.width as f64 || ymax < rows.start as f64 {
+            return None;
+        }
+        let r0 = (ymin.floor().max(rows.start as f64) as usize).min(end);
+        let r1 = (ymax.ceil().max(0.0) as usize).min(end);
+        (r0 < r1).then_some((r0, r1))
+    }
+
+    /// Records where edge p→q crosses the sample lines of sub-rows `k0..k1`. Sub-row k's
+    /// line is at y = (k + ½)/16; an edge owns the lines in [top, bottom), so a vertex on
+    /// a line is counted once.
+    fn add_edge(&mut self, p: [f64; 2], q: [f64; 2], k0: usize, k1: usize) {
+        let (top, bottom) = if p[1] <= q[1] { (p, q) } else { (q, p) };
+        if top[1] == bottom[1] {
+            return;
+        }
+        let n = SAMPLES as f64;
+        let first = ((top[1] * n - 0.5).ceil().max(k0 as f64) as usize).min(k1);
+        let end = ((bottom[1] * n - 0.5).ceil().max(k0 as f64) as usize).min(k1);
+        let slope = (bottom[0] - top[0]) / (bottom[1] - top[1]);
+        for k in first..end {
+            let y = (k as f64 + 0.5) / n;
+            let x = top[0] + (y - top[1]) * slope;
+            self.span_left[k] = self.span_left[k].min(x);
+            self.span_right[k] = self.span_right[k].max(x);
+        }
+    }
+
+    /// Turns row `r`'s sub-row spans into the column range each sample is inside for.
+    fn row_samples(&self, r: usize) -> RowSamples {
+        let w = self.width as f64;
+        let mut rs = RowSamples {
+            first: [0; SAMPLES],
+            last: [-1; SAMPLES],
+        };
+        let k = r * SAMPLES;
+        let lefts = &self.span_left[k..k + SAMPLES];
+        let rights = &self.span_right[k..k + SAMPLES];
+        for (s, offset) in SAMPLE_X.iter().enumerate() {
+            let (left, right) = (lefts[s], rights[s]);
+            if left <= right {
+                rs.first[s] = (left - offset).ceil().clamp(0.0, w) as i32;
+                rs.last[s] = (right - offset).floor().clamp(-1.0, w - 1.0) as i32;
+            }
+        }
+        rs
+    }
+
+    /// Applies one polygon to row `r`: flat colour where all 16 samples are inside, sample
+    /// updates where only some are.
+    fn cover_row(&mut self, r: usize, rs: &RowSamples, idx: u8) {
+        let (mut lo, mut hi) = (i32::MAX, i32::MIN);
+        let (mut full_lo, mut full_hi) = (i32::MIN, i32::MAX);
+        for s in 0..SAMPLES {
+            if rs.first[s] <= rs.last[s] {
+                lo = lo.min(rs.first[s]);
+                hi = hi.max(rs.last[s]);
+            }
+            full_lo = full_lo.max(rs.first[s]);
+            full_hi = full_hi.min(rs.last[s]);
+        }
+        if lo > hi {
+            return;
+        }
+        let row = r * self.width;
+        if full_lo > full_hi {
+            self.cover_partial(row, rs, lo..=hi, idx);
+            return;
+        }
+        self.cover_partial(row, rs, lo..=full_lo - 1, idx);
+        let (a, b) = (row + full_lo as usize, row + full_hi as usize);
+        self.flat[a..=b].fill(idx);
+        self.cover_partial(row, rs, full_hi + 1..=hi, idx);
+    }
+
+    fn cover_partial(
+        &mut self,
+        row: usize,
+        rs: &RowSamples,
+        cols: std::ops::RangeInclusive<i32>,
+        idx: u8,
+    ) {
+        for c in cols {
+            let mask = rs.mask(c);
+            self.cover_pixel(row + c as usize, mask, idx);
+        }
+    }
+
+    /// Overwrites the samples in `mask` of pixel `i` with `idx`.
+    fn cover_pixel(&mut self, i: usize, mask: u16, idx: u8) {
+        match mask {
+            0 => {}
+            u16::MAX => self.flat[i] = idx,
+            _ => {
+                let old = match self.flat[i] {
+                    EDGE => self.samples[i],
+                    flat => splat(flat),
+                };
+                let keep = expand(mask);
+                self.samples[i] = (old & !keep) | (splat(idx) & keep);
+                self.flat[i] = EDGE;
+            }
+        }
+    }
+
+    /// Writes the frame: flat pixels from the biased palette, edge pixels as the rounded
+    /// mean of their samples, biased the same way.
+    fn resolve(&self, palette: &Palette, out: &mut [u8]) {
+        for ((px, &flat), samples) in out.chunks_exact_mut(3).zip(&self.flat).zip(&self.samples) {
+            let rgb = match flat {
+                EDGE => mean_colour(palette, *samples),
+                idx => palette.biased[usize::from(idx)],
+            };
+            px.copy_from_slice(&rgb);
+        }
+    }
+}
+
+fn mean_colour(palette: &Palette, samples: u128) -> [u8; 3] {
+    let mut sum = [0u16; 3];
+    for idx in samples.to_le_bytes() {
+        let c = palette.raw[usize::from(idx)];
+        sum[0] += c[0];
+        sum[1] += c[1];
+        sum[2] += c[2];
+    }
+    let half = SAMPLES as u16 / 2;
+    sum.map(|s| bias((s + half) / SAMPLES as u16))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::env::constants::{BACKGROUND_COLOUR, GRASS_COLOUR};
+
+    fn parked_car(x: f64, y: f64, angle: f64) -> CarView {
+        let (sin, cos) = angle.sin_cos();
+        let mut car = CarView {
+            hull: Pose { x, y, angle },
+            ..CarView::default()
+        };
+        for (wheel, [wx, wy]) in car
+            .wheels
+            .iter_mut()
+            .zip(super::super::constants::WHEEL_POS)
+        {
+            wheel.pose = Pose {
+                x: x + cos * wx - sin * wy,
+                y: y + sin * wx + cos * wy,
+                angle,
+            };
+        }
+        car
+    }
+
+    fn scene(road: &[RoadPolygon], car: CarView, time: f64) -> Scene<'_> {
+        Scene {
+            road,
+            background: BACKGROUND_COLOUR,
+            grass: GRASS_COLOUR,
+            car,
+            time,
+            score: 0.0,
+        }
+    }
+
+    fn pixel(frame: &[u8], width: usize, r: usize, c: usize) -> [u8; 3] {
+        let i = (r * width + c) * 3;
+        [frame[i], frame[i + 1], frame[i + 2]]
+    }
+
+    #[test]
+    fn zoom_animation_matches_the_spec() {
+        assert!((zoom_at(0.02) - 0.912).abs() < 1e-12);
+        assert!((zoom_at(0.04) - zoom_at(0.02) - 0.312).abs() < 1e-12);
+        // 2.7·6 is 16.200000000000003 in f64, in the reference as here.
+        assert_eq!(zoom_at(1.0), ZOOM * SCALE);
+        assert_eq!(zoom_at(5.0), ZOOM * SCALE);
+        assert!((zoom_at(1.0) - 16.2).abs() < 1e-12);
+    }
+
+    #[test]
+    fn score_is_formatted_like_gymnasium() {
+        let text = |score: f64| {
+            let mut buf = [0u8; SCORE_TEXT_MAX];
+            let n = format_score(score, &mut buf);
+            String::from_utf8(buf[..n].to_vec()).unwrap()
+        };
+        assert_eq!(text(6.27), "0006");
+        assert_eq!(text(-9.6), "-010");
+        assert_eq!(text(-0.4), "-000");
+        assert_eq!(text(0.5), "0000");
+        assert_eq!(text(2.5), "0002");
+        assert_eq!(text(912.3), "0912");
+        assert_eq!(text(12345.0), "12345");
+        assert_eq!(text(f64::NAN), "0000");
+        assert_eq!(text(-1e300), "-9999999");
+    }
+
+    #[test]
+    fn a_pixel_aligned_square_is_exact_and_a_half_covered_one_is_half() {
+        let mut cover = Coverage::new(8, 8);
+        let mut palette = Palette::default();
+        let black = palette.intern([0.0; 3]);
+        let white = palette.intern([202.0; 3]);
+        cover.clear(black);
+        cover.fill_convex(
+            &[[2.0, 2.0], [5.0, 2.0], [5.0, 4.0], [2.0, 4.0]],
+            white,
+            0..8,
+        );
+        cover.fill_convex(
+            &[[6.5, 0.0], [8.0, 0.0], [8.0, 1.0], [6.5, 1.0]],
+            white,
+            0..8,
+        );
+        let mut out = vec![0; 8 * 8 * 3];
+        cover.resolve(&palette, &mut out);
+        for r in 0..8 {
+            for c in 0..6 {
+                let inside = (2..4).contains(&r) && (2..5).contains(&c);
+                let want = if inside { 200 } else { 0 };
+                assert_eq!(pixel(&out, 8, r, c), [want; 3], "pixel {r},{c}");
+            }
+        }
+        // Half of pixel (0, 6) is white: (202·8 + 8)/16 − 2 = 99.
+        assert_eq!(pixel(&out, 8, 0, 6), [99; 3]);
+        assert_eq!(pixel(&out, 8, 0, 7), [200; 3]);
+    }
+
+    #[test]
+    fn later_polygons_replace_samples_without_seams() {
+        // Two quads sharing a diagonal edge cover the pixels entirely between them, so no
+        // background may show through along the seam.
+        let mut cover = Coverage::new(6, 6);
+        let mut palette = Palette::default();
+        let green = palette.intern([0.0, 200.0, 0.0]);
+        let grey = palette.intern([100.0; 3]);
+        cover.clear(green);
+        cover.fill_convex(&[[0.0, 0.0], [6.0, 0.0], [0.0, 6.0]], grey, 0..6);
+        cover.fill_convex(&[[6.0, 0.0], [6.0, 6.0], [0.0, 6.0]], grey, 0..6);
+        let mut out = vec![0; 6 * 6 * 3];
+        cover.resolve(&palette, &mut out);
+        assert!(out.chunks(3).all(|p| p == [98, 98, 98]));
+    }
+
+    #[test]
+    fn hostile_polygons_neither_panic_nor_draw_outside() {
+        let mut cover = Coverage::new(4, 4);
+        let mut palette = Palette::default();
+        let black = palette.intern([0.0; 3]);
+        let red = palette.intern([255.0, 0.0, 0.0]);
+        cover.clear(black);
+        let nan = f64::NAN;
+        cover.fill_convex(&[[nan, 0.0], [1.0, nan], [2.0, 2.0]], red, 0..4);
+        cover.fill_convex(
+            &[[-1e300, -1e300], [1e300, -1e300], [0.0, -1e299]],
+            red,
+            0..4,
+        );
+        cover.fill_convex(&[[1.0, 1.0]], red, 0..4);
+        cover.fill_convex(&[], red, 0..4);
+        assert!(cover.flat.iter().all(|&f| f == black));
+        cover.fill_convex(
+            &[[-1e300, -1e300], [1e300, -1e300], [0.0, 1e300]],
+            red,
+            0..2,
+        );
+        assert!(cover.flat[..8].iter().all(|&f| f == red));
+        assert!(cover.flat[8..].iter().all(|&f| f == black));
+    }
+
+    #[test]
+    fn palette_truncates_and_survives_overflow() {
+        let mut palette = Palette::default();
+        assert_eq!(palette.intern([102.0, 104.55, 107.1]), 0);
+        assert_eq!(palette.raw[0], [102, 104, 107]);
+        assert_eq!(palette.intern([102.9, 104.0, 107.99]), 0);
+        for v in 0..300 {
+            palette.intern([f64::from(v), 0.0, 1.0]);
+        }
+        assert_eq!(palette.raw.len(), 255);
+        assert_eq!(palette.intern([1.0, 2.0, 3.0]), EDGE - 1);
+        assert_eq!(palette.intern([-5.0, 0.2, 1.9]), 1);
+        let mut fresh = Palette::default();
+        fresh.intern([-5.0, 400.0, f64::NAN]);
+        assert_eq!(fresh.biased[0], [0, 253, 0]);
+    }
+
+    #[test]
+    fn tread_stripe_follows_the_reference_rule() {
+        assert!(tread_stripe(0.5).is_none());
+        let s = tread_stripe(0.0).unwrap();
+        assert!((s[0][1] - WHEEL_R).abs() < 1e-12 && (s[2][1] - WHEEL_R).abs() < 1e-12);
+        let s = tread_stripe(std::f64::consts::PI).unwrap();
+        assert!(s[0][1] < 0.0 && s[2][1] < 0.0);
+    }
+
+    #[test]
+    fn bars_appear_above_threshold_only() {
+        let mut car = CarView::default();
+        assert_eq!(indicator_bars(&car).count(), 0);
+        car.speed = 100.0;
+        car.steering_angle = -0.42;
+        car.wheels[3].omega = 5e-5;
+        let bars: Vec<Bar> = indicator_bars(&car).collect();
+        assert_eq!(bars.len(), 2);
+        assert_eq!(bars[0].rect.y0, 740.0);
+        assert_eq!(bars[0].rect.x0, 125.0);
+        assert!((bars[1].rect.x1 - 605.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn car_sits_at_column_48_row_72_nose_up() {
+        let car = parked_car(10.0, -3.0, 0.7);
+        let mut renderer = Renderer::observation();
+        let frame = renderer.render_to_vec(&scene(&[], car, 2.0));
+        // The cabin (car y −1.8..0.4, x ±1) covers these four pixels entirely.
+        for (r, c) in [(72, 47), (72, 48), (73, 47), (73, 48)] {
+            assert_eq!(pixel(&frame, 96, r, c), [202, 0, 0], "hull at {r},{c}");
+        }
+        let reddish = |r: usize, c: usize| {
+            let [red, green, _] = pixel(&frame, 96, r, c);
+            red > green
+        };
+        let rows: Vec<usize> = (60..84)
+            .filter(|&r| (40..56).any(|c| reddish(r, c)))
+            .collect();
+        // Spoiler top at car y 2.6 → row 66.95, rear end at y −2.4 → row 76.67.
+        assert_eq!((rows[0], rows[rows.len() - 1]), (67, 76));
+        // Nose up: the wide spoiler is on top (row 67), the narrow nose below it (row 69).
+        assert!(reddish(67, 46) && reddish(67, 49));
+        assert!(!reddish(69, 46) && !reddish(69, 49) && reddish(69, 47));
+    }
+
+    #[test]
+    fn wrong_buffer_and_frame_sizes_are_errors() {
+        let mut renderer = Renderer::observation();
+        let mut small = vec![0; 10];
+        let err = renderer.render(&scene(&[], CarView::default(), 0.0), &mut small);
+        assert!(matches!(err, Err(RenderError::BufferSize { got: 10, .. })));
+        assert!(Renderer::new(0, 5).is_err());
+        assert!(render_frame(&scene(&[], CarView::default(), 0.0), 0, 0).is_empty());
+        render_observation(&scene(&[], CarView::default(), 0.0), &mut small);
+        assert!(small.iter().all(|&b| b == 0));
+    }
 }
