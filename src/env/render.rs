@@ -211,7 +211,7 @@ impl Renderer {
 
     /// Background, grass, road and car, in the reference's order, clipped above the bar.
     fn draw_world(&mut self, scene: &Scene<'_>) {
-        let camera = Camera::following(&scene.car.hull, zoom_at(scene.time), self.scale);
+        let camera = Camera::following(&scene.car.hull, zoom_at(scene.time));
         let rows = 0..self.world_rows;
 
         let p = PLAYFIELD;
@@ -234,12 +234,16 @@ impl Renderer {
     fn draw_grass(&mut self, camera: &Camera, colour: Colour, rows: std::ops::Range<usize>) {
         let idx = self.palette.intern(colour);
         let half = GRASS_DIM / 2.0;
-        let reach = half * std::f64::consts::SQRT_2 * camera.max_scale();
-        let (w, h) = (self.width as f64, rows.end as f64);
+        let reach = half * std::f64::consts::SQRT_2 * camera.zoom() + 1.0;
+        // The world part of the surface is y ≥ 100 before the flip (rows above the bar).
+        let (x_range, y_range) = (0.0..=WINDOW_W, WINDOW_H - BAR_TOP..=WINDOW_H);
         for i in 0..self.grass_corners.len() {
             let [x0, y0] = self.grass_corners[i];
-            let [cu, cv] = camera.apply([x0 + half, y0 + half]);
-            if cu < -reach || cu > w + reach || cv < -reach || cv > h + reach {
+            let [cx, cy] = camera.apply([x0 + half, y0 + half]);
+            let near = |r: &std::ops::RangeInclusive<f64>, v: f64| {
+                v >= r.start() - reach && v <= r.end() + reach
+            };
+            if !(near(&x_range, cx) && near(&y_range, cy)) {
                 continue;
             }
             let (x1, y1) = (x0 + GRASS_DIM, y0 + GRASS_DIM);
@@ -322,7 +326,7 @@ impl Renderer {
         self.fill_mapped(&camera.affine, points, idx, rows);
     }
 
-    /// Maps a polygon of up to [`MAX_VERTICES`] points to output pixels and fills it.
+    /// Maps a polygon of up to [`MAX_VERTICES`] points onto the surface and fills it.
     fn fill_mapped(
         &mut self,
         map: &Affine,
@@ -333,18 +337,41 @@ impl Renderer {
         let mut mapped = [[0.0; 2]; MAX_VERTICES];
         let n = points.len().min(MAX_VERTICES);
         for (dst, &src) in mapped.iter_mut().zip(points) {
-            *dst = map.apply(src);
+            *dst = self.snap_unflipped(map.apply(src));
         }
-        self.cover.fill_convex(&mapped[..n], idx, rows);
+        self.cover.fill_convex(&mapped[..n], idx, rows, self.grow());
     }
 
     /// Fills an axis-aligned rectangle given in flipped surface coordinates.
     fn fill_rect(&mut self, rect: Rect, idx: u8, rows: std::ops::Range<usize>) {
+        let corners = [
+            [rect.x0, rect.y0],
+            [rect.x1, rect.y0],
+            [rect.x1, rect.y1],
+            [rect.x0, rect.y1],
+        ];
+        let quad = corners.map(|p| self.snap_flipped(p));
+        self.cover.fill_convex(&quad, idx, rows, self.grow());
+    }
+
+    /// Where the reference puts a vertex at surface point `p` (before the flip), in output
+    /// pixels. SDL truncates vertices to whole pixels and fills every pixel whose centre
+    /// the integer polygon touches, boundary included; so the polygon we fill has its
+    /// vertices at those pixel centres and is grown by half a surface pixel ([`Self::grow`]).
+    fn snap_unflipped(&self, [x, y]: [f64; 2]) -> [f64; 2] {
         let [sx, sy] = self.scale;
-        let (x0, x1) = (rect.x0.min(rect.x1) * sx, rect.x0.max(rect.x1) * sx);
-        let (y0, y1) = (rect.y0.min(rect.y1) * sy, rect.y0.max(rect.y1) * sy);
-        let quad = [[x0, y0], [x1, y0], [x1, y1], [x0, y1]];
-        self.cover.fill_convex(&quad, idx, rows);
+        [(x.trunc() + 0.5) * sx, (WINDOW_H - y.trunc() - 0.5) * sy]
+    }
+
+    /// [`Self::snap_unflipped`] for a point given after the flip (the bar and the score).
+    fn snap_flipped(&self, [x, y]: [f64; 2]) -> [f64; 2] {
+        let [sx, sy] = self.scale;
+        [(x.trunc() + 0.5) * sx, (y.trunc() + 0.5) * sy]
+    }
+
+    /// Half a surface pixel, in output pixels.
+    fn grow(&self) -> [f64; 2] {
+        [0.5 * self.scale[0], 0.5 * self.scale[1]]
     }
 }
 
@@ -383,14 +410,14 @@ pub fn render_frame(scene: &Scene<'_>, width: usize, height: usize) -> Vec<u8> {
 
 /// Top of the indicator strip in surface rows (after the flip).
 const BAR_TOP: f64 = 700.0;
-/// Where the car sits on the flipped surface.
-const CAR_SCREEN: [f64; 2] = [WINDOW_W / 2.0, WINDOW_H * 0.75];
+/// Where the car sits on the surface before the flip.
+const CAR_SURFACE: [f64; 2] = [WINDOW_W / 2.0, WINDOW_H / 4.0];
 /// Below this magnitude a bar is not drawn, as the reference.
 const BAR_THRESHOLD: f64 = 1e-4;
 /// Most vertices of any polygon we draw (the hull's cabin has 8).
 const MAX_VERTICES: usize = 8;
 
-/// An affine map `p ↦ M·p + t` from some plane to output pixels.
+/// An affine map `p ↦ M·p + t` from a body or the world onto the surface.
 #[derive(Clone, Copy, Debug)]
 struct Affine {
     m: [f64; 4],
@@ -406,26 +433,20 @@ impl Affine {
     }
 }
 
-/// World → output pixels: rotate by −hull.angle about the hull, zoom, place the hull at
-/// (500, 600) of the flipped surface, scale to the output size.
+/// World → the reference's surface before its vertical flip (§8.2): rotate by −hull.angle
+/// about the hull, zoom, put the hull at (500, 200).
 #[derive(Clone, Copy, Debug)]
 struct Camera {
     affine: Affine,
 }
 
 impl Camera {
-    fn following(hull: &Pose, zoom: f64, [sx, sy]: [f64; 2]) -> Camera {
+    fn following(hull: &Pose, zoom: f64) -> Camera {
         let (sin, cos) = (-hull.angle).sin_cos();
-        // Flipping y turns the surface's y-down rotation into the world's y-up one.
-        let m = [
-            sx * zoom * cos,
-            -sx * zoom * sin,
-            -sy * zoom * sin,
-            -sy * zoom * cos,
-        ];
+        let m = [zoom * cos, -zoom * sin, zoom * sin, zoom * cos];
         let t = [
-            sx * CAR_SCREEN[0] - (m[0] * hull.x + m[1] * hull.y),
-            sy * CAR_SCREEN[1] - (m[2] * hull.x + m[3] * hull.y),
+            CAR_SURFACE[0] - (m[0] * hull.x + m[1] * hull.y),
+            CAR_SURFACE[1] - (m[2] * hull.x + m[3] * hull.y),
         ];
         Camera {
             affine: Affine { m, t },
@@ -436,13 +457,12 @@ impl Camera {
         self.affine.apply(p)
     }
 
-    /// The largest output pixels per world unit in any direction (for culling radii).
-    fn max_scale(&self) -> f64 {
-        let m = self.affine.m;
-        m[0].hypot(m[2]).max(m[1].hypot(m[3]))
+    /// Surface pixels per world unit (the zoom).
+    fn zoom(&self) -> f64 {
+        self.affine.m[0].hypot(self.affine.m[2])
     }
 
-    /// Body-local → output pixels for a body at `pose`.
+    /// Body-local → surface for a body at `pose`.
     fn then_body(&self, pose: &Pose) -> Affine {
         let (sin, cos) = pose.angle.sin_cos();
         let m = self.affine.m;
@@ -810,9 +830,21 @@ impl Coverage {
     }
 
     /// Fills a convex polygon (output pixel coordinates, either winding) with palette index
-    /// `idx`, touching only `rows`.
-    fn fill_convex(&mut self, points: &[[f64; 2]], idx: u8, rows: std::ops::Range<usize>) {
-        let Some((r0, r1)) = self.visible_rows(points, rows) else {
+    /// `idx`, touching only `rows`. `grow` widens it by that many output pixels on each side
+    /// (x) and above and below (y), the way a scanline fill that includes its boundary
+    /// pixels does: every row's span is widened horizontally, and the extreme rows take the
+    /// span of the top or bottom vertices.
+    fn fill_convex(
+        &mut self,
+        points: &[[f64; 2]],
+        idx: u8,
+        rows: std::ops::Range<usize>,
+        grow: [f64; 2],
+    ) {
+        let Some(bounds) = Bounds::of(points) else {
+            return;
+        };
+        let Some((r0, r1)) = self.visible_rows(&bounds, grow, rows) else {
             return;
         };
         let (k0, k1) = (r0 * SAMPLES, r1 * SAMPLES);
@@ -822,30 +854,35 @@ impl Coverage {
             let q = points[(i + 1) % points.len()];
             self.add_edge(p, q, k0, k1);
         }
+        let [gx, gy] = grow;
+        if gy > 0.0 {
+            let above = sub_rows(bounds.y[0] - gy, bounds.y[0], k0, k1);
+            self.add_cap(above, bounds.top_x);
+            let below = sub_rows(bounds.y[1], bounds.y[1] + gy, k0, k1);
+            self.add_cap(below, bounds.bottom_x);
+        }
+        if gx > 0.0 {
+            self.span_left[k0..k1].iter_mut().for_each(|x| *x -= gx);
+            self.span_right[k0..k1].iter_mut().for_each(|x| *x += gx);
+        }
         for r in r0..r1 {
             let samples = self.row_samples(r);
             self.cover_row(r, &samples, idx);
         }
     }
 
-    /// The pixel rows the polygon's bounding box meets within `rows`, or `None` when it is
-    /// off the frame, empty, or not finite.
+    /// The pixel rows the (grown) polygon's bounding box meets within `rows`, or `None` when
+    /// it is off the frame.
     fn visible_rows(
         &self,
-        points: &[[f64; 2]],
+        bounds: &Bounds,
+        [gx, gy]: [f64; 2],
         rows: std::ops::Range<usize>,
     ) -> Option<(usize, usize)> {
-        let (mut xmin, mut xmax) = (f64::INFINITY, f64::NEG_INFINITY);
-        let (mut ymin, mut ymax) = (f64::INFINITY, f64::NEG_INFINITY);
-        for &[x, y] in points {
-            xmin = xmin.min(x);
-            xmax = xmax.max(x);
-            ymin = ymin.min(y);
-            ymax = ymax.max(y);
-        }
-        let finite = [xmin, xmax, ymin, ymax].iter().all(|v| v.is_finite());
+        let ([xmin, xmax], [ymin, ymax]) = (bounds.x, bounds.y);
+        let (ymin, ymax) = (ymin - gy, ymax + gy);
         let end = rows.end.min(self.height);
-        if !finite || xmax < 0.0 || xmin >= self.width as f64 || ymax < rows.start as f64 {
+        if xmax + gx < 0.0 || xmin - gx >= self.width as f64 || ymax < rows.start as f64 {
             return None;
         }
         let r0 = (ymin.floor().max(rows.start as f64) as usize).min(end);
@@ -861,15 +898,20 @@ impl Coverage {
         if top[1] == bottom[1] {
             return;
         }
-        let n = SAMPLES as f64;
-        let first = ((top[1] * n - 0.5).ceil().max(k0 as f64) as usize).min(k1);
-        let end = ((bottom[1] * n - 0.5).ceil().max(k0 as f64) as usize).min(k1);
         let slope = (bottom[0] - top[0]) / (bottom[1] - top[1]);
-        for k in first..end {
-            let y = (k as f64 + 0.5) / n;
+        for k in sub_rows(top[1], bottom[1], k0, k1) {
+            let y = (k as f64 + 0.5) / SAMPLES as f64;
             let x = top[0] + (y - top[1]) * slope;
             self.span_left[k] = self.span_left[k].min(x);
             self.span_right[k] = self.span_right[k].max(x);
+        }
+    }
+
+    /// Gives sub-rows `ks` the span `[x0, x1]`.
+    fn add_cap(&mut self, ks: std::ops::Range<usize>, [x0, x1]: [f64; 2]) {
+        for k in ks {
+            self.span_left[k] = self.span_left[k].min(x0);
+            self.span_right[k] = self.span_right[k].max(x1);
         }
     }
 
@@ -961,6 +1003,58 @@ impl Coverage {
             px.copy_from_slice(&rgb);
         }
     }
+}
+
+/// A polygon's extent, and the x range of its topmost and bottommost vertices.
+struct Bounds {
+    x: [f64; 2],
+    y: [f64; 2],
+    top_x: [f64; 2],
+    bottom_x: [f64; 2],
+}
+
+impl Bounds {
+    /// `None` for an empty polygon or one with a non-finite coordinate.
+    fn of(points: &[[f64; 2]]) -> Option<Bounds> {
+        let first = *points.first()?;
+        let mut b = Bounds {
+            x: [first[0]; 2],
+            y: [first[1]; 2],
+            top_x: [first[0]; 2],
+            bottom_x: [first[0]; 2],
+        };
+        for &[x, y] in points {
+            if !(x.is_finite() && y.is_finite()) {
+                return None;
+            }
+            b.x = [b.x[0].min(x), b.x[1].max(x)];
+            let (above, below) = (y < b.y[0], y > b.y[1]);
+            b.top_x = extreme_x(b.top_x, &mut b.y[0], x, y, above);
+            b.bottom_x = extreme_x(b.bottom_x, &mut b.y[1], x, y, below);
+        }
+        Some(b)
+    }
+}
+
+/// Tracks the x range of the vertices at an extreme y: a new extreme restarts it, a tie
+/// extends it.
+fn extreme_x(range: [f64; 2], extreme: &mut f64, x: f64, y: f64, beyond: bool) -> [f64; 2] {
+    if beyond {
+        *extreme = y;
+        [x, x]
+    } else if y == *extreme {
+        [range[0].min(x), range[1].max(x)]
+    } else {
+        range
+    }
+}
+
+/// The sub-rows (within `k0..k1`) whose sample lines lie in [y0, y1).
+fn sub_rows(y0: f64, y1: f64, k0: usize, k1: usize) -> std::ops::Range<usize> {
+    let n = SAMPLES as f64;
+    let first = ((y0 * n - 0.5).ceil().max(k0 as f64) as usize).min(k1);
+    let end = ((y1 * n - 0.5).ceil().max(k0 as f64) as usize).min(k1);
+    first..end.max(first)
 }
 
 fn mean_colour(palette: &Palette, samples: u128) -> [u8; 3] {
@@ -1055,11 +1149,13 @@ mod tests {
             &[[2.0, 2.0], [5.0, 2.0], [5.0, 4.0], [2.0, 4.0]],
             white,
             0..8,
+            [0.0; 2],
         );
         cover.fill_convex(
             &[[6.5, 0.0], [8.0, 0.0], [8.0, 1.0], [6.5, 1.0]],
             white,
             0..8,
+            [0.0; 2],
         );
         let mut out = vec![0; 8 * 8 * 3];
         cover.resolve(&palette, &mut out);
@@ -1084,8 +1180,8 @@ mod tests {
         let green = palette.intern([0.0, 200.0, 0.0]);
         let grey = palette.intern([100.0; 3]);
         cover.clear(green);
-        cover.fill_convex(&[[0.0, 0.0], [6.0, 0.0], [0.0, 6.0]], grey, 0..6);
-        cover.fill_convex(&[[6.0, 0.0], [6.0, 6.0], [0.0, 6.0]], grey, 0..6);
+        cover.fill_convex(&[[0.0, 0.0], [6.0, 0.0], [0.0, 6.0]], grey, 0..6, [0.0; 2]);
+        cover.fill_convex(&[[6.0, 0.0], [6.0, 6.0], [0.0, 6.0]], grey, 0..6, [0.0; 2]);
         let mut out = vec![0; 6 * 6 * 3];
         cover.resolve(&palette, &mut out);
         assert!(out.chunks(3).all(|p| p == [98, 98, 98]));
@@ -1099,19 +1195,21 @@ mod tests {
         let red = palette.intern([255.0, 0.0, 0.0]);
         cover.clear(black);
         let nan = f64::NAN;
-        cover.fill_convex(&[[nan, 0.0], [1.0, nan], [2.0, 2.0]], red, 0..4);
+        cover.fill_convex(&[[nan, 0.0], [1.0, nan], [2.0, 2.0]], red, 0..4, [0.0; 2]);
         cover.fill_convex(
             &[[-1e300, -1e300], [1e300, -1e300], [0.0, -1e299]],
             red,
             0..4,
+            [0.0; 2],
         );
-        cover.fill_convex(&[[1.0, 1.0]], red, 0..4);
-        cover.fill_convex(&[], red, 0..4);
+        cover.fill_convex(&[[1.0, 1.0]], red, 0..4, [0.0; 2]);
+        cover.fill_convex(&[], red, 0..4, [0.0; 2]);
         assert!(cover.flat.iter().all(|&f| f == black));
         cover.fill_convex(
             &[[-1e300, -1e300], [1e300, -1e300], [0.0, 1e300]],
             red,
             0..2,
+            [0.0; 2],
         );
         assert!(cover.flat[..8].iter().all(|&f| f == red));
         assert!(cover.flat[8..].iter().all(|&f| f == black));
