@@ -360,13 +360,13 @@ impl Renderer {
     /// vertices at those pixel centres and is grown by half a surface pixel ([`Self::grow`]).
     fn snap_unflipped(&self, [x, y]: [f64; 2]) -> [f64; 2] {
         let [sx, sy] = self.scale;
-        [(x.trunc() + 0.5) * sx, (WINDOW_H - y.trunc() - 0.5) * sy]
+        [(trunc(x) + 0.5) * sx, (WINDOW_H - trunc(y) - 0.5) * sy]
     }
 
     /// [`Self::snap_unflipped`] for a point given after the flip (the bar and the score).
     fn snap_flipped(&self, [x, y]: [f64; 2]) -> [f64; 2] {
         let [sx, sy] = self.scale;
-        [(x.trunc() + 0.5) * sx, (y.trunc() + 0.5) * sy]
+        [(trunc(x) + 0.5) * sx, (trunc(y) + 0.5) * sy]
     }
 
     /// Half a surface pixel, in output pixels.
@@ -699,34 +699,48 @@ fn format_score(score: f64, buf: &mut [u8; SCORE_TEXT_MAX]) -> usize {
 /// Marks a pixel whose colour lives in its 16 samples; palette indices stay below it.
 const EDGE: u8 = u8::MAX;
 
-/// The frame's colours, each truncated to integers as the reference draws them.
-#[derive(Clone, Debug, Default)]
+/// The frame's colours, each truncated to integers as the reference draws them. Fixed-size
+/// tables indexed by a `u8` need no bounds checks in the resolve loop.
+#[derive(Clone, Debug)]
 struct Palette {
-    /// Colour as drawn on the surface.
-    raw: Vec<[u16; 3]>,
+    len: usize,
+    /// Colour as drawn on the surface, one channel per 16-bit lane (r | g << 16 | b << 32),
+    /// so the 16 samples of a pixel sum with one add each.
+    packed: [u64; 256],
     /// Colour after the smoothscale bias, for pixels covered by one colour.
-    biased: Vec<[u8; 3]>,
+    biased: [[u8; 3]; 256],
+}
+
+impl Default for Palette {
+    fn default() -> Palette {
+        Palette {
+            len: 0,
+            packed: [0; 256],
+            biased: [[0; 3]; 256],
+        }
+    }
 }
 
 impl Palette {
     fn clear(&mut self) {
-        self.raw.clear();
-        self.biased.clear();
+        self.len = 0;
     }
 
     /// The index of `colour`, added if new. A frame has a handful of colours; should a scene
     /// bring more than 255, the extra ones share the last slot rather than fail.
     fn intern(&mut self, colour: Colour) -> u8 {
-        let raw = colour.map(|c| u16::from(c as u8));
-        if let Some(i) = self.raw.iter().position(|&r| r == raw) {
+        let raw = colour.map(|c| u64::from(c as u8));
+        let packed = raw[0] | raw[1] << 16 | raw[2] << 32;
+        if let Some(i) = self.packed[..self.len].iter().position(|&p| p == packed) {
             return i as u8;
         }
-        if self.raw.len() == usize::from(EDGE) {
+        if self.len == usize::from(EDGE) {
             return EDGE - 1;
         }
-        self.raw.push(raw);
-        self.biased.push(raw.map(bias));
-        (self.raw.len() - 1) as u8
+        self.packed[self.len] = packed;
+        self.biased[self.len] = raw.map(|v| bias(v as u16));
+        self.len += 1;
+        (self.len - 1) as u8
     }
 }
 
@@ -791,26 +805,36 @@ struct Coverage {
     /// The 16 sample indices (one byte each) of [`EDGE`] pixels; stale elsewhere.
     samples: Vec<u128>,
     /// Leftmost and rightmost polygon crossing of each sub-row (16 per pixel row).
-    span_left: Vec<f64>,
-    span_right: Vec<f64>,
+    span_left: Vec<f32>,
+    span_right: Vec<f32>,
 }
 
-/// Which pixels of one row a polygon touches: each sub-row's sample lies inside for the
-/// columns `first[s]..=last[s]`.
-struct RowSamples {
-    first: [i32; SAMPLES],
-    last: [i32; SAMPLES],
-}
-
-impl RowSamples {
-    fn mask(&self, c: i32) -> u16 {
-        let mut mask = 0u16;
-        for s in 0..SAMPLES {
-            let inside = (self.first[s] <= c) & (c <= self.last[s]);
-            mask |= u16::from(inside) << s;
-        }
-        mask
+/// Horizontal sample offsets as f32, the precision the per-row work runs in (a sixteenth
+/// of a pixel is exact in f32 for frames up to 2^19 pixels wide).
+const SAMPLE_X32: [f32; SAMPLES] = {
+    let mut x = [0.0; SAMPLES];
+    let mut s = 0;
+    while s < SAMPLES {
+        x[s] = SAMPLE_X[s] as f32;
+        s += 1;
     }
+    x
+};
+
+/// The nearest and farthest sample offsets from a pixel's left edge.
+const SAMPLE_X_MIN: f32 = 0.5 / SAMPLES as f32;
+const SAMPLE_X_MAX: f32 = 1.0 - SAMPLE_X_MIN;
+
+/// Which of pixel `c`'s 16 samples lie inside the sub-row spans `[left[s], right[s]]`.
+fn sample_mask(left: &[f32; SAMPLES], right: &[f32; SAMPLES], c: i32) -> u16 {
+    let base = c as f32;
+    let mut mask = 0u16;
+    for s in 0..SAMPLES {
+        let x = base + SAMPLE_X32[s];
+        let inside = (left[s] <= x) & (x <= right[s]);
+        mask |= u16::from(inside) << s;
+    }
+    mask
 }
 
 impl Coverage {
@@ -847,9 +871,13 @@ impl Coverage {
         let Some((r0, r1)) = self.visible_rows(&bounds, grow, rows) else {
             return;
         };
+        if covers_rect(points, [self.width as f64, r0 as f64, r1 as f64]) {
+            self.flat[r0 * self.width..r1 * self.width].fill(idx);
+            return;
+        }
         let (k0, k1) = (r0 * SAMPLES, r1 * SAMPLES);
-        self.span_left[k0..k1].fill(f64::INFINITY);
-        self.span_right[k0..k1].fill(f64::NEG_INFINITY);
+        self.span_left[k0..k1].fill(f32::INFINITY);
+        self.span_right[k0..k1].fill(f32::NEG_INFINITY);
         for (i, &p) in points.iter().enumerate() {
             let q = points[(i + 1) % points.len()];
             self.add_edge(p, q, k0, k1);
@@ -862,12 +890,12 @@ impl Coverage {
             self.add_cap(below, bounds.bottom_x);
         }
         if gx > 0.0 {
+            let gx = gx as f32;
             self.span_left[k0..k1].iter_mut().for_each(|x| *x -= gx);
             self.span_right[k0..k1].iter_mut().for_each(|x| *x += gx);
         }
         for r in r0..r1 {
-            let samples = self.row_samples(r);
-            self.cover_row(r, &samples, idx);
+            self.cover_row(r, idx);
         }
     }
 
@@ -885,8 +913,8 @@ impl Coverage {
         if xmax + gx < 0.0 || xmin - gx >= self.width as f64 || ymax < rows.start as f64 {
             return None;
         }
-        let r0 = (ymin.floor().max(rows.start as f64) as usize).min(end);
-        let r1 = (ymax.ceil().max(0.0) as usize).min(end);
+        let r0 = floor_within(ymin, rows.start, end);
+        let r1 = ceil_within(ymax, 0, end);
         (r0 < r1).then_some((r0, r1))
     }
 
@@ -901,7 +929,7 @@ impl Coverage {
         let slope = (bottom[0] - top[0]) / (bottom[1] - top[1]);
         for k in sub_rows(top[1], bottom[1], k0, k1) {
             let y = (k as f64 + 0.5) / SAMPLES as f64;
-            let x = top[0] + (y - top[1]) * slope;
+            let x = (top[0] + (y - top[1]) * slope) as f32;
             self.span_left[k] = self.span_left[k].min(x);
             self.span_right[k] = self.span_right[k].max(x);
         }
@@ -909,70 +937,49 @@ impl Coverage {
 
     /// Gives sub-rows `ks` the span `[x0, x1]`.
     fn add_cap(&mut self, ks: std::ops::Range<usize>, [x0, x1]: [f64; 2]) {
+        let (x0, x1) = (x0 as f32, x1 as f32);
         for k in ks {
             self.span_left[k] = self.span_left[k].min(x0);
             self.span_right[k] = self.span_right[k].max(x1);
         }
     }
 
-    /// Turns row `r`'s sub-row spans into the column range each sample is inside for.
-    fn row_samples(&self, r: usize) -> RowSamples {
-        let w = self.width as f64;
-        let mut rs = RowSamples {
-            first: [0; SAMPLES],
-            last: [-1; SAMPLES],
-        };
+    /// Applies one polygon to row `r`: flat colour on the pixels every sub-row span covers
+    /// whole, sample updates on the pixels a span ends in.
+    fn cover_row(&mut self, r: usize, idx: u8) {
         let k = r * SAMPLES;
-        let lefts = &self.span_left[k..k + SAMPLES];
-        let rights = &self.span_right[k..k + SAMPLES];
-        for (s, offset) in SAMPLE_X.iter().enumerate() {
-            let (left, right) = (lefts[s], rights[s]);
-            if left <= right {
-                rs.first[s] = (left - offset).ceil().clamp(0.0, w) as i32;
-                rs.last[s] = (right - offset).floor().clamp(-1.0, w - 1.0) as i32;
-            }
-        }
-        rs
-    }
-
-    /// Applies one polygon to row `r`: flat colour where all 16 samples are inside, sample
-    /// updates where only some are.
-    fn cover_row(&mut self, r: usize, rs: &RowSamples, idx: u8) {
-        let (mut lo, mut hi) = (i32::MAX, i32::MIN);
-        let (mut full_lo, mut full_hi) = (i32::MIN, i32::MAX);
+        let mut left = [0f32; SAMPLES];
+        let mut right = [0f32; SAMPLES];
+        left.copy_from_slice(&self.span_left[k..k + SAMPLES]);
+        right.copy_from_slice(&self.span_right[k..k + SAMPLES]);
+        let (mut left_min, mut left_max) = (f32::INFINITY, f32::NEG_INFINITY);
+        let (mut right_min, mut right_max) = (f32::INFINITY, f32::NEG_INFINITY);
         for s in 0..SAMPLES {
-            if rs.first[s] <= rs.last[s] {
-                lo = lo.min(rs.first[s]);
-                hi = hi.max(rs.last[s]);
-            }
-            full_lo = full_lo.max(rs.first[s]);
-            full_hi = full_hi.min(rs.last[s]);
+            left_min = left_min.min(left[s]);
+            left_max = left_max.max(left[s]);
+            right_min = right_min.min(right[s]);
+            right_max = right_max.max(right[s]);
         }
-        if lo > hi {
-            return;
-        }
+        let w = self.width as i32;
+        // Pixels that can hold an inside sample, and those whose samples all are inside.
+        let lo = ceil_i32(f64::from(left_min - SAMPLE_X_MAX), 0, w);
+        let hi = floor_i32(f64::from(right_max - SAMPLE_X_MIN), -1, w - 1);
+        let full_lo = ceil_i32(f64::from(left_max - SAMPLE_X_MIN), 0, w);
+        let full_hi = floor_i32(f64::from(right_min - SAMPLE_X_MAX), -1, w - 1);
         let row = r * self.width;
+        let partial = |cover: &mut Coverage, cols: std::ops::RangeInclusive<i32>| {
+            for c in cols {
+                let mask = sample_mask(&left, &right, c);
+                cover.cover_pixel(row + c as usize, mask, idx);
+            }
+        };
         if full_lo > full_hi {
-            self.cover_partial(row, rs, lo..=hi, idx);
+            partial(self, lo..=hi);
             return;
         }
-        self.cover_partial(row, rs, lo..=full_lo - 1, idx);
-        let (a, b) = (row + full_lo as usize, row + full_hi as usize);
-        self.flat[a..=b].fill(idx);
-        self.cover_partial(row, rs, full_hi + 1..=hi, idx);
-    }
-
-    fn cover_partial(
-        &mut self,
-        row: usize,
-        rs: &RowSamples,
-        cols: std::ops::RangeInclusive<i32>,
-        idx: u8,
-    ) {
-        for c in cols {
-            let mask = rs.mask(c);
-            self.cover_pixel(row + c as usize, mask, idx);
-        }
+        partial(self, lo..=full_lo - 1);
+        self.flat[row + full_lo as usize..=row + full_hi as usize].fill(idx);
+        partial(self, full_hi + 1..=hi);
     }
 
     /// Overwrites the samples in `mask` of pixel `i` with `idx`.
@@ -1003,6 +1010,69 @@ impl Coverage {
             px.copy_from_slice(&rgb);
         }
     }
+}
+
+// The baseline x86-64 target has no rounding instruction, so f64::floor/ceil/trunc are
+// library calls; these do the same with conversions, which matters in the per-row loops.
+
+/// x rounded toward zero; non-finite and huge values pass through unchanged.
+fn trunc(x: f64) -> f64 {
+    if x.abs() < 4.0e15 { x as i64 as f64 } else { x }
+}
+
+/// ⌊x⌋ clamped to [lo, hi] (NaN gives lo or 0, whichever is in range).
+fn floor_i32(x: f64, lo: i32, hi: i32) -> i32 {
+    let x = x.clamp(f64::from(lo), f64::from(hi));
+    let t = x as i32;
+    let t = if f64::from(t) > x { t - 1 } else { t };
+    t.clamp(lo, hi)
+}
+
+/// ⌈x⌉ clamped to [lo, hi].
+fn ceil_i32(x: f64, lo: i32, hi: i32) -> i32 {
+    let x = x.clamp(f64::from(lo), f64::from(hi));
+    let t = x as i32;
+    let t = if f64::from(t) < x { t + 1 } else { t };
+    t.clamp(lo, hi)
+}
+
+/// ⌊x⌋ clamped to [lo, hi], for row and sub-row indices.
+fn floor_within(x: f64, lo: usize, hi: usize) -> usize {
+    let x = x.clamp(lo as f64, hi as f64);
+    let t = x as usize;
+    t.clamp(lo, hi)
+}
+
+/// ⌈x⌉ clamped to [lo, hi], for row and sub-row indices.
+fn ceil_within(x: f64, lo: usize, hi: usize) -> usize {
+    let x = x.clamp(lo as f64, hi as f64);
+    let t = x as usize;
+    let t = if (t as f64) < x { t + 1 } else { t };
+    t.clamp(lo, hi)
+}
+
+/// Whether the convex polygon contains the whole band of rows `r0..r1` (all columns
+/// `0..width`), given as `[width, r0, r1]`: then it is one flat fill (the playfield square at
+/// full zoom, the indicator strip).
+fn covers_rect(points: &[[f64; 2]], [width, r0, r1]: [f64; 3]) -> bool {
+    let n = points.len();
+    let twice_area: f64 = (0..n)
+        .map(|i| {
+            let (p, q) = (points[i], points[(i + 1) % n]);
+            p[0] * q[1] - q[0] * p[1]
+        })
+        .sum();
+    if n < 3 || twice_area == 0.0 {
+        return false;
+    }
+    let corners = [[0.0, r0], [width, r0], [width, r1], [0.0, r1]];
+    (0..n).all(|i| {
+        let (p, q) = (points[i], points[(i + 1) % n]);
+        corners.iter().all(|c| {
+            let cross = (q[0] - p[0]) * (c[1] - p[1]) - (q[1] - p[1]) * (c[0] - p[0]);
+            cross * twice_area >= 0.0
+        })
+    })
 }
 
 /// A polygon's extent, and the x range of its topmost and bottommost vertices.
@@ -1052,21 +1122,20 @@ fn extreme_x(range: [f64; 2], extreme: &mut f64, x: f64, y: f64, beyond: bool) -
 /// The sub-rows (within `k0..k1`) whose sample lines lie in [y0, y1).
 fn sub_rows(y0: f64, y1: f64, k0: usize, k1: usize) -> std::ops::Range<usize> {
     let n = SAMPLES as f64;
-    let first = ((y0 * n - 0.5).ceil().max(k0 as f64) as usize).min(k1);
-    let end = ((y1 * n - 0.5).ceil().max(k0 as f64) as usize).min(k1);
+    let first = ceil_within(y0 * n - 0.5, k0, k1);
+    let end = ceil_within(y1 * n - 0.5, k0, k1);
     first..end.max(first)
 }
 
 fn mean_colour(palette: &Palette, samples: u128) -> [u8; 3] {
-    let mut sum = [0u16; 3];
-    for idx in samples.to_le_bytes() {
-        let c = palette.raw[usize::from(idx)];
-        sum[0] += c[0];
-        sum[1] += c[1];
-        sum[2] += c[2];
-    }
-    let half = SAMPLES as u16 / 2;
-    sum.map(|s| bias((s + half) / SAMPLES as u16))
+    let sum: u64 = samples
+        .to_le_bytes()
+        .iter()
+        .map(|&idx| palette.packed[usize::from(idx)])
+        .sum();
+    let half = SAMPLES as u64 / 2;
+    let channel = |lane: u32| bias((((sum >> lane) & 0xFFFF) + half) as u16 / SAMPLES as u16);
+    [channel(0), channel(16), channel(32)]
 }
 
 #[cfg(test)]
@@ -1219,12 +1288,12 @@ mod tests {
     fn palette_truncates_and_survives_overflow() {
         let mut palette = Palette::default();
         assert_eq!(palette.intern([102.0, 104.55, 107.1]), 0);
-        assert_eq!(palette.raw[0], [102, 104, 107]);
+        assert_eq!(palette.packed[0], 102 | 104 << 16 | 107 << 32);
         assert_eq!(palette.intern([102.9, 104.0, 107.99]), 0);
         for v in 0..300 {
             palette.intern([f64::from(v), 0.0, 1.0]);
         }
-        assert_eq!(palette.raw.len(), 255);
+        assert_eq!(palette.len, 255);
         assert_eq!(palette.intern([1.0, 2.0, 3.0]), EDGE - 1);
         assert_eq!(palette.intern([-5.0, 0.2, 1.9]), 1);
         let mut fresh = Palette::default();
