@@ -948,10 +948,13 @@ impl Coverage {
     /// whole, sample updates on the pixels a span ends in.
     fn cover_row(&mut self, r: usize, idx: u8) {
         let k = r * SAMPLES;
-        let mut left = [0f32; SAMPLES];
-        let mut right = [0f32; SAMPLES];
-        left.copy_from_slice(&self.span_left[k..k + SAMPLES]);
-        right.copy_from_slice(&self.span_right[k..k + SAMPLES]);
+        // Fixed-size copies compile to a few vector moves (a slice copy calls memmove).
+        let sub_row_array =
+            |spans: &[f32]| -> [f32; SAMPLES] { std::array::from_fn(|s| spans[k + s]) };
+        let (left, right) = (
+            sub_row_array(&self.span_left),
+            sub_row_array(&self.span_right),
+        );
         let (mut left_min, mut left_max) = (f32::INFINITY, f32::NEG_INFINITY);
         let (mut right_min, mut right_max) = (f32::INFINITY, f32::NEG_INFINITY);
         for s in 0..SAMPLES {
