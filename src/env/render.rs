@@ -1244,6 +1244,30 @@ mod tests {
     }
 
     #[test]
+    fn grow_widens_by_the_given_pixels_and_covering_polygons_fill_flat() {
+        let mut cover = Coverage::new(8, 4);
+        let mut palette = Palette::default();
+        let black = palette.intern([0.0; 3]);
+        let white = palette.intern([202.0; 3]);
+        cover.clear(black);
+        // [3, 5] × [1, 3] grown by half a pixel: columns 2 and 5 and rows 0 and 3 are half
+        // covered, the four pixels inside fully.
+        let square = [[3.0, 1.0], [5.0, 1.0], [5.0, 3.0], [3.0, 3.0]];
+        cover.fill_convex(&square, white, 0..4, [0.5, 0.5]);
+        let mut out = vec![0; 8 * 4 * 3];
+        cover.resolve(&palette, &mut out);
+        assert_eq!(pixel(&out, 8, 1, 3), [200; 3]);
+        assert_eq!(pixel(&out, 8, 2, 4), [200; 3]);
+        assert_eq!(pixel(&out, 8, 1, 2), [99; 3]);
+        assert_eq!(pixel(&out, 8, 0, 4), [99; 3]);
+        assert_eq!(pixel(&out, 8, 1, 6), [0; 3]);
+        let big = [[-1.0, -1.0], [9.0, -1.0], [9.0, 5.0], [-1.0, 5.0]];
+        assert!(covers_rect(&big, [8.0, 0.0, 4.0]));
+        assert!(!covers_rect(&square, [8.0, 0.0, 4.0]));
+        assert!(!covers_rect(&big[..2], [8.0, 0.0, 4.0]));
+    }
+
+    #[test]
     fn later_polygons_replace_samples_without_seams() {
         // Two quads sharing a diagonal edge cover the pixels entirely between them, so no
         // background may show through along the seam.
