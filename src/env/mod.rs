@@ -12,6 +12,7 @@
 pub mod actions;
 pub mod car;
 pub mod constants;
+pub mod picture;
 pub mod render;
 pub mod rng;
 mod tiles;
