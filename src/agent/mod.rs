@@ -2,5 +2,7 @@
 //! Adam with saveable state, and checkpoints. No HTTP, SQL or async here.
 
 pub mod config;
+pub mod network;
+pub mod preprocess;
 
 pub use config::AgentConfig;

@@ -1,0 +1,791 @@
+//! The paper's Q-network (Table 2) on candle, with hand-written forward and backward passes.
+//!
+//! Conv 6@7×7 stride 3 → ReLU → MaxPool 2 → Conv 12@4×4 → ReLU → MaxPool 2 → Dense 216 ReLU →
+//! Dense 12. Candle's own conv/pool autograd is slow here and wrong in places (max-pool grads
+//! scaled by 1/4, conv backward failing on some non-square inputs, an input gradient always
+//! computed for layer 1), so each conv is an im2col followed by a candle matmul, pooling is a
+//! plain loop that remembers its argmax, and the backward pass is written out with matmuls:
+//! exact max-pool gradients, no input gradient for layer 1, no autograd graph at all.
+//!
+//! Two rewrites keep the arithmetic equal to ReLU-then-pool while doing less work: the max is
+//! taken before the bias and ReLU (both are monotone and the bias is per channel), and the
+//! pooled maps are written channel-first so the flatten order is PyTorch's (c, h, w).
+//!
+//! Parameters use PyTorch layouts and stable names ([`PARAM_NAMES`]); see `docs/CHECKPOINTS.md`.
+
+use crate::env::PAPER_ACTION_COUNT;
+use crate::env::rng::Pcg64;
+use candle_core::{CpuStorage, Device, Storage, Tensor};
+use thiserror::Error;
+
+/// Network outputs: one Q-value per paper action.
+pub const N_ACTIONS: usize = PAPER_ACTION_COUNT;
+const CONV1_FILTERS: usize = 6;
+const CONV1_KERNEL: usize = 7;
+const CONV1_STRIDE: usize = 3;
+const CONV2_FILTERS: usize = 12;
+const CONV2_KERNEL: usize = 4;
+const POOL: usize = 2;
+const HIDDEN: usize = 216;
+
+/// Parameter names, in the order every parameter list in this module uses.
+pub const PARAM_NAMES: [&str; 8] = [
+    "conv1.weight",
+    "conv1.bias",
+    "conv2.weight",
+    "conv2.bias",
+    "fc1.weight",
+    "fc1.bias",
+    "fc2.weight",
+    "fc2.bias",
+];
+
+/// Errors of the network.
+#[derive(Debug, Error)]
+pub enum NetworkError {
+    /// The input is too small to leave at least one value after the second pooling.
+    #[error("input {channels}×{height}×{width} is too small for the network")]
+    InputTooSmall {
+        /// Channels.
+        channels: usize,
+        /// Rows.
+        height: usize,
+        /// Columns.
+        width: usize,
+    },
+    /// A batch of states has the wrong number of bytes.
+    #[error("expected {expected} input bytes for a batch of {batch}, got {got}")]
+    InputSize {
+        /// Bytes expected.
+        expected: usize,
+        /// Bytes given.
+        got: usize,
+        /// Batch size.
+        batch: usize,
+    },
+    /// A parameter has the wrong number of values.
+    #[error("parameter `{name}` has shape {got:?}, expected {expected:?}")]
+    ParamShape {
+        /// Parameter name.
+        name: &'static str,
+        /// Shape given.
+        got: Vec<usize>,
+        /// Shape expected.
+        expected: Vec<usize>,
+    },
+    /// A parameter list does not have one entry per [`PARAM_NAMES`] name.
+    #[error("expected 8 parameters, got {0}")]
+    ParamCount(usize),
+    /// A candle operation failed.
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    /// A tensor was not contiguous f32 CPU storage.
+    #[error("tensor is not contiguous f32 on the CPU")]
+    Storage,
+}
+
+type Result<T> = std::result::Result<T, NetworkError>;
+
+/// Every layer's spatial size for one input shape (Keras 'valid' convs, floor pooling).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Geometry {
+    /// Input channels (stacked frames).
+    pub channels: usize,
+    /// Input rows.
+    pub height: usize,
+    /// Input columns.
+    pub width: usize,
+    /// Conv 1 output (rows, cols).
+    pub conv1: (usize, usize),
+    /// Pool 1 output.
+    pub pool1: (usize, usize),
+    /// Conv 2 output.
+    pub conv2: (usize, usize),
+    /// Pool 2 output.
+    pub pool2: (usize, usize),
+}
+
+fn valid(size: usize, kernel: usize, stride: usize) -> usize {
+    if size < kernel {
+        0
+    } else {
+        (size - kernel) / stride + 1
+    }
+}
+
+impl Geometry {
+    /// The sizes for a (channels, height, width) input.
+    pub fn new(channels: usize, height: usize, width: usize) -> Result<Self> {
+        let conv1 = (
+            valid(height, CONV1_KERNEL, CONV1_STRIDE),
+            valid(width, CONV1_KERNEL, CONV1_STRIDE),
+        );
+        let pool1 = (conv1.0 / POOL, conv1.1 / POOL);
+        let conv2 = (
+            valid(pool1.0, CONV2_KERNEL, 1),
+            valid(pool1.1, CONV2_KERNEL, 1),
+        );
+        let pool2 = (conv2.0 / POOL, conv2.1 / POOL);
+        if channels == 0 || pool2.0 == 0 || pool2.1 == 0 {
+            return Err(NetworkError::InputTooSmall {
+                channels,
+                height,
+                width,
+            });
+        }
+        Ok(Geometry {
+            channels,
+            height,
+            width,
+            conv1,
+            pool1,
+            conv2,
+            pool2,
+        })
+    }
+
+    /// Bytes of one input state.
+    pub fn state_len(&self) -> usize {
+        self.channels * self.height * self.width
+    }
+
+    /// Width of the flattened second pooling (the first dense layer's input).
+    pub fn flat_len(&self) -> usize {
+        CONV2_FILTERS * self.pool2.0 * self.pool2.1
+    }
+
+    fn conv1_cols(&self) -> usize {
+        self.channels * CONV1_KERNEL * CONV1_KERNEL
+    }
+
+    fn conv2_cols(&self) -> usize {
+        CONV1_FILTERS * CONV2_KERNEL * CONV2_KERNEL
+    }
+
+    /// Shapes of the parameters, in [`PARAM_NAMES`] order.
+    pub fn param_shapes(&self) -> [Vec<usize>; 8] {
+        [
+            vec![CONV1_FILTERS, self.channels, CONV1_KERNEL, CONV1_KERNEL],
+            vec![CONV1_FILTERS],
+            vec![CONV2_FILTERS, CONV1_FILTERS, CONV2_KERNEL, CONV2_KERNEL],
+            vec![CONV2_FILTERS],
+            vec![HIDDEN, self.flat_len()],
+            vec![HIDDEN],
+            vec![N_ACTIONS, HIDDEN],
+            vec![N_ACTIONS],
+        ]
+    }
+
+    /// Glorot fan-in and fan-out of each weight (Keras: receptive field × channels for convs).
+    fn fans(&self, index: usize) -> (usize, usize) {
+        let shape = &self.param_shapes()[index];
+        let receptive: usize = shape[2..].iter().product();
+        (shape[1] * receptive, shape[0] * receptive)
+    }
+}
+
+/// What the forward pass keeps for the backward pass.
+pub struct ForwardCache {
+    batch: usize,
+    cols1: Tensor,
+    arg1: Vec<u32>,
+    pooled1: Vec<f32>,
+    cols2: Tensor,
+    arg2: Vec<u32>,
+    flat: Tensor,
+    hidden: Tensor,
+}
+
+/// The Q-network: parameter values plus candle tensors of the same values for the matmuls.
+#[derive(Clone, Debug)]
+pub struct QNetwork {
+    geometry: Geometry,
+    input_lut: Box<[f32; 256]>,
+    values: Vec<Vec<f32>>,
+    tensors: Vec<Tensor>,
+}
+
+impl QNetwork {
+    /// Keras-default initialisation: Glorot-uniform weights, zero biases, drawn from `rng` in
+    /// [`PARAM_NAMES`] order.
+    pub fn glorot(geometry: Geometry, input_scale: f32, rng: &mut Pcg64) -> Result<Self> {
+        let shapes = geometry.param_shapes();
+        let values = shapes
+            .iter()
+            .enumerate()
+            .map(|(i, shape)| {
+                let len = shape.iter().product();
+                if shape.len() == 1 {
+                    return vec![0.0; len];
+                }
+                let (fan_in, fan_out) = geometry.fans(i);
+                let limit = (6.0 / (fan_in + fan_out) as f64).sqrt();
+                (0..len)
+                    .map(|_| rng.uniform(-limit, limit) as f32)
+                    .collect()
+            })
+            .collect();
+        Self::from_values(geometry, input_scale, values)
+    }
+
+    /// A network from parameter values in [`PARAM_NAMES`] order, each flattened row-major.
+    pub fn from_values(
+        geometry: Geometry,
+        input_scale: f32,
+        values: Vec<Vec<f32>>,
+    ) -> Result<Self> {
+        let shapes = geometry.param_shapes();
+        if values.len() != shapes.len() {
+            return Err(NetworkError::ParamCount(values.len()));
+        }
+        for ((name, shape), v) in PARAM_NAMES.iter().zip(&shapes).zip(&values) {
+            if v.len() != shape.iter().product::<usize>() {
+                return Err(NetworkError::ParamShape {
+                    name,
+                    got: vec![v.len()],
+                    expected: shape.clone(),
+                });
+            }
+        }
+        let mut lut = Box::new([0f32; 256]);
+        for (i, slot) in lut.iter_mut().enumerate() {
+            *slot = (i as f64 * input_scale as f64) as f32;
+        }
+        let mut net = QNetwork {
+            geometry,
+            input_lut: lut,
+            values,
+            tensors: Vec::new(),
+        };
+        net.rebuild_tensors()?;
+        Ok(net)
+    }
+
+    fn rebuild_tensors(&mut self) -> Result<()> {
+        let shapes = self.geometry.param_shapes();
+        self.tensors = self
+            .values
+            .iter()
+            .zip(shapes)
+            .map(|(v, shape)| Tensor::from_slice(v, shape, &Device::Cpu))
+            .collect::<candle_core::Result<_>>()?;
+        Ok(())
+    }
+
+    /// The input and layer sizes.
+    pub fn geometry(&self) -> &Geometry {
+        &self.geometry
+    }
+
+    /// Parameter values in [`PARAM_NAMES`] order.
+    pub fn values(&self) -> &[Vec<f32>] {
+        &self.values
+    }
+
+    /// Changes the parameters in place (e.g. an optimizer step), then refreshes the tensors.
+    pub fn update(&mut self, f: impl FnOnce(&mut [Vec<f32>])) -> Result<()> {
+        f(&mut self.values);
+        self.rebuild_tensors()
+    }
+
+    /// Makes this network's parameters equal to `other`'s (a hard target sync).
+    pub fn copy_from(&mut self, other: &QNetwork) {
+        self.values.clone_from(&other.values);
+        // Tensors are immutable and reference counted, so sharing them is a copy.
+        self.tensors.clone_from(&other.tensors);
+    }
+
+    /// Q-values of a batch of `u8` states (each `state_len` bytes), row-major (batch, 12).
+    pub fn q_values(&self, states: &[u8], batch: usize) -> Result<Vec<f32>> {
+        Ok(self.forward(states, batch)?.0)
+    }
+
+    /// Q-values plus what the backward pass needs.
+    pub fn forward(&self, states: &[u8], batch: usize) -> Result<(Vec<f32>, ForwardCache)> {
+        let g = &self.geometry;
+        let expected = batch * g.state_len();
+        if states.len() != expected || batch == 0 {
+            return Err(NetworkError::InputSize {
+                expected,
+                got: states.len(),
+                batch,
+            });
+        }
+        let lut = &*self.input_lut;
+        let cols1 = im2col(
+            states,
+            Dims::new(batch, g.channels, (g.height, g.width)),
+            CONV1_KERNEL,
+            CONV1_STRIDE,
+            |v| lut[v as usize],
+        );
+        let cols1 = matrix(cols1, g.conv1_cols())?;
+        let conv1 = cols1.matmul(&self.weight_matrix(0)?.t()?)?;
+        let conv1_dims = Dims::new(batch, CONV1_FILTERS, g.conv1);
+        let bias1 = &self.values[1];
+        let (pooled1, arg1) = with_slice(&conv1, |c| pool_bias_relu(c, conv1_dims, bias1))?;
+
+        let pool1_dims = Dims::new(batch, CONV1_FILTERS, g.pool1);
+        let cols2 = im2col(&pooled1, pool1_dims, CONV2_KERNEL, 1, |v| v);
+        let cols2 = matrix(cols2, g.conv2_cols())?;
+        let conv2 = cols2.matmul(&self.weight_matrix(2)?.t()?)?;
+        let conv2_dims = Dims::new(batch, CONV2_FILTERS, g.conv2);
+        let bias2 = &self.values[3];
+        let (flat, arg2) = with_slice(&conv2, |c| pool_bias_relu(c, conv2_dims, bias2))?;
+
+        let flat = matrix(flat, g.flat_len())?;
+        let hidden = dense(&flat, &self.tensors[4], &self.values[5], true)?;
+        let hidden = matrix(hidden, HIDDEN)?;
+        let q = dense(&hidden, &self.tensors[6], &self.values[7], false)?;
+        let cache = ForwardCache {
+            batch,
+            cols1,
+            arg1,
+            pooled1,
+            cols2,
+            arg2,
+            flat,
+            hidden,
+        };
+        Ok((q, cache))
+    }
+
+    /// Gradients of a loss with respect to every parameter, given dLoss/dQ (batch, 12) and the
+    /// cache of the forward pass that produced Q. Returned in [`PARAM_NAMES`] order.
+    pub fn backward(&self, cache: &ForwardCache, dq: &[f32]) -> Result<Vec<Vec<f32>>> {
+        let g = &self.geometry;
+        let batch = cache.batch;
+        if dq.len() != batch * N_ACTIONS {
+            return Err(NetworkError::InputSize {
+                expected: batch * N_ACTIONS,
+                got: dq.len(),
+                batch,
+            });
+        }
+        let d_fc2 = column_sums(dq, N_ACTIONS);
+        let dq_t = matrix(dq.to_vec(), N_ACTIONS)?;
+        let dw_fc2 = dq_t.t()?.matmul(&cache.hidden)?;
+
+        let d_hidden = dq_t.matmul(&self.tensors[6])?;
+        let d_hidden = with_both(&d_hidden, &cache.hidden, relu_grad)?;
+        let d_fc1 = column_sums(&d_hidden, HIDDEN);
+        let d_hidden = matrix(d_hidden, HIDDEN)?;
+        let dw_fc1 = d_hidden.t()?.matmul(&cache.flat)?;
+
+        let d_flat = d_hidden.matmul(&self.tensors[4])?;
+        let d_flat = with_both(&d_flat, &cache.flat, relu_grad)?;
+        let pool2_dims = Dims::new(batch, CONV2_FILTERS, g.pool2);
+        let d_conv2_bias = channel_sums(&d_flat, pool2_dims);
+        let conv2_len = batch * g.conv2.0 * g.conv2.1 * CONV2_FILTERS;
+        let d_conv2 = matrix(unpool(&d_flat, &cache.arg2, conv2_len), CONV2_FILTERS)?;
+        let dw_conv2 = d_conv2.t()?.matmul(&cache.cols2)?;
+
+        let d_cols2 = d_conv2.matmul(&self.weight_matrix(2)?)?;
+        let pool1_dims = Dims::new(batch, CONV1_FILTERS, g.pool1);
+        let mut d_pooled1 = with_slice(&d_cols2, |d| col2im(d, pool1_dims, CONV2_KERNEL))?;
+        relu_grad_in_place(&mut d_pooled1, &cache.pooled1);
+        let d_conv1_bias = channel_sums(&d_pooled1, pool1_dims);
+        let conv1_len = batch * g.conv1.0 * g.conv1.1 * CONV1_FILTERS;
+        let d_conv1 = matrix(unpool(&d_pooled1, &cache.arg1, conv1_len), CONV1_FILTERS)?;
+        let dw_conv1 = d_conv1.t()?.matmul(&cache.cols1)?;
+
+        Ok(vec![
+            to_vec(&dw_conv1)?,
+            d_conv1_bias,
+            to_vec(&dw_conv2)?,
+            d_conv2_bias,
+            to_vec(&dw_fc1)?,
+            d_fc1,
+            to_vec(&dw_fc2)?,
+            d_fc2,
+        ])
+    }
+
+    /// A conv weight as the (filters, cols) matrix its im2col multiplies.
+    fn weight_matrix(&self, index: usize) -> Result<Tensor> {
+        let w = &self.tensors[index];
+        let rows = w.dim(0)?;
+        Ok(w.reshape((rows, w.elem_count() / rows))?)
+    }
+}
+
+/// (batch, channels, rows, cols) of an activation map.
+#[derive(Clone, Copy, Debug)]
+struct Dims {
+    batch: usize,
+    channels: usize,
+    h: usize,
+    w: usize,
+}
+
+impl Dims {
+    fn new(batch: usize, channels: usize, (h, w): (usize, usize)) -> Self {
+        Dims {
+            batch,
+            channels,
+            h,
+            w,
+        }
+    }
+}
+
+fn matrix(data: Vec<f32>, cols: usize) -> Result<Tensor> {
+    let rows = data.len() / cols.max(1);
+    Ok(Tensor::from_vec(data, (rows, cols), &Device::Cpu)?)
+}
+
+fn to_vec(t: &Tensor) -> Result<Vec<f32>> {
+    with_slice(t, <[f32]>::to_vec)
+}
+
+/// Runs `f` on a contiguous f32 CPU tensor's data without copying it.
+fn with_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
+    let (storage, layout) = t.storage_and_layout();
+    let (start, end) = layout.contiguous_offsets().ok_or(NetworkError::Storage)?;
+    match &*storage {
+        Storage::Cpu(CpuStorage::F32(data)) => Ok(f(&data[start..end])),
+        _ => Err(NetworkError::Storage),
+    }
+}
+
+fn with_both(grad: &Tensor, out: &Tensor, f: fn(&[f32], &[f32]) -> Vec<f32>) -> Result<Vec<f32>> {
+    with_slice(grad, |g| with_slice(out, |o| f(g, o)))?
+}
+
+/// Rows of a conv's patches, one per output position (batch, y, x); columns (c, ky, kx), the
+/// order of a PyTorch (out, in, kh, kw) kernel. Input is channel-first.
+fn im2col<T: Copy>(
+    src: &[T],
+    d: Dims,
+    kernel: usize,
+    stride: usize,
+    map: impl Fn(T) -> f32,
+) -> Vec<f32> {
+    let oh = valid(d.h, kernel, stride);
+    let ow = valid(d.w, kernel, stride);
+    let plane = d.h * d.w;
+    let mut out = Vec::with_capacity(d.batch * oh * ow * d.channels * kernel * kernel);
+    for b in 0..d.batch {
+        let sample = &src[b * d.channels * plane..(b + 1) * d.channels * plane];
+        for oy in 0..oh {
+            for ox in 0..ow {
+                for c in 0..d.channels {
+                    for ky in 0..kernel {
+                        let start = c * plane + (oy * stride + ky) * d.w + ox * stride;
+                        out.extend(sample[start..start + kernel].iter().map(|&v| map(v)));
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+/// The adjoint of [`im2col`] (stride 1): sums patch gradients back onto the input map.
+fn col2im(cols: &[f32], d: Dims, kernel: usize) -> Vec<f32> {
+    let oh = valid(d.h, kernel, 1);
+    let ow = valid(d.w, kernel, 1);
+    let plane = d.h * d.w;
+    let mut out = vec![0f32; d.batch * d.channels * plane];
+    let mut rows = cols.chunks_exact(d.channels * kernel * kernel);
+    for b in 0..d.batch {
+        let sample = &mut out[b * d.channels * plane..(b + 1) * d.channels * plane];
+        for oy in 0..oh {
+            for ox in 0..ow {
+                let Some(row) = rows.next() else { return out };
+                for (c, per_channel) in row.chunks_exact(kernel * kernel).enumerate() {
+                    for (ky, taps) in per_channel.chunks_exact(kernel).enumerate() {
+                        let start = c * plane + (oy + ky) * d.w + ox;
+                        for (dst, &v) in sample[start..start + kernel].iter_mut().zip(taps) {
+                            *dst += v;
+                        }
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+/// 2×2 max pooling (floor: an odd last row or column is dropped, as Keras 'valid') of a
+/// position-major conv output (batch, y, x, c), then bias and ReLU. Returns the channel-first
+/// pooled map and, per pooled value, the index of the conv output it came from (the first
+/// maximum in row-major window order).
+fn pool_bias_relu(conv: &[f32], d: Dims, bias: &[f32]) -> (Vec<f32>, Vec<u32>) {
+    let (ph, pw) = (d.h / POOL, d.w / POOL);
+    let len = d.batch * d.channels * ph * pw;
+    let mut out = vec![0f32; len];
+    let mut arg = vec![0u32; len];
+    for b in 0..d.batch {
+        for py in 0..ph {
+            for px in 0..pw {
+                let top = ((b * d.h + POOL * py) * d.w + POOL * px) * d.channels;
+                let window = [top, top + d.channels, top + d.w * d.channels];
+                let window = [window[0], window[1], window[2], window[2] + d.channels];
+                for c in 0..d.channels {
+                    let mut best = window[0] + c;
+                    for &w in &window[1..] {
+                        if conv[w + c] > conv[best] {
+                            best = w + c;
+                        }
+                    }
+                    let at = ((b * d.channels + c) * ph + py) * pw + px;
+                    out[at] = (conv[best] + bias[c]).max(0.0);
+                    arg[at] = best as u32;
+                }
+            }
+        }
+    }
+    (out, arg)
+}
+
+/// Routes pooled gradients to the conv outputs that won the max.
+fn unpool(d_pooled: &[f32], arg: &[u32], conv_len: usize) -> Vec<f32> {
+    let mut out = vec![0f32; conv_len];
+    for (&g, &i) in d_pooled.iter().zip(arg) {
+        out[i as usize] += g;
+    }
+    out
+}
+
+/// y = x·Wᵀ + b, optionally ReLU'd; `weight` is (out, in).
+fn dense(x: &Tensor, weight: &Tensor, bias: &[f32], relu: bool) -> Result<Vec<f32>> {
+    let y = x.matmul(&weight.t()?)?;
+    with_slice(&y, |y| {
+        y.chunks_exact(bias.len())
+            .flat_map(|row| row.iter().zip(bias).map(|(v, b)| v + b))
+            .map(|v| if relu { v.max(0.0) } else { v })
+            .collect()
+    })
+}
+
+fn relu_grad(grad: &[f32], out: &[f32]) -> Vec<f32> {
+    grad.iter()
+        .zip(out)
+        .map(|(&g, &o)| if o > 0.0 { g } else { 0.0 })
+        .collect()
+}
+
+fn relu_grad_in_place(grad: &mut [f32], out: &[f32]) {
+    for (g, &o) in grad.iter_mut().zip(out) {
+        if o <= 0.0 {
+            *g = 0.0;
+        }
+    }
+}
+
+fn column_sums(m: &[f32], cols: usize) -> Vec<f32> {
+    let mut out = vec![0f32; cols];
+    for row in m.chunks_exact(cols) {
+        for (o, v) in out.iter_mut().zip(row) {
+            *o += v;
+        }
+    }
+    out
+}
+
+/// Per-channel sums of a channel-first map.
+fn channel_sums(m: &[f32], d: Dims) -> Vec<f32> {
+    let mut out = vec![0f32; d.channels];
+    for (i, plane) in m.chunks_exact(d.h * d.w).enumerate() {
+        out[i % d.channels] += plane.iter().sum::<f32>();
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Var;
+
+    fn seeded(geometry: Geometry, seed: u64) -> QNetwork {
+        QNetwork::glorot(geometry, 1.0 / 255.0, &mut Pcg64::from_seed(seed)).unwrap()
+    }
+
+    fn random_states(g: &Geometry, batch: usize, rng: &mut Pcg64) -> Vec<u8> {
+        (0..batch * g.state_len())
+            .map(|_| rng.below(256) as u8)
+            .collect()
+    }
+
+    #[test]
+    fn geometry_matches_the_paper_and_keras_floor_pooling() {
+        let seed = Geometry::new(1, 96, 96).unwrap();
+        assert_eq!(
+            (seed.conv1, seed.pool1, seed.conv2, seed.pool2),
+            ((30, 30), (15, 15), (12, 12), (6, 6))
+        );
+        assert_eq!(seed.flat_len(), 432);
+        assert_eq!(Geometry::new(3, 84, 96).unwrap().flat_len(), 360);
+        let paper = Geometry::new(1, 81, 96).unwrap();
+        assert_eq!(
+            (paper.conv1, paper.pool1, paper.conv2, paper.pool2),
+            ((25, 30), (12, 15), (9, 12), (4, 6))
+        );
+        let params: usize = seed
+            .param_shapes()
+            .iter()
+            .map(|s| s.iter().product::<usize>())
+            .sum();
+        assert_eq!(params, 97_596);
+        assert!(Geometry::new(1, 20, 96).is_err());
+    }
+
+    #[test]
+    fn glorot_init_is_seeded_and_bounded() {
+        let g = Geometry::new(1, 96, 96).unwrap();
+        let a = seeded(g, 3);
+        assert_eq!(a.values(), seeded(g, 3).values());
+        assert_ne!(a.values(), seeded(g, 4).values());
+        let limit = (6.0f64 / (49.0 + 6.0 * 49.0)).sqrt() as f32;
+        assert!(a.values()[0].iter().all(|w| w.abs() <= limit));
+        assert!(a.values()[1].iter().all(|&b| b == 0.0));
+    }
+
+    /// The same network written with candle's autograd ops, as an independent reference. The
+    /// pooling uses the reshape-max form (exact gradients), after cropping odd sizes.
+    fn candle_reference(
+        net: &QNetwork,
+        states: &[u8],
+        batch: usize,
+        upstream: &[f32],
+    ) -> (Vec<f32>, Vec<Vec<f32>>) {
+        let g = net.geometry();
+        let x: Vec<f32> = states.iter().map(|&v| v as f32 / 255.0).collect();
+        let x = Tensor::from_vec(x, (batch, g.channels, g.height, g.width), &Device::Cpu).unwrap();
+        let vars: Vec<Var> = net
+            .values()
+            .iter()
+            .zip(g.param_shapes())
+            .map(|(v, s)| {
+                Var::from_tensor(&Tensor::from_slice(v, s, &Device::Cpu).unwrap()).unwrap()
+            })
+            .collect();
+        let pool = |t: Tensor| {
+            let (b, c, h, w) = t.dims4().unwrap();
+            let t = t
+                .narrow(2, 0, h / 2 * 2)
+                .unwrap()
+                .narrow(3, 0, w / 2 * 2)
+                .unwrap();
+            t.reshape((b, c, h / 2, 2, w / 2, 2))
+                .unwrap()
+                .max(5)
+                .unwrap()
+                .max(3)
+                .unwrap()
+        };
+        let bias4 = |v: &Var| v.as_tensor().reshape((1, (), 1, 1)).unwrap();
+        let c1 = x
+            .conv2d(vars[0].as_tensor(), 0, 3, 1, 1)
+            .unwrap()
+            .broadcast_add(&bias4(&vars[1]))
+            .unwrap();
+        let p1 = pool(c1.relu().unwrap());
+        let c2 = p1
+            .conv2d(vars[2].as_tensor(), 0, 1, 1, 1)
+            .unwrap()
+            .broadcast_add(&bias4(&vars[3]))
+            .unwrap();
+        let p2 = pool(c2.relu().unwrap()).flatten_from(1).unwrap();
+        let h = p2
+            .matmul(&vars[4].as_tensor().t().unwrap())
+            .unwrap()
+            .broadcast_add(vars[5].as_tensor())
+            .unwrap()
+            .relu()
+            .unwrap();
+        let q = h
+            .matmul(&vars[6].as_tensor().t().unwrap())
+            .unwrap()
+            .broadcast_add(vars[7].as_tensor())
+            .unwrap();
+        let up = Tensor::from_slice(upstream, (batch, N_ACTIONS), &Device::Cpu).unwrap();
+        let loss = (&q * &up).unwrap().sum_all().unwrap();
+        let grads = loss.backward().unwrap();
+        let gs = vars
+            .iter()
+            .map(|v| {
+                grads
+                    .get(v)
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+            })
+            .collect();
+        (q.flatten_all().unwrap().to_vec1().unwrap(), gs)
+    }
+
+    fn assert_close(name: &str, ours: &[f32], reference: &[f32]) {
+        assert_eq!(ours.len(), reference.len(), "{name}");
+        let scale = reference.iter().fold(1e-3f32, |m, v| m.max(v.abs()));
+        for (i, (a, b)) in ours.iter().zip(reference).enumerate() {
+            assert!(
+                (a - b).abs() <= 1e-4 * scale,
+                "{name}[{i}]: ours {a} vs candle {b}"
+            );
+        }
+    }
+
+    fn check_against_candle(channels: usize, height: usize, width: usize, batch: usize) {
+        let g = Geometry::new(channels, height, width).unwrap();
+        let mut rng = Pcg64::from_seed(11);
+        // Non-zero biases so that the ReLU masks are exercised on both sides of zero.
+        let mut net = seeded(g, 5);
+        net.update(|v| {
+            for i in [1, 3, 5, 7] {
+                v[i].iter_mut()
+                    .for_each(|b| *b = rng.uniform(-0.1, 0.1) as f32);
+            }
+        })
+        .unwrap();
+        let states = random_states(&g, batch, &mut rng);
+        let upstream: Vec<f32> = (0..batch * N_ACTIONS)
+            .map(|_| rng.uniform(-1.0, 1.0) as f32)
+            .collect();
+        let (q, cache) = net.forward(&states, batch).unwrap();
+        let grads = net.backward(&cache, &upstream).unwrap();
+        let (q_ref, grads_ref) = candle_reference(&net, &states, batch, &upstream);
+        assert_close("q", &q, &q_ref);
+        for (i, name) in PARAM_NAMES.iter().enumerate() {
+            assert_close(name, &grads[i], &grads_ref[i]);
+        }
+    }
+
+    #[test]
+    fn forward_and_gradients_match_candle_autograd_on_odd_sizes() {
+        // conv1 11×11 → pool 5×5 (odd row/col dropped) → conv2 2×2 → pool 1×1.
+        check_against_candle(1, 37, 37, 3);
+    }
+
+    #[test]
+    fn forward_and_gradients_match_candle_autograd_with_stacked_channels() {
+        // Non-square, 2 channels: conv1 12×13 → pool 6×6 → conv2 3×3 → pool 1×1.
+        check_against_candle(2, 40, 43, 2);
+    }
+
+    #[test]
+    fn forward_and_gradients_match_candle_autograd_on_the_seed_input() {
+        check_against_candle(1, 96, 96, 2);
+    }
+
+    #[test]
+    fn batched_rows_equal_single_rows() {
+        let g = Geometry::new(1, 81, 96).unwrap();
+        let net = seeded(g, 2);
+        let states = random_states(&g, 3, &mut Pcg64::from_seed(9));
+        let batched = net.q_values(&states, 3).unwrap();
+        for b in 0..3 {
+            let one = net
+                .q_values(&states[b * g.state_len()..(b + 1) * g.state_len()], 1)
+                .unwrap();
+            assert_close("row", &batched[b * 12..(b + 1) * 12], &one);
+        }
+        assert!(matches!(
+            net.q_values(&states, 2),
+            Err(NetworkError::InputSize { .. })
+        ));
+    }
+}
