@@ -298,8 +298,9 @@ impl DdqnAgent {
     fn train_on(&mut self, batch: &mut Batch) -> Result<f32, AgentError> {
         let n = self.config.batch_size;
         self.replay.sample_into(n, &mut self.rng, batch)?;
-        let q_online_next = self.online.q_values(&batch.next_states, n)?;
-        let q_target_next = self.target.q_values(&batch.next_states, n)?;
+        let next_cols = self.online.input_columns(&batch.next_states, n)?;
+        let q_online_next = self.online.forward_columns(next_cols.clone(), n)?.0;
+        let q_target_next = self.target.forward_columns(next_cols, n)?.0;
         let targets = td_targets(
             &q_online_next,
             &q_target_next,

@@ -184,6 +184,13 @@ impl Geometry {
     }
 }
 
+/// First-layer patches of a batch, from [`QNetwork::input_columns`].
+#[derive(Clone, Debug)]
+pub struct InputColumns {
+    batch: usize,
+    tensor: Tensor,
+}
+
 /// What the forward pass keeps for the backward pass.
 pub struct ForwardCache {
     batch: usize,
@@ -297,11 +304,19 @@ impl QNetwork {
 
     /// Q-values of a batch of `u8` states (each `state_len` bytes), row-major (batch, 12).
     pub fn q_values(&self, states: &[u8], batch: usize) -> Result<Vec<f32>> {
-        Ok(self.forward(states, batch)?.0)
+        let cols = self.input_columns(states, batch)?;
+        Ok(self.forward_columns(cols, batch)?.0)
     }
 
     /// Q-values plus what the backward pass needs.
     pub fn forward(&self, states: &[u8], batch: usize) -> Result<(Vec<f32>, ForwardCache)> {
+        let cols = self.input_columns(states, batch)?;
+        self.forward_columns(cols, batch)
+    }
+
+    /// The first layer's im2col patches of a batch of states. Networks of the same geometry and
+    /// input scale (online and target) can share them, which saves one im2col per update.
+    pub fn input_columns(&self, states: &[u8], batch: usize) -> Result<InputColumns> {
         let g = &self.geometry;
         let expected = batch * g.state_len();
         if states.len() != expected || batch == 0 {
@@ -311,22 +326,41 @@ impl QNetwork {
                 batch,
             });
         }
-        let lut = &*self.input_lut;
-        let cols1 = im2col(
-            states,
-            Dims::new(batch, g.channels, (g.height, g.width)),
-            CONV1_KERNEL,
-            CONV1_STRIDE,
-            |v| lut[v as usize],
-        );
-        let cols1 = matrix(cols1, g.conv1_cols())?;
+        // Converting once and copying whole kernel rows is cheaper than converting each of the
+        // ~5 overlapping copies im2col makes of every pixel.
+        let input: Vec<f32> = states.iter().map(|&v| self.input_lut[v as usize]).collect();
+        let dims = Dims::new(batch, g.channels, (g.height, g.width));
+        let cols = im2col::<CONV1_KERNEL>(&input, dims, CONV1_STRIDE);
+        Ok(InputColumns {
+            batch,
+            tensor: matrix(cols, g.conv1_cols())?,
+        })
+    }
+
+    /// Q-values and cache from precomputed first-layer patches.
+    pub fn forward_columns(
+        &self,
+        cols: InputColumns,
+        batch: usize,
+    ) -> Result<(Vec<f32>, ForwardCache)> {
+        let g = &self.geometry;
+        if cols.batch != batch
+            || cols.tensor.dims() != [batch * g.conv1.0 * g.conv1.1, g.conv1_cols()]
+        {
+            return Err(NetworkError::InputSize {
+                expected: batch * g.state_len(),
+                got: cols.batch * g.state_len(),
+                batch,
+            });
+        }
+        let cols1 = cols.tensor;
         let conv1 = cols1.matmul(&self.weight_matrix(0)?.t()?)?;
         let conv1_dims = Dims::new(batch, CONV1_FILTERS, g.conv1);
         let bias1 = &self.values[1];
         let (pooled1, arg1) = with_slice(&conv1, |c| pool_bias_relu(c, conv1_dims, bias1))?;
 
         let pool1_dims = Dims::new(batch, CONV1_FILTERS, g.pool1);
-        let cols2 = im2col(&pooled1, pool1_dims, CONV2_KERNEL, 1, |v| v);
+        let cols2 = im2col::<CONV2_KERNEL>(&pooled1, pool1_dims, 1);
         let cols2 = matrix(cols2, g.conv2_cols())?;
         let conv2 = cols2.matmul(&self.weight_matrix(2)?.t()?)?;
         let conv2_dims = Dims::new(batch, CONV2_FILTERS, g.conv2);
@@ -378,7 +412,7 @@ impl QNetwork {
         let d_conv2_bias = channel_sums(&d_flat, pool2_dims);
         let conv2_len = batch * g.conv2.0 * g.conv2.1 * CONV2_FILTERS;
         let d_conv2 = matrix(unpool(&d_flat, &cache.arg2, conv2_len), CONV2_FILTERS)?;
-        let dw_conv2 = d_conv2.t()?.matmul(&cache.cols2)?;
+        let dw_conv2 = cache.cols2.t()?.matmul(&d_conv2)?.t()?.contiguous()?;
 
         let d_cols2 = d_conv2.matmul(&self.weight_matrix(2)?)?;
         let pool1_dims = Dims::new(batch, CONV1_FILTERS, g.pool1);
@@ -387,7 +421,9 @@ impl QNetwork {
         let d_conv1_bias = channel_sums(&d_pooled1, pool1_dims);
         let conv1_len = batch * g.conv1.0 * g.conv1.1 * CONV1_FILTERS;
         let d_conv1 = matrix(unpool(&d_pooled1, &cache.arg1, conv1_len), CONV1_FILTERS)?;
-        let dw_conv1 = d_conv1.t()?.matmul(&cache.cols1)?;
+        // (K, P)·(P, 6) then transposed: gemm vectorises along its output rows, so the long
+        // side goes there rather than the 6 filters.
+        let dw_conv1 = cache.cols1.t()?.matmul(&d_conv1)?.t()?.contiguous()?;
 
         Ok(vec![
             to_vec(&dw_conv1)?,
@@ -454,13 +490,10 @@ fn with_both(grad: &Tensor, out: &Tensor, f: fn(&[f32], &[f32]) -> Vec<f32>) -> 
 
 /// Rows of a conv's patches, one per output position (batch, y, x); columns (c, ky, kx), the
 /// order of a PyTorch (out, in, kh, kw) kernel. Input is channel-first.
-fn im2col<T: Copy>(
-    src: &[T],
-    d: Dims,
-    kernel: usize,
-    stride: usize,
-    map: impl Fn(T) -> f32,
-) -> Vec<f32> {
+/// The kernel size is a const parameter so that each row copy is a fixed-size move, not a
+/// `memcpy` call for a handful of floats.
+fn im2col<const K: usize>(src: &[f32], d: Dims, stride: usize) -> Vec<f32> {
+    let kernel = K;
     let oh = valid(d.h, kernel, stride);
     let ow = valid(d.w, kernel, stride);
     let plane = d.h * d.w;
@@ -472,7 +505,8 @@ fn im2col<T: Copy>(
                 for c in 0..d.channels {
                     for ky in 0..kernel {
                         let start = c * plane + (oy * stride + ky) * d.w + ox * stride;
-                        out.extend(sample[start..start + kernel].iter().map(|&v| map(v)));
+                        let run: [f32; K] = std::array::from_fn(|i| sample[start + i]);
+                        out.extend_from_slice(&run);
                     }
                 }
             }
