@@ -349,6 +349,11 @@ impl DdqnAgent {
         }
     }
 
+    /// Empties the replay buffer (and its open n-step window), as after a load.
+    pub fn clear_replay(&mut self) {
+        self.replay.clear();
+    }
+
     /// Copies the online weights into the target network.
     pub fn sync_target(&mut self) {
         self.target.copy_from(&self.online);

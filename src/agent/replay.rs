@@ -157,6 +157,15 @@ impl ReplayBuffer {
         self.config.planes * self.config.plane_len
     }
 
+    /// Drops every transition, frame and waiting step (the layout stays).
+    pub fn clear(&mut self) {
+        self.frames.clear();
+        self.next_frame = 0;
+        self.transitions.clear();
+        self.previous_next = None;
+        self.pending.clear();
+    }
+
     /// Records one step. `terminal` cuts the bootstrap; `episode_end` (or `terminal`) flushes
     /// the n-step window and starts a fresh episode.
     pub fn push(
