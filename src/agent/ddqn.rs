@@ -298,9 +298,8 @@ impl DdqnAgent {
     fn train_on(&mut self, batch: &mut Batch) -> Result<f32, AgentError> {
         let n = self.config.batch_size;
         self.replay.sample_into(n, &mut self.rng, batch)?;
-        let next_cols = self.online.input_columns(&batch.next_states, n)?;
-        let q_online_next = self.online.forward_columns(next_cols.clone(), n)?.0;
-        let q_target_next = self.target.forward_columns(next_cols, n)?.0;
+        let (q_online_next, q_target_next) =
+            QNetwork::q_values_pair(&self.online, &self.target, &batch.next_states, n)?;
         let targets = td_targets(
             &q_online_next,
             &q_target_next,

@@ -76,6 +76,9 @@ pub enum NetworkError {
     /// A parameter list does not have one entry per [`PARAM_NAMES`] name.
     #[error("expected 8 parameters, got {0}")]
     ParamCount(usize),
+    /// Two networks that must share an input layout do not.
+    #[error("the two networks have different input geometries or scales")]
+    Mismatch,
     /// A candle operation failed.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
@@ -195,6 +198,11 @@ pub struct InputColumns {
 pub struct ForwardCache {
     batch: usize,
     cols1: Tensor,
+    tail: Tail,
+}
+
+/// The cached activations after the first convolution.
+struct Tail {
     arg1: Vec<u32>,
     pooled1: Vec<f32>,
     cols2: Tensor,
@@ -355,9 +363,42 @@ impl QNetwork {
         }
         let cols1 = cols.tensor;
         let conv1 = cols1.matmul(&self.weight_matrix(0)?.t()?)?;
+        let (q, tail) = with_slice(&conv1, |c| self.after_conv1(c, Columns::ALL, batch))??;
+        Ok((q, ForwardCache { batch, cols1, tail }))
+    }
+
+    /// Q-values of the same states under two networks of one geometry (online and target on
+    /// s′): the first-layer patches are built once and both first convolutions run as one
+    /// matmul against the stacked kernels, so the largest matrix is read once.
+    pub fn q_values_pair(
+        first: &QNetwork,
+        second: &QNetwork,
+        states: &[u8],
+        batch: usize,
+    ) -> Result<(Vec<f32>, Vec<f32>)> {
+        if first.geometry != second.geometry || first.input_lut != second.input_lut {
+            return Err(NetworkError::Mismatch);
+        }
+        let cols = first.input_columns(states, batch)?;
+        let kernels = Tensor::cat(&[first.weight_matrix(0)?, second.weight_matrix(0)?], 0)?;
+        let conv1 = cols.tensor.matmul(&kernels.t()?)?;
+        with_slice(&conv1, |c| -> Result<(Vec<f32>, Vec<f32>)> {
+            let (a, _) = first.after_conv1(c, Columns::FIRST_OF_TWO, batch)?;
+            let (b, _) = second.after_conv1(c, Columns::SECOND_OF_TWO, batch)?;
+            Ok((a, b))
+        })?
+    }
+
+    /// Every layer after the first convolution, whose output (position-major rows) is `conv1`.
+    fn after_conv1(
+        &self,
+        conv1: &[f32],
+        columns: Columns,
+        batch: usize,
+    ) -> Result<(Vec<f32>, Tail)> {
+        let g = &self.geometry;
         let conv1_dims = Dims::new(batch, CONV1_FILTERS, g.conv1);
-        let bias1 = &self.values[1];
-        let (pooled1, arg1) = with_slice(&conv1, |c| pool_bias_relu(c, conv1_dims, bias1))?;
+        let (pooled1, arg1) = pool_bias_relu(conv1, conv1_dims, &self.values[1], columns);
 
         let pool1_dims = Dims::new(batch, CONV1_FILTERS, g.pool1);
         let cols2 = im2col::<CONV2_KERNEL>(&pooled1, pool1_dims, 1);
@@ -365,15 +406,15 @@ impl QNetwork {
         let conv2 = cols2.matmul(&self.weight_matrix(2)?.t()?)?;
         let conv2_dims = Dims::new(batch, CONV2_FILTERS, g.conv2);
         let bias2 = &self.values[3];
-        let (flat, arg2) = with_slice(&conv2, |c| pool_bias_relu(c, conv2_dims, bias2))?;
+        let (flat, arg2) = with_slice(&conv2, |c| {
+            pool_bias_relu(c, conv2_dims, bias2, Columns::ALL)
+        })?;
 
         let flat = matrix(flat, g.flat_len())?;
         let hidden = dense(&flat, &self.tensors[4], &self.values[5], true)?;
         let hidden = matrix(hidden, HIDDEN)?;
         let q = dense(&hidden, &self.tensors[6], &self.values[7], false)?;
-        let cache = ForwardCache {
-            batch,
-            cols1,
+        let tail = Tail {
             arg1,
             pooled1,
             cols2,
@@ -381,7 +422,7 @@ impl QNetwork {
             flat,
             hidden,
         };
-        Ok((q, cache))
+        Ok((q, tail))
     }
 
     /// Gradients of a loss with respect to every parameter, given dLoss/dQ (batch, 12) and the
@@ -398,29 +439,32 @@ impl QNetwork {
         }
         let d_fc2 = column_sums(dq, N_ACTIONS);
         let dq_t = matrix(dq.to_vec(), N_ACTIONS)?;
-        let dw_fc2 = dq_t.t()?.matmul(&cache.hidden)?;
+        let dw_fc2 = dq_t.t()?.matmul(&cache.tail.hidden)?;
 
         let d_hidden = dq_t.matmul(&self.tensors[6])?;
-        let d_hidden = with_both(&d_hidden, &cache.hidden, relu_grad)?;
+        let d_hidden = with_both(&d_hidden, &cache.tail.hidden, relu_grad)?;
         let d_fc1 = column_sums(&d_hidden, HIDDEN);
         let d_hidden = matrix(d_hidden, HIDDEN)?;
-        let dw_fc1 = d_hidden.t()?.matmul(&cache.flat)?;
+        let dw_fc1 = d_hidden.t()?.matmul(&cache.tail.flat)?;
 
         let d_flat = d_hidden.matmul(&self.tensors[4])?;
-        let d_flat = with_both(&d_flat, &cache.flat, relu_grad)?;
+        let d_flat = with_both(&d_flat, &cache.tail.flat, relu_grad)?;
         let pool2_dims = Dims::new(batch, CONV2_FILTERS, g.pool2);
         let d_conv2_bias = channel_sums(&d_flat, pool2_dims);
         let conv2_len = batch * g.conv2.0 * g.conv2.1 * CONV2_FILTERS;
-        let d_conv2 = matrix(unpool(&d_flat, &cache.arg2, conv2_len), CONV2_FILTERS)?;
-        let dw_conv2 = cache.cols2.t()?.matmul(&d_conv2)?.t()?.contiguous()?;
+        let d_conv2 = matrix(unpool(&d_flat, &cache.tail.arg2, conv2_len), CONV2_FILTERS)?;
+        let dw_conv2 = cache.tail.cols2.t()?.matmul(&d_conv2)?.t()?.contiguous()?;
 
         let d_cols2 = d_conv2.matmul(&self.weight_matrix(2)?)?;
         let pool1_dims = Dims::new(batch, CONV1_FILTERS, g.pool1);
         let mut d_pooled1 = with_slice(&d_cols2, |d| col2im(d, pool1_dims, CONV2_KERNEL))?;
-        relu_grad_in_place(&mut d_pooled1, &cache.pooled1);
+        relu_grad_in_place(&mut d_pooled1, &cache.tail.pooled1);
         let d_conv1_bias = channel_sums(&d_pooled1, pool1_dims);
         let conv1_len = batch * g.conv1.0 * g.conv1.1 * CONV1_FILTERS;
-        let d_conv1 = matrix(unpool(&d_pooled1, &cache.arg1, conv1_len), CONV1_FILTERS)?;
+        let d_conv1 = matrix(
+            unpool(&d_pooled1, &cache.tail.arg1, conv1_len),
+            CONV1_FILTERS,
+        )?;
         // (K, P)·(P, 6) then transposed: gemm vectorises along its output rows, so the long
         // side goes there rather than the 6 filters.
         let dw_conv1 = cache.cols1.t()?.matmul(&d_conv1)?.t()?.contiguous()?;
@@ -541,11 +585,27 @@ fn col2im(cols: &[f32], d: Dims, kernel: usize) -> Vec<f32> {
     out
 }
 
+/// Which maps of a conv output to read when several networks' filters share its rows.
+#[derive(Clone, Copy, Debug)]
+struct Columns {
+    /// Networks whose filters sit side by side in each row.
+    maps: usize,
+    /// Which of them to read.
+    which: usize,
+}
+
+impl Columns {
+    const ALL: Columns = Columns { maps: 1, which: 0 };
+    const FIRST_OF_TWO: Columns = Columns { maps: 2, which: 0 };
+    const SECOND_OF_TWO: Columns = Columns { maps: 2, which: 1 };
+}
+
 /// 2×2 max pooling (floor: an odd last row or column is dropped, as Keras 'valid') of a
 /// position-major conv output (batch, y, x, c), then bias and ReLU. Returns the channel-first
 /// pooled map and, per pooled value, the index of the conv output it came from (the first
 /// maximum in row-major window order).
-fn pool_bias_relu(conv: &[f32], d: Dims, bias: &[f32]) -> (Vec<f32>, Vec<u32>) {
+fn pool_bias_relu(conv: &[f32], d: Dims, bias: &[f32], columns: Columns) -> (Vec<f32>, Vec<u32>) {
+    let stride = d.channels * columns.maps;
     let (ph, pw) = (d.h / POOL, d.w / POOL);
     let len = d.batch * d.channels * ph * pw;
     let mut out = vec![0f32; len];
@@ -553,19 +613,19 @@ fn pool_bias_relu(conv: &[f32], d: Dims, bias: &[f32]) -> (Vec<f32>, Vec<u32>) {
     for b in 0..d.batch {
         for py in 0..ph {
             for px in 0..pw {
-                let top = ((b * d.h + POOL * py) * d.w + POOL * px) * d.channels;
-                let window = [top, top + d.channels, top + d.w * d.channels];
-                let window = [window[0], window[1], window[2], window[2] + d.channels];
+                let top = (b * d.h + POOL * py) * d.w + POOL * px;
+                let window = [top, top + 1, top + d.w, top + d.w + 1];
                 for c in 0..d.channels {
-                    let mut best = window[0] + c;
-                    for &w in &window[1..] {
-                        if conv[w + c] > conv[best] {
-                            best = w + c;
+                    let value = |pos: usize| conv[pos * stride + columns.which * d.channels + c];
+                    let mut best = window[0];
+                    for &pos in &window[1..] {
+                        if value(pos) > value(best) {
+                            best = pos;
                         }
                     }
                     let at = ((b * d.channels + c) * ph + py) * pw + px;
-                    out[at] = (conv[best] + bias[c]).max(0.0);
-                    arg[at] = best as u32;
+                    out[at] = (value(best) + bias[c]).max(0.0);
+                    arg[at] = (best * d.channels + c) as u32;
                 }
             }
         }
@@ -803,6 +863,16 @@ mod tests {
     #[test]
     fn forward_and_gradients_match_candle_autograd_on_the_seed_input() {
         check_against_candle(1, 96, 96, 2);
+    }
+
+    #[test]
+    fn paired_forward_equals_two_single_forwards() {
+        let g = Geometry::new(3, 84, 96).unwrap();
+        let (a, b) = (seeded(g, 1), seeded(g, 2));
+        let states = random_states(&g, 4, &mut Pcg64::from_seed(5));
+        let (qa, qb) = QNetwork::q_values_pair(&a, &b, &states, 4).unwrap();
+        assert_close("first", &qa, &a.q_values(&states, 4).unwrap());
+        assert_close("second", &qb, &b.q_values(&states, 4).unwrap());
     }
 
     #[test]
