@@ -537,20 +537,22 @@ fn with_both(grad: &Tensor, out: &Tensor, f: fn(&[f32], &[f32]) -> Vec<f32>) -> 
 /// The kernel size is a const parameter so that each row copy is a fixed-size move, not a
 /// `memcpy` call for a handful of floats.
 fn im2col<const K: usize>(src: &[f32], d: Dims, stride: usize) -> Vec<f32> {
-    let kernel = K;
-    let oh = valid(d.h, kernel, stride);
-    let ow = valid(d.w, kernel, stride);
+    let oh = valid(d.h, K, stride);
+    let ow = valid(d.w, K, stride);
     let plane = d.h * d.w;
-    let mut out = Vec::with_capacity(d.batch * oh * ow * d.channels * kernel * kernel);
-    for b in 0..d.batch {
-        let sample = &src[b * d.channels * plane..(b + 1) * d.channels * plane];
+    let mut out = vec![0f32; d.batch * oh * ow * d.channels * K * K];
+    let (runs, _) = out.as_chunks_mut::<K>();
+    let mut runs = runs.iter_mut();
+    for sample in src.chunks_exact(d.channels * plane).take(d.batch) {
         for oy in 0..oh {
             for ox in 0..ow {
                 for c in 0..d.channels {
-                    for ky in 0..kernel {
+                    for ky in 0..K {
                         let start = c * plane + (oy * stride + ky) * d.w + ox * stride;
-                        let run: [f32; K] = std::array::from_fn(|i| sample[start + i]);
-                        out.extend_from_slice(&run);
+                        if let (Some(dst), Some(run)) = (runs.next(), sample.get(start..start + K))
+                        {
+                            dst.copy_from_slice(run);
+                        }
                     }
                 }
             }
@@ -615,17 +617,20 @@ fn pool_bias_relu(conv: &[f32], d: Dims, bias: &[f32], columns: Columns) -> (Vec
             for px in 0..pw {
                 let top = (b * d.h + POOL * py) * d.w + POOL * px;
                 let window = [top, top + 1, top + d.w, top + d.w + 1];
-                for c in 0..d.channels {
-                    let value = |pos: usize| conv[pos * stride + columns.which * d.channels + c];
-                    let mut best = window[0];
-                    for &pos in &window[1..] {
-                        if value(pos) > value(best) {
-                            best = pos;
+                let rows = window.map(|pos| {
+                    let start = pos * stride + columns.which * d.channels;
+                    &conv[start..start + d.channels]
+                });
+                for (c, &bias_c) in bias.iter().enumerate().take(d.channels) {
+                    let mut best = 0;
+                    for k in 1..4 {
+                        if rows[k][c] > rows[best][c] {
+                            best = k;
                         }
                     }
                     let at = ((b * d.channels + c) * ph + py) * pw + px;
-                    out[at] = (value(best) + bias[c]).max(0.0);
-                    arg[at] = (best * d.channels + c) as u32;
+                    out[at] = (rows[best][c] + bias_c).max(0.0);
+                    arg[at] = (window[best] * d.channels + c) as u32;
                 }
             }
         }
