@@ -1,0 +1,144 @@
+//! The application: binds, wires store, scheduler and router together, and shuts down
+//! gracefully (stop accepting, end SSE streams, send running jobs back to the queue after
+//! their final checkpoint).
+
+use super::config::ServiceConfig;
+use super::http::{AppState, router};
+use super::metrics::HttpMetrics;
+use super::scheduler::{CoreRunner, JobRunner, Scheduler, SchedulerConfig};
+use super::store::Store;
+use anyhow::Context;
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::net::TcpListener;
+use tokio_util::sync::CancellationToken;
+
+/// A bound, ready-to-run service.
+pub struct Application {
+    listener: TcpListener,
+    address: SocketAddr,
+    state: AppState,
+}
+
+impl Application {
+    /// Opens the store, applies migrations and binds, running jobs with kerb's RL core.
+    pub async fn build(config: ServiceConfig) -> anyhow::Result<Application> {
+        Self::build_with_runner(config, Arc::new(CoreRunner)).await
+    }
+
+    /// As [`Application::build`], with another job runner.
+    pub async fn build_with_runner(
+        config: ServiceConfig,
+        runner: Arc<dyn JobRunner>,
+    ) -> anyhow::Result<Application> {
+        std::fs::create_dir_all(&config.data_dir).with_context(|| {
+            format!(
+                "Failed to create the data directory {}",
+                config.data_dir.display()
+            )
+        })?;
+        let store = Store::connect(&config.database_url())
+            .await
+            .context("Failed to open the database")?;
+        let scheduler = Scheduler::new(
+            store.clone(),
+            runner,
+            SchedulerConfig {
+                max_jobs: config.max_jobs.max(1),
+                lease: config.lease(),
+                tick: config.tick(),
+                data_dir: config.data_dir.clone(),
+            },
+        );
+        let listener = TcpListener::bind(&config.bind)
+            .await
+            .with_context(|| format!("Failed to bind {}", config.bind))?;
+        let address = listener
+            .local_addr()
+            .context("Failed to read the bound address")?;
+        let state = AppState {
+            store,
+            scheduler,
+            data_dir: Arc::new(config.data_dir.clone()),
+            token: config
+                .token
+                .as_deref()
+                .filter(|t| !t.is_empty())
+                .map(Arc::from),
+            metrics: Arc::new(HttpMetrics::default()),
+            shutdown: CancellationToken::new(),
+            request_timeout: Duration::from_secs(config.request_timeout_secs.max(1)),
+        };
+        Ok(Application {
+            listener,
+            address,
+            state,
+        })
+    }
+
+    /// The bound port.
+    pub fn port(&self) -> u16 {
+        self.address.port()
+    }
+
+    /// The bound address.
+    pub fn address(&self) -> SocketAddr {
+        self.address
+    }
+
+    /// Cancelling this token shuts the service down as a signal would.
+    pub fn shutdown_token(&self) -> CancellationToken {
+        self.state.shutdown.clone()
+    }
+
+    /// This process's scheduler.
+    pub fn scheduler(&self) -> Arc<Scheduler> {
+        Arc::clone(&self.state.scheduler)
+    }
+
+    /// Serves until Ctrl-C, SIGTERM or the shutdown token, then drains.
+    pub async fn run_until_stopped(self) -> anyhow::Result<()> {
+        let shutdown = self.state.shutdown.clone();
+        tokio::spawn(cancel_on_signal(shutdown.clone()));
+        let scheduler = tokio::spawn(Arc::clone(&self.state.scheduler).run(shutdown.clone()));
+        let store = self.state.store.clone();
+        let app = router(self.state);
+        tracing::info!(address = %self.address, "kerb service listening");
+        let served = axum::serve(self.listener, app)
+            .with_graceful_shutdown(shutdown.clone().cancelled_owned())
+            .await
+            .context("HTTP server failed");
+        // A server error must still stop the jobs and send them back to the queue.
+        shutdown.cancel();
+        scheduler.await.context("Scheduler task failed")?;
+        store.close().await;
+        tracing::info!("kerb service stopped");
+        served
+    }
+}
+
+async fn cancel_on_signal(shutdown: CancellationToken) {
+    let ctrl_c = async {
+        if tokio::signal::ctrl_c().await.is_err() {
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let terminate = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut signal) => {
+                signal.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let terminate = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => tracing::info!("Ctrl-C: shutting down"),
+        _ = terminate => tracing::info!("SIGTERM: shutting down"),
+        _ = shutdown.cancelled() => {}
+    }
+    shutdown.cancel();
+}

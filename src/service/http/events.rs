@@ -1,0 +1,61 @@
+//! `GET /v1/jobs/{id}/events`: the job's live events as Server-Sent Events. The stream opens
+//! with the current status, then carries status changes, episodes, checkpoints and
+//! evaluations; it ends after a final status, and on shutdown so the server can exit.
+
+use super::AppState;
+use super::error::ApiError;
+use super::jobs::load_job;
+use crate::service::scheduler::JobEvent;
+use axum::Router;
+use axum::extract::{Path, State};
+use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::routing::get;
+use futures::stream::{self, Stream, StreamExt};
+use std::convert::Infallible;
+use std::time::Duration;
+use tokio_stream::wrappers::BroadcastStream;
+
+/// The event route.
+pub fn router() -> Router<AppState> {
+    Router::new().route("/v1/jobs/{id}/events", get(events))
+}
+
+fn sse_event(event: &JobEvent) -> Event {
+    let data = serde_json::to_string(event).unwrap_or_else(|_| "{}".into());
+    Event::default().event(event.name()).data(data)
+}
+
+async fn events(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Sse<impl Stream<Item = Result<Event, Infallible>>>, ApiError> {
+    // Subscribe before reading the status, so no change falls between the two.
+    let live = BroadcastStream::new(state.scheduler.subscribe());
+    let row = load_job(&state, &id).await?;
+    let status = row.status()?;
+    let first = JobEvent::Status {
+        job_id: id.clone(),
+        status,
+    };
+    let already_final = first.is_final();
+    let wanted = id.clone();
+    let live = live
+        // A lagging subscriber skips what it missed; the stored rows stay complete.
+        .filter_map(move |e| {
+            let keep = e.ok().filter(|e| e.job_id() == wanted);
+            async move { keep }
+        })
+        .take(if already_final { 0 } else { usize::MAX });
+    let stream = stream::iter([first])
+        .chain(live)
+        .scan(false, |ended, event| {
+            let next = (!*ended).then(|| {
+                *ended = event.is_final();
+                event
+            });
+            async move { next }
+        })
+        .map(|event| Ok(sse_event(&event)))
+        .take_until(state.shutdown.clone().cancelled_owned());
+    Ok(Sse::new(stream).keep_alive(KeepAlive::new().interval(Duration::from_secs(15))))
+}

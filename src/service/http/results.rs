@@ -1,0 +1,200 @@
+//! A job's results: episodes and summary (JSON or CSV), checkpoints, the learning curve and
+//! the recorded replay.
+
+use super::AppState;
+use super::csv;
+use super::error::ApiError;
+use super::jobs::{load_job, query_params};
+use crate::run::ReturnSummary;
+use crate::service::plot;
+use crate::service::scheduler::replay_path;
+use crate::service::store::CheckpointRow;
+use axum::extract::rejection::QueryRejection;
+use axum::extract::{Path, Query, State};
+use axum::http::{HeaderMap, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use axum::routing::get;
+use axum::{Json, Router};
+use serde_json::{Value, json};
+use std::collections::HashMap;
+
+/// The result routes.
+pub fn router() -> Router<AppState> {
+    Router::new()
+        .route("/v1/jobs/{id}/episodes", get(episodes))
+        .route("/v1/jobs/{id}/summary", get(summary))
+        .route("/v1/jobs/{id}/checkpoints", get(checkpoints))
+        .route("/v1/jobs/{id}/curve.png", get(curve))
+        .route("/v1/jobs/{id}/replay.gif", get(replay))
+        .route("/v1/checkpoints/{id}", get(download))
+}
+
+/// Response formats of the tabular endpoints.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Format {
+    Json,
+    Csv,
+}
+
+/// `?format=` wins over `Accept`; JSON is the default.
+fn format(
+    headers: &HeaderMap,
+    query: Result<Query<HashMap<String, String>>, QueryRejection>,
+) -> Result<Format, ApiError> {
+    let params = query_params(query, &["format"])?;
+    match params.get("format").map(String::as_str) {
+        Some("csv") => return Ok(Format::Csv),
+        Some("json") => return Ok(Format::Json),
+        Some(other) => {
+            return Err(ApiError::bad_query(
+                "format",
+                format!("unknown format `{other}`; use json or csv"),
+            ));
+        }
+        None => {}
+    }
+    let accept = headers
+        .get(header::ACCEPT)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("");
+    Ok(if accept.contains("text/csv") {
+        Format::Csv
+    } else {
+        Format::Json
+    })
+}
+
+fn csv_response(body: String) -> Response {
+    ([(header::CONTENT_TYPE, "text/csv; charset=utf-8")], body).into_response()
+}
+
+async fn episodes(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+    query: Result<Query<HashMap<String, String>>, QueryRejection>,
+) -> Result<Response, ApiError> {
+    let format = format(&headers, query)?;
+    load_job(&state, &id).await?;
+    let rows = state.store.episodes(&id).await?;
+    Ok(match format {
+        Format::Json => Json(json!({ "episodes": rows })).into_response(),
+        Format::Csv => csv_response(csv::records(&rows)),
+    })
+}
+
+async fn summary(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+    query: Result<Query<HashMap<String, String>>, QueryRejection>,
+) -> Result<Response, ApiError> {
+    let format = format(&headers, query)?;
+    load_job(&state, &id).await?;
+    let returns: Vec<f64> = state
+        .store
+        .episodes(&id)
+        .await?
+        .iter()
+        .map(|e| e.episodic_return)
+        .collect();
+    let summary = ReturnSummary::of(&returns)
+        .ok_or_else(|| ApiError::invalid_state("the job has no episodes yet"))?;
+    Ok(match format {
+        Format::Json => Json(summary).into_response(),
+        Format::Csv => csv_response(csv::records(&[summary])),
+    })
+}
+
+fn checkpoint_view(row: &CheckpointRow) -> Value {
+    json!({
+        "id": row.id,
+        "job_id": row.job_id,
+        "kind": row.kind,
+        "episode": row.episode,
+        "global_step": row.global_step,
+        "size_bytes": row.size_bytes,
+        "eval_mean_return": row.eval_mean_return,
+        "created_at": row.created_at,
+        "download": format!("/v1/checkpoints/{}", row.id),
+    })
+}
+
+async fn checkpoints(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<Value>, ApiError> {
+    load_job(&state, &id).await?;
+    let rows = state.store.checkpoints(&id).await?;
+    let views: Vec<Value> = rows.iter().map(checkpoint_view).collect();
+    Ok(Json(json!({ "checkpoints": views })))
+}
+
+async fn download(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let row = state
+        .store
+        .checkpoint(&id)
+        .await?
+        .ok_or_else(|| ApiError::not_found("checkpoint", &id))?;
+    let bytes = tokio::fs::read(&row.path)
+        .await
+        .map_err(|_| ApiError::not_found("checkpoint file", &id))?;
+    let disposition = format!(
+        "attachment; filename=\"{}-{}-{}.safetensors\"",
+        row.job_id, row.kind, row.episode
+    );
+    Ok((
+        [
+            (header::CONTENT_TYPE, "application/octet-stream".to_string()),
+            (header::CONTENT_DISPOSITION, disposition),
+        ],
+        bytes,
+    )
+        .into_response())
+}
+
+async fn curve(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    load_job(&state, &id).await?;
+    let returns: Vec<f64> = state
+        .store
+        .episodes(&id)
+        .await?
+        .iter()
+        .map(|e| e.episodic_return)
+        .collect();
+    let evaluations: Vec<plot::EvalPoint> = state
+        .store
+        .evaluations(&id)
+        .await?
+        .iter()
+        .map(|e| plot::EvalPoint {
+            episode: e.episode as f64,
+            mean: e.mean_return,
+            std: e.std_return,
+        })
+        .collect();
+    let png = plot::learning_curve(&returns, &evaluations).map_err(ApiError::internal)?;
+    Ok(([(header::CONTENT_TYPE, "image/png")], png).into_response())
+}
+
+async fn replay(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    load_job(&state, &id).await?;
+    let path = replay_path(&state.data_dir, &id);
+    let bytes = tokio::fs::read(&path).await.map_err(|_| {
+        ApiError::new(
+            StatusCode::NOT_FOUND,
+            "not_found",
+            "no replay: only finished eval jobs submitted with `record: true` have one",
+        )
+    })?;
+    Ok(([(header::CONTENT_TYPE, "image/gif")], bytes).into_response())
+}
