@@ -3,10 +3,10 @@
 //! evaluations; it ends after a final status, and on shutdown so the server can exit.
 
 use super::AppState;
+use super::Route;
 use super::error::ApiError;
 use super::jobs::load_job;
 use crate::service::scheduler::JobEvent;
-use axum::Router;
 use axum::extract::{Path, State};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::routing::get;
@@ -16,8 +16,8 @@ use std::time::Duration;
 use tokio_stream::wrappers::BroadcastStream;
 
 /// The event route.
-pub fn router() -> Router<AppState> {
-    Router::new().route("/v1/jobs/{id}/events", get(events))
+pub fn routes() -> Vec<Route> {
+    vec![Route::new("/v1/jobs/{id}/events", &["GET"], get(events))]
 }
 
 fn sse_event(event: &JobEvent) -> Event {
@@ -37,25 +37,28 @@ async fn events(
         job_id: id.clone(),
         status,
     };
-    let already_final = first.is_final();
     let wanted = id.clone();
-    let live = live
-        // A lagging subscriber skips what it missed; the stored rows stay complete.
-        .filter_map(move |e| {
-            let keep = e.ok().filter(|e| e.job_id() == wanted);
-            async move { keep }
-        })
-        .take(if already_final { 0 } else { usize::MAX });
-    let stream = stream::iter([first])
-        .chain(live)
-        .scan(false, |ended, event| {
-            let next = (!*ended).then(|| {
-                *ended = event.is_final();
-                event
-            });
-            async move { next }
-        })
-        .map(|event| Ok(sse_event(&event)))
-        .take_until(state.shutdown.clone().cancelled_owned());
+    // A lagging subscriber skips what it missed; the stored rows stay complete.
+    let live = Box::pin(live.filter_map(move |e| {
+        let keep = e.ok().filter(|e| e.job_id() == wanted);
+        async move { keep }
+    }));
+    // The initial status first, then live events, ending right after a final status.
+    let stream = stream::unfold(
+        (live, Some(first), false),
+        |(mut live, first, ended)| async move {
+            if ended {
+                return None;
+            }
+            let event = match first {
+                Some(event) => event,
+                None => live.next().await?,
+            };
+            let ended = event.is_final();
+            Some((event, (live, None, ended)))
+        },
+    )
+    .map(|event| Ok(sse_event(&event)))
+    .take_until(state.shutdown.clone().cancelled_owned());
     Ok(Sse::new(stream).keep_alive(KeepAlive::new().interval(Duration::from_secs(15))))
 }

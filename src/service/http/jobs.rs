@@ -1,17 +1,18 @@
 //! `/v1/jobs`: submit, list, show, cancel, resume, delete, and the all-jobs CSV.
 
 use super::AppState;
+use super::Route;
 use super::csv;
 use super::error::{ApiError, ApiJson};
 use crate::service::jobs::{CheckpointRef, JobSettings, JobStatus, NewJob};
 use crate::service::scheduler::{eval_checkpoint_path, job_dir};
 use crate::service::store::{Inserted, JobRow, RecentPace};
+use axum::Json;
 use axum::extract::rejection::QueryRejection;
 use axum::extract::{Path, Query, State};
 use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
-use axum::{Json, Router};
 use serde_json::{Value, json};
 use std::collections::{BTreeSet, HashMap};
 
@@ -21,13 +22,18 @@ const DEFAULT_LIMIT: i64 = 20;
 const MAX_LIMIT: i64 = 100;
 
 /// The job routes.
-pub fn router() -> Router<AppState> {
-    Router::new()
-        .route("/v1/jobs", post(submit).get(list))
-        .route("/v1/jobs.csv", get(jobs_csv))
-        .route("/v1/jobs/{id}", get(show).delete(remove))
-        .route("/v1/jobs/{id}/cancel", post(cancel))
-        .route("/v1/jobs/{id}/resume", post(resume))
+pub fn routes() -> Vec<Route> {
+    vec![
+        Route::new("/v1/jobs", &["POST", "GET"], post(submit).get(list)),
+        Route::new("/v1/jobs.csv", &["GET"], get(jobs_csv)),
+        Route::new(
+            "/v1/jobs/{id}",
+            &["GET", "DELETE"],
+            get(show).delete(remove),
+        ),
+        Route::new("/v1/jobs/{id}/cancel", &["POST"], post(cancel)),
+        Route::new("/v1/jobs/{id}/resume", &["POST"], post(resume)),
+    ]
 }
 
 /// Loads a job or answers 404.

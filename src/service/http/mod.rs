@@ -16,6 +16,7 @@ use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
+use axum::routing::MethodRouter;
 use error::{ApiError, InternalCause, error_body};
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -46,15 +47,57 @@ pub struct AppState {
     pub request_timeout: Duration,
 }
 
+/// One route: its path, the methods it answers, and the handlers. Kept as data so the
+/// route table can be listed (and checked against `api/openapi.yaml`).
+pub struct Route {
+    path: &'static str,
+    methods: &'static [&'static str],
+    handler: MethodRouter<AppState>,
+}
+
+impl Route {
+    /// A route; `methods` must name exactly the methods `handler` serves.
+    pub fn new(
+        path: &'static str,
+        methods: &'static [&'static str],
+        handler: MethodRouter<AppState>,
+    ) -> Self {
+        Route {
+            path,
+            methods,
+            handler,
+        }
+    }
+}
+
+fn mount(routes: Vec<Route>) -> Router<AppState> {
+    routes
+        .into_iter()
+        .fold(Router::new(), |r, route| r.route(route.path, route.handler))
+}
+
+fn api_routes() -> Vec<Route> {
+    [jobs::routes(), results::routes(), events::routes()]
+        .into_iter()
+        .flatten()
+        .collect()
+}
+
+/// Every route as (path, methods), ops routes first.
+pub fn route_table() -> Vec<(&'static str, &'static [&'static str])> {
+    ops::routes()
+        .into_iter()
+        .chain(api_routes())
+        .map(|r| (r.path, r.methods))
+        .collect()
+}
+
 /// The whole API.
 pub fn router(state: AppState) -> Router {
-    let v1 = Router::new()
-        .merge(jobs::router())
-        .merge(results::router())
-        .merge(events::router())
+    let v1 = mount(api_routes())
         .route_layer(middleware::from_fn_with_state(state.clone(), require_token));
     Router::new()
-        .merge(ops::router())
+        .merge(mount(ops::routes()))
         .merge(v1)
         .fallback(no_route)
         .method_not_allowed_fallback(method_not_allowed)

@@ -2,20 +2,22 @@
 //! as probes and scrapers expect.
 
 use super::AppState;
+use super::Route;
 use super::error::ApiError;
+use axum::Json;
 use axum::extract::State;
 use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
-use axum::{Json, Router};
 use serde_json::json;
 
 /// The ops routes.
-pub fn router() -> Router<AppState> {
-    Router::new()
-        .route("/healthz", get(healthz))
-        .route("/readyz", get(readyz))
-        .route("/metrics", get(metrics))
+pub fn routes() -> Vec<Route> {
+    vec![
+        Route::new("/healthz", &["GET"], get(healthz)),
+        Route::new("/readyz", &["GET"], get(readyz)),
+        Route::new("/metrics", &["GET"], get(metrics)),
+    ]
 }
 
 async fn healthz() -> Json<serde_json::Value> {

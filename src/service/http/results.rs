@@ -2,6 +2,7 @@
 //! the recorded replay.
 
 use super::AppState;
+use super::Route;
 use super::csv;
 use super::error::ApiError;
 use super::jobs::{load_job, query_params};
@@ -9,24 +10,25 @@ use crate::run::ReturnSummary;
 use crate::service::plot;
 use crate::service::scheduler::replay_path;
 use crate::service::store::CheckpointRow;
+use axum::Json;
 use axum::extract::rejection::QueryRejection;
 use axum::extract::{Path, Query, State};
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
-use axum::{Json, Router};
 use serde_json::{Value, json};
 use std::collections::HashMap;
 
 /// The result routes.
-pub fn router() -> Router<AppState> {
-    Router::new()
-        .route("/v1/jobs/{id}/episodes", get(episodes))
-        .route("/v1/jobs/{id}/summary", get(summary))
-        .route("/v1/jobs/{id}/checkpoints", get(checkpoints))
-        .route("/v1/jobs/{id}/curve.png", get(curve))
-        .route("/v1/jobs/{id}/replay.gif", get(replay))
-        .route("/v1/checkpoints/{id}", get(download))
+pub fn routes() -> Vec<Route> {
+    vec![
+        Route::new("/v1/jobs/{id}/episodes", &["GET"], get(episodes)),
+        Route::new("/v1/jobs/{id}/summary", &["GET"], get(summary)),
+        Route::new("/v1/jobs/{id}/checkpoints", &["GET"], get(checkpoints)),
+        Route::new("/v1/jobs/{id}/curve.png", &["GET"], get(curve)),
+        Route::new("/v1/jobs/{id}/replay.gif", &["GET"], get(replay)),
+        Route::new("/v1/checkpoints/{id}", &["GET"], get(download)),
+    ]
 }
 
 /// Response formats of the tabular endpoints.

@@ -1,0 +1,298 @@
+openapi: 3.1.0
+info:
+  title: kerb
+  version: 0.1.0
+  description: |
+    Train and evaluate Double DQN agents on kerb's CarRacing. Every error body is
+    `{"error": {"code", "message", "field"?}}`. When the service runs with a token,
+    every `/v1` route needs `Authorization: Bearer <token>`.
+servers:
+  - url: http://127.0.0.1:8080
+security:
+  - bearer: []
+paths:
+  /healthz:
+    get:
+      summary: Liveness probe.
+      security: []
+      responses:
+        "200": { description: Alive., content: { application/json: { schema: { $ref: "#/components/schemas/Status" } } } }
+  /readyz:
+    get:
+      summary: Readiness probe (database reachable, migrations applied).
+      security: []
+      responses:
+        "200": { description: Ready., content: { application/json: { schema: { $ref: "#/components/schemas/Status" } } } }
+        "503": { $ref: "#/components/responses/Error" }
+  /metrics:
+    get:
+      summary: Prometheus metrics (jobs by status, episodes, env steps, HTTP requests and latencies).
+      security: []
+      responses:
+        "200": { description: Prometheus text format., content: { text/plain: { schema: { type: string } } } }
+  /v1/jobs:
+    post:
+      summary: Submit a training or evaluation job.
+      requestBody:
+        required: true
+        content: { application/json: { schema: { $ref: "#/components/schemas/Submission" } } }
+      responses:
+        "201": { description: Created., content: { application/json: { schema: { $ref: "#/components/schemas/Job" } } } }
+        "200": { description: The same submission_id and body were seen before; the earlier job., content: { application/json: { schema: { $ref: "#/components/schemas/Job" } } } }
+        "400": { $ref: "#/components/responses/Error" }
+        "401": { $ref: "#/components/responses/Error" }
+        "404": { $ref: "#/components/responses/Error" }
+        "409": { $ref: "#/components/responses/Error" }
+        "413": { $ref: "#/components/responses/Error" }
+        "415": { $ref: "#/components/responses/Error" }
+        "422": { $ref: "#/components/responses/Error" }
+    get:
+      summary: List jobs, newest first, with cursor pagination.
+      parameters:
+        - { name: status, in: query, schema: { $ref: "#/components/schemas/JobStatus" } }
+        - { name: kind, in: query, schema: { type: string, enum: [train, eval] } }
+        - { name: limit, in: query, schema: { type: integer, minimum: 1, maximum: 100, default: 20 } }
+        - { name: cursor, in: query, description: next_cursor of the previous page., schema: { type: string } }
+      responses:
+        "200":
+          description: A page of jobs.
+          content:
+            application/json:
+              schema:
+                type: object
+                required: [jobs, next_cursor]
+                properties:
+                  jobs: { type: array, items: { $ref: "#/components/schemas/Job" } }
+                  next_cursor: { type: [string, "null"] }
+        "400": { $ref: "#/components/responses/Error" }
+  /v1/jobs.csv:
+    get:
+      summary: One CSV row per job with its hyperparameters and best return.
+      responses:
+        "200": { description: CSV., content: { text/csv: { schema: { type: string } } } }
+  /v1/jobs/{id}:
+    parameters: [{ $ref: "#/components/parameters/JobId" }]
+    get:
+      summary: One job with progress, returns, lease and timestamps.
+      responses:
+        "200": { description: The job., content: { application/json: { schema: { $ref: "#/components/schemas/Job" } } } }
+        "404": { $ref: "#/components/responses/Error" }
+    delete:
+      summary: Delete a finished job and its files.
+      responses:
+        "204": { description: Deleted. }
+        "404": { $ref: "#/components/responses/Error" }
+        "409": { $ref: "#/components/responses/Error" }
+  /v1/jobs/{id}/cancel:
+    parameters: [{ $ref: "#/components/parameters/JobId" }]
+    post:
+      summary: Cancel; a running job stops at the next step boundary after a checkpoint.
+      responses:
+        "200": { description: The job (still running until its run stops)., content: { application/json: { schema: { $ref: "#/components/schemas/Job" } } } }
+        "404": { $ref: "#/components/responses/Error" }
+        "409": { $ref: "#/components/responses/Error" }
+  /v1/jobs/{id}/resume:
+    parameters: [{ $ref: "#/components/parameters/JobId" }]
+    post:
+      summary: Re-queue a cancelled or failed training job from its latest checkpoint.
+      responses:
+        "200": { description: The queued job., content: { application/json: { schema: { $ref: "#/components/schemas/Job" } } } }
+        "404": { $ref: "#/components/responses/Error" }
+        "409": { $ref: "#/components/responses/Error" }
+  /v1/jobs/{id}/episodes:
+    parameters: [{ $ref: "#/components/parameters/JobId" }, { $ref: "#/components/parameters/Format" }]
+    get:
+      summary: The job's episodes (JSON, or CSV with `Accept text/csv` or `format=csv`).
+      responses:
+        "200":
+          description: Episodes in order.
+          content:
+            application/json:
+              schema:
+                type: object
+                properties: { episodes: { type: array, items: { $ref: "#/components/schemas/EpisodeRecord" } } }
+            text/csv: { schema: { type: string } }
+        "404": { $ref: "#/components/responses/Error" }
+  /v1/jobs/{id}/summary:
+    parameters: [{ $ref: "#/components/parameters/JobId" }, { $ref: "#/components/parameters/Format" }]
+    get:
+      summary: Max, min, mean, std and variance of the episode returns.
+      responses:
+        "200":
+          description: Statistics.
+          content:
+            application/json: { schema: { $ref: "#/components/schemas/ReturnSummary" } }
+            text/csv: { schema: { type: string } }
+        "404": { $ref: "#/components/responses/Error" }
+        "409": { $ref: "#/components/responses/Error" }
+  /v1/jobs/{id}/events:
+    parameters: [{ $ref: "#/components/parameters/JobId" }]
+    get:
+      summary: Server-Sent Events (status, episode, checkpoint, evaluation); ends when the job finishes or the service stops.
+      responses:
+        "200": { description: An event stream with keep-alive comments., content: { text/event-stream: { schema: { type: string } } } }
+        "404": { $ref: "#/components/responses/Error" }
+  /v1/jobs/{id}/checkpoints:
+    parameters: [{ $ref: "#/components/parameters/JobId" }]
+    get:
+      summary: The job's checkpoints.
+      responses:
+        "200":
+          description: Checkpoints.
+          content:
+            application/json:
+              schema:
+                type: object
+                properties: { checkpoints: { type: array, items: { $ref: "#/components/schemas/Checkpoint" } } }
+        "404": { $ref: "#/components/responses/Error" }
+  /v1/jobs/{id}/curve.png:
+    parameters: [{ $ref: "#/components/parameters/JobId" }]
+    get:
+      summary: Learning curve (return per episode, moving average, evaluation points).
+      responses:
+        "200": { description: PNG image., content: { image/png: { schema: { type: string, contentEncoding: binary } } } }
+        "404": { $ref: "#/components/responses/Error" }
+  /v1/jobs/{id}/replay.gif:
+    parameters: [{ $ref: "#/components/parameters/JobId" }]
+    get:
+      summary: The first episode of a recorded eval job.
+      responses:
+        "200": { description: GIF animation., content: { image/gif: { schema: { type: string, contentEncoding: binary } } } }
+        "404": { $ref: "#/components/responses/Error" }
+  /v1/checkpoints/{id}:
+    parameters: [{ name: id, in: path, required: true, schema: { type: string } }]
+    get:
+      summary: Download a checkpoint (safetensors).
+      responses:
+        "200": { description: The file., content: { application/octet-stream: { schema: { type: string, contentEncoding: binary } } } }
+        "404": { $ref: "#/components/responses/Error" }
+components:
+  securitySchemes:
+    bearer: { type: http, scheme: bearer }
+  parameters:
+    JobId: { name: id, in: path, required: true, schema: { type: string, format: uuid } }
+    Format: { name: format, in: query, schema: { type: string, enum: [json, csv] } }
+  responses:
+    Error:
+      description: An error.
+      content: { application/json: { schema: { $ref: "#/components/schemas/Error" } } }
+  schemas:
+    Status:
+      type: object
+      properties: { status: { type: string } }
+    Error:
+      type: object
+      required: [error]
+      properties:
+        error:
+          type: object
+          required: [code, message]
+          properties:
+            code:
+              type: string
+              description: Stable code.
+              enum: [malformed_json, unsupported_media_type, payload_too_large, invalid_body, unknown_field, invalid_field,
+                     unknown_hyperparameter, invalid_hyperparameter, invalid_query, not_found, method_not_allowed,
+                     invalid_state, submission_conflict, checkpoint_unavailable, unauthorized, request_timeout,
+                     not_ready, internal, http_error]
+            message: { type: string }
+            field: { type: string, description: The request field at fault. }
+    JobStatus: { type: string, enum: [queued, running, succeeded, failed, cancelled] }
+    Submission:
+      type: object
+      additionalProperties: false
+      required: [kind]
+      properties:
+        kind: { type: string, enum: [train, eval] }
+        preset: { type: string, enum: [seed, paper, kerb], default: kerb, description: Train only. }
+        seed: { type: integer, minimum: 0, description: "Run seed (train, default 0) or first track seed (eval, default 1000000)." }
+        episodes: { type: integer, minimum: 1, description: "Episodes (train: overrides the preset; eval: default 10)." }
+        hyperparameters:
+          type: object
+          description: Overrides by key of the preset's hyperparameters (train); eval accepts only max_episode_steps.
+        checkpoint:
+          type: object
+          description: Eval only, required.
+          additionalProperties: false
+          required: [job_id, which]
+          properties:
+            job_id: { type: string }
+            which: { oneOf: [{ type: string, enum: [latest, best] }, { type: integer, minimum: 0 }] }
+        rules: { type: string, enum: [seed-test, standard], default: standard, description: Eval only. }
+        record: { type: boolean, default: false, description: Eval only; keep the first episode as a GIF. }
+        submission_id: { type: string, minLength: 1, maxLength: 128 }
+        priority: { type: integer, minimum: -1000, maximum: 1000, default: 0 }
+    Job:
+      type: object
+      properties:
+        id: { type: string }
+        kind: { type: string, enum: [train, eval] }
+        status: { $ref: "#/components/schemas/JobStatus" }
+        priority: { type: integer }
+        seed: { type: integer }
+        submission_id: { type: [string, "null"] }
+        request: { type: object, description: The submitted body. }
+        hyperparameters: { type: [object, "null"], description: Resolved hyperparameters (train). }
+        evaluation: { type: [object, "null"], description: Resolved settings (eval). }
+        progress:
+          type: object
+          properties:
+            episodes_done: { type: integer }
+            episodes_total: { type: integer }
+            steps: { type: integer }
+            steps_per_second: { type: [number, "null"] }
+            eta_seconds: { type: [number, "null"] }
+        latest_return: { type: [number, "null"] }
+        best_return: { type: [number, "null"] }
+        attempts: { type: integer }
+        cancel_requested: { type: boolean }
+        lease:
+          type: object
+          properties:
+            owner: { type: [string, "null"] }
+            expires_at: { type: [string, "null"] }
+            heartbeat_at: { type: [string, "null"] }
+        error: { type: [string, "null"] }
+        created_at: { type: string }
+        updated_at: { type: string }
+        queued_at: { type: string }
+        started_at: { type: [string, "null"] }
+        finished_at: { type: [string, "null"] }
+    EpisodeRecord:
+      type: object
+      properties:
+        episode: { type: integer }
+        seed: { type: integer }
+        steps: { type: integer }
+        decisions: { type: integer }
+        episodic_return: { type: number }
+        clipped_return: { type: [number, "null"] }
+        tiles_visited: { type: integer }
+        total_tiles: { type: integer }
+        exploration_rate: { type: number }
+        td_loss: { type: [number, "null"] }
+        q_values: { type: [number, "null"] }
+        global_step: { type: integer }
+        wall_time_s: { type: number }
+        end_reason: { type: string }
+    ReturnSummary:
+      type: object
+      properties:
+        count: { type: integer }
+        max: { type: number }
+        min: { type: number }
+        mean: { type: number }
+        std: { type: number }
+        variance: { type: number }
+    Checkpoint:
+      type: object
+      properties:
+        id: { type: string }
+        job_id: { type: string }
+        kind: { type: string, enum: [latest, periodic, best] }
+        episode: { type: integer }
+        global_step: { type: integer }
+        size_bytes: { type: integer }
+        eval_mean_return: { type: [number, "null"] }
+        created_at: { type: string }
+        download: { type: string }

@@ -1,0 +1,322 @@
+//! Every refusal answers with the JSON error shape, the right status and code, and stores
+//! nothing.
+
+use crate::helpers::{Options, ScriptedRunner, TestApp, assert_error, spawn_app, spawn_app_with};
+use serde_json::{Value, json};
+use std::time::Duration;
+
+async fn post_raw(app: &TestApp, body: &str, content_type: Option<&str>) -> reqwest::Response {
+    let mut request = app.client.post(app.url("/v1/jobs")).body(body.to_string());
+    if let Some(ct) = content_type {
+        request = request.header("content-type", ct);
+    }
+    request.send().await.expect("request")
+}
+
+#[tokio::test]
+async fn malformed_bodies_get_json_errors_and_store_nothing() {
+    let app = spawn_app().await;
+    let cases: [(&str, Option<&str>, u16, &str); 5] = [
+        (
+            "{\"kind\": ",
+            Some("application/json"),
+            400,
+            "malformed_json",
+        ),
+        ("not json", Some("application/json"), 400, "malformed_json"),
+        (
+            "{\"kind\": \"train\"} trailing",
+            Some("application/json"),
+            400,
+            "malformed_json",
+        ),
+        ("{\"kind\": \"train\"}", None, 415, "unsupported_media_type"),
+        ("[1, 2]", Some("application/json"), 422, "invalid_body"),
+    ];
+    for (body, ct, status, code) in cases {
+        assert_error(post_raw(&app, body, ct).await, status, code).await;
+    }
+    assert_eq!(app.rows().await, [0; 4]);
+}
+
+#[tokio::test]
+async fn bad_fields_are_named() {
+    let app = spawn_app().await;
+    let cases = [
+        (
+            json!({"kind": "train", "colour": "red"}),
+            "unknown_field",
+            "colour",
+        ),
+        (json!({"kind": "sleep"}), "invalid_field", "kind"),
+        (json!({}), "invalid_field", "kind"),
+        (
+            json!({"kind": "train", "seed": "one"}),
+            "invalid_field",
+            "seed",
+        ),
+        (
+            json!({"kind": "train", "priority": 99999}),
+            "invalid_field",
+            "priority",
+        ),
+        (
+            json!({"kind": "train", "preset": "fast"}),
+            "invalid_field",
+            "preset",
+        ),
+        (
+            json!({"kind": "train", "record": true}),
+            "invalid_field",
+            "record",
+        ),
+        (
+            json!({"kind": "train", "hyperparameters": {"gamma": 1.5}}),
+            "invalid_hyperparameter",
+            "gamma",
+        ),
+        (
+            json!({"kind": "train", "hyperparameters": {"batch_size": 0}}),
+            "invalid_hyperparameter",
+            "batch_size",
+        ),
+        (
+            json!({"kind": "train", "hyperparameters": {"lr": 0.1}}),
+            "unknown_hyperparameter",
+            "lr",
+        ),
+        (
+            json!({"kind": "train", "hyperparameters": 3}),
+            "invalid_field",
+            "hyperparameters",
+        ),
+        (
+            json!({"kind": "train", "episodes": 0}),
+            "invalid_hyperparameter",
+            "episodes",
+        ),
+        (json!({"kind": "eval"}), "invalid_field", "checkpoint"),
+        (
+            json!({"kind": "eval", "rules": "seed-train",
+                "checkpoint": {"job_id": "x", "which": "latest"}}),
+            "invalid_field",
+            "rules",
+        ),
+        (
+            json!({"kind": "eval", "checkpoint": {"job_id": "x", "which": "latest"},
+                "hyperparameters": {"gamma": 0.9}}),
+            "unknown_hyperparameter",
+            "gamma",
+        ),
+    ];
+    for (body, code, field) in cases {
+        let error = assert_error(app.post_job(&body).await, 422, code).await;
+        assert_eq!(error["error"]["field"], field, "{body}");
+    }
+    assert_eq!(app.rows().await, [0; 4]);
+}
+
+#[tokio::test]
+async fn oversized_bodies_are_413() {
+    let app = spawn_app().await;
+    let big = format!(
+        "{{\"kind\": \"train\", \"submission_id\": \"{}\"}}",
+        "x".repeat(100_000)
+    );
+    assert_error(
+        post_raw(&app, &big, Some("application/json")).await,
+        413,
+        "payload_too_large",
+    )
+    .await;
+    assert_eq!(app.rows().await, [0; 4]);
+}
+
+#[tokio::test]
+async fn unknown_ids_routes_and_methods() {
+    let app = spawn_app().await;
+    for path in [
+        "/v1/jobs/nope",
+        "/v1/jobs/nope/episodes",
+        "/v1/jobs/nope/summary",
+        "/v1/jobs/nope/events",
+        "/v1/jobs/nope/checkpoints",
+        "/v1/jobs/nope/curve.png",
+        "/v1/jobs/nope/replay.gif",
+        "/v1/checkpoints/nope",
+        "/v2/anything",
+    ] {
+        assert_error(app.get(path).await, 404, "not_found").await;
+    }
+    for path in ["/v1/jobs/nope/cancel", "/v1/jobs/nope/resume"] {
+        assert_error(app.post(path).await, 404, "not_found").await;
+    }
+    assert_error(app.delete("/v1/jobs/nope").await, 404, "not_found").await;
+    assert_error(app.delete("/v1/jobs").await, 405, "method_not_allowed").await;
+    let eval = json!({"kind": "eval", "checkpoint": {"job_id": "nope", "which": "latest"}});
+    let error = assert_error(app.post_job(&eval).await, 404, "not_found").await;
+    assert_eq!(error["error"]["field"], "checkpoint.job_id");
+    assert_eq!(app.rows().await, [0; 4]);
+}
+
+#[tokio::test]
+async fn bad_queries_are_400() {
+    let app = spawn_app().await;
+    for (query, field) in [
+        ("limit=0", "limit"),
+        ("limit=abc", "limit"),
+        ("status=sleeping", "status"),
+        ("kind=walk", "kind"),
+        ("cursor=nope", "cursor"),
+        ("colour=red", "colour"),
+    ] {
+        let error = assert_error(
+            app.get(&format!("/v1/jobs?{query}")).await,
+            400,
+            "invalid_query",
+        )
+        .await;
+        assert_eq!(error["error"]["field"], field);
+    }
+}
+
+#[tokio::test]
+async fn wrong_states_are_409_and_change_nothing() {
+    let runner = ScriptedRunner::new(Duration::from_millis(200));
+    let app = spawn_app_with(Options {
+        runner,
+        ..Options::default()
+    })
+    .await;
+    let blocker = app.submit(&json!({"kind": "train", "episodes": 50})).await;
+    let blocker_id = blocker["id"].as_str().unwrap();
+    app.wait_for(blocker_id, &["running"], Duration::from_secs(5))
+        .await;
+    let queued = app
+        .submit(&json!({"kind": "train", "episodes": 2, "seed": 2}))
+        .await;
+    let id = queued["id"].as_str().unwrap();
+
+    assert_error(
+        app.post(&format!("/v1/jobs/{id}/resume")).await,
+        409,
+        "invalid_state",
+    )
+    .await;
+    assert_error(
+        app.delete(&format!("/v1/jobs/{id}")).await,
+        409,
+        "invalid_state",
+    )
+    .await;
+    assert_error(
+        app.delete(&format!("/v1/jobs/{blocker_id}")).await,
+        409,
+        "invalid_state",
+    )
+    .await;
+    assert_error(
+        app.get(&format!("/v1/jobs/{id}/summary")).await,
+        409,
+        "invalid_state",
+    )
+    .await;
+    let eval = json!({"kind": "eval", "checkpoint": {"job_id": id, "which": "best"}});
+    assert_error(app.post_job(&eval).await, 409, "checkpoint_unavailable").await;
+
+    let cancelled = app.post(&format!("/v1/jobs/{id}/cancel")).await;
+    assert_eq!(cancelled.status(), 200);
+    assert_eq!(app.job(id).await["status"], "cancelled");
+    assert_error(
+        app.post(&format!("/v1/jobs/{id}/cancel")).await,
+        409,
+        "invalid_state",
+    )
+    .await;
+    assert_eq!(
+        app.rows().await[0],
+        2,
+        "no job was added by a refused request"
+    );
+    app.post(&format!("/v1/jobs/{blocker_id}/cancel")).await;
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn submission_ids_are_idempotent() {
+    let app = spawn_app_with(Options {
+        runner: ScriptedRunner::new(Duration::from_millis(1)),
+        ..Options::default()
+    })
+    .await;
+    let body = json!({"kind": "train", "episodes": 1, "submission_id": "abc"});
+    let first = app.submit(&body).await;
+    let again = app.post_job(&body).await;
+    assert_eq!(again.status(), 200);
+    let again: Value = again.json().await.unwrap();
+    assert_eq!(again["id"], first["id"]);
+    let different = json!({"kind": "train", "episodes": 2, "submission_id": "abc"});
+    let error = assert_error(app.post_job(&different).await, 409, "submission_conflict").await;
+    assert_eq!(error["error"]["field"], "submission_id");
+    assert_eq!(app.rows().await[0], 1);
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn a_configured_token_guards_v1_only() {
+    let app = spawn_app_with(Options {
+        token: Some("s3cret".into()),
+        ..Options::default()
+    })
+    .await;
+    let bare = app.client.get(app.url("/v1/jobs")).send().await.unwrap();
+    assert_error(bare, 401, "unauthorized").await;
+    let wrong = app
+        .client
+        .get(app.url("/v1/jobs"))
+        .bearer_auth("guess")
+        .send()
+        .await
+        .unwrap();
+    assert_error(wrong, 401, "unauthorized").await;
+    let submit = app
+        .client
+        .post(app.url("/v1/jobs"))
+        .json(&json!({"kind": "train"}))
+        .send()
+        .await
+        .unwrap();
+    assert_error(submit, 401, "unauthorized").await;
+    assert_eq!(app.get("/v1/jobs").await.status(), 200);
+    let health = app.client.get(app.url("/healthz")).send().await.unwrap();
+    assert_eq!(health.status(), 200);
+    assert_eq!(app.rows().await, [0; 4]);
+}
+
+#[tokio::test]
+async fn odd_inputs_never_cause_a_server_error() {
+    let app = spawn_app().await;
+    let bodies = [
+        "null",
+        "0",
+        "\"train\"",
+        "{\"kind\": null}",
+        "{\"kind\": [\"train\"]}",
+        "{\"kind\": \"train\", \"seed\": 1e400}",
+        "{\"kind\": \"train\", \"seed\": 18446744073709551616}",
+        "{\"kind\": \"eval\", \"checkpoint\": {\"job_id\": 5, \"which\": -1}}",
+        "{\"kind\": \"eval\", \"checkpoint\": {\"job_id\": \"x\", \"which\": \"latest\", \"extra\": 1}}",
+        "{\"kind\": \"train\", \"hyperparameters\": {\"max_grad_norm\": \"NaN\"}}",
+        "{\"kind\": \"train\", \"hyperparameters\": {\"preprocess\": {}}}",
+        "{\"kind\": \"train\", \"submission_id\": \"\"}",
+        "\u{feff}{}",
+    ];
+    for body in bodies {
+        let response = post_raw(&app, body, Some("application/json")).await;
+        let status = response.status().as_u16();
+        assert!((400..500).contains(&status), "{body} → {status}");
+        let json: Value = response.json().await.expect("json error");
+        assert!(json["error"]["code"].is_string(), "{body}");
+    }
+    assert_eq!(app.rows().await, [0; 4]);
+}

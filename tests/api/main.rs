@@ -1,0 +1,8 @@
+//! The service's integration tests: a real server on a loopback port with a real SQLite file
+//! per test. `TEST_LOG=1` shows the server's logs.
+
+mod errors;
+mod helpers;
+mod openapi;
+mod scheduling;
+mod training;

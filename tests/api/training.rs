@@ -1,0 +1,242 @@
+//! End to end with kerb's real training and evaluation runners on tiny jobs.
+
+use crate::helpers::{spawn_app, tiny_train};
+use serde_json::{Value, json};
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+const WAIT: Duration = Duration::from_secs(120);
+
+#[tokio::test]
+async fn train_then_evaluate_its_checkpoint() {
+    let app = spawn_app().await;
+    let job = app.submit(&tiny_train()).await;
+    let id = job["id"].as_str().unwrap().to_string();
+    assert_eq!(
+        job["hyperparameters"]["batch_size"], 4,
+        "resolved hyperparameters are shown"
+    );
+    let done = app.wait_for(&id, &["succeeded", "failed"], WAIT).await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+    assert_eq!(done["progress"]["episodes_done"], 3);
+    assert!(done["progress"]["steps_per_second"].as_f64().unwrap() > 0.0);
+
+    // JSON, CSV and the database agree.
+    let json: Value = app
+        .get(&format!("/v1/jobs/{id}/episodes"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    let episodes = json["episodes"].as_array().unwrap();
+    assert_eq!(episodes.len(), 3);
+    let csv = app
+        .client
+        .get(app.url(&format!("/v1/jobs/{id}/episodes")))
+        .header("accept", "text/csv")
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    let same_csv = app
+        .get(&format!("/v1/jobs/{id}/episodes?format=csv"))
+        .await
+        .text()
+        .await
+        .unwrap();
+    assert_eq!(csv, same_csv);
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    assert_eq!(header[0], "episode");
+    for (line, episode) in lines.zip(episodes) {
+        let cells: Vec<&str> = line.split(',').collect();
+        for (name, cell) in header.iter().zip(cells) {
+            let value = &episode[*name];
+            let expected = match value {
+                Value::Null => String::new(),
+                Value::String(s) => s.clone(),
+                other => other.to_string(),
+            };
+            assert_eq!(cell, expected, "column {name}");
+        }
+    }
+    assert_eq!(app.stored_episodes(&id).await, [0, 1, 2]);
+    let summary: Value = app
+        .get(&format!("/v1/jobs/{id}/summary"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(summary["count"], 3);
+    let summary_csv = app
+        .get(&format!("/v1/jobs/{id}/summary?format=csv"))
+        .await
+        .text()
+        .await
+        .unwrap();
+    assert!(summary_csv.starts_with("count,max,min,mean,std,variance\n3,"));
+
+    // Checkpoints list and download.
+    let checkpoints: Value = app
+        .get(&format!("/v1/jobs/{id}/checkpoints"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    let list = checkpoints["checkpoints"].as_array().unwrap();
+    let latest = list
+        .iter()
+        .find(|c| c["kind"] == "latest")
+        .expect("a latest checkpoint");
+    let file = app.get(latest["download"].as_str().unwrap()).await;
+    assert_eq!(file.status(), 200);
+    let bytes = file.bytes().await.unwrap();
+    assert_eq!(bytes.len() as i64, latest["size_bytes"].as_i64().unwrap());
+    let png = app
+        .get(&format!("/v1/jobs/{id}/curve.png"))
+        .await
+        .bytes()
+        .await
+        .unwrap();
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+
+    // Evaluate the latest checkpoint, recording a replay.
+    let eval = json!({"kind": "eval", "episodes": 2, "seed": 5, "rules": "standard", "record": true,
+                      "hyperparameters": {"max_episode_steps": 40},
+                      "checkpoint": {"job_id": id, "which": "latest"}});
+    let eval_id = app.submit(&eval).await["id"].as_str().unwrap().to_string();
+    let done = app.wait_for(&eval_id, &["succeeded", "failed"], WAIT).await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+    assert_eq!(app.stored_episodes(&eval_id).await, [0, 1]);
+    let gif = app.get(&format!("/v1/jobs/{eval_id}/replay.gif")).await;
+    assert_eq!(gif.status(), 200);
+    assert_eq!(&gif.bytes().await.unwrap()[..3], b"GIF");
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn cancel_and_resume_a_real_run() {
+    let app = spawn_app().await;
+    let mut body = tiny_train();
+    body["hyperparameters"]["episodes"] = json!(40);
+    let id = app.submit(&body).await["id"].as_str().unwrap().to_string();
+    app.wait_for_episodes(&id, 1, WAIT).await;
+    app.post(&format!("/v1/jobs/{id}/cancel")).await;
+    let cancelled = app.wait_for(&id, &["cancelled", "failed"], WAIT).await;
+    assert_eq!(cancelled["status"], "cancelled", "{cancelled}");
+    let done_before = cancelled["progress"]["episodes_done"].as_i64().unwrap();
+    app.post(&format!("/v1/jobs/{id}/resume")).await;
+    let done = app.wait_for(&id, &["succeeded", "failed"], WAIT).await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+    assert!(done_before < 40);
+    assert_eq!(
+        app.stored_episodes(&id).await,
+        (0..40).collect::<Vec<i64>>()
+    );
+    app.stop().await;
+}
+
+/// The `kerb` binary as a child process, so it can be killed with SIGKILL.
+struct Server {
+    child: Child,
+    address: String,
+}
+
+fn start_server(data_dir: &std::path::Path) -> Server {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_kerb"))
+        .args([
+            "serve",
+            "--bind",
+            "127.0.0.1:0",
+            "--lease-secs",
+            "2",
+            "--tick-ms",
+            "100",
+        ])
+        .arg("--data-dir")
+        .arg(data_dir)
+        .env_remove("KERB_TOKEN")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("kerb starts");
+    let stdout = child.stdout.take().unwrap();
+    let mut line = String::new();
+    BufReader::new(stdout).read_line(&mut line).unwrap();
+    let address = line.trim().rsplit(' ').next().unwrap().to_string();
+    Server { child, address }
+}
+
+async fn job_of(client: &reqwest::Client, server: &Server, id: &str) -> Value {
+    client
+        .get(format!("{}/v1/jobs/{id}", server.address))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap()
+}
+
+#[tokio::test]
+async fn a_killed_server_resumes_every_episode_exactly_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let client = reqwest::Client::new();
+    let mut first = start_server(dir.path());
+    let mut body = tiny_train();
+    body["hyperparameters"]["episodes"] = json!(12);
+    let job: Value = client
+        .post(format!("{}/v1/jobs", first.address))
+        .json(&body)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let id = job["id"].as_str().unwrap().to_string();
+    let deadline = Instant::now() + WAIT;
+    while job_of(&client, &first, &id).await["progress"]["episodes_done"]
+        .as_i64()
+        .unwrap()
+        < 2
+    {
+        assert!(Instant::now() < deadline);
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    first.child.kill().unwrap(); // SIGKILL: no checkpoint, no lease release
+    first.child.wait().unwrap();
+
+    let mut second = start_server(dir.path());
+    let deadline = Instant::now() + WAIT;
+    let done = loop {
+        let job = job_of(&client, &second, &id).await;
+        if matches!(job["status"].as_str(), Some("succeeded" | "failed")) {
+            break job;
+        }
+        assert!(Instant::now() < deadline, "{job}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert_eq!(done["status"], "succeeded", "{done}");
+    assert!(done["attempts"].as_i64().unwrap() >= 2);
+    let episodes: Value = client
+        .get(format!("{}/v1/jobs/{id}/episodes", second.address))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let numbers: Vec<u64> = episodes["episodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["episode"].as_u64().unwrap())
+        .collect();
+    assert_eq!(numbers, (0..12).collect::<Vec<u64>>());
+    second.child.kill().unwrap();
+    second.child.wait().unwrap();
+}
