@@ -178,11 +178,12 @@ impl TestApp {
     /// Polls until the job has stored at least `n` episodes.
     pub async fn wait_for_episodes(&self, id: &str, n: i64, timeout: Duration) {
         let deadline = Instant::now() + timeout;
-        while self.job(id).await["progress"]["episodes_done"]
-            .as_i64()
-            .unwrap_or(0)
-            < n
-        {
+        loop {
+            let job = self.job(id).await;
+            if job["progress"]["episodes_done"].as_i64().unwrap_or(0) >= n {
+                return;
+            }
+            assert_ne!(job["status"], "failed", "{job}");
             assert!(
                 Instant::now() < deadline,
                 "job {id} never reached {n} episodes"

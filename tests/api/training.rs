@@ -199,12 +199,15 @@ async fn a_killed_server_resumes_every_episode_exactly_once() {
         .unwrap();
     let id = job["id"].as_str().unwrap().to_string();
     let deadline = Instant::now() + WAIT;
-    while job_of(&client, &first, &id).await["progress"]["episodes_done"]
-        .as_i64()
-        .unwrap()
-        < 2
-    {
-        assert!(Instant::now() < deadline);
+    loop {
+        let job = job_of(&client, &first, &id).await;
+        if job["progress"]["episodes_done"].as_i64().unwrap() >= 2 {
+            break;
+        }
+        if job["status"] == "failed" || Instant::now() > deadline {
+            let _ = first.child.kill();
+            panic!("the first run never got going: {job}");
+        }
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     first.child.kill().unwrap(); // SIGKILL: no checkpoint, no lease release
