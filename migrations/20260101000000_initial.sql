@@ -3,6 +3,8 @@
 
 CREATE TABLE jobs (
     id                TEXT PRIMARY KEY NOT NULL,
+    -- Submission order: timestamps tie within a millisecond, this does not.
+    seq               BIGINT NOT NULL UNIQUE,
     kind              TEXT NOT NULL CHECK (kind IN ('train', 'eval')),
     status            TEXT NOT NULL CHECK (status IN ('queued', 'running', 'succeeded', 'failed', 'cancelled')),
     priority          INTEGER NOT NULL DEFAULT 0,
@@ -32,8 +34,7 @@ CREATE TABLE jobs (
     updated_at        TEXT NOT NULL
 );
 
-CREATE INDEX jobs_claim_order ON jobs (status, priority, queued_at);
-CREATE INDEX jobs_listing ON jobs (created_at, id);
+CREATE INDEX jobs_claim_order ON jobs (status, priority, queued_at, seq);
 
 CREATE TABLE episodes (
     job_id            TEXT NOT NULL REFERENCES jobs (id) ON DELETE CASCADE,

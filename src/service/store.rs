@@ -317,8 +317,9 @@ impl Store {
         let now = now();
         let result = sqlx::query(
             "INSERT INTO jobs (id, kind, status, priority, request, settings, seed, \
-             total_episodes, submission_id, queued_at, created_at, updated_at) \
-             VALUES (?, ?, 'queued', ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+             total_episodes, submission_id, queued_at, created_at, updated_at, seq) \
+             VALUES (?, ?, 'queued', ?, ?, ?, ?, ?, ?, ?, ?, ?, \
+                     (SELECT COALESCE(MAX(seq), 0) + 1 FROM jobs))",
         )
         .bind(id)
         .bind(job.kind.as_str())
@@ -385,39 +386,41 @@ impl Store {
         cursor: Option<&str>,
     ) -> Result<Option<Vec<JobRow>>, StoreError> {
         let anchor = match cursor {
-            Some(c) => match self.job(c).await? {
-                Some(row) => Some((row.created_at, row.id)),
+            Some(c) => match self.job_seq(c).await? {
+                Some(seq) => Some(seq),
                 None => return Ok(None),
             },
             None => None,
         };
-        let (after_at, after_id) = anchor.unzip();
         let q = sql(format!(
             "SELECT {JOB_COLUMNS} FROM jobs \
              WHERE (? IS NULL OR status = ?) AND (? IS NULL OR kind = ?) \
-               AND (? IS NULL OR created_at < ? OR (created_at = ? AND id < ?)) \
-             ORDER BY created_at DESC, id DESC LIMIT ?"
+               AND (? IS NULL OR seq < ?) \
+             ORDER BY seq DESC LIMIT ?"
         ));
         let rows = sqlx::query_as(q)
             .bind(status)
             .bind(status)
             .bind(kind)
             .bind(kind)
-            .bind(&after_at)
-            .bind(&after_at)
-            .bind(&after_at)
-            .bind(&after_id)
+            .bind(anchor)
+            .bind(anchor)
             .bind(limit)
             .fetch_all(&self.pool)
             .await?;
         Ok(Some(rows))
     }
 
+    async fn job_seq(&self, id: &str) -> Result<Option<i64>, StoreError> {
+        Ok(sqlx::query_scalar("SELECT seq FROM jobs WHERE id = ?")
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?)
+    }
+
     /// Every job, oldest first (for the CSV export).
     pub async fn all_jobs(&self) -> Result<Vec<JobRow>, StoreError> {
-        let q = sql(format!(
-            "SELECT {JOB_COLUMNS} FROM jobs ORDER BY created_at, id"
-        ));
+        let q = sql(format!("SELECT {JOB_COLUMNS} FROM jobs ORDER BY seq"));
         Ok(sqlx::query_as(q).fetch_all(&self.pool).await?)
     }
 
@@ -434,7 +437,7 @@ impl Store {
                heartbeat_at = ?, attempts = attempts + 1, started_at = COALESCE(started_at, ?), \
                updated_at = ? \
              WHERE id = (SELECT id FROM jobs WHERE status = 'queued' \
-                         ORDER BY priority DESC, queued_at, id LIMIT 1) \
+                         ORDER BY priority DESC, queued_at, seq LIMIT 1) \
                AND status = 'queued' \
              RETURNING {JOB_COLUMNS}"
         ));
