@@ -8,9 +8,10 @@ use super::{CancelToken, EpisodeRules, Hyperparameters, ReturnSummary, RunEvent,
 use crate::agent::AgentConfig;
 use crate::agent::ddqn::{DdqnAgent, Decision};
 use crate::agent::preprocess::Preprocessor;
-use crate::env::{CarRacing, EnvOptions};
+use crate::env::picture::{GifRecorder, PictureError};
+use crate::env::{CarRacing, EnvOptions, STATE_H, STATE_W};
 use anyhow::Context;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// What to evaluate.
@@ -137,7 +138,7 @@ pub fn evaluate_agent(
         let seed = settings.seed.wrapping_add(episode);
         let started = Instant::now();
         let mut recorder = match (&settings.record_gif, episode) {
-            (Some(path), 0) => Some(crate::env::picture::GifRecorder::new(path.clone())),
+            (Some(path), 0) => Some(ReplayRecorder::create(path)?),
             _ => None,
         };
         let played = play_episode(
@@ -149,13 +150,13 @@ pub fn evaluate_agent(
             cancel,
             |env| {
                 if let Some(r) = recorder.as_mut() {
-                    r.push_env_frame(env);
+                    r.push(env.observation());
                 }
             },
         )?;
         let Some(outcome) = played else { break };
         if let Some(r) = recorder {
-            r.finish().context("Failed to write the replay GIF")?;
+            r.finish()?;
         }
         global_step += outcome.frames;
         returns.push(outcome.raw_return);
@@ -164,12 +165,43 @@ pub fn evaluate_agent(
     Ok(ReturnSummary::of(&returns))
 }
 
+/// Upscale of the recorded 96×96 observations.
+const REPLAY_SCALE: usize = 4;
+
+/// Records an episode's observations as a GIF; the first write error is kept and reported at
+/// the end, since frames arrive inside the episode loop.
+struct ReplayRecorder {
+    gif: GifRecorder,
+    error: Option<PictureError>,
+}
+
+impl ReplayRecorder {
+    fn create(path: &Path) -> anyhow::Result<Self> {
+        let gif = GifRecorder::create(path, STATE_W, STATE_H, REPLAY_SCALE)
+            .with_context(|| format!("Failed to create {}", path.display()))?;
+        Ok(ReplayRecorder { gif, error: None })
+    }
+
+    fn push(&mut self, frame: &[u8]) {
+        if self.error.is_none() {
+            self.error = self.gif.push(frame).err();
+        }
+    }
+
+    fn finish(self) -> anyhow::Result<()> {
+        if let Some(e) = self.error {
+            return Err(e).context("Failed to record the replay GIF");
+        }
+        self.gif.finish().context("Failed to write the replay GIF")
+    }
+}
+
 /// The evaluation controller: greedy, learns nothing.
 struct Greedy<'a>(&'a DdqnAgent);
 
 impl Controller for Greedy<'_> {
-    fn decide(&mut self, state: &[u8]) -> Decision {
-        self.0.greedy(state)
+    fn decide(&mut self, state: &[u8]) -> anyhow::Result<Decision> {
+        Ok(self.0.greedy(state)?)
     }
 
     fn observe(&mut self, _: Transition<'_>) -> anyhow::Result<()> {

@@ -113,7 +113,7 @@ pub struct Transition<'a> {
 /// Picks actions and, when training, learns from each transition.
 pub trait Controller {
     /// Chooses the action for `state`.
-    fn decide(&mut self, state: &[u8]) -> Decision;
+    fn decide(&mut self, state: &[u8]) -> anyhow::Result<Decision>;
     /// Receives each stored transition (evaluation ignores them).
     fn observe(&mut self, transition: Transition<'_>) -> anyhow::Result<()>;
 }
@@ -201,20 +201,20 @@ pub fn play_episode(
     mut on_frame: impl FnMut(&CarRacing),
 ) -> anyhow::Result<Option<EpisodeOutcome>> {
     let first = env.reset(seed);
-    let mut state = preprocessor.reset(first).to_vec();
+    let mut state = preprocessor.reset(first)?.to_vec();
     on_frame(env);
     let mut tally = Tally::default();
     loop {
         if cancel.is_cancelled() {
             return Ok(None);
         }
-        let decision = controller.decide(&state);
+        let decision = controller.decide(&state)?;
         tally.q_sum += decision.max_q as f64;
         let step = step_decision(env, rules, decision.action, &mut tally, &mut on_frame)?;
         tally.frames += step.frames;
         tally.decisions += 1;
         if step.negative_frame_streak_hit {
-            return Ok(Some(finish(env, &tally, rules, "negative-streak")));
+            return finish(env, &tally, rules, "negative-streak").map(Some);
         }
         tally.raw_return += step.raw_reward;
         let streak_end = match rules.negative_streak {
@@ -230,14 +230,14 @@ pub fn play_episode(
         };
         if streak_end && rules.reward_clip.is_some() {
             // The seed code breaks before storing this decision.
-            return Ok(Some(finish(env, &tally, rules, "negative-streak")));
+            return finish(env, &tally, rules, "negative-streak").map(Some);
         }
         let shaped = match rules.reward_clip {
             Some((low, high)) => step.raw_reward.clamp(low, high),
             None => step.raw_reward,
         };
         tally.shaped_return += shaped;
-        let next_state = preprocessor.push(env.observation()).to_vec();
+        let next_state = preprocessor.push(env.observation())?.to_vec();
         let terminal = step.terminated && rules.honour_termination;
         let end_reason = end_reason(env, rules, &tally, &step, terminal, streak_end);
         controller.observe(Transition {
@@ -249,7 +249,7 @@ pub fn play_episode(
             episode_end: end_reason.is_some(),
         })?;
         if let Some(reason) = end_reason {
-            return Ok(Some(finish(env, &tally, rules, reason)));
+            return finish(env, &tally, rules, reason).map(Some);
         }
         state = next_state;
     }
@@ -331,9 +331,9 @@ fn finish(
     tally: &Tally,
     rules: &RuleParams,
     reason: &'static str,
-) -> EpisodeOutcome {
-    let info = env.info();
-    EpisodeOutcome {
+) -> anyhow::Result<EpisodeOutcome> {
+    let info = env.info()?;
+    Ok(EpisodeOutcome {
         frames: tally.frames,
         decisions: tally.decisions,
         raw_return: tally.raw_return,
@@ -342,7 +342,7 @@ fn finish(
         total_tiles: info.total_tiles as u64,
         mean_max_q: (tally.decisions > 0).then(|| tally.q_sum / tally.decisions as f64),
         end_reason: reason,
-    }
+    })
 }
 
 #[cfg(test)]

@@ -309,8 +309,8 @@ impl<'a> Learner<'a> {
 }
 
 impl Controller for Learner<'_> {
-    fn decide(&mut self, state: &[u8]) -> Decision {
-        self.agent.act(state)
+    fn decide(&mut self, state: &[u8]) -> anyhow::Result<Decision> {
+        Ok(self.agent.act(state)?)
     }
 
     fn observe(&mut self, t: Transition<'_>) -> anyhow::Result<()> {
@@ -321,7 +321,7 @@ impl Controller for Learner<'_> {
             t.next_state,
             t.terminal,
             t.episode_end,
-        );
+        )?;
         if let Some(loss) = self.agent.learn()? {
             self.loss_sum += loss as f64;
             self.loss_count += 1;
