@@ -28,7 +28,7 @@ const EPISODES_CSV: &str = "episodes.csv";
 /// Trains from the command line.
 pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     let (dir, run, resume) = match &args.resume {
-        Some(dir) => (dir.clone(), read_run_file(dir)?, true),
+        Some(dir) => (dir.clone(), resumed_run(dir, args.episodes)?, true),
         None => {
             let dir = args.out.clone().context("--out is required")?;
             let run = new_run(args)?;
@@ -100,6 +100,20 @@ fn new_run(args: &TrainArgs) -> anyhow::Result<RunFile> {
         seed: args.seed,
         hyperparameters,
     })
+}
+
+/// The run file of `dir`, with its episode budget raised to `episodes` if given (so a finished
+/// run can be extended).
+fn resumed_run(dir: &Path, episodes: Option<u64>) -> anyhow::Result<RunFile> {
+    let mut run = read_run_file(dir)?;
+    if let Some(episodes) = episodes {
+        let mut overrides = Map::new();
+        overrides.insert("episodes".into(), Value::from(episodes));
+        run.hyperparameters = run.hyperparameters.with_overrides(&overrides)?;
+        std::fs::write(dir.join(RUN_FILE), serde_json::to_vec_pretty(&run)?)
+            .context("Failed to update run.json")?;
+    }
+    Ok(run)
 }
 
 fn read_run_file(dir: &Path) -> anyhow::Result<RunFile> {

@@ -166,7 +166,7 @@ pub fn evaluate_agent(
 }
 
 /// Upscale of the recorded 96×96 observations.
-const REPLAY_SCALE: usize = 4;
+const REPLAY_SCALE: usize = 2;
 
 /// Records an episode's observations as a GIF; the first write error is kept and reported at
 /// the end, since frames arrive inside the episode loop.

@@ -17,15 +17,15 @@ use std::time::Instant;
 /// Checkpoint metadata keys the runner adds to the agent's own.
 pub mod meta {
     /// Episodes completed when the checkpoint was written.
-    pub const EPISODE: &str = "kerb.episode";
+    pub const EPISODE: &str = "run.episode";
     /// Env frames completed.
-    pub const GLOBAL_STEP: &str = "kerb.global_step";
+    pub const GLOBAL_STEP: &str = "run.global_step";
     /// The run's full hyperparameters (JSON).
-    pub const HYPERPARAMETERS: &str = "kerb.hyperparameters";
+    pub const HYPERPARAMETERS: &str = "run.hyperparameters";
     /// The run seed.
-    pub const RUN_SEED: &str = "kerb.run_seed";
+    pub const RUN_SEED: &str = "run.seed";
     /// Best mean evaluation return so far.
-    pub const BEST_EVAL: &str = "kerb.best_eval_mean_return";
+    pub const BEST_EVAL: &str = "run.best_eval_mean_return";
 }
 
 /// What to train and where its files go.
@@ -151,7 +151,7 @@ fn after_episode(
     let run = &request.hyperparameters.run;
     let done = progress.next_episode;
     let mut measured = None;
-    if run.eval_interval > 0 && done % run.eval_interval == 0 {
+    if run.eval_interval > 0 && done.is_multiple_of(run.eval_interval) {
         let settings = EvalSettings::for_training(&request.hyperparameters);
         if let Some(summary) = evaluate_agent(agent, &settings, &mut |_| Ok(()), cancel)? {
             observer.on_event(&RunEvent::Evaluation(EvaluationRecord {
@@ -173,7 +173,7 @@ fn after_episode(
             }
         }
     }
-    if done % run.checkpoint_interval == 0 {
+    if done.is_multiple_of(run.checkpoint_interval) {
         save(
             agent,
             request,
