@@ -185,7 +185,7 @@ fn kerb() -> Hyperparameters {
         batch_size: 64,
         buffer_size: 50_000,
         learning_starts: 2_000,
-        train_frequency: 1,
+        train_frequency: 2,
         n_step: 3,
         target_update_interval: 1_000,
         target_update_unit: TargetUpdateUnit::Steps,
@@ -197,11 +197,11 @@ fn kerb() -> Hyperparameters {
         exploration_initial_eps: 1.0,
         exploration_final_eps: 0.02,
         exploration_decay: 0.9999,
-        exploration_steps: 60_000,
+        exploration_steps: 50_000,
     };
     h.run = RunConfig {
         episodes: 600,
-        train_rules: EpisodeRules::Standard,
+        train_rules: EpisodeRules::KerbTrain,
         action_repeat: 4,
         ignore_env_termination: false,
         max_episode_steps: Some(crate::env::constants::MAX_EPISODE_STEPS),

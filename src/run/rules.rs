@@ -24,10 +24,15 @@ pub enum EpisodeRules {
     /// The full Gymnasium episode: until terminated or truncated at the step limit, no early
     /// stop. "Solved" (≥ 900 mean over 100 episodes) is defined under these rules.
     Standard,
-    /// `standard` for training, but an episode that has gone 100 decisions without a positive
-    /// reward (the car is lost) is cut short (a truncation: its last state still bootstraps).
+    /// `standard` for training, but an episode that has gone [`KERB_TRAIN_PATIENCE`] decisions
+    /// without a positive reward (the car is lost) is cut short (a truncation: its last state
+    /// still bootstraps).
     KerbTrain,
 }
+
+/// Decisions without a positive reward after which `kerb-train` gives up on an episode: with
+/// 4 frames per decision that is 4 s of driving without reaching a new tile.
+pub const KERB_TRAIN_PATIENCE: u64 = 50;
 
 /// The concrete parameters behind a rule name.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -86,7 +91,7 @@ impl EpisodeRules {
             },
             EpisodeRules::Standard => open,
             EpisodeRules::KerbTrain => RuleParams {
-                negative_streak: Some((100, true)),
+                negative_streak: Some((KERB_TRAIN_PATIENCE, true)),
                 ..open
             },
         }
@@ -348,6 +353,110 @@ fn finish(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::agent::config::PreprocessMode;
+    use crate::env::EnvOptions;
+
+    /// A scripted driver: always the same paper action, learns nothing.
+    struct Always(usize, Vec<(f64, bool, bool)>);
+
+    impl Controller for Always {
+        fn decide(&mut self, _: &[u8]) -> anyhow::Result<Decision> {
+            Ok(Decision {
+                action: self.0,
+                max_q: 0.0,
+                explored: false,
+            })
+        }
+
+        fn observe(&mut self, t: Transition<'_>) -> anyhow::Result<()> {
+            self.1.push((t.reward, t.terminal, t.episode_end));
+            Ok(())
+        }
+    }
+
+    /// Coasting (paper action 10) on track 0 under `rules`.
+    fn coast(
+        rules: EpisodeRules,
+        max_steps: Option<u32>,
+    ) -> (EpisodeOutcome, Vec<(f64, bool, bool)>) {
+        let mut env = CarRacing::new(EnvOptions {
+            max_episode_steps: max_steps,
+            ..EnvOptions::default()
+        });
+        let mut config = crate::run::Preset::Seed.hyperparameters().agent;
+        config.preprocess = PreprocessMode::Seed;
+        let mut pre = Preprocessor::new(&config);
+        let mut driver = Always(10, Vec::new());
+        let params = rules.params(3, true);
+        let outcome = play_episode(
+            &mut env,
+            &mut pre,
+            &params,
+            0,
+            &mut driver,
+            &CancelToken::new(),
+            |_| {},
+        )
+        .unwrap()
+        .unwrap();
+        (outcome, driver.1)
+    }
+
+    /// Index of the first decision at which the running total of `rewards` is ≤ −5.
+    fn first_floor_crossing(rewards: impl Iterator<Item = f64>) -> Option<usize> {
+        let mut total = 0.0;
+        rewards.enumerate().find_map(|(i, r)| {
+            total += r;
+            (total <= -5.0).then_some(i)
+        })
+    }
+
+    #[test]
+    fn seed_train_stops_when_the_clipped_total_reaches_minus_five() {
+        // First decision: 2000/319 − 0.3 clipped to +1; then −0.3 each, so the floor is met
+        // after about 20 more decisions (exactly where depends on float rounding, as in Python).
+        let (outcome, stored) = coast(EpisodeRules::SeedTrain, None);
+        assert_eq!(outcome.end_reason, "total-floor");
+        assert_eq!(stored.len() as u64, outcome.decisions);
+        assert_eq!(outcome.frames, 3 * outcome.decisions);
+        assert!((21..=22).contains(&outcome.decisions));
+        let crossing = first_floor_crossing(stored.iter().map(|s| s.0)).unwrap();
+        assert_eq!(crossing + 1, stored.len());
+        assert_eq!(stored[0].0, 1.0);
+        assert!((stored[1].0 + 0.3).abs() < 1e-9);
+        let expected_raw = 2000.0 / 319.0 - 0.1 * outcome.frames as f64;
+        assert!((outcome.raw_return - expected_raw).abs() < 1e-9);
+        assert!(stored.iter().all(|&(_, terminal, _)| !terminal));
+        assert!(stored.last().unwrap().2 && !stored[0].2);
+    }
+
+    #[test]
+    fn seed_test_counts_frames_and_raw_rewards() {
+        // 2000/319 − 0.1·n ≤ −5 first at n = 113 frames.
+        let (outcome, _) = coast(EpisodeRules::SeedTest, None);
+        assert_eq!(outcome.frames, 113);
+        assert_eq!(outcome.decisions, 113);
+        assert_eq!(outcome.end_reason, "total-floor");
+        assert_eq!(outcome.clipped_return, None);
+    }
+
+    #[test]
+    fn standard_runs_to_the_step_limit() {
+        let (outcome, stored) = coast(EpisodeRules::Standard, Some(50));
+        assert_eq!(outcome.frames, 50);
+        assert_eq!(outcome.decisions, 17);
+        assert_eq!(outcome.end_reason, "truncated");
+        // A truncation still bootstraps.
+        assert!(!stored.last().unwrap().1 && stored.last().unwrap().2);
+    }
+
+    #[test]
+    fn kerb_train_gives_up_on_a_lost_car() {
+        let (outcome, stored) = coast(EpisodeRules::KerbTrain, None);
+        assert_eq!(outcome.decisions, 1 + KERB_TRAIN_PATIENCE);
+        assert_eq!(outcome.end_reason, "negative-streak");
+        assert_eq!(stored.len() as u64, outcome.decisions);
+    }
 
     #[test]
     fn seed_test_decides_every_frame_whatever_the_training_repeat() {

@@ -1,0 +1,119 @@
+//! The `kerb train` and `kerb eval` commands end to end: real env, real agent, real files.
+
+use std::path::Path;
+use std::process::Command;
+
+fn kerb(args: &[&str]) -> String {
+    let out = Command::new(env!("CARGO_BIN_EXE_kerb"))
+        .args(args)
+        .env("RAYON_NUM_THREADS", "1")
+        .output()
+        .expect("kerb runs");
+    assert!(
+        out.status.success(),
+        "kerb {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+/// The episodes.csv rows without the wall-time column (the only one that is not reproducible).
+fn rows(dir: &Path) -> Vec<Vec<String>> {
+    let mut reader = csv::Reader::from_path(dir.join("episodes.csv")).unwrap();
+    let headers = reader.headers().unwrap().clone();
+    let wall = headers.iter().position(|h| h == "wall_time_s").unwrap();
+    reader
+        .records()
+        .map(|r| {
+            let r = r.unwrap();
+            r.iter()
+                .enumerate()
+                .filter(|(i, _)| *i != wall)
+                .map(|(_, v)| v.to_string())
+                .collect()
+        })
+        .collect()
+}
+
+const SMALL: &[&str] = &[
+    "--preset",
+    "seed",
+    "--seed",
+    "3",
+    "--quiet",
+    "--set",
+    "batch_size=4",
+    "--set",
+    "learning_starts=8",
+];
+
+fn train(dir: &Path, episodes: &str) {
+    let dir = dir.to_str().unwrap();
+    let mut args = vec!["train", "--episodes", episodes, "--out", dir];
+    args.extend_from_slice(SMALL);
+    kerb(&args);
+}
+
+#[test]
+fn a_short_run_writes_its_csv_and_checkpoint_and_is_reproducible() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
+    train(&a, "4");
+    train(&b, "4");
+    let first = rows(&a);
+    assert_eq!(first.len(), 4);
+    assert!(first.iter().map(|r| r[0].parse::<u64>().unwrap()).eq(0..4));
+    let frames: u64 = first.iter().map(|r| r[2].parse::<u64>().unwrap()).sum();
+    assert!(frames > 100, "only {frames} frames");
+    assert_eq!(first, rows(&b), "same seed, same episodes");
+    assert!(a.join("checkpoints/latest.safetensors").exists());
+}
+
+#[test]
+fn resume_continues_without_losing_or_repeating_episodes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("run");
+    train(&dir, "3");
+    kerb(&[
+        "train",
+        "--resume",
+        dir.to_str().unwrap(),
+        "--episodes",
+        "5",
+        "--quiet",
+    ]);
+    let episodes: Vec<u64> = rows(&dir).iter().map(|r| r[0].parse().unwrap()).collect();
+    assert_eq!(episodes, vec![0, 1, 2, 3, 4]);
+}
+
+#[test]
+fn eval_reports_the_papers_statistics_and_writes_csv() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("run");
+    train(&dir, "2");
+    let csv_path = tmp.path().join("eval.csv");
+    let checkpoint = dir.join("checkpoints/latest.safetensors");
+    let summary = kerb(&[
+        "eval",
+        "--checkpoint",
+        checkpoint.to_str().unwrap(),
+        "--episodes",
+        "2",
+        "--rules",
+        "seed-test",
+        "--out",
+        csv_path.to_str().unwrap(),
+    ]);
+    let summary: serde_json::Value = serde_json::from_str(summary.trim()).unwrap();
+    assert_eq!(summary["episodes"], 2);
+    assert_eq!(summary["rules"], "seed-test");
+    let returns: Vec<f64> = csv::Reader::from_path(&csv_path)
+        .unwrap()
+        .deserialize::<kerb::run::EpisodeRecord>()
+        .map(|r| r.unwrap().episodic_return)
+        .collect();
+    let stats = kerb::run::ReturnSummary::of(&returns).unwrap();
+    assert_eq!(summary["mean"].as_f64().unwrap(), stats.mean);
+    assert_eq!(summary["std"].as_f64().unwrap(), stats.std);
+    assert_eq!(summary["max"].as_f64().unwrap(), stats.max);
+}
