@@ -266,16 +266,19 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     };
     let outcome = crate::run::evaluate(&request, &mut observer, &cancel_on_ctrl_c()?)?;
     match outcome.summary {
-        Some(s) => print_summary(&s, rules),
+        Some(s) => print_summary(&s, rules, &args.checkpoint, outcome.trained_episodes),
         None => eprintln!("no episode finished"),
     }
     Ok(())
 }
 
-fn print_summary(s: &ReturnSummary, rules: EpisodeRules) {
+/// One JSON line: the paper's test statistics, and which checkpoint they belong to.
+fn print_summary(s: &ReturnSummary, rules: EpisodeRules, checkpoint: &Path, trained: Option<u64>) {
     println!(
         "{}",
         serde_json::json!({
+            "checkpoint": checkpoint.display().to_string(),
+            "trained_episodes": trained,
             "rules": rules.name(),
             "episodes": s.count,
             "max": s.max,

@@ -38,6 +38,8 @@ pub struct EvalOutcome {
     pub summary: Option<ReturnSummary>,
     /// True when it stopped because of the cancel token.
     pub cancelled: bool,
+    /// Training episodes behind the checkpoint, when it came from a kerb training run.
+    pub trained_episodes: Option<u64>,
 }
 
 /// Everything an evaluation needs besides the agent.
@@ -118,6 +120,7 @@ pub fn evaluate(
     Ok(EvalOutcome {
         summary,
         cancelled: cancel.is_cancelled(),
+        trained_episodes: metadata.get(meta::EPISODE).and_then(|e| e.parse().ok()),
     })
 }
 

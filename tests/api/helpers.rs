@@ -355,6 +355,7 @@ impl JobRunner for ScriptedRunner {
         Ok(EvalOutcome {
             summary: ReturnSummary::of(&returns),
             cancelled: false,
+            trained_episodes: None,
         })
     }
 }
