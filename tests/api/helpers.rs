@@ -18,10 +18,10 @@ use tokio_util::sync::CancellationToken;
 pub fn tiny_train() -> Value {
     json!({
         "kind": "train",
-        "preset": "kerb",
+        "preset": "seed",
         "seed": 1,
         "hyperparameters": {
-            "episodes": 3, "max_episode_steps": 50, "batch_size": 4, "buffer_size": 200,
+            "episodes": 3, "max_episode_steps": 60, "batch_size": 4, "buffer_size": 200,
             "learning_starts": 8, "checkpoint_interval": 1, "eval_interval": 2, "eval_episodes": 1
         }
     })

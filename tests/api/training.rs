@@ -8,6 +8,23 @@ use std::time::{Duration, Instant};
 
 const WAIT: Duration = Duration::from_secs(120);
 
+/// A CSV cell matches its JSON value. Numbers compare as numbers: serde_json's default float
+/// parser may land one ULP away from the shortest representation the server wrote.
+fn assert_cell(cell: &str, value: &Value, name: &str) {
+    match value {
+        Value::Null => assert_eq!(cell, "", "column {name}"),
+        Value::String(s) => assert_eq!(cell, s, "column {name}"),
+        Value::Number(n) => {
+            let (got, want) = (cell.parse::<f64>().unwrap(), n.as_f64().unwrap());
+            assert!(
+                (got - want).abs() <= want.abs() * 1e-15,
+                "column {name}: {cell} vs {n}"
+            );
+        }
+        other => assert_eq!(cell, other.to_string(), "column {name}"),
+    }
+}
+
 #[tokio::test]
 async fn train_then_evaluate_its_checkpoint() {
     let app = spawn_app().await;
@@ -54,13 +71,7 @@ async fn train_then_evaluate_its_checkpoint() {
     for (line, episode) in lines.zip(episodes) {
         let cells: Vec<&str> = line.split(',').collect();
         for (name, cell) in header.iter().zip(cells) {
-            let value = &episode[*name];
-            let expected = match value {
-                Value::Null => String::new(),
-                Value::String(s) => s.clone(),
-                other => other.to_string(),
-            };
-            assert_eq!(cell, expected, "column {name}");
+            assert_cell(cell, &episode[*name], name);
         }
     }
     assert_eq!(app.stored_episodes(&id).await, [0, 1, 2]);
