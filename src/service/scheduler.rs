@@ -3,8 +3,12 @@
 //!
 //! Sync and async meet at one channel per job: the run's observer sends every [`RunEvent`]
 //! into it, and an async writer task drains it into the store and the broadcast channel. The
-//! lease (owner, expiry, heartbeat, attempts, cancel flag) lives in the `jobs` row, so a job
-//! whose worker died is found by its expired lease and resumed from its latest checkpoint.
+//! observer waits for the writer's acknowledgement before it returns, so a reported episode
+//! is committed before the runner writes the checkpoint that skips it on resume: a kill -9 at
+//! any moment loses no episode, and one replayed after a crash between commit and checkpoint
+//! overwrites its row. The lease (owner, expiry, heartbeat, attempts, cancel flag) lives in
+//! the `jobs` row, so a job whose worker died is found by its expired lease and resumed from
+//! its latest checkpoint.
 
 use super::jobs::{EvalSettings, JobSettings, JobStatus};
 use super::store::{JobRow, Store, StoreError};
@@ -20,7 +24,7 @@ use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
-use tokio::sync::{broadcast, mpsc, watch};
+use tokio::sync::{broadcast, mpsc, oneshot, watch};
 use tokio_util::sync::CancellationToken;
 
 /// Runs the RL core for the scheduler; the seam where tests can drive a job step by step.
@@ -178,7 +182,8 @@ impl RunningJob {
 
 /// What the job thread sends.
 enum WorkerMsg {
-    Event(RunEvent),
+    /// An event, and where to say that it is stored (or why it is not).
+    Event(RunEvent, oneshot::Sender<Result<(), String>>),
     Done(Result<RunEnd, String>),
 }
 
@@ -463,11 +468,14 @@ impl Scheduler {
         let mut end = Err("the job thread ended without reporting".to_string());
         while let Some(msg) = rx.recv().await {
             match msg {
-                WorkerMsg::Event(event) => {
-                    if let Err(e) = self.store_event(&id, event).await {
+                WorkerMsg::Event(event, ack) => {
+                    let stored = self.store_event(&id, event).await.map_err(|e| {
                         tracing::error!(job = %id, error = %e, "storing a run event failed");
                         self.stop_local(&id, StopReason::Store(e.to_string()));
-                    }
+                        e.to_string()
+                    });
+                    // The run may already have given up waiting; nothing is lost then.
+                    let _ = ack.send(stored);
                 }
                 WorkerMsg::Done(result) => {
                     end = result;
@@ -579,11 +587,7 @@ fn execute(
     tx: mpsc::UnboundedSender<WorkerMsg>,
 ) {
     let events = tx.clone();
-    let mut observer = move |event: &RunEvent| {
-        events
-            .send(WorkerMsg::Event(event.clone()))
-            .map_err(|_| anyhow::anyhow!("the service stopped listening to this run"))
-    };
+    let mut observer = move |event: &RunEvent| report(&events, event);
     let result = catch_unwind(AssertUnwindSafe(|| match &plan {
         Plan::Train(request) => runner
             .train(request, &mut observer, cancel)
@@ -604,6 +608,22 @@ fn execute(
         Err(panic) => Err(format!("the run panicked: {}", panic_message(&panic))),
     };
     let _ = tx.send(WorkerMsg::Done(end));
+}
+
+/// Sends one event to the writer and blocks this (job) thread until it is committed, so the
+/// runner's next step, usually a checkpoint, happens strictly after the row exists.
+fn report(events: &mpsc::UnboundedSender<WorkerMsg>, event: &RunEvent) -> anyhow::Result<()> {
+    let (ack, stored) = oneshot::channel();
+    events
+        .send(WorkerMsg::Event(event.clone(), ack))
+        .map_err(|_| anyhow::anyhow!("the service stopped listening to this run"))?;
+    match stored.blocking_recv() {
+        Ok(Ok(())) => Ok(()),
+        Ok(Err(message)) => Err(anyhow::anyhow!("storing a run event failed: {message}")),
+        Err(_) => Err(anyhow::anyhow!(
+            "the service stopped before storing an event"
+        )),
+    }
 }
 
 fn panic_message(panic: &Box<dyn std::any::Any + Send>) -> String {
@@ -647,6 +667,45 @@ mod tests {
             settle(&ended(false), Some(&StopReason::User)),
             Some((JobStatus::Succeeded, None))
         );
+    }
+
+    fn evaluation_event() -> RunEvent {
+        RunEvent::Evaluation(EvaluationRecord {
+            episode: 1,
+            rules: "standard".into(),
+            summary: ReturnSummary::of(&[1.0]).unwrap(),
+        })
+    }
+
+    #[test]
+    fn report_returns_only_after_the_writer_acknowledges() {
+        let (tx, mut rx) = mpsc::unbounded_channel();
+        let returned = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let flag = Arc::clone(&returned);
+        let event = evaluation_event();
+        let sent = event.clone();
+        let thread = std::thread::spawn(move || {
+            let result = report(&tx, &sent);
+            flag.store(true, std::sync::atomic::Ordering::SeqCst);
+            result
+        });
+        let Some(WorkerMsg::Event(got, ack)) = rx.blocking_recv() else {
+            panic!("an event arrives")
+        };
+        assert_eq!(got, event);
+        std::thread::sleep(Duration::from_millis(50));
+        assert!(!returned.load(std::sync::atomic::Ordering::SeqCst));
+        ack.send(Err("disk full".into())).unwrap();
+        let error = thread.join().unwrap().unwrap_err();
+        assert!(error.to_string().contains("disk full"), "{error}");
+    }
+
+    #[test]
+    fn report_fails_when_the_writer_is_gone() {
+        let (tx, rx) = mpsc::unbounded_channel();
+        drop(rx);
+        let event = evaluation_event();
+        assert!(report(&tx, &event).is_err());
     }
 
     #[test]
