@@ -204,7 +204,13 @@ components:
       required: [kind]
       properties:
         kind: { type: string, enum: [train, eval] }
-        preset: { type: string, enum: [seed, paper, kerb], default: kerb, description: Train only. }
+        preset:
+          type: string
+          enum: [seed, paper, kerb]
+          default: seed
+          description: >-
+            Train only. The starting hyperparameter set; `seed` (the seed code's settings, as
+            `kerb train` defaults to) when omitted.
         seed: { type: integer, minimum: 0, description: "Run seed (train, default 0) or first track seed (eval, default 1000000)." }
         episodes: { type: integer, minimum: 1, description: "Episodes (train: overrides the preset; eval: default 10)." }
         hyperparameters:

@@ -6,5 +6,6 @@
 pub mod agent;
 pub mod cli;
 pub mod env;
+pub mod plot;
 pub mod run;
 pub mod service;

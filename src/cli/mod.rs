@@ -1,7 +1,8 @@
-//! The command line: `kerb [serve]`, `kerb env …`, `kerb train`, `kerb eval`.
+//! The command line: `kerb [serve]`, `kerb env …`, `kerb train`, `kerb eval`, `kerb plot`.
 
 mod env_cmd;
 mod env_render;
+mod plot_cmd;
 mod train_cmd;
 
 use clap::{Args, Parser, Subcommand};
@@ -28,6 +29,8 @@ pub enum Command {
     Train(TrainArgs),
     /// Evaluate a checkpoint.
     Eval(EvalArgs),
+    /// Draw a run's learning curve (PNG) from its `episodes.csv`.
+    Plot(PlotArgs),
 }
 
 /// `kerb env …` subcommands.
@@ -146,6 +149,33 @@ pub struct EvalArgs {
     pub gif: Option<PathBuf>,
 }
 
+/// Arguments of `kerb plot`.
+#[derive(Debug, Args)]
+pub struct PlotArgs {
+    /// Run directory written by `kerb train` (its `episodes.csv` is read).
+    #[arg(long)]
+    pub run: PathBuf,
+    /// Where to write the PNG.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// An evaluation's per-episode CSV (`kerb eval --out`), as `EPISODE=FILE`, or `FILE` whose
+    /// name ends in the training episode of its checkpoint (`eval_800.csv`). Repeatable.
+    #[arg(long = "eval-csv", value_name = "[EPISODE=]FILE")]
+    pub eval_csv: Vec<String>,
+    /// Draw a horizontal reference line at this return (the paper's human baseline is 829).
+    #[arg(long)]
+    pub reference: Option<f64>,
+    /// Label of the reference line.
+    #[arg(long, default_value = "human baseline")]
+    pub reference_label: String,
+    /// Episodes in the moving average.
+    #[arg(long, default_value_t = crate::plot::DEFAULT_WINDOW)]
+    pub window: usize,
+    /// Title (default: the run directory's name).
+    #[arg(long)]
+    pub title: Option<String>,
+}
+
 /// Rules selectable for evaluation.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum EvalRulesArg {
@@ -167,5 +197,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Some(Command::Env(EnvCommand::Render(args))) => env_render::render(&args),
         Some(Command::Train(args)) => train_cmd::train(&args),
         Some(Command::Eval(args)) => train_cmd::eval(&args),
+        Some(Command::Plot(args)) => plot_cmd::plot(&args),
     }
 }

@@ -230,6 +230,9 @@ const TRAIN_ONLY: [&str; 1] = ["preset"];
 const EVAL_ONLY: [&str; 3] = ["checkpoint", "record", "rules"];
 /// The one hyperparameter an evaluation accepts.
 const EVAL_HYPERPARAMETERS: [&str; 1] = ["max_episode_steps"];
+/// The preset of a train job that names none: the CLI's default, so `kerb train` and a bare
+/// submission train the same thing.
+pub const DEFAULT_PRESET: Preset = Preset::Seed;
 const DEFAULT_EVAL_EPISODES: u64 = 10;
 const DEFAULT_EVAL_SEED: u64 = 1_000_000;
 const MAX_EVAL_EPISODES: u64 = 100_000;
@@ -308,7 +311,7 @@ fn parse_train(
     map: &Map<String, Value>,
     mut overrides: Map<String, Value>,
 ) -> Result<(u64, u64, JobSettings), SubmissionError> {
-    let preset: Preset = field(map, "preset")?.unwrap_or(Preset::Kerb);
+    let preset: Preset = field(map, "preset")?.unwrap_or(DEFAULT_PRESET);
     let seed: u64 = field(map, "seed")?.unwrap_or(0);
     // The top-level `episodes` is a shorthand for the hyperparameter of the same name.
     if let Some(episodes) = field::<u64>(map, "episodes")? {
@@ -381,6 +384,9 @@ mod tests {
             panic!("train settings")
         };
         assert_eq!(h.run.episodes, 3);
+        let mut seed = Preset::Seed.hyperparameters();
+        seed.run.episodes = 3;
+        assert_eq!(*h, seed, "the default preset is the CLI's: seed");
     }
 
     #[test]

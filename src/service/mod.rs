@@ -4,7 +4,7 @@
 //!
 //! ```text
 //! curl -X POST localhost:8080/v1/jobs -H 'content-type: application/json' \
-//!      -d '{"kind": "train", "preset": "kerb", "episodes": 50}'
+//!      -d '{"kind": "train", "preset": "seed", "episodes": 50}'
 //! curl localhost:8080/v1/jobs/<id>
 //! curl -N localhost:8080/v1/jobs/<id>/events
 //! ```
@@ -17,7 +17,6 @@ pub mod config;
 pub mod http;
 pub mod jobs;
 pub mod metrics;
-pub mod plot;
 pub mod scheduler;
 pub mod store;
 

@@ -6,8 +6,8 @@ use super::Route;
 use super::csv;
 use super::error::ApiError;
 use super::jobs::{load_job, query_params};
+use crate::plot;
 use crate::run::ReturnSummary;
-use crate::service::plot;
 use crate::service::scheduler::replay_path;
 use crate::service::store::CheckpointRow;
 use axum::Json;
@@ -181,7 +181,12 @@ async fn curve(
             std: e.std_return,
         })
         .collect();
-    let png = plot::learning_curve(&returns, &evaluations).map_err(ApiError::internal)?;
+    let curve = plot::LearningCurve {
+        title: format!("job {id}"),
+        evaluations,
+        ..plot::LearningCurve::new("", returns)
+    };
+    let png = curve.to_png().map_err(ApiError::internal)?;
     Ok(([(header::CONTENT_TYPE, "image/png")], png).into_response())
 }
 
