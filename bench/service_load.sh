@@ -1,0 +1,170 @@
+#!/usr/bin/env bash
+# Service benchmarks (not run by CI), against a local server only:
+#   1. training throughput of one job alone inside the service vs `kerb train` (same preset,
+#      same seed), REPS alternating runs each, medians;
+#   2. requests/s and latency (p50/p99) of GET /v1/jobs/{id} and of the CSV export of a
+#      1,500-episode job, measured with wrk while two training jobs run (--max-jobs 2).
+#
+# Usage: cargo build --release && bench/service_load.sh
+# Settings (environment): KERB (binary), DURATION (wrk seconds per endpoint, default 10),
+# TRAIN_EPISODES (per throughput run, default 60), REPS (default 3), CONNECTIONS (default 16).
+# Needs wrk (apt-get install -y wrk), curl and python3.
+set -euo pipefail
+
+KERB=${KERB:-target/release/kerb}
+DURATION=${DURATION:-10}
+TRAIN_EPISODES=${TRAIN_EPISODES:-60}
+REPS=${REPS:-3}
+CONNECTIONS=${CONNECTIONS:-16}
+WORK=$(mktemp -d)
+SERVER_PID=""
+
+cleanup() {
+    if [[ -n "$SERVER_PID" ]]; then kill "$SERVER_PID" 2>/dev/null || true; fi
+    rm -rf "$WORK"
+}
+trap cleanup EXIT
+
+json() { python3 -c "import json,sys; d=json.load(sys.stdin); print($1)"; }
+
+# start_server DATA_DIR MAX_JOBS: sets SERVER_PID and ADDR.
+start_server() {
+    local log="$1/server.out"
+    mkdir -p "$1"
+    "$KERB" serve --bind 127.0.0.1:0 --data-dir "$1" --max-jobs "$2" >"$log" 2>"$1/server.err" &
+    SERVER_PID=$!
+    for _ in $(seq 100); do
+        if grep -q "listening on" "$log" 2>/dev/null; then break; fi
+        sleep 0.1
+    done
+    ADDR=$(grep -o 'http://[0-9.:]*' "$log" | head -1)
+    [[ -n "$ADDR" ]] || { echo "the server did not start" >&2; exit 1; }
+}
+
+stop_server() {
+    kill "$SERVER_PID" 2>/dev/null || true
+    wait "$SERVER_PID" 2>/dev/null || true
+    SERVER_PID=""
+}
+
+submit() {
+    curl -sf -X POST "$ADDR/v1/jobs" -H 'content-type: application/json' -d "$1" | json 'd["id"]'
+}
+
+# wait_for ID STATUS...: polls until the job is in one of the states.
+wait_for() {
+    local id=$1; shift
+    while true; do
+        local status
+        status=$(curl -sf "$ADDR/v1/jobs/$id" | json 'd["status"]')
+        for s in "$@"; do [[ "$status" == "$s" ]] && return 0; done
+        [[ "$status" == "failed" ]] && { echo "job $id failed" >&2; exit 1; }
+        sleep 0.2
+    done
+}
+
+# Steps/s over a set of episodes: sum(steps) / sum(wall_time_s), all and last 10.
+PACE='
+import csv, json, sys
+rows = json.load(sys.stdin)
+def pace(rs): return sum(r["steps"] for r in rs) / sum(r["wall_time_s"] for r in rs)
+steps = sum(r["steps"] for r in rows)
+print(f"{pace(rows):.1f} {pace(rows[-10:]):.1f} {steps}")
+'
+
+cli_run() {
+    local out="$WORK/cli_$1"
+    local t0 t1
+    t0=$(date +%s.%N)
+    "$KERB" train --preset seed --seed 0 --episodes "$TRAIN_EPISODES" --out "$out" --quiet 2>/dev/null &
+    local pid=$! cpu=0
+    while kill -0 "$pid" 2>/dev/null; do cpu=$(cpu_seconds "$pid" 2>/dev/null || echo "$cpu"); sleep 0.05; done
+    wait "$pid"
+    t1=$(date +%s.%N)
+    python3 -c "
+import csv, json
+rows = [{'steps': int(r['steps']), 'wall_time_s': float(r['wall_time_s'])}
+        for r in csv.DictReader(open('$out/episodes.csv'))]
+print(json.dumps(rows))" | python3 -c "$PACE" | {
+        read -r all last steps
+        echo "$all $last $steps $(python3 -c "print(f'{$steps / ($t1 - $t0):.1f} {$steps / $cpu:.1f}')")"
+    }
+}
+
+service_run() {
+    local dir="$WORK/svc_$1"
+    start_server "$dir" 1
+    local id cpu0 cpu
+    cpu0=$(cpu_seconds "$SERVER_PID")
+    id=$(submit "{\"kind\":\"train\",\"preset\":\"seed\",\"seed\":0,\"episodes\":$TRAIN_EPISODES}")
+    wait_for "$id" succeeded
+    cpu=$(python3 -c "print($(cpu_seconds "$SERVER_PID") - $cpu0)")
+    local progress_sps
+    progress_sps=$(curl -sf "$ADDR/v1/jobs/$id" | json 'd["progress"]["steps_per_second"]')
+    local wall
+    wall=$(curl -sf "$ADDR/v1/jobs/$id" | python3 -c "
+import json, sys
+from datetime import datetime
+d = json.load(sys.stdin)
+t = lambda s: datetime.fromisoformat(s.replace('Z', '+00:00')).timestamp()
+print(d['progress']['steps'] / (t(d['finished_at']) - t(d['started_at'])))")
+    curl -sf "$ADDR/v1/jobs/$id/episodes" | json 'json.dumps(d["episodes"])' |
+        python3 -c "$PACE" | {
+            read -r all last steps
+            printf '%s %s %s %.1f %.1f %.1f\n' "$all" "$last" "$steps" "$wall" "$progress_sps" \
+                "$(python3 -c "print($steps / $cpu)")"
+        }
+    stop_server
+}
+
+# cpu_seconds PID: user + system CPU time of a live process.
+cpu_seconds() {
+    python3 -c "import os; f=open('/proc/$1/stat').read().rsplit(')',1)[1].split(); print((int(f[11])+int(f[12]))/os.sysconf('SC_CLK_TCK'))"
+}
+
+median() { python3 -c "import statistics,sys; print(f'{statistics.median(float(x) for x in sys.argv[1:]):.1f}')" "$@"; }
+
+echo "# machine: $(nproc) cores, load average $(cut -d' ' -f1-3 /proc/loadavg)"
+echo "# 1. training throughput: seed preset, seed 0, $TRAIN_EPISODES episodes, $REPS runs each"
+declare -a CLI_ALL CLI_LAST CLI_WALL CLI_CPU SVC_ALL SVC_LAST SVC_WALL SVC_PROGRESS SVC_CPU
+for rep in $(seq "$REPS"); do
+    read -r a l s w c < <(cli_run "$rep")
+    echo "cli     run $rep: steps/s in episodes $a (last 10: $l), end to end $w, per CPU second $c, $s steps"
+    CLI_ALL+=("$a"); CLI_LAST+=("$l"); CLI_WALL+=("$w"); CLI_CPU+=("$c")
+    read -r a l s w p c < <(service_run "$rep")
+    echo "service run $rep: steps/s in episodes $a (last 10: $l), end to end $w, progress $p, per CPU second $c, $s steps"
+    SVC_ALL+=("$a"); SVC_LAST+=("$l"); SVC_WALL+=("$w"); SVC_PROGRESS+=("$p"); SVC_CPU+=("$c")
+done
+echo "median cli:     episodes $(median "${CLI_ALL[@]}"), last 10 $(median "${CLI_LAST[@]}"), end to end $(median "${CLI_WALL[@]}"), per CPU second $(median "${CLI_CPU[@]}")"
+echo "median service: episodes $(median "${SVC_ALL[@]}"), last 10 (progress) $(median "${SVC_PROGRESS[@]}"), end to end $(median "${SVC_WALL[@]}"), per CPU second $(median "${SVC_CPU[@]}")"
+ratio() { python3 -c "print(f'{$(median "${@:2}") / $1:.3f}')"; }
+echo "ratio service/cli: episodes $(ratio "$(median "${CLI_ALL[@]}")" "${SVC_ALL[@]}"), progress vs cli last 10 $(ratio "$(median "${CLI_LAST[@]}")" "${SVC_PROGRESS[@]}"), end to end $(ratio "$(median "${CLI_WALL[@]}")" "${SVC_WALL[@]}"), per CPU second $(ratio "$(median "${CLI_CPU[@]}")" "${SVC_CPU[@]}")"
+
+echo "# 2. read load while two training jobs run (--max-jobs 2)"
+start_server "$WORK/load" 2
+# 1,500 short episodes (no learning, 30 frames each) make the export's data quickly.
+big=$(submit '{"kind":"train","preset":"seed","seed":3,"episodes":1500,
+               "hyperparameters":{"max_episode_steps":30,"learning_starts":2000000}}')
+wait_for "$big" succeeded
+rows=$(curl -sf "$ADDR/v1/jobs/$big/episodes?format=csv" | wc -l)
+bytes=$(curl -sf "$ADDR/v1/jobs/$big/episodes?format=csv" | wc -c)
+echo "export: $((rows - 1)) episodes, $bytes bytes"
+t1=$(submit '{"kind":"train","preset":"seed","seed":1,"episodes":100000}')
+t2=$(submit '{"kind":"train","preset":"seed","seed":2,"episodes":100000}')
+wait_for "$t1" running
+wait_for "$t2" running
+for target in "GET /v1/jobs/{id}|$ADDR/v1/jobs/$t1" "CSV export|$ADDR/v1/jobs/$big/episodes?format=csv"; do
+    name=${target%%|*}
+    url=${target#*|}
+    out=$(wrk -t2 -c"$CONNECTIONS" -d"${DURATION}s" --latency "$url")
+    rps=$(awk '/Requests\/sec/ {print $2}' <<<"$out")
+    p50=$(awk '$1 == "50%" {print $2}' <<<"$out")
+    p99=$(awk '$1 == "99%" {print $2}' <<<"$out")
+    errors=$(grep -E "Non-2xx|Socket errors" <<<"$out" || true)
+    echo "$name: $rps req/s, p50 $p50, p99 $p99 ($CONNECTIONS connections, ${DURATION}s) $errors"
+done
+for id in "$t1" "$t2"; do
+    curl -sf "$ADDR/v1/jobs/$id" | json '"running job: " + str(d["progress"]["episodes_done"]) + " episodes, " + str(d["progress"]["steps_per_second"]) + " steps/s"'
+    curl -sf -X POST "$ADDR/v1/jobs/$id/cancel" >/dev/null
+done
+stop_server
