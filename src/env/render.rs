@@ -7,7 +7,7 @@
 //! map every polygon straight into output pixels (x·W/1000, y·H/800 of the flipped surface) and
 //! estimate each pixel's area coverage. A pixel a polygon covers completely simply takes the
 //! polygon's colour (a palette index), so flat areas are exact. A pixel an edge crosses keeps
-//! 16 samples on an n-rooks pattern (one per sixteenth of the pixel in each direction), each a
+//! 8 samples on an n-rooks pattern (one per eighth of the pixel in each direction), each a
 //! palette index; later polygons overwrite the samples they cover, exactly as later draws
 //! overwrite surface pixels in the reference. Storing samples rather than blended colours is
 //! what keeps the seams between adjacent road tiles free of background bleed. At the end the
@@ -132,8 +132,6 @@ pub struct Renderer {
     world_rows: usize,
     cover: Coverage,
     palette: Palette,
-    /// The 400 grass squares of the lattice as (x0, y0) world corners, fixed for all tracks.
-    grass_corners: Vec<[f64; 2]>,
 }
 
 impl Renderer {
@@ -151,7 +149,6 @@ impl Renderer {
             world_rows,
             cover: Coverage::new(width, height),
             palette: Palette::default(),
-            grass_corners: grass_lattice(),
         })
     }
 
@@ -210,8 +207,11 @@ impl Renderer {
     }
 
     /// Background, grass, road and car, in the reference's order, clipped above the bar.
+    /// Road polygons and grass squares outside the camera's view are skipped before any
+    /// vertex is transformed: at full zoom only a few dozen of the ~400 of each are in view.
     fn draw_world(&mut self, scene: &Scene<'_>) {
         let camera = Camera::following(&scene.car.hull, zoom_at(scene.time));
+        let view = camera.world_view();
         let rows = 0..self.world_rows;
 
         let p = PLAYFIELD;
@@ -219,37 +219,17 @@ impl Renderer {
         let idx = self.palette.intern(scene.background);
         self.fill_world(&camera, &field, idx, rows.clone());
 
-        self.draw_grass(&camera, scene.grass, rows.clone());
+        let idx = self.palette.intern(scene.grass);
+        for square in grass_squares(&view) {
+            self.fill_world(&camera, &square, idx, rows.clone());
+        }
 
-        for poly in scene.road {
+        for poly in scene.road.iter().filter(|poly| view.meets(&poly.quad)) {
             let idx = self.palette.intern(poly.colour);
             self.fill_world(&camera, &poly.quad, idx, rows.clone());
         }
 
         self.draw_car(&camera, &scene.car, rows);
-    }
-
-    /// The lattice of lighter squares; most are culled by their centre before any corner
-    /// is transformed.
-    fn draw_grass(&mut self, camera: &Camera, colour: Colour, rows: std::ops::Range<usize>) {
-        let idx = self.palette.intern(colour);
-        let half = GRASS_DIM / 2.0;
-        let reach = half * std::f64::consts::SQRT_2 * camera.zoom() + 1.0;
-        // The world part of the surface is y ≥ 100 before the flip (rows above the bar).
-        let (x_range, y_range) = (0.0..=WINDOW_W, WINDOW_H - BAR_TOP..=WINDOW_H);
-        for i in 0..self.grass_corners.len() {
-            let [x0, y0] = self.grass_corners[i];
-            let [cx, cy] = camera.apply([x0 + half, y0 + half]);
-            let near = |r: &std::ops::RangeInclusive<f64>, v: f64| {
-                v >= r.start() - reach && v <= r.end() + reach
-            };
-            if !(near(&x_range, cx) && near(&y_range, cy)) {
-                continue;
-            }
-            let (x1, y1) = (x0 + GRASS_DIM, y0 + GRASS_DIM);
-            let square = [[x0, y0], [x1, y0], [x1, y1], [x0, y1]];
-            self.fill_world(camera, &square, idx, rows.clone());
-        }
     }
 
     /// Wheels 0..3 with their tread stripes, then the hull on top.
@@ -414,6 +394,9 @@ const BAR_TOP: f64 = 700.0;
 const CAR_SURFACE: [f64; 2] = [WINDOW_W / 2.0, WINDOW_H / 4.0];
 /// Below this magnitude a bar is not drawn, as the reference.
 const BAR_THRESHOLD: f64 = 1e-4;
+/// Surface pixels a polygon may reach past its exact outline: vertex truncation (< 1) plus
+/// the half-pixel growth of every fill, with room to spare.
+const VIEW_MARGIN: f64 = 4.0;
 /// Most vertices of any polygon we draw (the hull's cabin has 8).
 const MAX_VERTICES: usize = 8;
 
@@ -462,6 +445,44 @@ impl Camera {
         self.affine.m[0].hypot(self.affine.m[2])
     }
 
+    /// The world-space bounding box of the surface's world part (x 0..1000, y 100..800
+    /// before the flip), widened by a few surface pixels for vertex snapping and the
+    /// half-pixel growth of every fill.
+    fn world_view(&self) -> WorldBox {
+        let Affine { m, t } = self.affine;
+        let det = m[0] * m[3] - m[1] * m[2];
+        if !det.is_normal() {
+            return WorldBox([
+                f64::NEG_INFINITY,
+                f64::NEG_INFINITY,
+                f64::INFINITY,
+                f64::INFINITY,
+            ]);
+        }
+        let inverse = |[x, y]: [f64; 2]| {
+            let (x, y) = (x - t[0], y - t[1]);
+            [(m[3] * x - m[1] * y) / det, (m[0] * y - m[2] * x) / det]
+        };
+        let (top, bottom) = (WINDOW_H - BAR_TOP, WINDOW_H);
+        let corners = [
+            [0.0, top],
+            [WINDOW_W, top],
+            [WINDOW_W, bottom],
+            [0.0, bottom],
+        ];
+        let margin = VIEW_MARGIN / self.zoom();
+        let mut b = [
+            f64::INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NEG_INFINITY,
+        ];
+        for [x, y] in corners.map(inverse) {
+            b = [b[0].min(x), b[1].min(y), b[2].max(x), b[3].max(y)];
+        }
+        WorldBox([b[0] - margin, b[1] - margin, b[2] + margin, b[3] + margin])
+    }
+
     /// Body-local → surface for a body at `pose`.
     fn then_body(&self, pose: &Pose) -> Affine {
         let (sin, cos) = pose.angle.sin_cos();
@@ -479,14 +500,50 @@ impl Camera {
     }
 }
 
-/// Corners (x0, y0) of the 20×20 grass squares at even lattice indices −20, −18, …, 18.
-fn grass_lattice() -> Vec<[f64; 2]> {
-    let steps = (-20..20).step_by(2);
-    steps
-        .clone()
-        .flat_map(|ix| steps.clone().map(move |iy| [ix, iy]))
-        .map(|[ix, iy]| [GRASS_DIM * f64::from(ix), GRASS_DIM * f64::from(iy)])
-        .collect()
+/// An axis-aligned box in world units: [min_x, min_y, max_x, max_y].
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct WorldBox([f64; 4]);
+
+impl WorldBox {
+    /// Whether any part of the quad's bounding box lies in this box.
+    fn meets(&self, quad: &[[f64; 2]; 4]) -> bool {
+        let [x0, y0, x1, y1] = self.0;
+        let (mut lo, mut hi) = (quad[0], quad[0]);
+        for p in &quad[1..] {
+            lo = [lo[0].min(p[0]), lo[1].min(p[1])];
+            hi = [hi[0].max(p[0]), hi[1].max(p[1])];
+        }
+        lo[0] <= x1 && hi[0] >= x0 && lo[1] <= y1 && hi[1] >= y0
+    }
+}
+
+/// Lattice indices of the grass squares: even numbers −20, −18, …, 18 on each axis.
+const GRASS_INDEX: [i32; 2] = [-20, 18];
+
+/// The even lattice indices in [lo, hi] whose squares [i·D, (i+1)·D] can meet [min, max].
+fn grass_indices(min: f64, max: f64) -> impl Iterator<Item = i32> + Clone {
+    let span = |v: f64| (v / GRASS_DIM).clamp(-1e6, 1e6);
+    let first = floor_i32(span(min) - 1.0, GRASS_INDEX[0] - 2, GRASS_INDEX[1] + 2);
+    let last = ceil_i32(span(max), GRASS_INDEX[0] - 2, GRASS_INDEX[1] + 2);
+    let first = first.max(GRASS_INDEX[0]);
+    // Round up to the lattice's parity (even indices only).
+    let first = first + first.rem_euclid(2);
+    (first..=last.min(GRASS_INDEX[1])).step_by(2)
+}
+
+/// The 20×20 grass squares of the lattice (§8.1) that can meet `view`, as world-space
+/// quads, in the reference's order (x index outer, y inner; they never overlap, so the
+/// order only matters for reproducibility).
+fn grass_squares(view: &WorldBox) -> impl Iterator<Item = [[f64; 2]; 4]> {
+    let [x0, y0, x1, y1] = view.0;
+    let ys = grass_indices(y0, y1);
+    grass_indices(x0, x1)
+        .flat_map(move |ix| ys.clone().map(move |iy| [ix, iy]))
+        .map(|[ix, iy]| {
+            let (x0, y0) = (GRASS_DIM * f64::from(ix), GRASS_DIM * f64::from(iy));
+            let (x1, y1) = (x0 + GRASS_DIM, y0 + GRASS_DIM);
+            [[x0, y0], [x1, y0], [x1, y1], [x0, y1]]
+        })
 }
 
 /// The wheel-local tread stripe for rolling phase `phase`, or `None` when the stripe is on
@@ -696,7 +753,7 @@ fn format_score(score: f64, buf: &mut [u8; SCORE_TEXT_MAX]) -> usize {
 // Colours
 // ---------------------------------------------------------------------------------------
 
-/// Marks a pixel whose colour lives in its 16 samples; palette indices stay below it.
+/// Marks a pixel whose colour lives in its samples; palette indices stay below it.
 const EDGE: u8 = u8::MAX;
 
 /// The frame's colours, each truncated to integers as the reference draws them. Fixed-size
@@ -705,7 +762,7 @@ const EDGE: u8 = u8::MAX;
 struct Palette {
     len: usize,
     /// Colour as drawn on the surface, one channel per 16-bit lane (r | g << 16 | b << 32),
-    /// so the 16 samples of a pixel sum with one add each.
+    /// so the samples of a pixel sum with one add each.
     packed: [u64; 256],
     /// Colour after the smoothscale bias, for pixels covered by one colour.
     biased: [[u8; 3]; 256],
@@ -754,24 +811,30 @@ fn bias(v: u16) -> u8 {
 // ---------------------------------------------------------------------------------------
 
 /// Samples per pixel, one per sub-row.
-const SAMPLES: usize = 16;
+const SAMPLES: usize = 8;
 
-/// Horizontal sample offset of sub-row `s`: the rank-1 lattice (s, 5s mod 16), an n-rooks
-/// pattern that resolves near-horizontal and near-vertical edges (most of ours) in 17
-/// levels; its RMS coverage error on random edges is ≈ 0.03 of a pixel.
+/// The palette indices of a pixel's samples, one byte each.
+type Samples = u64;
+/// One bit per sample of a pixel.
+type Mask = u8;
+
+/// Horizontal sample offset of sub-row `s`: the rank-1 lattice (s, 3s mod 8), an n-rooks
+/// pattern that resolves near-horizontal and near-vertical edges (most of ours) in 9 levels.
+/// Eight samples instead of sixteen halve the per-row work; docs/FRAMES.md has what that
+/// costs in agreement with the reference.
 const SAMPLE_X: [f64; SAMPLES] = {
     let mut x = [0.0; SAMPLES];
     let mut s = 0;
     while s < SAMPLES {
-        x[s] = ((5 * s) % SAMPLES) as f64 / SAMPLES as f64 + 0.5 / SAMPLES as f64;
+        x[s] = ((3 * s) % SAMPLES) as f64 / SAMPLES as f64 + 0.5 / SAMPLES as f64;
         s += 1;
     }
     x
 };
 
-/// Byte masks for the 8 bits of a sample mask: bit n set → byte n is 0xFF.
-const BYTE_MASK: [u64; 256] = {
-    let mut t = [0u64; 256];
+/// Byte masks for a sample mask: bit n set → byte n is 0xFF.
+const BYTE_MASK: [Samples; 256] = {
+    let mut t = [0; 256];
     let mut m = 0;
     while m < 256 {
         let mut n = 0;
@@ -786,13 +849,12 @@ const BYTE_MASK: [u64; 256] = {
     t
 };
 
-fn splat(idx: u8) -> u128 {
-    u128::from(idx) * (u128::MAX / 255)
+fn splat(idx: u8) -> Samples {
+    Samples::from(idx) * (Samples::MAX / 255)
 }
 
-fn expand(mask: u16) -> u128 {
-    u128::from(BYTE_MASK[usize::from(mask & 0xFF)])
-        | (u128::from(BYTE_MASK[usize::from(mask >> 8)]) << 64)
+fn expand(mask: Mask) -> Samples {
+    BYTE_MASK[usize::from(mask)]
 }
 
 /// Per-pixel coverage state of one frame, plus the span scratch of the polygon being filled.
@@ -802,9 +864,9 @@ struct Coverage {
     height: usize,
     /// Palette index of a pixel one colour covers completely, or [`EDGE`].
     flat: Vec<u8>,
-    /// The 16 sample indices (one byte each) of [`EDGE`] pixels; stale elsewhere.
-    samples: Vec<u128>,
-    /// Leftmost and rightmost polygon crossing of each sub-row (16 per pixel row).
+    /// The sample indices (one byte each) of [`EDGE`] pixels; stale elsewhere.
+    samples: Vec<Samples>,
+    /// Leftmost and rightmost polygon crossing of each sub-row ([`SAMPLES`] per pixel row).
     span_left: Vec<f32>,
     span_right: Vec<f32>,
 }
@@ -825,14 +887,14 @@ const SAMPLE_X32: [f32; SAMPLES] = {
 const SAMPLE_X_MIN: f32 = 0.5 / SAMPLES as f32;
 const SAMPLE_X_MAX: f32 = 1.0 - SAMPLE_X_MIN;
 
-/// Which of pixel `c`'s 16 samples lie inside the sub-row spans `[left[s], right[s]]`.
-fn sample_mask(left: &[f32; SAMPLES], right: &[f32; SAMPLES], c: i32) -> u16 {
+/// Which of pixel `c`'s samples lie inside the sub-row spans `[left[s], right[s]]`.
+fn sample_mask(left: &[f32; SAMPLES], right: &[f32; SAMPLES], c: i32) -> Mask {
     let base = c as f32;
-    let mut mask = 0u16;
+    let mut mask: Mask = 0;
     for s in 0..SAMPLES {
         let x = base + SAMPLE_X32[s];
         let inside = (left[s] <= x) & (x <= right[s]);
-        mask |= u16::from(inside) << s;
+        mask |= Mask::from(inside) << s;
     }
     mask
 }
@@ -986,10 +1048,10 @@ impl Coverage {
     }
 
     /// Overwrites the samples in `mask` of pixel `i` with `idx`.
-    fn cover_pixel(&mut self, i: usize, mask: u16, idx: u8) {
+    fn cover_pixel(&mut self, i: usize, mask: Mask, idx: u8) {
         match mask {
             0 => {}
-            u16::MAX => self.flat[i] = idx,
+            Mask::MAX => self.flat[i] = idx,
             _ => {
                 let old = match self.flat[i] {
                     EDGE => self.samples[i],
@@ -1130,7 +1192,7 @@ fn sub_rows(y0: f64, y1: f64, k0: usize, k1: usize) -> std::ops::Range<usize> {
     first..end.max(first)
 }
 
-fn mean_colour(palette: &Palette, samples: u128) -> [u8; 3] {
+fn mean_colour(palette: &Palette, samples: Samples) -> [u8; 3] {
     let sum: u64 = samples
         .to_le_bytes()
         .iter()
