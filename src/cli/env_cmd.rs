@@ -6,12 +6,13 @@
 //! ```
 
 use super::{EnvBenchArgs, TracksArgs};
+use crate::env::render::render_observation;
 use crate::env::rng::Pcg64;
 use crate::env::track::Track;
-use crate::env::{Action, CarRacing, Controls, EnvOptions};
+use crate::env::{Action, CarRacing, Controls, EnvOptions, FRAME_BYTES};
 use anyhow::{Context, bail};
 use std::ops::Range;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 /// Timed repeats of each measurement; the medians are reported.
 const REPEATS: usize = 3;
@@ -106,6 +107,32 @@ fn time_steps(options: &EnvOptions, steps: u64) -> anyhow::Result<f64> {
     Ok(steps as f64 / start.elapsed().as_secs_f64())
 }
 
+/// Mean µs per 96×96 observation over the scenes of `steps` physics-only steps of the
+/// scripted driver: the renderer's share of a rendered step, timed on its own.
+fn time_render(steps: u64) -> anyhow::Result<f64> {
+    let mut env = CarRacing::new(EnvOptions {
+        render_observation: false,
+        ..EnvOptions::default()
+    });
+    let mut seed = 0;
+    env.reset(seed);
+    let mut frame = vec![0u8; FRAME_BYTES];
+    let mut spent = Duration::ZERO;
+    for _ in 0..steps {
+        let action = drive(&env)?;
+        let step = env.step(action).context("Failed to step the env")?;
+        if step.terminated || step.truncated {
+            seed += 1;
+            env.reset(seed);
+        }
+        let scene = env.scene().context("Failed to get the scene")?;
+        let start = Instant::now();
+        render_observation(&scene, &mut frame);
+        spent += start.elapsed();
+    }
+    Ok(spent.as_secs_f64() * 1e6 / steps as f64)
+}
+
 /// Mean milliseconds of `RESETS` calls of `f` on seeds 0, 1, …
 fn time_ms(mut f: impl FnMut(u64)) -> f64 {
     let start = Instant::now();
@@ -129,6 +156,8 @@ struct BenchReport {
     steps_per_sec: f64,
     /// Steps/s without rendering.
     physics_steps_per_sec: f64,
+    /// µs per 96×96 observation, timed alone.
+    render_us: f64,
     /// One `reset` (track, car, reset step, first render).
     reset_ms: f64,
     /// Track generation alone.
@@ -143,12 +172,14 @@ fn measure(steps: u64, render: bool) -> anyhow::Result<BenchReport> {
     };
     let mut physics_rates = Vec::new();
     let mut rendered_rates = Vec::new();
+    let mut renders = Vec::new();
     let mut resets = Vec::new();
     let mut tracks = Vec::new();
     for _ in 0..REPEATS {
         physics_rates.push(time_steps(&physics, steps)?);
         if render {
             rendered_rates.push(time_steps(&rendered, steps)?);
+            renders.push(time_render(steps)?);
         }
         let reset_options = if render { &rendered } else { &physics };
         let mut env = CarRacing::new(reset_options.clone());
@@ -168,6 +199,7 @@ fn measure(steps: u64, render: bool) -> anyhow::Result<BenchReport> {
             f64::NAN
         },
         physics_steps_per_sec: median(physics_rates),
+        render_us: if render { median(renders) } else { f64::NAN },
         reset_ms: median(resets),
         track_gen_ms: median(tracks),
     })
@@ -183,11 +215,12 @@ pub fn bench(args: &EnvBenchArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string(&report)?);
     } else {
         println!(
-            "{} steps × {} repeats (medians)\n  rendered: {:.0} steps/s\n  physics only: {:.0} steps/s\n  reset: {:.3} ms\n  track generation: {:.3} ms",
+            "{} steps × {} repeats (medians)\n  rendered: {:.0} steps/s\n  physics only: {:.0} steps/s\n  render alone: {:.1} µs/frame\n  reset: {:.3} ms\n  track generation: {:.3} ms",
             report.steps,
             report.repeats,
             report.steps_per_sec,
             report.physics_steps_per_sec,
+            report.render_us,
             report.reset_ms,
             report.track_gen_ms
         );

@@ -11,6 +11,7 @@ use anyhow::{Context, bail};
 
 use super::{RenderArgs, RenderPolicy};
 use crate::env::picture::{GifRecorder, RgbImage, write_png};
+use crate::env::render::Renderer;
 use crate::env::rng::Pcg64;
 use crate::env::{Action, CarRacing, EnvOptions, PAPER_ACTION_COUNT, STATE_H, STATE_W};
 
@@ -20,20 +21,66 @@ const STRAIGHT_GAS: usize = 4;
 const NO_CONTROLS: usize = 10;
 /// Keeps a GIF's frames and PNG side within what the formats and memory allow.
 const MAX_SCALE: u32 = 64;
+/// The same limit for the 600×400 frame (2400×1600 at most).
+const MAX_VIDEO_SCALE: u32 = 4;
+
+/// Where the pictures come from: the env's own 96×96 observation, or the 600×400 video
+/// frame drawn from the env's live scene.
+enum FrameSource {
+    Observation,
+    Video(Box<Renderer>),
+}
+
+impl FrameSource {
+    fn new(video: bool) -> FrameSource {
+        if video {
+            FrameSource::Video(Box::new(Renderer::video()))
+        } else {
+            FrameSource::Observation
+        }
+    }
+
+    fn size(&self) -> (usize, usize) {
+        match self {
+            FrameSource::Observation => (STATE_W, STATE_H),
+            FrameSource::Video(r) => (r.width(), r.height()),
+        }
+    }
+
+    /// Copies or draws the current frame into `frame` (sized for [`FrameSource::size`]).
+    fn capture(&mut self, env: &CarRacing, frame: &mut [u8]) -> anyhow::Result<()> {
+        match self {
+            FrameSource::Observation => {
+                let observation = env.observation();
+                if observation.len() != frame.len() {
+                    bail!("the env returned a {}-byte observation", observation.len());
+                }
+                frame.copy_from_slice(observation);
+            }
+            FrameSource::Video(renderer) => {
+                let scene = env.scene().context("The env has no scene to draw")?;
+                renderer
+                    .render(&scene, frame)
+                    .context("Failed to draw the video frame")?;
+            }
+        }
+        Ok(())
+    }
+}
 
 /// Writes the requested PNG and/or GIF.
 pub fn render(args: &RenderArgs) -> anyhow::Result<()> {
     if args.out.is_none() && args.gif.is_none() {
         bail!("nothing to write: give --out FILE.png and/or --gif FILE.gif");
     }
-    if args.video {
-        // The 600×400 frame needs the env's live scene (car pose, tile colours), which
-        // CarRacing's public API does not expose yet; only the observation is reachable.
-        bail!("--video needs CarRacing to expose its scene; render the 96x96 observation instead");
-    }
-    if !(1..=MAX_SCALE).contains(&args.scale) {
+    let max_scale = if args.video {
+        MAX_VIDEO_SCALE
+    } else {
+        MAX_SCALE
+    };
+    if !(1..=max_scale).contains(&args.scale) {
         bail!(
-            "--scale must be between 1 and {MAX_SCALE}, got {}",
+            "--scale must be between 1 and {max_scale}, got {}",
             args.scale
         );
     }
@@ -41,34 +88,34 @@ pub fn render(args: &RenderArgs) -> anyhow::Result<()> {
 
     let mut env = CarRacing::new(EnvOptions {
         max_episode_steps: None,
+        // The video frame is drawn from the scene; the observation would go unused.
+        render_observation: !args.video,
         ..EnvOptions::default()
     });
+    let mut source = FrameSource::new(args.video);
+    let (width, height) = source.size();
     let mut policy = Policy::new(args.policy, args.seed);
     let mut gif = match &args.gif {
         Some(path) => Some((
-            GifRecorder::create(path, STATE_W, STATE_H, scale)
+            GifRecorder::create(path, width, height, scale)
                 .with_context(|| format!("Failed to start GIF {}", path.display()))?,
             path,
         )),
         None => None,
     };
 
-    let mut frame = env.reset(args.seed).to_vec();
+    env.reset(args.seed);
+    let mut frame = vec![0; width * height * 3];
+    source.capture(&env, &mut frame)?;
     let mut taken = 0;
     record(&mut gif, &frame)?;
     while taken < args.steps {
         let step = env
             .step(policy.next_action())
             .context("Failed to step the environment")?;
-        if step.observation.len() != frame.len() {
-            bail!(
-                "the env returned a {}-byte observation",
-                step.observation.len()
-            );
-        }
-        frame.copy_from_slice(step.observation);
-        taken += 1;
         let done = step.terminated || step.truncated;
+        taken += 1;
+        source.capture(&env, &mut frame)?;
         record(&mut gif, &frame)?;
         if done {
             break;
@@ -81,8 +128,8 @@ pub fn render(args: &RenderArgs) -> anyhow::Result<()> {
         println!("wrote {} ({frames} frames at 50 fps)", path.display());
     }
     if let Some(path) = &args.out {
-        let image = RgbImage::new(STATE_W, STATE_H, frame)
-            .context("Observation has the wrong size")?
+        let image = RgbImage::new(width, height, frame)
+            .context("Frame has the wrong size")?
             .upscaled(scale);
         write_png(path, image.width(), image.height(), image.pixels())
             .with_context(|| format!("Failed to write {}", path.display()))?;
@@ -153,19 +200,48 @@ mod tests {
         assert_eq!(seen.len(), PAPER_ACTIONS.len());
     }
 
-    #[test]
-    fn bad_arguments_are_refused_before_the_env_runs() {
-        let args = |out: Option<&str>, scale: u32, video: bool| RenderArgs {
+    fn args(out: Option<PathBuf>, scale: u32, video: bool) -> RenderArgs {
+        RenderArgs {
             seed: 0,
             steps: 1,
             policy: RenderPolicy::Noop,
             scale,
-            out: out.map(Into::into),
+            out,
             gif: None,
             video,
-        };
+        }
+    }
+
+    #[test]
+    fn bad_arguments_are_refused_before_the_env_runs() {
+        let png = Some(PathBuf::from("x.png"));
         assert!(render(&args(None, 1, false)).is_err());
-        assert!(render(&args(Some("x.png"), 0, false)).is_err());
-        assert!(render(&args(Some("x.png"), 1, true)).is_err());
+        assert!(render(&args(png.clone(), 0, false)).is_err());
+        assert!(render(&args(png, MAX_VIDEO_SCALE + 1, true)).is_err());
+    }
+
+    #[test]
+    fn video_writes_the_600x400_frame_and_gif() {
+        let dir = tempfile::tempdir().unwrap();
+        let (png, gif) = (dir.path().join("v.png"), dir.path().join("v.gif"));
+        // Past the one-second zoom-in, so the car is drawn at full size.
+        let mut video = args(Some(png.clone()), 2, true);
+        video.steps = 60;
+        render(&video).unwrap();
+        let image = crate::env::picture::read_png(&png).unwrap();
+        assert_eq!((image.width(), image.height()), (1200, 800));
+        // The camera keeps the hull upright at the centre column, a quarter of the surface
+        // up from the bottom (row 600 of 800); its cabin covers the pixels just below.
+        for (r, c) in [(605, 596), (605, 603), (610, 600)] {
+            let i = (r * 1200 + c) * 3;
+            assert_eq!(&image.pixels()[i..i + 3], &[202, 0, 0], "hull at {r},{c}");
+        }
+        let short_gif = RenderArgs {
+            out: None,
+            gif: Some(gif.clone()),
+            ..args(None, 1, true)
+        };
+        render(&short_gif).unwrap();
+        assert!(std::fs::metadata(&gif).unwrap().len() > 1000);
     }
 }

@@ -951,13 +951,9 @@ impl Coverage {
             let below = sub_rows(bounds.y[1], bounds.y[1] + gy, k0, k1);
             self.add_cap(below, bounds.bottom_x);
         }
-        if gx > 0.0 {
-            let gx = gx as f32;
-            self.span_left[k0..k1].iter_mut().for_each(|x| *x -= gx);
-            self.span_right[k0..k1].iter_mut().for_each(|x| *x += gx);
-        }
+        let gx = gx.max(0.0) as f32;
         for r in r0..r1 {
-            self.cover_row(r, idx);
+            self.cover_row(r, idx, gx);
         }
     }
 
@@ -1008,14 +1004,17 @@ impl Coverage {
 
     /// Applies one polygon to row `r`: flat colour on the pixels every sub-row span covers
     /// whole, sample updates on the pixels a span ends in.
-    fn cover_row(&mut self, r: usize, idx: u8) {
+    /// The spans are widened by `grow` pixels on each side here, as they are read, rather
+    /// than in a pass of their own.
+    fn cover_row(&mut self, r: usize, idx: u8, grow: f32) {
         let k = r * SAMPLES;
         // Fixed-size copies compile to a few vector moves (a slice copy calls memmove).
-        let sub_row_array =
-            |spans: &[f32]| -> [f32; SAMPLES] { std::array::from_fn(|s| spans[k + s]) };
+        let sub_row_array = |spans: &[f32], by: f32| -> [f32; SAMPLES] {
+            std::array::from_fn(|s| spans[k + s] + by)
+        };
         let (left, right) = (
-            sub_row_array(&self.span_left),
-            sub_row_array(&self.span_right),
+            sub_row_array(&self.span_left, -grow),
+            sub_row_array(&self.span_right, grow),
         );
         let (mut left_min, mut left_max) = (f32::INFINITY, f32::NEG_INFINITY);
         let (mut right_min, mut right_max) = (f32::INFINITY, f32::NEG_INFINITY);
