@@ -109,6 +109,9 @@ impl World {
         }
     }
 
+    /// Adds a dynamic body with the mass properties of `shapes` but no colliders: the car
+    /// never collides (the reference's shapes only give it mass), and without colliders
+    /// rapier's broad and narrow phases have nothing to do each step.
     fn add_body(
         &mut self,
         x: f64,
@@ -116,17 +119,21 @@ impl World {
         angle: f64,
         shapes: Vec<ColliderBuilder>,
     ) -> RigidBodyHandle {
+        let mass = shapes
+            .into_iter()
+            .fold(MassProperties::default(), |sum, shape| {
+                sum + shape.build().mass_properties()
+            });
         let body = RigidBodyBuilder::dynamic()
             .translation(Vector::new(x as f32, y as f32))
             .rotation(angle as f32)
+            .additional_mass_properties(mass)
             .can_sleep(false)
             .build();
         let handle = self.bodies.insert(body);
-        for shape in shapes {
-            let collider = shape.collision_groups(InteractionGroups::none()).build();
-            self.colliders
-                .insert_with_parent(collider, handle, &mut self.bodies);
-        }
+        // Rapier folds the additional mass in at the first step; do it now so the mass
+        // reads right before any step.
+        self.bodies[handle].recompute_mass_properties_from_colliders(&self.colliders);
         handle
     }
 
