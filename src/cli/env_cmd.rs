@@ -91,10 +91,11 @@ fn drive(env: &CarRacing) -> anyhow::Result<Action> {
 }
 
 /// Steps `steps` times with the scripted driver, resetting on episode end; returns steps/s.
-fn time_steps(options: &EnvOptions, steps: u64) -> anyhow::Result<f64> {
+fn time_steps(options: &EnvOptions, steps: u64) -> anyhow::Result<Rate> {
     let mut env = CarRacing::new(options.clone());
     let mut seed = 0;
     env.reset(seed);
+    let cpu_start = thread_cpu_seconds();
     let start = Instant::now();
     for _ in 0..steps {
         let action = drive(&env)?;
@@ -104,7 +105,38 @@ fn time_steps(options: &EnvOptions, steps: u64) -> anyhow::Result<f64> {
             env.reset(seed);
         }
     }
-    Ok(steps as f64 / start.elapsed().as_secs_f64())
+    let wall = start.elapsed().as_secs_f64();
+    let cpu = cpu_start
+        .zip(thread_cpu_seconds())
+        .map(|(a, b)| b - a)
+        .filter(|&cpu| cpu > 0.0);
+    Ok(Rate {
+        wall: steps as f64 / wall,
+        cpu: cpu.map_or(f64::NAN, |cpu| steps as f64 / cpu),
+    })
+}
+
+/// Steps per second of wall-clock time, and per second this thread spent on a CPU (the
+/// figure that holds up when other work shares the machine).
+#[derive(Clone, Copy, Debug)]
+struct Rate {
+    wall: f64,
+    cpu: f64,
+}
+
+/// Clock ticks per second of `/proc` CPU times (USER_HZ, 100 on every Linux ABI).
+const USER_HZ: f64 = 100.0;
+
+/// CPU seconds (user + system) this thread has used, from `/proc/thread-self/stat`; `None`
+/// where that is unavailable. Resolution is one tick (10 ms), so time runs of seconds.
+fn thread_cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/thread-self/stat").ok()?;
+    // Fields after the parenthesised command name, which may itself hold spaces.
+    let rest = &stat[stat.rfind(')')? + 1..];
+    let mut fields = rest.split_whitespace().skip(11);
+    let utime: f64 = fields.next()?.parse().ok()?;
+    let stime: f64 = fields.next()?.parse().ok()?;
+    Some((utime + stime) / USER_HZ)
 }
 
 /// Mean µs per 96×96 observation over the scenes of `steps` physics-only steps of the
@@ -154,8 +186,12 @@ struct BenchReport {
     repeats: usize,
     /// Steps/s with the observation rendered every step.
     steps_per_sec: f64,
+    /// The same per CPU-second of the benchmark thread (NaN where /proc is unavailable).
+    cpu_steps_per_sec: f64,
     /// Steps/s without rendering.
     physics_steps_per_sec: f64,
+    /// The same per CPU-second.
+    physics_cpu_steps_per_sec: f64,
     /// µs per 96×96 observation, timed alone.
     render_us: f64,
     /// One `reset` (track, car, reset step, first render).
@@ -190,15 +226,23 @@ fn measure(steps: u64, render: bool) -> anyhow::Result<BenchReport> {
             Track::generate(&mut Pcg64::from_seed(seed));
         }));
     }
+    let wall = |rates: &[Rate]| median(rates.iter().map(|r| r.wall).collect());
+    let cpu = |rates: &[Rate]| median(rates.iter().map(|r| r.cpu).collect());
     Ok(BenchReport {
         steps,
         repeats: REPEATS,
         steps_per_sec: if render {
-            median(rendered_rates)
+            wall(&rendered_rates)
         } else {
             f64::NAN
         },
-        physics_steps_per_sec: median(physics_rates),
+        cpu_steps_per_sec: if render {
+            cpu(&rendered_rates)
+        } else {
+            f64::NAN
+        },
+        physics_steps_per_sec: wall(&physics_rates),
+        physics_cpu_steps_per_sec: cpu(&physics_rates),
         render_us: if render { median(renders) } else { f64::NAN },
         reset_ms: median(resets),
         track_gen_ms: median(tracks),
@@ -215,11 +259,13 @@ pub fn bench(args: &EnvBenchArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string(&report)?);
     } else {
         println!(
-            "{} steps × {} repeats (medians)\n  rendered: {:.0} steps/s\n  physics only: {:.0} steps/s\n  render alone: {:.1} µs/frame\n  reset: {:.3} ms\n  track generation: {:.3} ms",
+            "{} steps × {} repeats (medians)\n  rendered: {:.0} steps/s ({:.0} per CPU-s)\n  physics only: {:.0} steps/s ({:.0} per CPU-s)\n  render alone: {:.1} µs/frame\n  reset: {:.3} ms\n  track generation: {:.3} ms",
             report.steps,
             report.repeats,
             report.steps_per_sec,
+            report.cpu_steps_per_sec,
             report.physics_steps_per_sec,
+            report.physics_cpu_steps_per_sec,
             report.render_us,
             report.reset_ms,
             report.track_gen_ms
@@ -238,6 +284,20 @@ mod tests {
         assert_eq!(parse_seeds("7").unwrap(), 7..8);
         assert!(parse_seeds("5..5").is_err());
         assert!(parse_seeds("a..3").is_err());
+    }
+
+    #[test]
+    fn thread_cpu_time_grows_with_work() {
+        let before = thread_cpu_seconds().expect("Linux /proc");
+        let start = Instant::now();
+        let mut after = before;
+        // Spin until two ticks of CPU time show up (or give up after two seconds).
+        while after - before < 0.015 && start.elapsed().as_secs() < 2 {
+            std::hint::black_box((0..10_000u64).sum::<u64>());
+            after = thread_cpu_seconds().unwrap();
+        }
+        assert!(after - before >= 0.015, "{before} -> {after}");
+        assert!(after - before <= start.elapsed().as_secs_f64() + 0.02);
     }
 
     #[test]
@@ -262,6 +322,7 @@ mod tests {
     fn physics_benchmark_reports_positive_rates() {
         let report = measure(200, false).unwrap();
         assert!(report.physics_steps_per_sec > 0.0 && report.reset_ms > 0.0);
+        assert!(report.steps_per_sec.is_nan() && report.render_us.is_nan());
         assert!(report.track_gen_ms > 0.0);
     }
 }
