@@ -15,6 +15,9 @@ use crate::env::rng::Pcg64;
 use std::collections::VecDeque;
 use thiserror::Error;
 
+mod file;
+pub use file::ReplayFileError;
+
 /// Most stacked frames a state may have (the presets' validation bound).
 pub const MAX_STACK: usize = 8;
 
