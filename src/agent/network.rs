@@ -27,6 +27,11 @@ const CONV2_FILTERS: usize = 12;
 const CONV2_KERNEL: usize = 4;
 const POOL: usize = 2;
 const HIDDEN: usize = 216;
+/// Zeros after the scaled input, so that a kernel row can be read as 8 lanes (one past its 7
+/// taps) even at the very end of the batch.
+const INPUT_PAD: usize = 8;
+/// Floats of layer-1 patches built per matmul call (1 MiB, well inside L2).
+const IM2COL_CHUNK_FLOATS: usize = 1 << 18;
 
 /// Parameter names, in the order every parameter list in this module uses.
 pub const PARAM_NAMES: [&str; 8] = [
@@ -187,17 +192,12 @@ impl Geometry {
     }
 }
 
-/// First-layer patches of a batch, from [`QNetwork::input_columns`].
-#[derive(Clone, Debug)]
-pub struct InputColumns {
-    batch: usize,
-    tensor: Tensor,
-}
-
 /// What the forward pass keeps for the backward pass.
 pub struct ForwardCache {
     batch: usize,
-    cols1: Tensor,
+    /// The scaled input (plus [`INPUT_PAD`] zeros): layer 1's weight gradient reads its
+    /// patches straight from here instead of from a cached im2col of the whole batch.
+    input: Vec<f32>,
     tail: Tail,
 }
 
@@ -312,64 +312,20 @@ impl QNetwork {
 
     /// Q-values of a batch of `u8` states (each `state_len` bytes), row-major (batch, 12).
     pub fn q_values(&self, states: &[u8], batch: usize) -> Result<Vec<f32>> {
-        let cols = self.input_columns(states, batch)?;
-        Ok(self.forward_columns(cols, batch)?.0)
+        Ok(self.forward(states, batch)?.0)
     }
 
     /// Q-values plus what the backward pass needs.
     pub fn forward(&self, states: &[u8], batch: usize) -> Result<(Vec<f32>, ForwardCache)> {
-        let cols = self.input_columns(states, batch)?;
-        self.forward_columns(cols, batch)
-    }
-
-    /// The first layer's im2col patches of a batch of states. Networks of the same geometry and
-    /// input scale (online and target) can share them, which saves one im2col per update.
-    pub fn input_columns(&self, states: &[u8], batch: usize) -> Result<InputColumns> {
-        let g = &self.geometry;
-        let expected = batch * g.state_len();
-        if states.len() != expected || batch == 0 {
-            return Err(NetworkError::InputSize {
-                expected,
-                got: states.len(),
-                batch,
-            });
-        }
-        // Converting once and copying whole kernel rows is cheaper than converting each of the
-        // ~5 overlapping copies im2col makes of every pixel.
-        let input: Vec<f32> = states.iter().map(|&v| self.input_lut[v as usize]).collect();
-        let dims = Dims::new(batch, g.channels, (g.height, g.width));
-        let cols = im2col::<CONV1_KERNEL>(&input, dims, CONV1_STRIDE);
-        Ok(InputColumns {
-            batch,
-            tensor: matrix(cols, g.conv1_cols())?,
-        })
-    }
-
-    /// Q-values and cache from precomputed first-layer patches.
-    pub fn forward_columns(
-        &self,
-        cols: InputColumns,
-        batch: usize,
-    ) -> Result<(Vec<f32>, ForwardCache)> {
-        let g = &self.geometry;
-        if cols.batch != batch
-            || cols.tensor.dims() != [batch * g.conv1.0 * g.conv1.1, g.conv1_cols()]
-        {
-            return Err(NetworkError::InputSize {
-                expected: batch * g.state_len(),
-                got: cols.batch * g.state_len(),
-                batch,
-            });
-        }
-        let cols1 = cols.tensor;
-        let conv1 = cols1.matmul(&self.weight_matrix(0)?.t()?)?;
-        let (q, tail) = with_slice(&conv1, |c| self.after_conv1(c, Columns::ALL, batch))??;
-        Ok((q, ForwardCache { batch, cols1, tail }))
+        let input = self.input_values(states, batch)?;
+        let conv1 = self.conv1_rows(&input, batch, &self.weight_matrix(0)?)?;
+        let (q, tail) = self.after_conv1(&conv1, Columns::ALL, batch)?;
+        Ok((q, ForwardCache { batch, input, tail }))
     }
 
     /// Q-values of the same states under two networks of one geometry (online and target on
-    /// s′): the first-layer patches are built once and both first convolutions run as one
-    /// matmul against the stacked kernels, so the largest matrix is read once.
+    /// s′): each first-layer patch is built once and both first convolutions run as one
+    /// matmul against the stacked kernels.
     pub fn q_values_pair(
         first: &QNetwork,
         second: &QNetwork,
@@ -379,14 +335,53 @@ impl QNetwork {
         if first.geometry != second.geometry || first.input_lut != second.input_lut {
             return Err(NetworkError::Mismatch);
         }
-        let cols = first.input_columns(states, batch)?;
+        let input = first.input_values(states, batch)?;
         let kernels = Tensor::cat(&[first.weight_matrix(0)?, second.weight_matrix(0)?], 0)?;
-        let conv1 = cols.tensor.matmul(&kernels.t()?)?;
-        with_slice(&conv1, |c| -> Result<(Vec<f32>, Vec<f32>)> {
-            let (a, _) = first.after_conv1(c, Columns::FIRST_OF_TWO, batch)?;
-            let (b, _) = second.after_conv1(c, Columns::SECOND_OF_TWO, batch)?;
-            Ok((a, b))
-        })?
+        let conv1 = first.conv1_rows(&input, batch, &kernels)?;
+        let (a, _) = first.after_conv1(&conv1, Columns::FIRST_OF_TWO, batch)?;
+        let (b, _) = second.after_conv1(&conv1, Columns::SECOND_OF_TWO, batch)?;
+        Ok((a, b))
+    }
+
+    /// The batch scaled to f32, channel-first, followed by [`INPUT_PAD`] zeros.
+    fn input_values(&self, states: &[u8], batch: usize) -> Result<Vec<f32>> {
+        let expected = batch * self.geometry.state_len();
+        if states.len() != expected || batch == 0 {
+            return Err(NetworkError::InputSize {
+                expected,
+                got: states.len(),
+                batch,
+            });
+        }
+        // Converting once and copying whole kernel rows is cheaper than converting each of the
+        // ~5 overlapping copies im2col makes of every pixel.
+        let mut input = Vec::with_capacity(expected + INPUT_PAD);
+        input.extend(states.iter().map(|&v| self.input_lut[v as usize]));
+        input.extend([0.0; INPUT_PAD]);
+        Ok(input)
+    }
+
+    /// Layer 1's convolution (no bias) against `kernels` (filters, cols): position-major rows
+    /// (batch, y, x), one column per filter. The im2col is built a few samples at a time so
+    /// that each chunk is still in cache when the matmul reads it.
+    fn conv1_rows(&self, input: &[f32], batch: usize, kernels: &Tensor) -> Result<Vec<f32>> {
+        let g = &self.geometry;
+        let per_sample = g.conv1.0 * g.conv1.1 * g.conv1_cols();
+        let chunk = (IM2COL_CHUNK_FLOATS / per_sample).max(1);
+        let kernels_t = kernels.t()?;
+        let mut out = Vec::with_capacity(batch * g.conv1.0 * g.conv1.1 * kernels.dim(0)?);
+        let samples = &input[..batch * g.state_len()];
+        for part in samples.chunks(chunk * g.state_len()) {
+            let n = part.len() / g.state_len();
+            let dims = Dims::new(n, g.channels, (g.height, g.width));
+            let cols = matrix(
+                im2col::<CONV1_KERNEL>(part, dims, CONV1_STRIDE),
+                g.conv1_cols(),
+            )?;
+            let conv = cols.matmul(&kernels_t)?;
+            with_slice(&conv, |c| out.extend_from_slice(c))?;
+        }
+        Ok(out)
     }
 
     /// Every layer after the first convolution, whose output (position-major rows) is `conv1`.
@@ -460,17 +455,10 @@ impl QNetwork {
         let mut d_pooled1 = with_slice(&d_cols2, |d| col2im(d, pool1_dims, CONV2_KERNEL))?;
         relu_grad_in_place(&mut d_pooled1, &cache.tail.pooled1);
         let d_conv1_bias = channel_sums(&d_pooled1, pool1_dims);
-        let conv1_len = batch * g.conv1.0 * g.conv1.1 * CONV1_FILTERS;
-        let d_conv1 = matrix(
-            unpool(&d_pooled1, &cache.tail.arg1, conv1_len),
-            CONV1_FILTERS,
-        )?;
-        // (K, P)·(P, 6) then transposed: gemm vectorises along its output rows, so the long
-        // side goes there rather than the 6 filters.
-        let dw_conv1 = cache.cols1.t()?.matmul(&d_conv1)?.t()?.contiguous()?;
+        let dw_conv1 = conv1_weight_grad(g, &cache.input, &d_pooled1, &cache.tail.arg1);
 
         Ok(vec![
-            to_vec(&dw_conv1)?,
+            dw_conv1,
             d_conv1_bias,
             to_vec(&dw_conv2)?,
             d_conv2_bias,
@@ -540,18 +528,16 @@ fn im2col<const K: usize>(src: &[f32], d: Dims, stride: usize) -> Vec<f32> {
     let oh = valid(d.h, K, stride);
     let ow = valid(d.w, K, stride);
     let plane = d.h * d.w;
-    let mut out = vec![0f32; d.batch * oh * ow * d.channels * K * K];
-    let (runs, _) = out.as_chunks_mut::<K>();
-    let mut runs = runs.iter_mut();
+    // Filled by appending, so the (large) buffer is never zeroed first.
+    let mut out = Vec::with_capacity(d.batch * oh * ow * d.channels * K * K);
     for sample in src.chunks_exact(d.channels * plane).take(d.batch) {
         for oy in 0..oh {
             for ox in 0..ow {
                 for c in 0..d.channels {
                     for ky in 0..K {
                         let start = c * plane + (oy * stride + ky) * d.w + ox * stride;
-                        if let (Some(dst), Some(run)) = (runs.next(), sample.get(start..start + K))
-                        {
-                            dst.copy_from_slice(run);
+                        if let Some(run) = sample.get(start..start + K) {
+                            out.extend_from_slice(run);
                         }
                     }
                 }
@@ -612,30 +598,76 @@ fn pool_bias_relu(conv: &[f32], d: Dims, bias: &[f32], columns: Columns) -> (Vec
     let len = d.batch * d.channels * ph * pw;
     let mut out = vec![0f32; len];
     let mut arg = vec![0u32; len];
+    let row_len = d.w * stride;
     for b in 0..d.batch {
         for py in 0..ph {
+            let top_row = (b * d.h + POOL * py) * d.w;
+            let top = &conv[top_row * stride..][..row_len];
+            let bottom = &conv[(top_row + d.w) * stride..][..row_len];
             for px in 0..pw {
-                let top = (b * d.h + POOL * py) * d.w + POOL * px;
-                let window = [top, top + 1, top + d.w, top + d.w + 1];
-                let rows = window.map(|pos| {
-                    let start = pos * stride + columns.which * d.channels;
-                    &conv[start..start + d.channels]
-                });
+                let at = columns.which * d.channels + POOL * px * stride;
+                let rows = [
+                    &top[at..at + d.channels],
+                    &top[at + stride..at + stride + d.channels],
+                    &bottom[at..at + d.channels],
+                    &bottom[at + stride..at + stride + d.channels],
+                ];
+                let top_pos = top_row + POOL * px;
+                let window = [top_pos, top_pos + 1, top_pos + d.w, top_pos + d.w + 1];
                 for (c, &bias_c) in bias.iter().enumerate().take(d.channels) {
-                    let mut best = 0;
-                    for k in 1..4 {
-                        if rows[k][c] > rows[best][c] {
-                            best = k;
-                        }
+                    // Selects rather than branches: which of four values is largest is
+                    // unpredictable, and a mispredicted branch costs more than the compares.
+                    let (mut best, mut k) = (rows[0][c], 0);
+                    for (i, row) in rows.iter().enumerate().skip(1) {
+                        let better = row[c] > best;
+                        best = if better { row[c] } else { best };
+                        k = if better { i } else { k };
                     }
-                    let at = ((b * d.channels + c) * ph + py) * pw + px;
-                    out[at] = (rows[best][c] + bias_c).max(0.0);
-                    arg[at] = (window[best] * d.channels + c) as u32;
+                    let o = ((b * d.channels + c) * ph + py) * pw + px;
+                    out[o] = (best + bias_c).max(0.0);
+                    arg[o] = (window[k] * d.channels + c) as u32;
                 }
             }
         }
     }
     (out, arg)
+}
+
+/// Layer 1's weight gradient (filters, channels, 7, 7) from the pooled gradient alone: after
+/// max-pooling only the winning conv output of each window gets a gradient, so only those
+/// patches (a quarter, fewer after the ReLU mask) are read, straight from the input.
+/// `arg` holds, per pooled value, (conv position × filters + filter) as [`pool_bias_relu`]
+/// writes it. Each kernel row is accumulated as 8 lanes, the eighth being discarded, so the
+/// inner loop is one vector multiply-add.
+fn conv1_weight_grad(g: &Geometry, input: &[f32], d_pooled: &[f32], arg: &[u32]) -> Vec<f32> {
+    const LANES: usize = 8;
+    let rows_per_filter = g.channels * CONV1_KERNEL;
+    let mut acc = vec![[0f32; LANES]; CONV1_FILTERS * rows_per_filter];
+    let positions = g.conv1.0 * g.conv1.1;
+    let plane = g.height * g.width;
+    for (&grad, &a) in d_pooled.iter().zip(arg) {
+        if grad == 0.0 {
+            continue;
+        }
+        let (pos, filter) = (a as usize / CONV1_FILTERS, a as usize % CONV1_FILTERS);
+        let (b, within) = (pos / positions, pos % positions);
+        let (y, x) = (within / g.conv1.1, within % g.conv1.1);
+        let corner = b * g.state_len() + CONV1_STRIDE * (y * g.width + x);
+        let rows = &mut acc[filter * rows_per_filter..(filter + 1) * rows_per_filter];
+        for (r, lanes) in rows.iter_mut().enumerate() {
+            let (c, ky) = (r / CONV1_KERNEL, r % CONV1_KERNEL);
+            let start = corner + c * plane + ky * g.width;
+            if let Some(pixels) = input.get(start..start + LANES) {
+                for (l, &p) in lanes.iter_mut().zip(pixels) {
+                    *l += grad * p;
+                }
+            }
+        }
+    }
+    acc.iter()
+        .flat_map(|lanes| &lanes[..CONV1_KERNEL])
+        .copied()
+        .collect()
 }
 
 /// Routes pooled gradients to the conv outputs that won the max.
@@ -884,9 +916,10 @@ mod tests {
     fn batched_rows_equal_single_rows() {
         let g = Geometry::new(1, 81, 96).unwrap();
         let net = seeded(g, 2);
-        let states = random_states(&g, 3, &mut Pcg64::from_seed(9));
-        let batched = net.q_values(&states, 3).unwrap();
-        for b in 0..3 {
+        // Nine samples span two im2col chunks of seven.
+        let states = random_states(&g, 9, &mut Pcg64::from_seed(9));
+        let batched = net.q_values(&states, 9).unwrap();
+        for b in 0..9 {
             let one = net
                 .q_values(&states[b * g.state_len()..(b + 1) * g.state_len()], 1)
                 .unwrap();
