@@ -653,13 +653,17 @@ fn conv1_weight_grad(g: &Geometry, input: &[f32], d_pooled: &[f32], arg: &[u32])
         let (b, within) = (pos / positions, pos % positions);
         let (y, x) = (within / g.conv1.1, within % g.conv1.1);
         let corner = b * g.state_len() + CONV1_STRIDE * (y * g.width + x);
-        let rows = &mut acc[filter * rows_per_filter..(filter + 1) * rows_per_filter];
-        for (r, lanes) in rows.iter_mut().enumerate() {
-            let (c, ky) = (r / CONV1_KERNEL, r % CONV1_KERNEL);
-            let start = corner + c * plane + ky * g.width;
-            if let Some(pixels) = input.get(start..start + LANES) {
-                for (l, &p) in lanes.iter_mut().zip(pixels) {
-                    *l += grad * p;
+        let mut rows = acc[filter * rows_per_filter..].iter_mut();
+        for c in 0..g.channels {
+            for ky in 0..CONV1_KERNEL {
+                let start = corner + c * plane + ky * g.width;
+                let pixels = input
+                    .get(start..start + LANES)
+                    .and_then(|p| p.as_array::<LANES>());
+                if let (Some(lanes), Some(pixels)) = (rows.next(), pixels) {
+                    for (l, &p) in lanes.iter_mut().zip(pixels) {
+                        *l += grad * p;
+                    }
                 }
             }
         }
