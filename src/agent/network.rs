@@ -5,7 +5,8 @@
 //! scaled by 1/4, conv backward failing on some non-square inputs, an input gradient always
 //! computed for layer 1), so each conv is an im2col followed by a candle matmul, pooling is a
 //! plain loop that remembers its argmax, and the backward pass is written out with matmuls:
-//! exact max-pool gradients, no input gradient for layer 1, no autograd graph at all.
+//! exact max-pool gradients, no input gradient for layer 1, no autograd graph at all. Layer 1's
+//! weight gradient reads only the patches that won their pooling window, from the input itself.
 //!
 //! Two rewrites keep the arithmetic equal to ReLU-then-pool while doing less work: the max is
 //! taken before the bias and ReLU (both are monotone and the bias is per channel), and the
