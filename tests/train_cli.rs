@@ -82,8 +82,14 @@ fn resume_continues_without_losing_or_repeating_episodes() {
         "5",
         "--quiet",
     ]);
-    let episodes: Vec<u64> = rows(&dir).iter().map(|r| r[0].parse().unwrap()).collect();
+    let resumed = rows(&dir);
+    let episodes: Vec<u64> = resumed.iter().map(|r| r[0].parse().unwrap()).collect();
     assert_eq!(episodes, vec![0, 1, 2, 3, 4]);
+    // Weights, optimiser, ε, RNG and the replay buffer all resume: the stitched run equals an
+    // uninterrupted one, row for row.
+    let straight = tmp.path().join("straight");
+    train(&straight, "5");
+    assert_eq!(resumed, rows(&straight));
 }
 
 #[test]

@@ -26,6 +26,8 @@ pub mod meta {
     pub const RUN_SEED: &str = "run.seed";
     /// Best mean evaluation return so far.
     pub const BEST_EVAL: &str = "run.best_eval_mean_return";
+    /// File name of the replay buffer saved together with this checkpoint, if one was.
+    pub const REPLAY: &str = "run.replay";
 }
 
 /// What to train and where its files go.
@@ -66,6 +68,9 @@ pub fn checkpoint_dir(out_dir: &Path) -> PathBuf {
 pub fn latest_checkpoint(out_dir: &Path) -> PathBuf {
     checkpoint_dir(out_dir).join("latest.safetensors")
 }
+
+/// The replay buffer file saved next to the `latest` checkpoint when a run stops.
+const REPLAY_FILE: &str = "replay.bin";
 
 /// Where training stands: what a checkpoint restores.
 struct Progress {
@@ -137,7 +142,32 @@ pub fn train(
         observer.on_event(&RunEvent::Episode(record))?;
         after_episode(&agent, request, &mut progress, observer, cancel)?;
     }
+    save_for_resume(&agent, request, &progress, observer)?;
     Ok(stopped(&progress, false))
+}
+
+/// When a run stops (cancelled or done), the latest checkpoint is written together with the
+/// replay buffer, so `--resume` trains on exactly what an uninterrupted run would have. After a
+/// crash only the per-episode checkpoint exists and the buffer refills.
+fn save_for_resume(
+    agent: &DdqnAgent,
+    request: &TrainRequest,
+    progress: &Progress,
+    observer: &mut dyn RunObserver,
+) -> anyhow::Result<()> {
+    let replay = checkpoint_dir(&request.out_dir).join(REPLAY_FILE);
+    agent
+        .save_replay(&replay)
+        .with_context(|| format!("Failed to write {}", replay.display()))?;
+    write_checkpoint(
+        agent,
+        request,
+        progress,
+        CheckpointKind::Latest,
+        observer,
+        None,
+        true,
+    )
 }
 
 /// Checkpoints and evaluations due after an episode.
@@ -214,8 +244,14 @@ pub fn env_options(h: &Hyperparameters) -> EnvOptions {
 fn start_or_resume(request: &TrainRequest) -> anyhow::Result<(DdqnAgent, Progress)> {
     let latest = latest_checkpoint(&request.out_dir);
     if request.resume && latest.exists() {
-        let (agent, metadata) = DdqnAgent::load(&latest)
+        let (mut agent, metadata) = DdqnAgent::load(&latest)
             .with_context(|| format!("Failed to load {}", latest.display()))?;
+        if let Some(name) = metadata.get(meta::REPLAY) {
+            let replay = checkpoint_dir(&request.out_dir).join(name);
+            agent
+                .load_replay(&replay)
+                .with_context(|| format!("Failed to load {}", replay.display()))?;
+        }
         let progress = Progress {
             next_episode: parse_meta(&metadata, meta::EPISODE)?,
             global_step: parse_meta(&metadata, meta::GLOBAL_STEP)?,
@@ -248,7 +284,7 @@ fn parse_meta(metadata: &BTreeMap<String, String>, key: &str) -> anyhow::Result<
         .with_context(|| format!("checkpoint metadata `{key}` is not a number"))
 }
 
-/// Writes one checkpoint slot and reports it.
+/// Writes one checkpoint slot (without the replay buffer) and reports it.
 fn save(
     agent: &DdqnAgent,
     request: &TrainRequest,
@@ -256,6 +292,28 @@ fn save(
     kind: CheckpointKind,
     observer: &mut dyn RunObserver,
     eval_mean_return: Option<f64>,
+) -> anyhow::Result<()> {
+    write_checkpoint(
+        agent,
+        request,
+        progress,
+        kind,
+        observer,
+        eval_mean_return,
+        false,
+    )
+}
+
+/// Writes one checkpoint slot and reports it; `with_replay` records that the replay file beside
+/// it belongs to this checkpoint.
+fn write_checkpoint(
+    agent: &DdqnAgent,
+    request: &TrainRequest,
+    progress: &Progress,
+    kind: CheckpointKind,
+    observer: &mut dyn RunObserver,
+    eval_mean_return: Option<f64>,
+    with_replay: bool,
 ) -> anyhow::Result<()> {
     let dir = checkpoint_dir(&request.out_dir);
     let path = match kind {
@@ -278,6 +336,9 @@ fn save(
     extra.insert(meta::RUN_SEED.to_string(), request.seed.to_string());
     if let Some(best) = progress.best_eval {
         extra.insert(meta::BEST_EVAL.to_string(), best.to_string());
+    }
+    if with_replay {
+        extra.insert(meta::REPLAY.to_string(), REPLAY_FILE.to_string());
     }
     agent
         .save(&path, &extra)
