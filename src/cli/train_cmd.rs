@@ -24,6 +24,7 @@ struct RunFile {
 
 const RUN_FILE: &str = "run.json";
 const EPISODES_CSV: &str = "episodes.csv";
+const EVALUATIONS_CSV: &str = "training_evaluations.csv";
 
 /// Trains from the command line.
 pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
@@ -53,6 +54,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     };
     let episodes = run.hyperparameters.run.episodes;
     let mut csv = EpisodeCsv::open(&dir.join(EPISODES_CSV), resume)?;
+    let mut evaluations = EvaluationCsv::open(&dir.join(EVALUATIONS_CSV))?;
     let bar = progress_bar(episodes, args.quiet);
     let started = Instant::now();
     let mut observer = |event: &RunEvent| -> anyhow::Result<()> {
@@ -67,10 +69,18 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
                     e.steps as f64 / e.wall_time_s.max(1e-9)
                 ));
             }
-            RunEvent::Evaluation(ev) => bar.println(format!(
-                "evaluation after {} episodes ({}): mean {:.1} ± {:.1} over {}",
-                ev.episode, ev.rules, ev.summary.mean, ev.summary.std, ev.summary.count
-            )),
+            RunEvent::Evaluation(ev) => {
+                evaluations.write(ev)?;
+                let line = format!(
+                    "evaluation after {} episodes ({}): mean {:.1} ± {:.1} over {}",
+                    ev.episode, ev.rules, ev.summary.mean, ev.summary.std, ev.summary.count
+                );
+                if bar.is_hidden() {
+                    eprintln!("{line}");
+                } else {
+                    bar.println(line);
+                }
+            }
             RunEvent::Checkpoint(_) => {}
         }
         Ok(())
@@ -217,6 +227,54 @@ impl EpisodeCsv {
         self.writer = csv::WriterBuilder::new()
             .has_headers(false)
             .from_writer(file);
+        Ok(())
+    }
+}
+
+/// `training_evaluations.csv`: one row per periodic evaluation (appended across resumes).
+struct EvaluationCsv {
+    writer: csv::Writer<File>,
+}
+
+/// One row of `training_evaluations.csv`.
+#[derive(Serialize)]
+struct EvaluationRow<'a> {
+    episode: u64,
+    rules: &'a str,
+    count: u64,
+    mean: f64,
+    std: f64,
+    min: f64,
+    max: f64,
+}
+
+impl EvaluationCsv {
+    fn open(path: &Path) -> anyhow::Result<Self> {
+        let exists = path.exists();
+        let file = OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .with_context(|| format!("Failed to open {}", path.display()))?;
+        Ok(EvaluationCsv {
+            writer: csv::WriterBuilder::new()
+                .has_headers(!exists)
+                .from_writer(file),
+        })
+    }
+
+    fn write(&mut self, ev: &crate::run::events::EvaluationRecord) -> anyhow::Result<()> {
+        let s = &ev.summary;
+        self.writer.serialize(EvaluationRow {
+            episode: ev.episode,
+            rules: &ev.rules,
+            count: s.count,
+            mean: s.mean,
+            std: s.std,
+            min: s.min,
+            max: s.max,
+        })?;
+        self.writer.flush()?;
         Ok(())
     }
 }
