@@ -2,61 +2,93 @@
 //! moves on (so before the checkpoint that skips it on resume), and an episode replayed after
 //! a crash between its commit and its checkpoint replaces its row instead of duplicating it.
 
-use crate::helpers::{Options, spawn_app_with};
+use crate::helpers::{Options, TestApp, short_train, spawn_app_with};
+use kerb::agent::ddqn::DdqnAgent;
 use kerb::run::{
-    CancelToken, CheckpointKind, CheckpointRecord, EpisodeRecord, EvalOutcome, EvalRequest,
-    RunEvent, RunObserver, TrainOutcome, TrainRequest,
+    self, CancelToken, EpisodeRecord, EvalOutcome, EvalRequest, RunEvent, TrainOutcome,
+    TrainRequest,
 };
 use kerb::service::JobRunner;
-use serde_json::json;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-const WAIT: Duration = Duration::from_secs(15);
+const WAIT: Duration = Duration::from_secs(60);
 
-/// A runner with the real runner's order of work (episode event, then the `latest`
-/// checkpoint) that looks into the database right after each event returns, and can stall
-/// in the window between an episode's event and its checkpoint, where a kill -9 hurts most.
+/// The real training runner, with an observer that looks into the database right after each
+/// event returns, and that can stall in the window between an episode's event and its
+/// checkpoint, where a kill -9 hurts most.
 struct ProbingRunner {
-    /// Stall (until cancelled) after reporting this episode, before its checkpoint.
+    /// Stall (until cancelled) after reporting this episode, then end the run before its
+    /// checkpoint is written.
     stall_after: Option<u64>,
-    /// Added to every return, so a replayed episode is told apart from its first play.
-    return_offset: f64,
-    /// (episode, whether its row was in the database when `on_event` returned).
-    seen: Mutex<Vec<(u64, bool)>>,
+    /// Each reported episode, and whether its row was in the database when `on_event`
+    /// returned.
+    seen: Mutex<Vec<(EpisodeRecord, bool)>>,
+    /// Checkpoints reported.
+    checkpoints: AtomicU64,
     /// Checkpoints whose row was missing when `on_event` returned.
     missing_checkpoints: AtomicU64,
 }
 
 impl ProbingRunner {
-    fn new(stall_after: Option<u64>, return_offset: f64) -> Arc<Self> {
+    fn new(stall_after: Option<u64>) -> Arc<Self> {
         Arc::new(ProbingRunner {
             stall_after,
-            return_offset,
             seen: Mutex::new(Vec::new()),
+            checkpoints: AtomicU64::new(0),
             missing_checkpoints: AtomicU64::new(0),
         })
     }
 
-    fn record(&self, n: u64) -> EpisodeRecord {
-        EpisodeRecord {
-            episode: n,
-            seed: n,
-            steps: 40,
-            decisions: 10,
-            episodic_return: self.return_offset + n as f64,
-            clipped_return: None,
-            tiles_visited: 3,
-            total_tiles: 280,
-            exploration_rate: 0.5,
-            td_loss: None,
-            q_values: None,
-            global_step: 40 * (n + 1),
-            wall_time_s: 0.01,
-            end_reason: "truncated".into(),
+    fn episodes_seen(&self) -> Vec<u64> {
+        self.seen
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|s| s.0.episode)
+            .collect()
+    }
+
+    fn wall_times_seen(&self) -> Vec<f64> {
+        self.seen
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|s| s.0.wall_time_s)
+            .collect()
+    }
+
+    /// Probes the database after the real observer has taken `event`. Returns the episode
+    /// to stop in when this is the one to stall after (once the run is cancelled).
+    fn probe(
+        &self,
+        probe: &Probe,
+        event: &RunEvent,
+        cancel: &CancelToken,
+    ) -> anyhow::Result<Option<EpisodeRecord>> {
+        match event {
+            RunEvent::Episode(record) => {
+                let stored = probe.episode_rows(record.episode)? == 1;
+                self.seen.lock().unwrap().push((record.clone(), stored));
+                if self.stall_after == Some(record.episode) {
+                    while !cancel.is_cancelled() {
+                        std::thread::sleep(Duration::from_millis(5));
+                    }
+                    return Ok(Some(record.clone()));
+                }
+            }
+            RunEvent::Checkpoint(c) => {
+                self.checkpoints.fetch_add(1, Ordering::SeqCst);
+                let kind = serde_json::to_value(c.kind)?;
+                if probe.checkpoint_rows(kind.as_str().unwrap_or(""), c.episode)? != 1 {
+                    self.missing_checkpoints.fetch_add(1, Ordering::SeqCst);
+                }
+            }
+            RunEvent::Evaluation(_) => {}
         }
+        Ok(None)
     }
 }
 
@@ -95,13 +127,26 @@ impl Probe {
         })
     }
 
-    fn count(&self, query: &str, episode: u64) -> anyhow::Result<i64> {
-        let sql = sqlx::AssertSqlSafe(query.to_string());
+    /// Rows stored for episode `n` of the job.
+    fn episode_rows(&self, n: u64) -> anyhow::Result<i64> {
         Ok(self.runtime.block_on(
-            sqlx::query_scalar(sql)
+            sqlx::query_scalar("SELECT COUNT(*) FROM episodes WHERE job_id = ? AND episode = ?")
                 .bind(&self.job_id)
-                .bind(episode as i64)
+                .bind(n as i64)
                 .fetch_one(&self.pool),
+        )?)
+    }
+
+    /// Rows stored for the job's `kind` checkpoint written after `episode` episodes.
+    fn checkpoint_rows(&self, kind: &str, episode: u64) -> anyhow::Result<i64> {
+        Ok(self.runtime.block_on(
+            sqlx::query_scalar(
+                "SELECT COUNT(*) FROM checkpoints WHERE job_id = ? AND kind = ? AND episode = ?",
+            )
+            .bind(&self.job_id)
+            .bind(kind)
+            .bind(episode as i64)
+            .fetch_one(&self.pool),
         )?)
     }
 }
@@ -110,98 +155,102 @@ impl JobRunner for ProbingRunner {
     fn train(
         &self,
         request: &TrainRequest,
-        observer: &mut dyn RunObserver,
+        observer: &mut dyn run::RunObserver,
         cancel: &CancelToken,
     ) -> anyhow::Result<TrainOutcome> {
         std::fs::create_dir_all(&request.out_dir)?;
         let probe = Probe::open(&request.out_dir)?;
-        let latest = request.out_dir.join("latest.safetensors");
-        let mut next: u64 = match std::fs::read_to_string(&latest) {
-            Ok(text) => text.parse()?,
-            Err(_) => 0,
+        let mut stalled: Option<EpisodeRecord> = None;
+        let mut probing = |event: &RunEvent| -> anyhow::Result<()> {
+            observer.on_event(event)?;
+            stalled = self.probe(&probe, event, cancel)?;
+            // An error ends `run::train` at once, before the checkpoint that would follow.
+            anyhow::ensure!(stalled.is_none(), "stopped inside the window");
+            Ok(())
         };
-        let total = request.hyperparameters.run.episodes;
-        while next < total {
-            observer.on_event(&RunEvent::Episode(self.record(next)))?;
-            let stored = probe.count(
-                "SELECT COUNT(*) FROM episodes WHERE job_id = ? AND episode = ?",
-                next,
-            )? == 1;
-            self.seen.lock().unwrap().push((next, stored));
-            if self.stall_after == Some(next) {
-                while !cancel.is_cancelled() {
-                    std::thread::sleep(Duration::from_millis(5));
-                }
-                // Stopped inside the window: the episode is stored, its checkpoint is not.
-                return Ok(TrainOutcome {
-                    episodes_done: next,
-                    global_step: 40 * next,
-                    cancelled: true,
-                });
-            }
-            next += 1;
-            std::fs::write(&latest, next.to_string())?;
-            observer.on_event(&RunEvent::Checkpoint(CheckpointRecord {
-                kind: CheckpointKind::Latest,
-                episode: next,
-                global_step: 40 * next,
-                path: latest.clone(),
-                eval_mean_return: None,
-            }))?;
-            let recorded = probe.count(
-                "SELECT COUNT(*) FROM checkpoints WHERE job_id = ? AND episode = ?",
-                next,
-            )?;
-            if recorded != 1 {
-                self.missing_checkpoints.fetch_add(1, Ordering::SeqCst);
-            }
+        let result = run::train(request, &mut probing, cancel);
+        match stalled {
+            // Stopped inside the window: the episode is stored, its checkpoint is not, as a
+            // kill -9 there would leave it. The job goes back to the queue like a shutdown.
+            Some(record) => Ok(TrainOutcome {
+                episodes_done: record.episode,
+                global_step: record.global_step - record.steps,
+                cancelled: true,
+            }),
+            None => result,
         }
-        Ok(TrainOutcome {
-            episodes_done: next,
-            global_step: 40 * next,
-            cancelled: false,
-        })
     }
 
     fn evaluate(
         &self,
         _request: &EvalRequest,
-        _observer: &mut dyn RunObserver,
+        _observer: &mut dyn run::RunObserver,
         _cancel: &CancelToken,
     ) -> anyhow::Result<EvalOutcome> {
         anyhow::bail!("this runner only trains")
     }
 }
 
+/// The wall times stored for a job's episodes, in episode order, read exactly from SQLite.
+async fn stored_wall_times(app: &TestApp, id: &str) -> Vec<f64> {
+    let url = format!("sqlite://{}", app.dir.path().join("kerb.db").display());
+    let pool = sqlx::SqlitePool::connect(&url).await.expect("db");
+    let rows =
+        sqlx::query_scalar("SELECT wall_time_s FROM episodes WHERE job_id = ? ORDER BY episode")
+            .bind(id)
+            .fetch_all(&pool)
+            .await
+            .expect("episodes");
+    pool.close().await;
+    rows
+}
+
+/// Episodes done according to a checkpoint file's own metadata.
+fn checkpoint_episode(path: &Path) -> String {
+    let (_, metadata) = DdqnAgent::load(path).expect("a readable checkpoint");
+    metadata[run::train::meta::EPISODE].clone()
+}
+
 #[tokio::test]
 async fn events_are_committed_before_on_event_returns() {
-    let runner = ProbingRunner::new(None, 0.0);
+    let runner = ProbingRunner::new(None);
     let app = spawn_app_with(Options {
         runner: runner.clone(),
         ..Options::default()
     })
     .await;
-    let id = app.submit(&json!({"kind": "train", "episodes": 6})).await["id"]
+    let id = app.submit(&short_train(6, 0)).await["id"]
         .as_str()
         .unwrap()
         .to_string();
     let job = app.wait_for(&id, &["succeeded", "failed"], WAIT).await;
     assert_eq!(job["status"], "succeeded", "{job}");
-    let seen = runner.seen.lock().unwrap().clone();
+    let seen: Vec<(u64, bool)> = runner
+        .seen
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(record, stored)| (record.episode, *stored))
+        .collect();
     assert_eq!(seen, (0..6).map(|n| (n, true)).collect::<Vec<_>>());
+    assert_eq!(
+        runner.checkpoints.load(Ordering::SeqCst),
+        6,
+        "a latest per episode"
+    );
     assert_eq!(runner.missing_checkpoints.load(Ordering::SeqCst), 0);
     app.stop().await;
 }
 
 #[tokio::test]
 async fn an_episode_replayed_after_a_crash_replaces_its_row() {
-    let first = ProbingRunner::new(Some(2), 0.0);
+    let first = ProbingRunner::new(Some(2));
     let app = spawn_app_with(Options {
         runner: first.clone(),
         ..Options::default()
     })
     .await;
-    let id = app.submit(&json!({"kind": "train", "episodes": 5})).await["id"]
+    let id = app.submit(&short_train(5, 0)).await["id"]
         .as_str()
         .unwrap()
         .to_string();
@@ -209,13 +258,11 @@ async fn an_episode_replayed_after_a_crash_replaces_its_row() {
     // Episode 2 is committed but the checkpoint still says 2 episodes are done: the state a
     // kill -9 between the commit and the checkpoint leaves behind.
     let dir = app.stop().await;
-    assert_eq!(
-        std::fs::read_to_string(dir.path().join("jobs").join(&id).join("latest.safetensors"))
-            .unwrap(),
-        "2"
-    );
+    let latest: PathBuf = run::train::latest_checkpoint(&dir.path().join("jobs").join(&id));
+    assert_eq!(checkpoint_episode(&latest), "2");
+    assert_eq!(first.episodes_seen(), [0, 1, 2]);
 
-    let second = ProbingRunner::new(None, 100.0);
+    let second = ProbingRunner::new(None);
     let again = spawn_app_with(Options {
         runner: second.clone(),
         data_dir: Some(dir),
@@ -224,26 +271,25 @@ async fn an_episode_replayed_after_a_crash_replaces_its_row() {
     .await;
     let job = again.wait_for(&id, &["succeeded", "failed"], WAIT).await;
     assert_eq!(job["status"], "succeeded", "{job}");
-    let replayed: Vec<u64> = second.seen.lock().unwrap().iter().map(|s| s.0).collect();
-    assert_eq!(replayed, [2, 3, 4], "the resumed run plays episode 2 again");
-    assert_eq!(again.stored_episodes(&id).await, [0, 1, 2, 3, 4]);
-    let episodes: serde_json::Value = again
-        .get(&format!("/v1/jobs/{id}/episodes"))
-        .await
-        .json()
-        .await
-        .unwrap();
-    let returns: Vec<f64> = episodes["episodes"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|e| e["episodic_return"].as_f64().unwrap())
-        .collect();
     assert_eq!(
-        returns,
-        [0.0, 1.0, 102.0, 103.0, 104.0],
+        second.episodes_seen(),
+        [2, 3, 4],
+        "the resumed run plays episode 2 again"
+    );
+    assert_eq!(again.stored_episodes(&id).await, [0, 1, 2, 3, 4]);
+    let (played_first, replayed) = (first.wall_times_seen(), second.wall_times_seen());
+    assert_ne!(
+        played_first[2], replayed[0],
+        "two plays of episode 2 told apart"
+    );
+    let mut expected = played_first[..2].to_vec();
+    expected.extend(&replayed);
+    assert_eq!(
+        stored_wall_times(&again, &id).await,
+        expected,
         "the replay's values win"
     );
     assert_eq!(job["progress"]["episodes_done"], 5);
+    assert_eq!(checkpoint_episode(&latest), "5");
     again.stop().await;
 }

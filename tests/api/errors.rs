@@ -1,7 +1,7 @@
 //! Every refusal answers with the JSON error shape, the right status and code, and stores
 //! nothing.
 
-use crate::helpers::{Options, ScriptedRunner, TestApp, assert_error, spawn_app, spawn_app_with};
+use crate::helpers::{Options, TestApp, assert_error, short_train, spawn_app, spawn_app_with};
 use serde_json::{Value, json};
 use std::time::Duration;
 
@@ -182,19 +182,13 @@ async fn bad_queries_are_400() {
 
 #[tokio::test]
 async fn wrong_states_are_409_and_change_nothing() {
-    let runner = ScriptedRunner::new(Duration::from_millis(200));
-    let app = spawn_app_with(Options {
-        runner,
-        ..Options::default()
-    })
-    .await;
-    let blocker = app.submit(&json!({"kind": "train", "episodes": 50})).await;
+    let app = spawn_app().await;
+    // Runs until cancelled at the end, keeping the second job queued meanwhile.
+    let blocker = app.submit(&short_train(100_000, 0)).await;
     let blocker_id = blocker["id"].as_str().unwrap();
-    app.wait_for(blocker_id, &["running"], Duration::from_secs(5))
+    app.wait_for(blocker_id, &["running"], Duration::from_secs(30))
         .await;
-    let queued = app
-        .submit(&json!({"kind": "train", "episodes": 2, "seed": 2}))
-        .await;
+    let queued = app.submit(&short_train(2, 2)).await;
     let id = queued["id"].as_str().unwrap();
 
     assert_error(
@@ -238,24 +232,22 @@ async fn wrong_states_are_409_and_change_nothing() {
         2,
         "no job was added by a refused request"
     );
-    app.post(&format!("/v1/jobs/{blocker_id}/cancel")).await;
+    app.cancel(blocker_id).await;
     app.stop().await;
 }
 
 #[tokio::test]
 async fn submission_ids_are_idempotent() {
-    let app = spawn_app_with(Options {
-        runner: ScriptedRunner::new(Duration::from_millis(1)),
-        ..Options::default()
-    })
-    .await;
-    let body = json!({"kind": "train", "episodes": 1, "submission_id": "abc"});
+    let app = spawn_app().await;
+    let mut body = short_train(1, 0);
+    body["submission_id"] = json!("abc");
     let first = app.submit(&body).await;
     let again = app.post_job(&body).await;
     assert_eq!(again.status(), 200);
     let again: Value = again.json().await.unwrap();
     assert_eq!(again["id"], first["id"]);
-    let different = json!({"kind": "train", "episodes": 2, "submission_id": "abc"});
+    let mut different = body.clone();
+    different["episodes"] = json!(2);
     let error = assert_error(app.post_job(&different).await, 409, "submission_conflict").await;
     assert_eq!(error["error"]["field"], "submission_id");
     assert_eq!(app.rows().await[0], 1);

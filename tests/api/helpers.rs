@@ -1,15 +1,9 @@
 //! `spawn_app()` and friends: a fresh data directory, database and port per test.
 
-use kerb::run::{
-    CancelToken, CheckpointKind, CheckpointRecord, EpisodeRecord, EvalOutcome, EvalRequest,
-    ReturnSummary, RunEvent, RunObserver, TrainOutcome, TrainRequest,
-};
 use kerb::service::config::ServiceConfig;
 use kerb::service::{Application, JobRunner};
 use serde_json::{Value, json};
-use std::path::PathBuf;
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::{Arc, Mutex, Once};
+use std::sync::{Arc, Once};
 use std::time::{Duration, Instant};
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
@@ -39,9 +33,26 @@ fn init_logging() {
     });
 }
 
+/// A short real training job for the scheduler's tests: the seed preset on 30-frame
+/// episodes (10 decisions), learning from the 8th decision on batches of 4, only the
+/// `latest` checkpoint (the preset's interval is 100) and no periodic evaluation. An episode
+/// takes milliseconds, so a test that must act on a running job gives it many episodes and
+/// cancels it rather than waiting for a fixed time.
+pub fn short_train(episodes: u64, seed: u64) -> Value {
+    json!({
+        "kind": "train",
+        "preset": "seed",
+        "seed": seed,
+        "episodes": episodes,
+        "hyperparameters": {
+            "max_episode_steps": 30, "batch_size": 4, "buffer_size": 200, "learning_starts": 8
+        }
+    })
+}
+
 /// How a test app differs from the defaults.
 pub struct Options {
-    /// The job runner (the real RL core unless a test needs scripted timing).
+    /// The job runner: the real RL core, or a probe wrapped around it.
     pub runner: Arc<dyn JobRunner>,
     /// Concurrency limit.
     pub max_jobs: usize,
@@ -210,6 +221,28 @@ impl TestApp {
         out
     }
 
+    /// When the job was first claimed and when it settled (stored timestamps, millisecond
+    /// UTC text, so text order is time order). The slot is freed only after `finished_at`
+    /// is written, so these spans cover each job's time in a slot.
+    pub async fn span(&self, id: &str) -> (String, String) {
+        let job = self.job(id).await;
+        let at = |key: &str| {
+            job[key]
+                .as_str()
+                .unwrap_or_else(|| panic!("no {key}: {job}"))
+                .to_string()
+        };
+        (at("started_at"), at("finished_at"))
+    }
+
+    /// Cancels a job and waits until it is settled as cancelled.
+    pub async fn cancel(&self, id: &str) -> Value {
+        let response = self.post(&format!("/v1/jobs/{id}/cancel")).await;
+        assert_eq!(response.status(), 200, "cancel refused");
+        self.wait_for(id, &["cancelled"], Duration::from_secs(30))
+            .await
+    }
+
     /// Episode numbers stored for a job, straight from the database.
     pub async fn stored_episodes(&self, id: &str) -> Vec<i64> {
         let url = format!("sqlite://{}", self.dir.path().join("kerb.db").display());
@@ -243,119 +276,4 @@ pub async fn assert_error(response: reqwest::Response, status: u16, code: &str) 
     assert_eq!(body["error"]["code"], code, "{body}");
     assert!(body["error"]["message"].is_string(), "{body}");
     body
-}
-
-/// A stand-in for the RL core with exact timing, for the scheduler's own mechanics
-/// (concurrency, ordering, cancel, restart). It behaves like the real runner's contract: one
-/// event per episode, a `latest` checkpoint after each, resume from that checkpoint, and a
-/// final checkpoint when cancelled.
-pub struct ScriptedRunner {
-    /// Time per episode.
-    pub episode_time: Duration,
-    running: AtomicUsize,
-    /// Most runs seen at once.
-    pub peak: AtomicUsize,
-    /// Run seeds in the order runs started.
-    pub started: Mutex<Vec<u64>>,
-}
-
-impl ScriptedRunner {
-    pub fn new(episode_time: Duration) -> Arc<Self> {
-        Arc::new(ScriptedRunner {
-            episode_time,
-            running: AtomicUsize::new(0),
-            peak: AtomicUsize::new(0),
-            started: Mutex::new(Vec::new()),
-        })
-    }
-
-    fn episode(n: u64) -> EpisodeRecord {
-        EpisodeRecord {
-            episode: n,
-            seed: n,
-            steps: 50,
-            decisions: 13,
-            episodic_return: n as f64 * 1.5 - 2.0,
-            clipped_return: None,
-            tiles_visited: n,
-            total_tiles: 280,
-            exploration_rate: 1.0 / (n + 1) as f64,
-            td_loss: Some(0.25),
-            q_values: None,
-            global_step: 50 * (n + 1),
-            wall_time_s: 0.01,
-            end_reason: "truncated".into(),
-        }
-    }
-
-    fn checkpoint(
-        path: PathBuf,
-        episode: u64,
-        observer: &mut dyn RunObserver,
-    ) -> anyhow::Result<()> {
-        std::fs::write(&path, episode.to_string())?;
-        observer.on_event(&RunEvent::Checkpoint(CheckpointRecord {
-            kind: CheckpointKind::Latest,
-            episode,
-            global_step: 50 * episode,
-            path,
-            eval_mean_return: None,
-        }))
-    }
-}
-
-impl JobRunner for ScriptedRunner {
-    fn train(
-        &self,
-        request: &TrainRequest,
-        observer: &mut dyn RunObserver,
-        cancel: &CancelToken,
-    ) -> anyhow::Result<TrainOutcome> {
-        let now = self.running.fetch_add(1, Ordering::SeqCst) + 1;
-        self.peak.fetch_max(now, Ordering::SeqCst);
-        self.started.lock().unwrap().push(request.seed);
-        std::fs::create_dir_all(&request.out_dir)?;
-        let latest = request.out_dir.join("latest.safetensors");
-        let mut next: u64 = match std::fs::read_to_string(&latest) {
-            Ok(text) if request.resume => text.parse()?,
-            _ => 0,
-        };
-        let total = request.hyperparameters.run.episodes;
-        let mut cancelled = false;
-        while next < total {
-            if cancel.is_cancelled() {
-                cancelled = true;
-                break;
-            }
-            std::thread::sleep(self.episode_time);
-            observer.on_event(&RunEvent::Episode(Self::episode(next)))?;
-            next += 1;
-            Self::checkpoint(latest.clone(), next, observer)?;
-        }
-        self.running.fetch_sub(1, Ordering::SeqCst);
-        Ok(TrainOutcome {
-            episodes_done: next,
-            global_step: 50 * next,
-            cancelled,
-        })
-    }
-
-    fn evaluate(
-        &self,
-        request: &EvalRequest,
-        observer: &mut dyn RunObserver,
-        _cancel: &CancelToken,
-    ) -> anyhow::Result<EvalOutcome> {
-        anyhow::ensure!(request.checkpoint.exists(), "checkpoint missing");
-        let episodes: Vec<EpisodeRecord> = (0..request.episodes).map(Self::episode).collect();
-        for episode in &episodes {
-            observer.on_event(&RunEvent::Episode(episode.clone()))?;
-        }
-        let returns: Vec<f64> = episodes.iter().map(|e| e.episodic_return).collect();
-        Ok(EvalOutcome {
-            summary: ReturnSummary::of(&returns),
-            cancelled: false,
-            trained_episodes: None,
-        })
-    }
 }

@@ -1,142 +1,169 @@
-//! The scheduler's mechanics with a scripted runner of exact timing: concurrency limit,
-//! priority order, cancel and resume, graceful restart, SSE, pagination and exports.
+//! The scheduler's mechanics with the real runner on short real jobs: concurrency limit,
+//! priority order, cancel and resume, graceful restart, SSE, pagination and exports. What a
+//! scripted runner used to count (runs at once, start order) is read from the jobs' stored
+//! claim and settle times instead.
 
-use crate::helpers::{Options, ScriptedRunner, assert_error, spawn_app_with};
+use crate::helpers::{Options, TestApp, assert_error, short_train, spawn_app, spawn_app_with};
 use serde_json::{Value, json};
 use std::sync::Arc;
-use std::sync::atomic::Ordering;
 use std::time::Duration;
 
-const WAIT: Duration = Duration::from_secs(15);
+const WAIT: Duration = Duration::from_secs(60);
 
-fn train(episodes: u64, seed: u64) -> Value {
-    json!({"kind": "train", "episodes": episodes, "seed": seed})
+/// Long enough that a test acts on the job while it runs, then cancels it.
+const LONG: u64 = 100_000;
+
+async fn submit_train(app: &TestApp, episodes: u64, seed: u64) -> String {
+    app.submit(&short_train(episodes, seed)).await["id"]
+        .as_str()
+        .unwrap()
+        .to_string()
+}
+
+/// The most spans open at one instant. At equal timestamps an end counts before a start:
+/// a slot freed and refilled within one millisecond was never held twice.
+fn peak_overlap(spans: &[(String, String)]) -> usize {
+    let mut edges: Vec<(&str, i32)> = spans
+        .iter()
+        .flat_map(|(start, end)| [(start.as_str(), 1), (end.as_str(), -1)])
+        .collect();
+    edges.sort();
+    let mut open = 0;
+    let mut peak = 0;
+    for (_, step) in edges {
+        open += step;
+        peak = peak.max(open);
+    }
+    peak as usize
+}
+
+#[test]
+fn peak_overlap_counts_open_spans() {
+    let span = |a: &str, b: &str| (a.to_string(), b.to_string());
+    assert_eq!(peak_overlap(&[span("1", "3"), span("3", "5")]), 1);
+    assert_eq!(
+        peak_overlap(&[span("1", "4"), span("2", "5"), span("3", "6")]),
+        3
+    );
+    assert_eq!(
+        peak_overlap(&[span("1", "4"), span("2", "3"), span("4", "6")]),
+        2
+    );
 }
 
 #[tokio::test]
 async fn the_concurrency_limit_holds() {
-    let runner = ScriptedRunner::new(Duration::from_millis(40));
     let app = spawn_app_with(Options {
-        runner: runner.clone(),
         max_jobs: 2,
         ..Options::default()
     })
     .await;
     let mut ids = Vec::new();
     for seed in 0..5 {
-        ids.push(
-            app.submit(&train(3, seed)).await["id"]
-                .as_str()
-                .unwrap()
-                .to_string(),
-        );
+        ids.push(submit_train(&app, 3, seed).await);
     }
+    let mut spans = Vec::new();
     for id in &ids {
-        let job = app.wait_for(id, &["succeeded"], WAIT).await;
+        let job = app.wait_for(id, &["succeeded", "failed"], WAIT).await;
+        assert_eq!(job["status"], "succeeded", "{job}");
         assert_eq!(job["progress"]["episodes_done"], 3);
+        assert_eq!(job["attempts"], 1);
+        spans.push(app.span(id).await);
     }
     assert_eq!(
-        runner.peak.load(Ordering::SeqCst),
+        peak_overlap(&spans),
         2,
-        "two at once, never more"
+        "two at once, never more: {spans:?}"
     );
     app.stop().await;
 }
 
 #[tokio::test]
 async fn higher_priority_runs_first_then_fifo() {
-    let runner = ScriptedRunner::new(Duration::from_millis(100));
-    let app = spawn_app_with(Options {
-        runner: runner.clone(),
-        ..Options::default()
-    })
-    .await;
-    let blocker = app.submit(&train(2, 100)).await;
-    app.wait_for(blocker["id"].as_str().unwrap(), &["running"], WAIT)
-        .await;
+    let app = spawn_app().await;
+    let blocker = submit_train(&app, LONG, 100).await;
+    app.wait_for(&blocker, &["running"], WAIT).await;
     let mut ids = Vec::new();
     for (seed, priority) in [(1, 0), (2, 0), (3, 5)] {
-        let body = json!({"kind": "train", "episodes": 1, "seed": seed, "priority": priority});
+        let mut body = short_train(1, seed);
+        body["priority"] = json!(priority);
         ids.push(app.submit(&body).await["id"].as_str().unwrap().to_string());
     }
-    for id in &ids {
+    app.cancel(&blocker).await;
+    let mut claimed = Vec::new();
+    for (id, seed) in ids.iter().zip([1, 2, 3]) {
         app.wait_for(id, &["succeeded"], WAIT).await;
+        claimed.push((app.span(id).await.0, seed));
     }
-    assert_eq!(*runner.started.lock().unwrap(), [100, 3, 1, 2]);
+    claimed.sort();
+    let order: Vec<i32> = claimed.iter().map(|c| c.1).collect();
+    assert_eq!(order, [3, 1, 2], "claim times: {claimed:?}");
+    assert!(app.span(&blocker).await.1 <= claimed[0].0, "one at a time");
     app.stop().await;
 }
 
 #[tokio::test]
 async fn cancel_then_resume_continues_from_the_checkpoint() {
-    let app = spawn_app_with(Options {
-        runner: ScriptedRunner::new(Duration::from_millis(60)),
-        ..Options::default()
-    })
-    .await;
-    let id = app.submit(&train(8, 0)).await["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let app = spawn_app().await;
+    let total = 12;
+    let id = submit_train(&app, total, 0).await;
     app.wait_for_episodes(&id, 2, WAIT).await;
-    assert_eq!(
-        app.post(&format!("/v1/jobs/{id}/cancel")).await.status(),
-        200
-    );
-    let cancelled = app.wait_for(&id, &["cancelled"], WAIT).await;
+    let cancelled = app.cancel(&id).await;
     let done = cancelled["progress"]["episodes_done"].as_i64().unwrap();
-    assert!((2..8).contains(&done), "stopped early: {done}");
+    assert!((2..total as i64).contains(&done), "stopped early: {done}");
+    assert_eq!(
+        app.stored_episodes(&id).await,
+        (0..done).collect::<Vec<_>>()
+    );
     assert_eq!(
         app.post(&format!("/v1/jobs/{id}/resume")).await.status(),
         200
     );
-    let finished = app.wait_for(&id, &["succeeded"], WAIT).await;
+    let finished = app.wait_for(&id, &["succeeded", "failed"], WAIT).await;
+    assert_eq!(finished["status"], "succeeded", "{finished}");
     assert_eq!(finished["attempts"], 2);
-    assert_eq!(app.stored_episodes(&id).await, (0..8).collect::<Vec<i64>>());
+    assert_eq!(
+        app.stored_episodes(&id).await,
+        (0..total as i64).collect::<Vec<i64>>()
+    );
     app.stop().await;
 }
 
 #[tokio::test]
 async fn a_graceful_restart_requeues_and_resumes_without_duplicates() {
-    let runner = ScriptedRunner::new(Duration::from_millis(60));
-    let app = spawn_app_with(Options {
-        runner: runner.clone(),
-        ..Options::default()
-    })
-    .await;
-    let id = app.submit(&train(10, 0)).await["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let app = spawn_app().await;
+    let total = 12;
+    let id = submit_train(&app, total, 0).await;
     app.wait_for_episodes(&id, 2, WAIT).await;
     let dir = app.stop().await;
 
     let again = spawn_app_with(Options {
-        runner: ScriptedRunner::new(Duration::from_millis(20)),
         data_dir: Some(Arc::clone(&dir)),
         ..Options::default()
     })
     .await;
-    let job = again.wait_for(&id, &["succeeded"], WAIT).await;
+    let stopped_at = again.stored_episodes(&id).await.len() as i64;
+    assert!(
+        (2..total as i64).contains(&stopped_at),
+        "stopped early: {stopped_at}"
+    );
+    let job = again.wait_for(&id, &["succeeded", "failed"], WAIT).await;
+    assert_eq!(job["status"], "succeeded", "{job}");
     assert_eq!(job["attempts"], 2, "claimed again after the restart");
     assert_eq!(
         again.stored_episodes(&id).await,
-        (0..10).collect::<Vec<i64>>()
+        (0..total as i64).collect::<Vec<i64>>()
     );
     again.stop().await;
 }
 
 #[tokio::test]
 async fn events_stream_until_the_job_finishes() {
-    let app = spawn_app_with(Options {
-        runner: ScriptedRunner::new(Duration::from_millis(30)),
-        ..Options::default()
-    })
-    .await;
-    let blocker = app.submit(&train(3, 9)).await;
-    let id = app.submit(&train(2, 0)).await["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let app = spawn_app().await;
+    // The blocker keeps the job queued until the stream is open, so it sees every event.
+    let blocker = submit_train(&app, LONG, 9).await;
+    app.wait_for(&blocker, &["running"], WAIT).await;
+    let id = submit_train(&app, 2, 0).await;
     let response = app.get(&format!("/v1/jobs/{id}/events")).await;
     assert_eq!(response.status(), 200);
     assert!(
@@ -145,6 +172,7 @@ async fn events_stream_until_the_job_finishes() {
             .unwrap()
             .starts_with("text/event-stream")
     );
+    app.cancel(&blocker).await;
     let mut body = String::new();
     let mut response = response;
     let read = tokio::time::timeout(WAIT, async {
@@ -163,31 +191,25 @@ async fn events_stream_until_the_job_finishes() {
         2,
         "{body}"
     );
+    // One `latest` checkpoint per episode: the preset's periodic interval is 100.
     assert_eq!(
         names.iter().filter(|n| **n == "checkpoint").count(),
         2,
         "{body}"
     );
-    assert!(body.contains("\"status\":\"running\""));
+    assert!(body.contains("\"status\":\"queued\""), "{body}");
+    assert!(body.contains("\"status\":\"running\""), "{body}");
     assert!(
         body.trim_end().ends_with("\"status\":\"succeeded\"}"),
         "{body}"
     );
-    let _ = blocker;
     app.stop().await;
 }
 
 #[tokio::test]
 async fn sse_streams_end_on_shutdown() {
-    let app = spawn_app_with(Options {
-        runner: ScriptedRunner::new(Duration::from_millis(100)),
-        ..Options::default()
-    })
-    .await;
-    let id = app.submit(&train(1000, 0)).await["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let app = spawn_app().await;
+    let id = submit_train(&app, LONG, 0).await;
     let mut response = app.get(&format!("/v1/jobs/{id}/events")).await;
     let reader = tokio::spawn(async move { while let Ok(Some(_)) = response.chunk().await {} });
     app.wait_for_episodes(&id, 1, WAIT).await;
@@ -201,19 +223,10 @@ async fn sse_streams_end_on_shutdown() {
 
 #[tokio::test]
 async fn pages_cover_every_job_once() {
-    let app = spawn_app_with(Options {
-        runner: ScriptedRunner::new(Duration::from_millis(1)),
-        ..Options::default()
-    })
-    .await;
+    let app = spawn_app().await;
     let mut ids = Vec::new();
     for seed in 0..5 {
-        ids.push(
-            app.submit(&train(1, seed)).await["id"]
-                .as_str()
-                .unwrap()
-                .to_string(),
-        );
+        ids.push(submit_train(&app, 1, seed).await);
     }
     let mut seen = Vec::new();
     let mut cursor: Option<String> = None;
@@ -250,16 +263,21 @@ async fn pages_cover_every_job_once() {
 
 #[tokio::test]
 async fn exports_delete_and_metrics() {
-    let app = spawn_app_with(Options {
-        runner: ScriptedRunner::new(Duration::from_millis(1)),
-        ..Options::default()
-    })
-    .await;
-    let id = app.submit(&train(3, 0)).await["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let app = spawn_app().await;
+    let id = submit_train(&app, 3, 0).await;
     app.wait_for(&id, &["succeeded"], WAIT).await;
+    let episodes: Value = app
+        .get(&format!("/v1/jobs/{id}/episodes"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    let best = episodes["episodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["episodic_return"].as_f64().unwrap())
+        .fold(f64::NEG_INFINITY, f64::max);
 
     let csv = app.get("/v1/jobs.csv").await.text().await.unwrap();
     let mut lines = csv.lines();
@@ -268,13 +286,12 @@ async fn exports_delete_and_metrics() {
     let row: Vec<&str> = lines.next().unwrap().split(',').collect();
     assert_eq!(row.len(), header.len());
     let at = |name: &str| row[header.iter().position(|h| *h == name).unwrap()];
-    assert_eq!(
-        (at("id"), at("status"), at("best_return")),
-        (id.as_str(), "succeeded", "1.0")
-    );
+    assert_eq!((at("id"), at("status")), (id.as_str(), "succeeded"));
+    assert_eq!(at("best_return").parse::<f64>().unwrap(), best);
+    assert_eq!(at("max_episode_steps"), "30", "hyperparameter columns");
 
-    let eval =
-        json!({"kind": "eval", "episodes": 2, "checkpoint": {"job_id": id, "which": "latest"}});
+    let eval = json!({"kind": "eval", "episodes": 2, "hyperparameters": {"max_episode_steps": 30},
+                      "checkpoint": {"job_id": id, "which": "latest"}});
     let eval_id = app.submit(&eval).await["id"].as_str().unwrap().to_string();
     app.wait_for(&eval_id, &["succeeded"], WAIT).await;
     assert_eq!(app.rows().await[3], 1, "the eval job's summary is stored");
@@ -306,7 +323,7 @@ async fn exports_delete_and_metrics() {
 
 #[tokio::test]
 async fn readiness_and_health() {
-    let app = spawn_app_with(Options::default()).await;
+    let app = spawn_app().await;
     assert_eq!(app.get("/healthz").await.status(), 200);
     let ready: Value = app.get("/readyz").await.json().await.unwrap();
     assert_eq!(ready["status"], "ready");
