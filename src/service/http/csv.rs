@@ -1,5 +1,5 @@
-//! CSV output: field order taken from the record type itself, values from its JSON form, so
-//! CSV columns and JSON keys cannot drift apart.
+//! CSV output. Field order is taken from the record type itself (the same serde field names
+//! JSON uses), so CSV columns and JSON keys cannot drift apart.
 
 use serde::de::{self, Deserialize, Deserializer, Visitor};
 use serde::forward_to_deserialize_any;
@@ -65,21 +65,25 @@ pub fn push_row<'a>(out: &mut String, cells: impl IntoIterator<Item = &'a str>) 
 }
 
 /// CSV of records whose type has a plain struct layout: a header of its field names, then
-/// one row per record.
-pub fn records<T: serde::Serialize + for<'de> Deserialize<'de>>(rows: &[T]) -> String {
-    let fields = struct_fields::<T>();
-    let mut out = String::new();
-    push_row(&mut out, fields.iter().copied());
+/// one row per record, serialised straight from the typed rows by `csv::Writer` (no JSON
+/// detour: that costs an allocated `Value` tree per row). Cells hold the JSON form's values:
+/// floats as the shortest text that round-trips (the spelling of a large exponent differs:
+/// `1e21` here, `1e+21` in JSON), `None` empty, quoting as needed. A non-finite float, which
+/// JSON writes as `null`, comes out as `inf`/`NaN` (SQLite keeps no NaN, so only an infinity
+/// can come back from the store).
+pub fn records<T: serde::Serialize + for<'de> Deserialize<'de>>(
+    rows: &[T],
+) -> Result<Vec<u8>, ::csv::Error> {
+    // The header is written from the type, not from the first row, so an empty table
+    // still names its columns.
+    let mut writer = ::csv::WriterBuilder::new()
+        .has_headers(false)
+        .from_writer(Vec::with_capacity(128 * (rows.len() + 1)));
+    writer.write_record(struct_fields::<T>())?;
     for row in rows {
-        let value = serde_json::to_value(row).unwrap_or(Value::Null);
-        let cells: Vec<String> = fields
-            .iter()
-            .map(|f| cell(value.get(*f).unwrap_or(&Value::Null)))
-            .collect();
-        out.push_str(&cells.join(","));
-        out.push('\n');
+        writer.serialize(row)?;
     }
-    out
+    writer.into_inner().map_err(|e| e.into_error().into())
 }
 
 #[cfg(test)]
@@ -106,11 +110,85 @@ mod tests {
         assert_eq!(cell(&Value::from(1.5)), "1.5");
     }
 
+    /// The JSON-cell rendering the typed writer replaced: a header, then each row's JSON
+    /// values as cells.
+    fn via_json<T: serde::Serialize + for<'de> Deserialize<'de>>(rows: &[T]) -> String {
+        let fields = struct_fields::<T>();
+        let mut out = String::new();
+        push_row(&mut out, fields.iter().copied());
+        for row in rows {
+            let value = serde_json::to_value(row).unwrap();
+            let cells: Vec<String> = fields.iter().map(|f| cell(&value[*f])).collect();
+            out.push_str(&cells.join(","));
+            out.push('\n');
+        }
+        out
+    }
+
+    #[test]
+    fn episode_rows_match_their_json_values() {
+        let record = |n: u64, end_reason: &str, td_loss: Option<f64>| EpisodeRecord {
+            episode: n,
+            seed: u64::MAX - n,
+            steps: 1000,
+            decisions: 250,
+            episodic_return: -0.1 * n as f64 + 1e-17,
+            clipped_return: None,
+            tiles_visited: 3,
+            total_tiles: 280,
+            exploration_rate: 1.0 / 3.0,
+            td_loss,
+            q_values: Some(1e21),
+            global_step: 1000 * (n + 1),
+            wall_time_s: 0.000123,
+            end_reason: end_reason.into(),
+        };
+        let rows = [
+            record(0, "truncated", Some(0.5)),
+            record(1, "odd, \"quoted\"\nreason", None),
+            record(2, "", Some(-0.0)),
+        ];
+        let (typed, json) = (
+            String::from_utf8(records(&rows).unwrap()).unwrap(),
+            via_json(&rows),
+        );
+        // Split on the record terminator only outside quotes: row 1 holds a quoted newline.
+        let cells = |text: &str| -> Vec<Vec<String>> {
+            ::csv::ReaderBuilder::new()
+                .has_headers(false)
+                .from_reader(text.as_bytes())
+                .records()
+                .map(|r| r.unwrap().iter().map(String::from).collect())
+                .collect()
+        };
+        let (typed_cells, json_cells) = (cells(&typed), cells(&json));
+        assert_eq!(typed_cells.len(), 4, "{typed}");
+        for (a, b) in typed_cells
+            .iter()
+            .flatten()
+            .zip(json_cells.iter().flatten())
+        {
+            match (a.parse::<f64>(), b.parse::<f64>()) {
+                (Ok(x), Ok(y)) => assert_eq!(x.to_bits(), y.to_bits(), "{a} vs {b}"),
+                _ => assert_eq!(a, b),
+            }
+        }
+        assert_eq!(
+            typed_cells.iter().map(Vec::len).collect::<Vec<_>>(),
+            json_cells.iter().map(Vec::len).collect::<Vec<_>>()
+        );
+        assert!(typed.contains(",1e21,"), "{typed}");
+        let empty: [EpisodeRecord; 0] = [];
+        let header = String::from_utf8(records(&empty).unwrap()).unwrap();
+        assert_eq!(header, via_json(&empty));
+        assert!(header.starts_with("episode,seed,") && header.ends_with("end_reason\n"));
+    }
+
     #[test]
     fn summary_rows() {
         let s = ReturnSummary::of(&[1.0, 3.0]).unwrap();
         assert_eq!(
-            records(&[s]),
+            String::from_utf8(records(&[s]).unwrap()).unwrap(),
             "count,max,min,mean,std,variance\n2,3.0,1.0,2.0,1.0,1.0\n"
         );
     }

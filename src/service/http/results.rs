@@ -66,8 +66,12 @@ fn format(
     })
 }
 
-fn csv_response(body: String) -> Response {
-    ([(header::CONTENT_TYPE, "text/csv; charset=utf-8")], body).into_response()
+/// A CSV table of `rows` as a response.
+fn csv_response<T: serde::Serialize + for<'de> serde::Deserialize<'de>>(
+    rows: &[T],
+) -> Result<Response, ApiError> {
+    let body = csv::records(rows).map_err(ApiError::internal)?;
+    Ok(([(header::CONTENT_TYPE, "text/csv; charset=utf-8")], body).into_response())
 }
 
 async fn episodes(
@@ -81,7 +85,7 @@ async fn episodes(
     let rows = state.store.episodes(&id).await?;
     Ok(match format {
         Format::Json => Json(json!({ "episodes": rows })).into_response(),
-        Format::Csv => csv_response(csv::records(&rows)),
+        Format::Csv => csv_response(&rows)?,
     })
 }
 
@@ -104,7 +108,7 @@ async fn summary(
         .ok_or_else(|| ApiError::invalid_state("the job has no episodes yet"))?;
     Ok(match format {
         Format::Json => Json(summary).into_response(),
-        Format::Csv => csv_response(csv::records(&[summary])),
+        Format::Csv => csv_response(&[summary])?,
     })
 }
 
