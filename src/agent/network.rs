@@ -14,6 +14,7 @@
 //!
 //! Parameters use PyTorch layouts and stable names ([`PARAM_NAMES`]); see `docs/CHECKPOINTS.md`.
 
+use super::simd;
 use crate::env::PAPER_ACTION_COUNT;
 use crate::env::rng::Pcg64;
 use candle_core::{CpuStorage, Device, Storage, Tensor};
@@ -375,10 +376,11 @@ impl QNetwork {
         for part in samples.chunks(chunk * g.state_len()) {
             let n = part.len() / g.state_len();
             let dims = Dims::new(n, g.channels, (g.height, g.width));
-            let cols = matrix(
-                im2col::<CONV1_KERNEL>(part, dims, CONV1_STRIDE),
-                g.conv1_cols(),
-            )?;
+            let cols = simd::fast(
+                #[inline(always)]
+                || im2col::<CONV1_KERNEL>(part, dims, CONV1_STRIDE),
+            );
+            let cols = matrix(cols, g.conv1_cols())?;
             let conv = cols.matmul(&kernels_t)?;
             with_slice(&conv, |c| out.extend_from_slice(c))?;
         }
@@ -394,16 +396,25 @@ impl QNetwork {
     ) -> Result<(Vec<f32>, Tail)> {
         let g = &self.geometry;
         let conv1_dims = Dims::new(batch, CONV1_FILTERS, g.conv1);
-        let (pooled1, arg1) = pool_bias_relu(conv1, conv1_dims, &self.values[1], columns);
+        let (pooled1, arg1) = simd::fast(
+            #[inline(always)]
+            || pool_bias_relu(conv1, conv1_dims, &self.values[1], columns),
+        );
 
         let pool1_dims = Dims::new(batch, CONV1_FILTERS, g.pool1);
-        let cols2 = im2col::<CONV2_KERNEL>(&pooled1, pool1_dims, 1);
+        let cols2 = simd::fast(
+            #[inline(always)]
+            || im2col::<CONV2_KERNEL>(&pooled1, pool1_dims, 1),
+        );
         let cols2 = matrix(cols2, g.conv2_cols())?;
         let conv2 = cols2.matmul(&self.weight_matrix(2)?.t()?)?;
         let conv2_dims = Dims::new(batch, CONV2_FILTERS, g.conv2);
         let bias2 = &self.values[3];
         let (flat, arg2) = with_slice(&conv2, |c| {
-            pool_bias_relu(c, conv2_dims, bias2, Columns::ALL)
+            simd::fast(
+                #[inline(always)]
+                || pool_bias_relu(c, conv2_dims, bias2, Columns::ALL),
+            )
         })?;
 
         let flat = matrix(flat, g.flat_len())?;
@@ -453,10 +464,18 @@ impl QNetwork {
 
         let d_cols2 = d_conv2.matmul(&self.weight_matrix(2)?)?;
         let pool1_dims = Dims::new(batch, CONV1_FILTERS, g.pool1);
-        let mut d_pooled1 = with_slice(&d_cols2, |d| col2im(d, pool1_dims, CONV2_KERNEL))?;
+        let mut d_pooled1 = with_slice(&d_cols2, |d| {
+            simd::fast(
+                #[inline(always)]
+                || col2im(d, pool1_dims, CONV2_KERNEL),
+            )
+        })?;
         relu_grad_in_place(&mut d_pooled1, &cache.tail.pooled1);
         let d_conv1_bias = channel_sums(&d_pooled1, pool1_dims);
-        let dw_conv1 = conv1_weight_grad(g, &cache.input, &d_pooled1, &cache.tail.arg1);
+        let dw_conv1 = simd::fast(
+            #[inline(always)]
+            || conv1_weight_grad(g, &cache.input, &d_pooled1, &cache.tail.arg1),
+        );
 
         Ok(vec![
             dw_conv1,
@@ -525,6 +544,7 @@ fn with_both(grad: &Tensor, out: &Tensor, f: fn(&[f32], &[f32]) -> Vec<f32>) -> 
 /// order of a PyTorch (out, in, kh, kw) kernel. Input is channel-first.
 /// The kernel size is a const parameter so that each row copy is a fixed-size move, not a
 /// `memcpy` call for a handful of floats.
+#[inline(always)]
 fn im2col<const K: usize>(src: &[f32], d: Dims, stride: usize) -> Vec<f32> {
     let oh = valid(d.h, K, stride);
     let ow = valid(d.w, K, stride);
@@ -549,6 +569,7 @@ fn im2col<const K: usize>(src: &[f32], d: Dims, stride: usize) -> Vec<f32> {
 }
 
 /// The adjoint of [`im2col`] (stride 1): sums patch gradients back onto the input map.
+#[inline(always)]
 fn col2im(cols: &[f32], d: Dims, kernel: usize) -> Vec<f32> {
     let oh = valid(d.h, kernel, 1);
     let ow = valid(d.w, kernel, 1);
@@ -593,6 +614,7 @@ impl Columns {
 /// position-major conv output (batch, y, x, c), then bias and ReLU. Returns the channel-first
 /// pooled map and, per pooled value, the index of the conv output it came from (the first
 /// maximum in row-major window order).
+#[inline(always)]
 fn pool_bias_relu(conv: &[f32], d: Dims, bias: &[f32], columns: Columns) -> (Vec<f32>, Vec<u32>) {
     let stride = d.channels * columns.maps;
     let (ph, pw) = (d.h / POOL, d.w / POOL);
@@ -640,6 +662,7 @@ fn pool_bias_relu(conv: &[f32], d: Dims, bias: &[f32], columns: Columns) -> (Vec
 /// `arg` holds, per pooled value, (conv position × filters + filter) as [`pool_bias_relu`]
 /// writes it. Each kernel row is accumulated as 8 lanes, the eighth being discarded, so the
 /// inner loop is one vector multiply-add.
+#[inline(always)]
 fn conv1_weight_grad(g: &Geometry, input: &[f32], d_pooled: &[f32], arg: &[u32]) -> Vec<f32> {
     const LANES: usize = 8;
     let rows_per_filter = g.channels * CONV1_KERNEL;
