@@ -217,7 +217,8 @@ struct Tail {
 #[derive(Clone, Debug)]
 pub struct QNetwork {
     geometry: Geometry,
-    input_lut: Box<[f32; 256]>,
+    /// The f32 input scale, widened: each byte is scaled in f64 and rounded once to f32.
+    input_scale: f64,
     values: Vec<Vec<f32>>,
     tensors: Vec<Tensor>,
 }
@@ -264,13 +265,9 @@ impl QNetwork {
                 });
             }
         }
-        let mut lut = Box::new([0f32; 256]);
-        for (i, slot) in lut.iter_mut().enumerate() {
-            *slot = (i as f64 * input_scale as f64) as f32;
-        }
         let mut net = QNetwork {
             geometry,
-            input_lut: lut,
+            input_scale: f64::from(input_scale),
             values,
             tensors: Vec::new(),
         };
@@ -334,7 +331,7 @@ impl QNetwork {
         states: &[u8],
         batch: usize,
     ) -> Result<(Vec<f32>, Vec<f32>)> {
-        if first.geometry != second.geometry || first.input_lut != second.input_lut {
+        if first.geometry != second.geometry || first.input_scale != second.input_scale {
             return Err(NetworkError::Mismatch);
         }
         let input = first.input_values(states, batch)?;
@@ -358,7 +355,10 @@ impl QNetwork {
         // Converting once and copying whole kernel rows is cheaper than converting each of the
         // ~5 overlapping copies im2col makes of every pixel.
         let mut input = Vec::with_capacity(expected + INPUT_PAD);
-        input.extend(states.iter().map(|&v| self.input_lut[v as usize]));
+        simd::fast(
+            #[inline(always)]
+            || scale_bytes(states, self.input_scale, &mut input),
+        );
         input.extend([0.0; INPUT_PAD]);
         Ok(input)
     }
@@ -566,6 +566,13 @@ fn im2col<const K: usize>(src: &[f32], d: Dims, stride: usize) -> Vec<f32> {
         }
     }
     out
+}
+
+/// Appends each byte times `scale`, rounded to f32. Computed rather than looked up in a table
+/// of the 256 values (the same numbers) because a conversion vectorises and a lookup does not.
+#[inline(always)]
+fn scale_bytes(bytes: &[u8], scale: f64, out: &mut Vec<f32>) {
+    out.extend(bytes.iter().map(|&v| (f64::from(v) * scale) as f32));
 }
 
 /// The adjoint of [`im2col`] (stride 1): sums patch gradients back onto the input map.
