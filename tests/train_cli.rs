@@ -119,6 +119,26 @@ fn eval_reports_the_papers_statistics_and_writes_csv() {
         .map(|r| r.unwrap().episodic_return)
         .collect();
     let stats = kerb::run::ReturnSummary::of(&returns).unwrap();
+    // Standard rules bring Gymnasium's 1000-step limit with them, so even an agent that never
+    // finishes a lap ends its episodes.
+    let standard = kerb(&[
+        "eval",
+        "--checkpoint",
+        checkpoint.to_str().unwrap(),
+        "--episodes",
+        "1",
+        "--rules",
+        "standard",
+        "--out",
+        csv_path.to_str().unwrap(),
+    ]);
+    assert!(standard.contains("\"rules\":\"standard\""));
+    let steps: Vec<u64> = csv::Reader::from_path(&csv_path)
+        .unwrap()
+        .deserialize::<kerb::run::EpisodeRecord>()
+        .map(|r| r.unwrap().steps)
+        .collect();
+    assert!(steps.len() == 1 && steps[0] <= 1000, "{steps:?}");
     assert_eq!(summary["mean"].as_f64().unwrap(), stats.mean);
     assert_eq!(summary["std"].as_f64().unwrap(), stats.std);
     assert_eq!(summary["max"].as_f64().unwrap(), stats.max);

@@ -290,10 +290,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         episodes: args.episodes,
         seed: args.seed,
         rules,
-        max_episode_steps: match rules {
-            EpisodeRules::Standard => Some(crate::env::constants::MAX_EPISODE_STEPS),
-            _ => None,
-        },
+        max_episode_steps: None,
         record_gif: args.gif.clone(),
     };
     let mut writer = args

@@ -25,7 +25,8 @@ pub struct EvalRequest {
     pub seed: u64,
     /// Episode rules.
     pub rules: EpisodeRules,
-    /// Env step limit for `standard` rules (Gymnasium's 1000 by default).
+    /// Env step limit; `None` takes the rules' own ([`EpisodeRules::default_step_limit`]:
+    /// 1000 for `standard`, none for `seed-test`).
     pub max_episode_steps: Option<u32>,
     /// Write the first episode as an animated GIF here.
     pub record_gif: Option<PathBuf>,
@@ -69,10 +70,7 @@ impl EvalSettings {
             action_repeat: h.run.action_repeat,
             rules: h.run.eval_rules,
             env: EnvOptions {
-                max_episode_steps: match h.run.eval_rules {
-                    EpisodeRules::Standard => Some(crate::env::constants::MAX_EPISODE_STEPS),
-                    _ => None,
-                },
+                max_episode_steps: h.run.eval_rules.default_step_limit(),
                 ..env_options(h)
             },
             episodes: h.run.eval_episodes,
@@ -105,7 +103,9 @@ pub fn evaluate(
         action_repeat: trained.as_ref().map_or(1, |h| h.run.action_repeat),
         rules: request.rules,
         env: EnvOptions {
-            max_episode_steps: request.max_episode_steps,
+            max_episode_steps: request
+                .max_episode_steps
+                .or(request.rules.default_step_limit()),
             lap_rule: trained
                 .as_ref()
                 .map_or(Default::default(), |h| h.run.lap_rule),

@@ -63,6 +63,17 @@ impl EpisodeRules {
         }
     }
 
+    /// The env step limit these rules imply when none is given: Gymnasium's 1000 for the
+    /// standard episode, none for the seed code's loops (they end by their own rules).
+    pub fn default_step_limit(self) -> Option<u32> {
+        match self {
+            EpisodeRules::Standard | EpisodeRules::KerbTrain => {
+                Some(crate::env::constants::MAX_EPISODE_STEPS)
+            }
+            EpisodeRules::SeedTrain | EpisodeRules::SeedTest => None,
+        }
+    }
+
     /// The parameters of these rules for an agent that repeats each action `action_repeat`
     /// frames (`seed-test` always decides every frame, as the seed code's test did).
     pub fn params(self, action_repeat: usize, ignore_env_termination: bool) -> RuleParams {
