@@ -139,9 +139,19 @@ fn thread_cpu_seconds() -> Option<f64> {
     Some((utime + stime) / USER_HZ)
 }
 
+/// Which frames [`time_render`] times.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Frames {
+    /// Every step of the scripted drive (full zoom after the first second).
+    Driving,
+    /// Only the first simulated second of each episode, while the camera zooms in from
+    /// 0.1× and the whole track is in view: the renderer's worst case.
+    ZoomIn,
+}
+
 /// Mean µs per 96×96 observation over the scenes of `steps` physics-only steps of the
 /// scripted driver: the renderer's share of a rendered step, timed on its own.
-fn time_render(steps: u64) -> anyhow::Result<f64> {
+fn time_render(steps: u64, frames: Frames) -> anyhow::Result<f64> {
     let mut env = CarRacing::new(EnvOptions {
         render_observation: false,
         ..EnvOptions::default()
@@ -153,7 +163,9 @@ fn time_render(steps: u64) -> anyhow::Result<f64> {
     for _ in 0..steps {
         let action = drive(&env)?;
         let step = env.step(action).context("Failed to step the env")?;
-        if step.terminated || step.truncated {
+        let ended = step.terminated || step.truncated;
+        let zoomed = frames == Frames::ZoomIn && env.scene().is_ok_and(|s| s.time >= 1.0);
+        if ended || zoomed {
             seed += 1;
             env.reset(seed);
         }
@@ -194,6 +206,8 @@ struct BenchReport {
     physics_cpu_steps_per_sec: f64,
     /// µs per 96×96 observation, timed alone.
     render_us: f64,
+    /// The same during the zoom-in of each episode's first second (every polygon in view).
+    render_zoom_in_us: f64,
     /// One `reset` (track, car, reset step, first render).
     reset_ms: f64,
     /// Track generation alone.
@@ -209,13 +223,15 @@ fn measure(steps: u64, render: bool) -> anyhow::Result<BenchReport> {
     let mut physics_rates = Vec::new();
     let mut rendered_rates = Vec::new();
     let mut renders = Vec::new();
+    let mut zoom_renders = Vec::new();
     let mut resets = Vec::new();
     let mut tracks = Vec::new();
     for _ in 0..REPEATS {
         physics_rates.push(time_steps(&physics, steps)?);
         if render {
             rendered_rates.push(time_steps(&rendered, steps)?);
-            renders.push(time_render(steps)?);
+            renders.push(time_render(steps, Frames::Driving)?);
+            zoom_renders.push(time_render(steps, Frames::ZoomIn)?);
         }
         let reset_options = if render { &rendered } else { &physics };
         let mut env = CarRacing::new(reset_options.clone());
@@ -244,6 +260,11 @@ fn measure(steps: u64, render: bool) -> anyhow::Result<BenchReport> {
         physics_steps_per_sec: wall(&physics_rates),
         physics_cpu_steps_per_sec: cpu(&physics_rates),
         render_us: if render { median(renders) } else { f64::NAN },
+        render_zoom_in_us: if render {
+            median(zoom_renders)
+        } else {
+            f64::NAN
+        },
         reset_ms: median(resets),
         track_gen_ms: median(tracks),
     })
@@ -259,7 +280,7 @@ pub fn bench(args: &EnvBenchArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string(&report)?);
     } else {
         println!(
-            "{} steps × {} repeats (medians)\n  rendered: {:.0} steps/s ({:.0} per CPU-s)\n  physics only: {:.0} steps/s ({:.0} per CPU-s)\n  render alone: {:.1} µs/frame\n  reset: {:.3} ms\n  track generation: {:.3} ms",
+            "{} steps × {} repeats (medians)\n  rendered: {:.0} steps/s ({:.0} per CPU-s)\n  physics only: {:.0} steps/s ({:.0} per CPU-s)\n  render alone: {:.1} µs/frame ({:.1} during the zoom-in)\n  reset: {:.3} ms\n  track generation: {:.3} ms",
             report.steps,
             report.repeats,
             report.steps_per_sec,
@@ -267,6 +288,7 @@ pub fn bench(args: &EnvBenchArgs) -> anyhow::Result<()> {
             report.physics_steps_per_sec,
             report.physics_cpu_steps_per_sec,
             report.render_us,
+            report.render_zoom_in_us,
             report.reset_ms,
             report.track_gen_ms
         );
@@ -319,10 +341,19 @@ mod tests {
     }
 
     #[test]
+    fn zoom_in_frames_are_timed_and_dearer_than_driving_ones() {
+        let zoom_in = time_render(100, Frames::ZoomIn).unwrap();
+        let driving = time_render(100, Frames::Driving).unwrap();
+        // Zoomed out the whole track is in view, several times the polygons of full zoom.
+        assert!(zoom_in.is_finite() && driving > 0.0 && zoom_in > driving);
+    }
+
+    #[test]
     fn physics_benchmark_reports_positive_rates() {
         let report = measure(200, false).unwrap();
         assert!(report.physics_steps_per_sec > 0.0 && report.reset_ms > 0.0);
         assert!(report.steps_per_sec.is_nan() && report.render_us.is_nan());
+        assert!(report.render_zoom_in_us.is_nan());
         assert!(report.track_gen_ms > 0.0);
     }
 }

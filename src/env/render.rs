@@ -132,6 +132,7 @@ pub struct Renderer {
     world_rows: usize,
     cover: Coverage,
     palette: Palette,
+    score: ScoreCache,
 }
 
 impl Renderer {
@@ -149,6 +150,7 @@ impl Renderer {
             world_rows,
             cover: Coverage::new(width, height),
             palette: Palette::default(),
+            score: ScoreCache::default(),
         })
     }
 
@@ -193,9 +195,57 @@ impl Renderer {
         self.cover.clear(black);
         self.draw_world(scene);
         self.draw_indicators(&scene.car, black);
-        self.draw_score(scene.score);
+        let mut text = [0u8; SCORE_TEXT_MAX];
+        let len = format_score(scene.score, &mut text);
+        let text = &text[..len];
+        let area = self.score_area(len);
+        let reusable = self.score_is_alone(&scene.car, &area);
+        let cached = reusable && self.score.holds(text, &area);
+        if !cached {
+            self.draw_score(text);
+        }
         self.cover.resolve(&self.palette, out);
+        if cached {
+            self.score.paste(out, self.width);
+        } else if reusable {
+            self.score.keep(text, area, out, self.width);
+        }
         Ok(())
+    }
+
+    /// Output pixels the score readout of `len` characters can touch: its glyph cell
+    /// widened by two surface pixels (vertex truncation moves a corner by < 1, the fill's
+    /// growth by ½).
+    fn score_area(&self, len: usize) -> PixelBox {
+        let run = len as f64 * GLYPH_ADVANCE - (GLYPH_ADVANCE - GLYPH_W);
+        let left = SCORE_CENTRE[0] - run / 2.0;
+        let top = SCORE_CENTRE[1] - GLYPH_H / 2.0;
+        self.pixel_box(Rect {
+            x0: left,
+            y0: top,
+            x1: left + run,
+            y1: top + GLYPH_H,
+        })
+    }
+
+    /// The output pixels an axis-aligned rectangle (flipped surface coordinates) can touch.
+    fn pixel_box(&self, rect: Rect) -> PixelBox {
+        let [sx, sy] = self.scale;
+        let (x0, x1) = (rect.x0.min(rect.x1) - 2.0, rect.x0.max(rect.x1) + 2.0);
+        let (y0, y1) = (rect.y0.min(rect.y1) - 2.0, rect.y0.max(rect.y1) + 2.0);
+        PixelBox {
+            cols: floor_within(x0 * sx, 0, self.width)..ceil_within(x1 * sx, 0, self.width),
+            rows: floor_within(y0 * sy, 0, self.height)..ceil_within(y1 * sy, 0, self.height),
+        }
+    }
+
+    /// Whether the score's pixels depend on nothing but its text: it lies below the world,
+    /// no bar reaches it, and every colour got its own palette slot. Then the pixels drawn
+    /// for one frame are the pixels for every frame with the same text.
+    fn score_is_alone(&self, car: &CarView, area: &PixelBox) -> bool {
+        area.rows.start >= self.world_rows
+            && self.palette.len < usize::from(EDGE)
+            && indicator_bars(car).all(|bar| !self.pixel_box(bar.rect).meets(area))
     }
 
     /// Draws `scene` into a new buffer.
@@ -273,15 +323,14 @@ impl Renderer {
         }
     }
 
-    /// The running reward as 4 (or more) bold seven-segment digits in the box of §8.5.
-    fn draw_score(&mut self, score: f64) {
-        let mut text = [0u8; SCORE_TEXT_MAX];
-        let len = format_score(score, &mut text);
+    /// The running reward's text (see [`format_score`]) as bold seven-segment digits in
+    /// the box of §8.5.
+    fn draw_score(&mut self, text: &[u8]) {
         let white = self.palette.intern([255.0; 3]);
-        let run = len as f64 * GLYPH_ADVANCE - (GLYPH_ADVANCE - GLYPH_W);
+        let run = text.len() as f64 * GLYPH_ADVANCE - (GLYPH_ADVANCE - GLYPH_W);
         let left = SCORE_CENTRE[0] - run / 2.0;
         let top = SCORE_CENTRE[1] - GLYPH_H / 2.0;
-        for (k, &ch) in text[..len].iter().enumerate() {
+        for (k, &ch) in text.iter().enumerate() {
             let x = left + k as f64 * GLYPH_ADVANCE;
             for seg in glyph_segments(ch) {
                 let rect = Rect {
@@ -749,6 +798,69 @@ fn format_score(score: f64, buf: &mut [u8; SCORE_TEXT_MAX]) -> usize {
     len
 }
 
+/// A block of output pixels: `rows` × `cols`.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+struct PixelBox {
+    rows: std::ops::Range<usize>,
+    cols: std::ops::Range<usize>,
+}
+
+impl PixelBox {
+    fn meets(&self, other: &PixelBox) -> bool {
+        let overlap = |a: &std::ops::Range<usize>, b: &std::ops::Range<usize>| {
+            a.start < b.end && b.start < a.end
+        };
+        overlap(&self.rows, &other.rows) && overlap(&self.cols, &other.cols)
+    }
+
+    /// Byte ranges of the box's rows in a `width`-pixel RGB frame.
+    fn row_bytes(&self, width: usize) -> impl Iterator<Item = std::ops::Range<usize>> + '_ {
+        self.rows
+            .clone()
+            .map(move |r| 3 * (r * width + self.cols.start)..3 * (r * width + self.cols.end))
+    }
+}
+
+/// The finished RGB pixels of the last score readout drawn on its own (see
+/// [`Renderer::score_is_alone`]). The score changes a few times a second of play while
+/// the frame is redrawn every step, so most frames paste these instead of filling ~20
+/// glyph segments.
+#[derive(Clone, Debug, Default)]
+struct ScoreCache {
+    text: [u8; SCORE_TEXT_MAX],
+    len: usize,
+    area: PixelBox,
+    rgb: Vec<u8>,
+}
+
+impl ScoreCache {
+    /// Whether the cache holds the readout of `text` over `area`.
+    fn holds(&self, text: &[u8], area: &PixelBox) -> bool {
+        self.len > 0 && self.text[..self.len] == *text && self.area == *area
+    }
+
+    /// Copies the cached pixels into the frame.
+    fn paste(&self, out: &mut [u8], width: usize) {
+        let mut from = 0;
+        for bytes in self.area.row_bytes(width) {
+            let n = bytes.len();
+            out[bytes].copy_from_slice(&self.rgb[from..from + n]);
+            from += n;
+        }
+    }
+
+    /// Remembers the frame's pixels of `area` as the readout of `text`.
+    fn keep(&mut self, text: &[u8], area: PixelBox, out: &[u8], width: usize) {
+        self.rgb.clear();
+        for bytes in area.row_bytes(width) {
+            self.rgb.extend_from_slice(&out[bytes]);
+        }
+        self.text[..text.len()].copy_from_slice(text);
+        self.len = text.len();
+        self.area = area;
+    }
+}
+
 // ---------------------------------------------------------------------------------------
 // Colours
 // ---------------------------------------------------------------------------------------
@@ -764,8 +876,9 @@ struct Palette {
     /// Colour as drawn on the surface, one channel per 16-bit lane (r | g << 16 | b << 32),
     /// so the samples of a pixel sum with one add each.
     packed: [u64; 256],
-    /// Colour after the smoothscale bias, for pixels covered by one colour.
-    biased: [[u8; 3]; 256],
+    /// Colour after the smoothscale bias, for pixels covered by one colour; the fourth byte
+    /// is padding so that a pixel is written with one 4-byte store.
+    biased: [[u8; 4]; 256],
 }
 
 impl Default for Palette {
@@ -773,7 +886,7 @@ impl Default for Palette {
         Palette {
             len: 0,
             packed: [0; 256],
-            biased: [[0; 3]; 256],
+            biased: [[0; 4]; 256],
         }
     }
 }
@@ -795,7 +908,8 @@ impl Palette {
             return EDGE - 1;
         }
         self.packed[self.len] = packed;
-        self.biased[self.len] = raw.map(|v| bias(v as u16));
+        let [r, g, b] = raw.map(|v| bias(v as u16));
+        self.biased[self.len] = [r, g, b, 0];
         self.len += 1;
         (self.len - 1) as u8
     }
@@ -933,7 +1047,10 @@ impl Coverage {
         let Some((r0, r1)) = self.visible_rows(&bounds, grow, rows) else {
             return;
         };
-        if covers_rect(points, [self.width as f64, r0 as f64, r1 as f64]) {
+        // Only a polygon whose box spans every column can contain a whole band of rows;
+        // the box test spares the ~20 cross products for all the others.
+        let spans_width = bounds.x[0] <= 0.0 && bounds.x[1] >= self.width as f64;
+        if spans_width && covers_rect(points, [self.width as f64, r0 as f64, r1 as f64]) {
             self.flat[r0 * self.width..r1 * self.width].fill(idx);
             return;
         }
@@ -985,11 +1102,18 @@ impl Coverage {
             return;
         }
         let slope = (bottom[0] - top[0]) / (bottom[1] - top[1]);
-        for k in sub_rows(top[1], bottom[1], k0, k1) {
-            let y = (k as f64 + 0.5) / SAMPLES as f64;
-            let x = (top[0] + (y - top[1]) * slope) as f32;
-            self.span_left[k] = self.span_left[k].min(x);
-            self.span_right[k] = self.span_right[k].max(x);
+        let ks = sub_rows(top[1], bottom[1], k0, k1);
+        // x at the first sample line, then one step per sub-row (a multiply-add saved per
+        // line; the drift over a frame's height is ~1e-13 px, far below a sample's 1/8).
+        let y = (ks.start as f64 + 0.5) / SAMPLES as f64;
+        let mut x = top[0] + (y - top[1]) * slope;
+        let step = slope / SAMPLES as f64;
+        let (left, right) = (&mut self.span_left[ks.clone()], &mut self.span_right[ks]);
+        for (l, r) in left.iter_mut().zip(right) {
+            let xf = x as f32;
+            *l = min32(*l, xf);
+            *r = max32(*r, xf);
+            x += step;
         }
     }
 
@@ -997,8 +1121,8 @@ impl Coverage {
     fn add_cap(&mut self, ks: std::ops::Range<usize>, [x0, x1]: [f64; 2]) {
         let (x0, x1) = (x0 as f32, x1 as f32);
         for k in ks {
-            self.span_left[k] = self.span_left[k].min(x0);
-            self.span_right[k] = self.span_right[k].max(x1);
+            self.span_left[k] = min32(self.span_left[k], x0);
+            self.span_right[k] = max32(self.span_right[k], x1);
         }
     }
 
@@ -1019,10 +1143,10 @@ impl Coverage {
         let (mut left_min, mut left_max) = (f32::INFINITY, f32::NEG_INFINITY);
         let (mut right_min, mut right_max) = (f32::INFINITY, f32::NEG_INFINITY);
         for s in 0..SAMPLES {
-            left_min = left_min.min(left[s]);
-            left_max = left_max.max(left[s]);
-            right_min = right_min.min(right[s]);
-            right_max = right_max.max(right[s]);
+            left_min = min32(left_min, left[s]);
+            left_max = max32(left_max, left[s]);
+            right_min = min32(right_min, right[s]);
+            right_max = max32(right_max, right[s]);
         }
         let w = self.width as i32;
         // Pixels that can hold an inside sample, and those whose samples all are inside.
@@ -1065,15 +1189,37 @@ impl Coverage {
 
     /// Writes the frame: flat pixels from the biased palette, edge pixels as the rounded
     /// mean of their samples, biased the same way.
+    /// Every pixel but the last is written as one 4-byte store whose fourth byte the next
+    /// pixel overwrites: one load and one store per flat pixel, where a 3-byte copy takes
+    /// two of each.
     fn resolve(&self, palette: &Palette, out: &mut [u8]) {
-        for ((px, &flat), samples) in out.chunks_exact_mut(3).zip(&self.flat).zip(&self.samples) {
-            let rgb = match flat {
-                EDGE => mean_colour(palette, *samples),
-                idx => palette.biased[usize::from(idx)],
-            };
-            px.copy_from_slice(&rgb);
+        let n = self.flat.len().min(out.len() / 3);
+        let Some(last) = n.checked_sub(1) else {
+            return;
+        };
+        let colour = |i: usize| match self.flat[i] {
+            EDGE => mean_colour(palette, self.samples[i]),
+            idx => palette.biased[usize::from(idx)],
+        };
+        for i in 0..last {
+            out[3 * i..3 * i + 4].copy_from_slice(&colour(i));
         }
+        out[3 * last..3 * last + 3].copy_from_slice(&colour(last)[..3]);
     }
+}
+
+// Span ends come from finite vertices (`Bounds::of` drops the rest) and ±∞ sentinels, never
+// NaN, so a plain compare does; `f32::min`'s NaN handling costs several instructions in
+// the per-sub-row loops, where a compare-and-select is one `minss`.
+
+/// The smaller of two non-NaN values.
+fn min32(a: f32, b: f32) -> f32 {
+    if b < a { b } else { a }
+}
+
+/// The larger of two non-NaN values.
+fn max32(a: f32, b: f32) -> f32 {
+    if b > a { b } else { a }
 }
 
 // The baseline x86-64 target has no rounding instruction, so f64::floor/ceil/trunc are
@@ -1191,7 +1337,7 @@ fn sub_rows(y0: f64, y1: f64, k0: usize, k1: usize) -> std::ops::Range<usize> {
     first..end.max(first)
 }
 
-fn mean_colour(palette: &Palette, samples: Samples) -> [u8; 3] {
+fn mean_colour(palette: &Palette, samples: Samples) -> [u8; 4] {
     let sum: u64 = samples
         .to_le_bytes()
         .iter()
@@ -1199,7 +1345,7 @@ fn mean_colour(palette: &Palette, samples: Samples) -> [u8; 3] {
         .sum();
     let half = SAMPLES as u64 / 2;
     let channel = |lane: u32| bias((((sum >> lane) & 0xFFFF) + half) as u16 / SAMPLES as u16);
-    [channel(0), channel(16), channel(32)]
+    [channel(0), channel(16), channel(32), 0]
 }
 
 #[cfg(test)]
@@ -1386,7 +1532,7 @@ mod tests {
         assert_eq!(palette.intern([-5.0, 0.2, 1.9]), 1);
         let mut fresh = Palette::default();
         fresh.intern([-5.0, 400.0, f64::NAN]);
-        assert_eq!(fresh.biased[0], [0, 253, 0]);
+        assert_eq!(fresh.biased[0], [0, 253, 0, 0]);
     }
 
     #[test]
