@@ -1197,14 +1197,21 @@ impl Coverage {
         let Some(last) = n.checked_sub(1) else {
             return;
         };
-        let colour = |i: usize| match self.flat[i] {
+        for i in 0..last {
+            out[3 * i..3 * i + 4].copy_from_slice(&self.colour(palette, i));
+        }
+        out[3 * last..3 * last + 3].copy_from_slice(&self.colour(palette, last)[..3]);
+    }
+
+    /// Pixel `i`'s biased colour (and a padding byte). Inlined into the resolve loop so a
+    /// flat pixel costs a load and a store, not a call; the edge-pixel mean stays out of
+    /// line ([`mean_colour`]) so that the inlined body is small.
+    #[inline(always)]
+    fn colour(&self, palette: &Palette, i: usize) -> [u8; 4] {
+        match self.flat[i] {
             EDGE => mean_colour(palette, self.samples[i]),
             idx => palette.biased[usize::from(idx)],
-        };
-        for i in 0..last {
-            out[3 * i..3 * i + 4].copy_from_slice(&colour(i));
         }
-        out[3 * last..3 * last + 3].copy_from_slice(&colour(last)[..3]);
     }
 }
 
@@ -1337,6 +1344,9 @@ fn sub_rows(y0: f64, y1: f64, k0: usize, k1: usize) -> std::ops::Range<usize> {
     first..end.max(first)
 }
 
+/// The biased mean colour of a pixel's samples (and a padding byte). Only the ~7% edge
+/// pixels come here; kept out of line so the flat path of [`Coverage::colour`] stays small.
+#[inline(never)]
 fn mean_colour(palette: &Palette, samples: Samples) -> [u8; 4] {
     let sum: u64 = samples
         .to_le_bytes()
