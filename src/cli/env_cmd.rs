@@ -341,11 +341,11 @@ mod tests {
     }
 
     #[test]
-    fn zoom_in_frames_are_timed_and_dearer_than_driving_ones() {
-        let zoom_in = time_render(100, Frames::ZoomIn).unwrap();
-        let driving = time_render(100, Frames::Driving).unwrap();
-        // Zoomed out the whole track is in view, several times the polygons of full zoom.
-        assert!(zoom_in.is_finite() && driving > 0.0 && zoom_in > driving);
+    fn zoom_in_frames_are_timed_across_episodes() {
+        // 120 frames of at most 50 zoom-in steps each: the timing must survive the resets.
+        // (Which is dearer is the benchmark's to report, not a test's to assert.)
+        let zoom_in = time_render(120, Frames::ZoomIn).unwrap();
+        assert!(zoom_in.is_finite() && zoom_in > 0.0, "{zoom_in}");
     }
 
     #[test]

@@ -1155,19 +1155,18 @@ impl Coverage {
         let full_lo = ceil_i32(f64::from(left_max - SAMPLE_X_MIN), 0, w);
         let full_hi = floor_i32(f64::from(right_min - SAMPLE_X_MAX), -1, w - 1);
         let row = r * self.width;
-        let partial = |cover: &mut Coverage, cols: std::ops::RangeInclusive<i32>| {
-            for c in cols {
-                let mask = sample_mask(&left, &right, c);
-                cover.cover_pixel(row + c as usize, mask, idx);
-            }
+        // The pixels a span ends in: one run when no pixel is covered whole, else the two
+        // on either side of the flat run. One loop over both keeps it a single inlined body.
+        let (ends_left, ends_right) = if full_lo > full_hi {
+            (lo..=hi, hi + 1..=hi)
+        } else {
+            self.flat[row + full_lo as usize..=row + full_hi as usize].fill(idx);
+            (lo..=full_lo - 1, full_hi + 1..=hi)
         };
-        if full_lo > full_hi {
-            partial(self, lo..=hi);
-            return;
+        for c in ends_left.chain(ends_right) {
+            let mask = sample_mask(&left, &right, c);
+            self.cover_pixel(row + c as usize, mask, idx);
         }
-        partial(self, lo..=full_lo - 1);
-        self.flat[row + full_lo as usize..=row + full_hi as usize].fill(idx);
-        partial(self, full_hi + 1..=hi);
     }
 
     /// Overwrites the samples in `mask` of pixel `i` with `idx`.
