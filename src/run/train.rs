@@ -116,14 +116,7 @@ pub fn train(
         )?;
         let (loss_sum, loss_count) = (controller.loss_sum, controller.loss_count);
         let Some(outcome) = played else {
-            save(
-                &agent,
-                request,
-                &progress,
-                CheckpointKind::Latest,
-                observer,
-                None,
-            )?;
+            save_for_resume(&agent, request, &progress, observer)?;
             return Ok(stopped(&progress, true));
         };
         agent.end_episode(episode);
@@ -159,7 +152,7 @@ fn save_for_resume(
     agent
         .save_replay(&replay)
         .with_context(|| format!("Failed to write {}", replay.display()))?;
-    write_checkpoint(
+    save(
         agent,
         request,
         progress,
@@ -199,6 +192,7 @@ fn after_episode(
                     CheckpointKind::Best,
                     observer,
                     measured,
+                    false,
                 )?;
             }
         }
@@ -211,6 +205,7 @@ fn after_episode(
             CheckpointKind::Periodic,
             observer,
             measured,
+            false,
         )?;
     }
     save(
@@ -220,6 +215,7 @@ fn after_episode(
         CheckpointKind::Latest,
         observer,
         measured,
+        false,
     )
 }
 
@@ -284,29 +280,9 @@ fn parse_meta(metadata: &BTreeMap<String, String>, key: &str) -> anyhow::Result<
         .with_context(|| format!("checkpoint metadata `{key}` is not a number"))
 }
 
-/// Writes one checkpoint slot (without the replay buffer) and reports it.
-fn save(
-    agent: &DdqnAgent,
-    request: &TrainRequest,
-    progress: &Progress,
-    kind: CheckpointKind,
-    observer: &mut dyn RunObserver,
-    eval_mean_return: Option<f64>,
-) -> anyhow::Result<()> {
-    write_checkpoint(
-        agent,
-        request,
-        progress,
-        kind,
-        observer,
-        eval_mean_return,
-        false,
-    )
-}
-
 /// Writes one checkpoint slot and reports it; `with_replay` records that the replay file beside
 /// it belongs to this checkpoint.
-fn write_checkpoint(
+fn save(
     agent: &DdqnAgent,
     request: &TrainRequest,
     progress: &Progress,
