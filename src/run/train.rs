@@ -116,7 +116,7 @@ pub fn train(
         )?;
         let (loss_sum, loss_count) = (controller.loss_sum, controller.loss_count);
         let Some(outcome) = played else {
-            save_for_resume(&agent, request, &progress, observer)?;
+            save_for_resume(&agent, request, &progress, observer, None)?;
             return Ok(stopped(&progress, true));
         };
         agent.end_episode(episode);
@@ -135,7 +135,6 @@ pub fn train(
         observer.on_event(&RunEvent::Episode(record))?;
         after_episode(&agent, request, &mut progress, observer, cancel)?;
     }
-    save_for_resume(&agent, request, &progress, observer)?;
     Ok(stopped(&progress, false))
 }
 
@@ -147,6 +146,7 @@ fn save_for_resume(
     request: &TrainRequest,
     progress: &Progress,
     observer: &mut dyn RunObserver,
+    eval_mean_return: Option<f64>,
 ) -> anyhow::Result<()> {
     let replay = checkpoint_dir(&request.out_dir).join(REPLAY_FILE);
     agent
@@ -158,7 +158,7 @@ fn save_for_resume(
         progress,
         CheckpointKind::Latest,
         observer,
-        None,
+        eval_mean_return,
         true,
     )
 }
@@ -207,6 +207,10 @@ fn after_episode(
             measured,
             false,
         )?;
+    }
+    if done == run.episodes {
+        // The run is complete: its last checkpoint carries the buffer, so it can be extended.
+        return save_for_resume(agent, request, progress, observer, measured);
     }
     save(
         agent,
