@@ -193,16 +193,11 @@ impl JobRunner for ProbingRunner {
 
 /// The wall times stored for a job's episodes, in episode order, read exactly from SQLite.
 async fn stored_wall_times(app: &TestApp, id: &str) -> Vec<f64> {
-    let url = format!("sqlite://{}", app.dir.path().join("kerb.db").display());
-    let pool = sqlx::SqlitePool::connect(&url).await.expect("db");
-    let rows =
-        sqlx::query_scalar("SELECT wall_time_s FROM episodes WHERE job_id = ? ORDER BY episode")
-            .bind(id)
-            .fetch_all(&pool)
-            .await
-            .expect("episodes");
-    pool.close().await;
-    rows
+    app.episode_column(
+        id,
+        "SELECT wall_time_s FROM episodes WHERE job_id = ? ORDER BY episode",
+    )
+    .await
 }
 
 /// Episodes done according to a checkpoint file's own metadata.

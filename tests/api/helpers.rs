@@ -245,14 +245,27 @@ impl TestApp {
 
     /// Episode numbers stored for a job, straight from the database.
     pub async fn stored_episodes(&self, id: &str) -> Vec<i64> {
+        self.episode_column(
+            id,
+            "SELECT episode FROM episodes WHERE job_id = ? ORDER BY episode",
+        )
+        .await
+    }
+
+    /// One column of a job's stored episodes, in episode order, read straight from SQLite
+    /// (`query` selects it for `job_id = ?`).
+    pub async fn episode_column<T>(&self, id: &str, query: &'static str) -> Vec<T>
+    where
+        T: Send + Unpin + for<'r> sqlx::Decode<'r, sqlx::Sqlite> + sqlx::Type<sqlx::Sqlite>,
+        (T,): for<'r> sqlx::FromRow<'r, sqlx::sqlite::SqliteRow>,
+    {
         let url = format!("sqlite://{}", self.dir.path().join("kerb.db").display());
         let pool = sqlx::SqlitePool::connect(&url).await.expect("db");
-        let rows =
-            sqlx::query_scalar("SELECT episode FROM episodes WHERE job_id = ? ORDER BY episode")
-                .bind(id)
-                .fetch_all(&pool)
-                .await
-                .expect("episodes");
+        let rows = sqlx::query_scalar(query)
+            .bind(id)
+            .fetch_all(&pool)
+            .await
+            .expect("episodes");
         pool.close().await;
         rows
     }
