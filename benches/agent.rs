@@ -48,6 +48,12 @@ fn report(name: &str, (median, p10, p90): (f64, f64, f64)) {
     println!("{name:<36} median {median:8.3} ms   p10 {p10:8.3}   p90 {p90:8.3}");
 }
 
+/// Whether the benchmark `name` is selected by `KERB_BENCH_ONLY` (a substring; all when unset),
+/// so a profiler can watch one of them.
+fn selected(name: &str) -> bool {
+    std::env::var("KERB_BENCH_ONLY").map_or(true, |only| name.contains(&only))
+}
+
 fn main() {
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         // SAFETY: single-threaded here, before any candle call.
@@ -68,16 +74,23 @@ fn main() {
             shape.height,
             shape.width
         );
-        report(
-            &format!("{tag} act"),
-            time_ms(50, runs * 5, || {
-                agent.act(&probe).expect("act");
-            }),
-        );
+        let name = format!("{tag} act");
+        if selected(&name) {
+            report(
+                &name,
+                time_ms(50, runs * 5, || {
+                    agent.act(&probe).expect("act");
+                }),
+            );
+        }
         for batch in [10, 64] {
+            let name = format!("{tag} update b{batch}");
+            if !selected(&name) {
+                continue;
+            }
             let (mut agent, _) = filled_agent(config.clone(), batch, 256);
             report(
-                &format!("{tag} update b{batch}"),
+                &name,
                 time_ms(10, runs, || {
                     agent.train_step().expect("update");
                 }),

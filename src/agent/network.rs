@@ -32,8 +32,9 @@ const HIDDEN: usize = 216;
 /// Zeros after the scaled input, so that a kernel row can be read as 8 lanes (one past its 7
 /// taps) even at the very end of the batch.
 const INPUT_PAD: usize = 8;
-/// Floats of layer-1 patches built per matmul call (1 MiB, well inside L2).
-const IM2COL_CHUNK_FLOATS: usize = 1 << 18;
+/// Output columns the direct layer-1 convolution computes together (two AVX-512 registers
+/// per filter; the 30 columns of a 96-wide input fit in one block).
+const CONV1_LANES: usize = 32;
 
 /// Parameter names, in the order every parameter list in this module uses.
 pub const PARAM_NAMES: [&str; 8] = [
@@ -164,10 +165,6 @@ impl Geometry {
         CONV2_FILTERS * self.pool2.0 * self.pool2.1
     }
 
-    fn conv1_cols(&self) -> usize {
-        self.channels * CONV1_KERNEL * CONV1_KERNEL
-    }
-
     fn conv2_cols(&self) -> usize {
         CONV1_FILTERS * CONV2_KERNEL * CONV2_KERNEL
     }
@@ -205,7 +202,7 @@ pub struct ForwardCache {
 
 /// The cached activations after the first convolution.
 struct Tail {
-    arg1: Vec<u32>,
+    arg1: Vec<u8>,
     pooled1: Vec<f32>,
     cols2: Tensor,
     arg2: Vec<u32>,
@@ -317,14 +314,18 @@ impl QNetwork {
     /// Q-values plus what the backward pass needs.
     pub fn forward(&self, states: &[u8], batch: usize) -> Result<(Vec<f32>, ForwardCache)> {
         let input = self.input_values(states, batch)?;
-        let conv1 = self.conv1_rows(&input, batch, &self.weight_matrix(0)?)?;
-        let (q, tail) = self.after_conv1(&conv1, Columns::ALL, batch)?;
+        let phased = simd::fast(
+            #[inline(always)]
+            || PhasedInput::new(&input, &self.geometry, batch),
+        );
+        let conv1 = conv1_direct::<CONV1_FILTERS>(&phased, &self.values[0]);
+        let (q, tail) = self.after_conv1(&conv1, 0, CONV1_FILTERS, batch)?;
         Ok((q, ForwardCache { batch, input, tail }))
     }
 
     /// Q-values of the same states under two networks of one geometry (online and target on
-    /// s′): each first-layer patch is built once and both first convolutions run as one
-    /// matmul against the stacked kernels.
+    /// s′): the input is prepared once and both first convolutions run as one pass over it
+    /// with the two kernel sets stacked.
     pub fn q_values_pair(
         first: &QNetwork,
         second: &QNetwork,
@@ -335,10 +336,15 @@ impl QNetwork {
             return Err(NetworkError::Mismatch);
         }
         let input = first.input_values(states, batch)?;
-        let kernels = Tensor::cat(&[first.weight_matrix(0)?, second.weight_matrix(0)?], 0)?;
-        let conv1 = first.conv1_rows(&input, batch, &kernels)?;
-        let (a, _) = first.after_conv1(&conv1, Columns::FIRST_OF_TWO, batch)?;
-        let (b, _) = second.after_conv1(&conv1, Columns::SECOND_OF_TWO, batch)?;
+        let phased = simd::fast(
+            #[inline(always)]
+            || PhasedInput::new(&input, &first.geometry, batch),
+        );
+        let kernels = [first.values[0].as_slice(), &second.values[0]].concat();
+        let conv1 = conv1_direct::<{ 2 * CONV1_FILTERS }>(&phased, &kernels);
+        let maps = 2 * CONV1_FILTERS;
+        let (a, _) = first.after_conv1(&conv1, 0, maps, batch)?;
+        let (b, _) = second.after_conv1(&conv1, CONV1_FILTERS, maps, batch)?;
         Ok((a, b))
     }
 
@@ -363,42 +369,20 @@ impl QNetwork {
         Ok(input)
     }
 
-    /// Layer 1's convolution (no bias) against `kernels` (filters, cols): position-major rows
-    /// (batch, y, x), one column per filter. The im2col is built a few samples at a time so
-    /// that each chunk is still in cache when the matmul reads it.
-    fn conv1_rows(&self, input: &[f32], batch: usize, kernels: &Tensor) -> Result<Vec<f32>> {
-        let g = &self.geometry;
-        let per_sample = g.conv1.0 * g.conv1.1 * g.conv1_cols();
-        let chunk = (IM2COL_CHUNK_FLOATS / per_sample).max(1);
-        let kernels_t = kernels.t()?;
-        let mut out = Vec::with_capacity(batch * g.conv1.0 * g.conv1.1 * kernels.dim(0)?);
-        let samples = &input[..batch * g.state_len()];
-        for part in samples.chunks(chunk * g.state_len()) {
-            let n = part.len() / g.state_len();
-            let dims = Dims::new(n, g.channels, (g.height, g.width));
-            let cols = simd::fast(
-                #[inline(always)]
-                || im2col::<CONV1_KERNEL>(part, dims, CONV1_STRIDE),
-            );
-            let cols = matrix(cols, g.conv1_cols())?;
-            let conv = cols.matmul(&kernels_t)?;
-            with_slice(&conv, |c| out.extend_from_slice(c))?;
-        }
-        Ok(out)
-    }
-
-    /// Every layer after the first convolution, whose output (position-major rows) is `conv1`.
+    /// Every layer after the first convolution, whose output `conv1` is channel-first
+    /// (batch, `maps`, y, x) with this network's filters at maps `first..first + 6`.
     fn after_conv1(
         &self,
         conv1: &[f32],
-        columns: Columns,
+        first: usize,
+        maps: usize,
         batch: usize,
     ) -> Result<(Vec<f32>, Tail)> {
         let g = &self.geometry;
-        let conv1_dims = Dims::new(batch, CONV1_FILTERS, g.conv1);
+        let conv1_dims = Dims::new(batch, maps, g.conv1);
         let (pooled1, arg1) = simd::fast(
             #[inline(always)]
-            || pool_bias_relu(conv1, conv1_dims, &self.values[1], columns),
+            || pool_planar_bias_relu(conv1, conv1_dims, first, &self.values[1]),
         );
 
         let pool1_dims = Dims::new(batch, CONV1_FILTERS, g.pool1);
@@ -413,7 +397,7 @@ impl QNetwork {
         let (flat, arg2) = with_slice(&conv2, |c| {
             simd::fast(
                 #[inline(always)]
-                || pool_bias_relu(c, conv2_dims, bias2, Columns::ALL),
+                || pool_bias_relu(c, conv2_dims, bias2),
             )
         })?;
 
@@ -602,19 +586,213 @@ fn col2im(cols: &[f32], d: Dims, kernel: usize) -> Vec<f32> {
     out
 }
 
-/// Which maps of a conv output to read when several networks' filters share its rows.
-#[derive(Clone, Copy, Debug)]
-struct Columns {
-    /// Networks whose filters sit side by side in each row.
-    maps: usize,
-    /// Which of them to read.
-    which: usize,
+/// Layer 1's input rearranged so that its stride-3 convolution reads contiguous runs: each
+/// input row is split into three phase rows holding columns 3j, 3j + 1 and 3j + 2. The tap at
+/// kernel column kx = 3q + p of output column x then sits at index x + q of phase row p, so
+/// one output row is a sum of shifted phase rows times scalar weights.
+struct PhasedInput {
+    data: Vec<f32>,
+    /// Floats per phase row: every block of [`CONV1_LANES`] outputs plus the two-column
+    /// overhang of the last kernel columns, zero-filled past the real pixels.
+    row_len: usize,
+    batch: usize,
+    geometry: Geometry,
 }
 
-impl Columns {
-    const ALL: Columns = Columns { maps: 1, which: 0 };
-    const FIRST_OF_TWO: Columns = Columns { maps: 2, which: 0 };
-    const SECOND_OF_TWO: Columns = Columns { maps: 2, which: 1 };
+impl PhasedInput {
+    #[inline(always)]
+    fn new(input: &[f32], g: &Geometry, batch: usize) -> Self {
+        let blocks = g.conv1.1.div_ceil(CONV1_LANES);
+        let row_len = blocks * CONV1_LANES + (CONV1_KERNEL - 1) / CONV1_STRIDE;
+        let rows = batch * g.channels * g.height;
+        let mut data = vec![0f32; rows * CONV1_STRIDE * row_len];
+        let source_rows = input.chunks_exact(g.width).take(rows);
+        for (pixels, phases) in source_rows.zip(data.chunks_exact_mut(CONV1_STRIDE * row_len)) {
+            for (phase, dst) in phases.chunks_exact_mut(row_len).enumerate() {
+                let column = pixels.iter().skip(phase).step_by(CONV1_STRIDE);
+                for (d, &v) in dst.iter_mut().zip(column) {
+                    *d = v;
+                }
+            }
+        }
+        PhasedInput {
+            data,
+            row_len,
+            batch,
+            geometry: *g,
+        }
+    }
+
+    /// The [`CONV1_LANES`] values of phase row `phase` of input row `row` (of channel
+    /// `channel`, sample `sample`) starting at index `from`.
+    #[inline(always)]
+    fn run(
+        &self,
+        sample: usize,
+        channel: usize,
+        row: usize,
+        phase: usize,
+        from: usize,
+    ) -> &[f32; CONV1_LANES] {
+        let g = &self.geometry;
+        let phase_row = ((sample * g.channels + channel) * g.height + row) * CONV1_STRIDE + phase;
+        let start = phase_row * self.row_len + from;
+        self.data[start..start + CONV1_LANES]
+            .as_array()
+            .expect("a run of CONV1_LANES floats")
+    }
+}
+
+/// Layer 1's convolution (no bias) with `F` filters `kernels` (F, channels, 7, 7), computed
+/// directly: per output row and block of [`CONV1_LANES`] columns, every filter keeps one
+/// accumulator per column that each kernel tap adds a shifted phase run to. Output
+/// channel-first (batch, F, y, x). Far faster than patches + matmul for so few filters,
+/// whose matmul is a thin (positions × 49) · (49 × F) product. With AVX-512 the
+/// accumulators live in registers and each tap is fused multiply-adds (so the results differ
+/// from the portable loop in the last bits).
+fn conv1_direct<const F: usize>(input: &PhasedInput, kernels: &[f32]) -> Vec<f32> {
+    let g = &input.geometry;
+    let mut out = vec![0f32; input.batch * F * g.conv1.0 * g.conv1.1];
+    #[cfg(target_arch = "x86_64")]
+    if simd::has_avx512() {
+        // SAFETY: the CPU has AVX-512F, checked just above.
+        unsafe { conv1_direct_avx512::<F>(input, kernels, &mut out) };
+        return out;
+    }
+    simd::fast(
+        #[inline(always)]
+        || conv1_direct_portable::<F>(input, kernels, &mut out),
+    );
+    out
+}
+
+/// Calls `block(sample, output row, first column)` for every block of [`CONV1_LANES`]
+/// outputs of layer 1, and stores the `F` accumulator rows it returns.
+#[inline(always)]
+fn for_conv1_blocks<const F: usize>(
+    input: &PhasedInput,
+    out: &mut [f32],
+    mut block: impl FnMut(usize, usize, usize) -> [[f32; CONV1_LANES]; F],
+) {
+    let (oh, ow) = input.geometry.conv1;
+    for b in 0..input.batch {
+        for oy in 0..oh {
+            for x0 in (0..ow).step_by(CONV1_LANES) {
+                let acc = block(b, oy, x0);
+                let width = CONV1_LANES.min(ow - x0);
+                for (f, lanes) in acc.iter().enumerate() {
+                    let at = ((b * F + f) * oh + oy) * ow + x0;
+                    out[at..at + width].copy_from_slice(&lanes[..width]);
+                }
+            }
+        }
+    }
+}
+
+/// The kernel taps of layer 1 in the order the direct convolution visits them: (channel, ky,
+/// kx) with the tap's index in a kernel, its phase and its shift.
+fn conv1_taps(channels: usize) -> impl Iterator<Item = (usize, usize, usize, usize, usize)> {
+    (0..channels).flat_map(|c| {
+        (0..CONV1_KERNEL).flat_map(move |ky| {
+            (0..CONV1_KERNEL).map(move |kx| {
+                let tap = (c * CONV1_KERNEL + ky) * CONV1_KERNEL + kx;
+                (c, ky, tap, kx % CONV1_STRIDE, kx / CONV1_STRIDE)
+            })
+        })
+    })
+}
+
+/// [`conv1_direct`] for any CPU.
+#[inline(always)]
+fn conv1_direct_portable<const F: usize>(input: &PhasedInput, kernels: &[f32], out: &mut [f32]) {
+    let per_filter = input.geometry.channels * CONV1_KERNEL * CONV1_KERNEL;
+    for_conv1_blocks::<F>(input, out, |b, oy, x0| {
+        let mut acc = [[0f32; CONV1_LANES]; F];
+        for (c, ky, tap, phase, shift) in conv1_taps(input.geometry.channels) {
+            let run = input.run(b, c, CONV1_STRIDE * oy + ky, phase, x0 + shift);
+            for (f, lanes) in acc.iter_mut().enumerate() {
+                *lanes = multiply_add(*lanes, kernels[f * per_filter + tap], run);
+            }
+        }
+        acc
+    });
+}
+
+/// [`conv1_direct`] with AVX-512: 2·F accumulator registers (24 of the 32 for the paired
+/// forward), two input loads and F broadcast weights per tap.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn conv1_direct_avx512<const F: usize>(input: &PhasedInput, kernels: &[f32], out: &mut [f32]) {
+    use std::arch::x86_64::{
+        __m512, _mm512_fmadd_ps, _mm512_loadu_ps, _mm512_set1_ps, _mm512_setzero_ps,
+        _mm512_storeu_ps,
+    };
+    const HALF: usize = CONV1_LANES / 2;
+    let per_filter = input.geometry.channels * CONV1_KERNEL * CONV1_KERNEL;
+    for_conv1_blocks::<F>(input, out, |b, oy, x0| {
+        let mut acc: [[__m512; 2]; F] = [[_mm512_setzero_ps(); 2]; F];
+        for (c, ky, tap, phase, shift) in conv1_taps(input.geometry.channels) {
+            let run = input.run(b, c, CONV1_STRIDE * oy + ky, phase, x0 + shift);
+            // SAFETY: `run` holds CONV1_LANES = 2 × 16 floats.
+            let (lo, hi) = unsafe {
+                (
+                    _mm512_loadu_ps(run.as_ptr()),
+                    _mm512_loadu_ps(run.as_ptr().add(HALF)),
+                )
+            };
+            for (f, pair) in acc.iter_mut().enumerate() {
+                let w = _mm512_set1_ps(kernels[f * per_filter + tap]);
+                pair[0] = _mm512_fmadd_ps(w, lo, pair[0]);
+                pair[1] = _mm512_fmadd_ps(w, hi, pair[1]);
+            }
+        }
+        let mut lanes = [[0f32; CONV1_LANES]; F];
+        for (row, pair) in lanes.iter_mut().zip(&acc) {
+            // SAFETY: each row holds 2 × 16 floats.
+            unsafe {
+                _mm512_storeu_ps(row.as_mut_ptr(), pair[0]);
+                _mm512_storeu_ps(row.as_mut_ptr().add(HALF), pair[1]);
+            }
+        }
+        lanes
+    });
+}
+
+/// 2×2 max pooling (floor) of maps `first..first + bias.len()` of a channel-first conv output
+/// (batch, d.channels, y, x), then bias and ReLU. Returns the channel-first pooled map and, per
+/// pooled value, which of its window's four outputs (row-major, first maximum) won.
+#[inline(always)]
+fn pool_planar_bias_relu(conv: &[f32], d: Dims, first: usize, bias: &[f32]) -> (Vec<f32>, Vec<u8>) {
+    let filters = bias.len();
+    let (ph, pw) = (d.h / POOL, d.w / POOL);
+    let plane = d.h * d.w;
+    let mut out = vec![0f32; d.batch * filters * ph * pw];
+    let mut arg = vec![0u8; out.len()];
+    let mut o = 0;
+    for b in 0..d.batch {
+        for (c, &bias_c) in bias.iter().enumerate() {
+            let map = &conv[(b * d.channels + first + c) * plane..][..plane];
+            for py in 0..ph {
+                let top = &map[POOL * py * d.w..][..POOL * d.w];
+                let (upper, lower) = top.split_at(d.w);
+                for px in 0..pw {
+                    let x = POOL * px;
+                    let window = [upper[x], upper[x + 1], lower[x], lower[x + 1]];
+                    // Selects rather than branches, as in `pool_bias_relu`.
+                    let (mut best, mut k) = (window[0], 0);
+                    for (i, &v) in window.iter().enumerate().skip(1) {
+                        let better = v > best;
+                        best = if better { v } else { best };
+                        k = if better { i } else { k };
+                    }
+                    out[o] = (best + bias_c).max(0.0);
+                    arg[o] = k as u8;
+                    o += 1;
+                }
+            }
+        }
+    }
+    (out, arg)
 }
 
 /// 2×2 max pooling (floor: an odd last row or column is dropped, as Keras 'valid') of a
@@ -622,8 +800,8 @@ impl Columns {
 /// pooled map and, per pooled value, the index of the conv output it came from (the first
 /// maximum in row-major window order).
 #[inline(always)]
-fn pool_bias_relu(conv: &[f32], d: Dims, bias: &[f32], columns: Columns) -> (Vec<f32>, Vec<u32>) {
-    let stride = d.channels * columns.maps;
+fn pool_bias_relu(conv: &[f32], d: Dims, bias: &[f32]) -> (Vec<f32>, Vec<u32>) {
+    let stride = d.channels;
     let (ph, pw) = (d.h / POOL, d.w / POOL);
     let len = d.batch * d.channels * ph * pw;
     let mut out = vec![0f32; len];
@@ -635,7 +813,7 @@ fn pool_bias_relu(conv: &[f32], d: Dims, bias: &[f32], columns: Columns) -> (Vec
             let top = &conv[top_row * stride..][..row_len];
             let bottom = &conv[(top_row + d.w) * stride..][..row_len];
             for px in 0..pw {
-                let at = columns.which * d.channels + POOL * px * stride;
+                let at = POOL * px * stride;
                 let rows = [
                     &top[at..at + d.channels],
                     &top[at + stride..at + stride + d.channels],
@@ -666,34 +844,41 @@ fn pool_bias_relu(conv: &[f32], d: Dims, bias: &[f32], columns: Columns) -> (Vec
 /// Layer 1's weight gradient (filters, channels, 7, 7) from the pooled gradient alone: after
 /// max-pooling only the winning conv output of each window gets a gradient, so only those
 /// patches (a quarter, fewer after the ReLU mask) are read, straight from the input.
-/// `arg` holds, per pooled value, (conv position × filters + filter) as [`pool_bias_relu`]
-/// writes it. Each kernel row is accumulated as 8 lanes, the eighth being discarded, so the
-/// inner loop is one vector multiply-add.
+/// `arg` holds, per pooled value, the winner's place in its window as
+/// [`pool_planar_bias_relu`] writes it. Each kernel row is accumulated as 8 lanes, the eighth
+/// being discarded, so the inner loop is one vector multiply-add.
 #[inline(always)]
-fn conv1_weight_grad(g: &Geometry, input: &[f32], d_pooled: &[f32], arg: &[u32]) -> Vec<f32> {
+fn conv1_weight_grad(g: &Geometry, input: &[f32], d_pooled: &[f32], arg: &[u8]) -> Vec<f32> {
     const LANES: usize = 8;
     let rows_per_filter = g.channels * CONV1_KERNEL;
     let mut acc = vec![[0f32; LANES]; CONV1_FILTERS * rows_per_filter];
-    let positions = g.conv1.0 * g.conv1.1;
+    let (ph, pw) = g.pool1;
     let plane = g.height * g.width;
-    for (&grad, &a) in d_pooled.iter().zip(arg) {
-        if grad == 0.0 {
-            continue;
-        }
-        let (pos, filter) = (a as usize / CONV1_FILTERS, a as usize % CONV1_FILTERS);
-        let (b, within) = (pos / positions, pos % positions);
-        let (y, x) = (within / g.conv1.1, within % g.conv1.1);
-        let corner = b * g.state_len() + CONV1_STRIDE * (y * g.width + x);
-        let mut rows = acc[filter * rows_per_filter..].iter_mut();
-        for c in 0..g.channels {
-            for ky in 0..CONV1_KERNEL {
-                let start = corner + c * plane + ky * g.width;
-                let pixels = input
-                    .get(start..start + LANES)
-                    .and_then(|p| p.as_array::<LANES>());
-                if let (Some(lanes), Some(pixels)) = (rows.next(), pixels) {
-                    for (l, &p) in lanes.iter_mut().zip(pixels) {
-                        *l += grad * p;
+    let mut pooled = d_pooled.iter().zip(arg);
+    for b in 0..d_pooled.len() / (CONV1_FILTERS * ph * pw) {
+        for rows in acc.chunks_exact_mut(rows_per_filter) {
+            for py in 0..ph {
+                for px in 0..pw {
+                    let Some((&grad, &k)) = pooled.next() else {
+                        continue;
+                    };
+                    if grad == 0.0 {
+                        continue;
+                    }
+                    let y = POOL * py + usize::from(k) / POOL;
+                    let x = POOL * px + usize::from(k) % POOL;
+                    let corner = b * g.state_len() + CONV1_STRIDE * (y * g.width + x);
+                    for (r, lanes) in rows.iter_mut().enumerate() {
+                        let (c, ky) = (r / CONV1_KERNEL, r % CONV1_KERNEL);
+                        let start = corner + c * plane + ky * g.width;
+                        // The eighth lane may run into the next row, sample or the padding.
+                        let Some(pixels) = input
+                            .get(start..start + LANES)
+                            .and_then(|p| p.as_array::<LANES>())
+                        else {
+                            continue;
+                        };
+                        *lanes = multiply_add(*lanes, grad, pixels);
                     }
                 }
             }
@@ -703,6 +888,16 @@ fn conv1_weight_grad(g: &Geometry, input: &[f32], d_pooled: &[f32], arg: &[u32])
         .flat_map(|lanes| &lanes[..CONV1_KERNEL])
         .copied()
         .collect()
+}
+
+/// `acc + w · x` lane by lane, on values rather than through references, so that LLVM sees
+/// no possible aliasing and emits one vector operation per step.
+#[inline(always)]
+fn multiply_add<const N: usize>(mut acc: [f32; N], w: f32, x: &[f32; N]) -> [f32; N] {
+    for (a, &v) in acc.iter_mut().zip(x) {
+        *a += w * v;
+    }
+    acc
 }
 
 /// Routes pooled gradients to the conv outputs that won the max.
@@ -951,7 +1146,6 @@ mod tests {
     fn batched_rows_equal_single_rows() {
         let g = Geometry::new(1, 81, 96).unwrap();
         let net = seeded(g, 2);
-        // Nine samples span two im2col chunks of seven.
         let states = random_states(&g, 9, &mut Pcg64::from_seed(9));
         let batched = net.q_values(&states, 9).unwrap();
         for b in 0..9 {
@@ -964,5 +1158,44 @@ mod tests {
             net.q_values(&states, 2),
             Err(NetworkError::InputSize { .. })
         ));
+    }
+
+    #[test]
+    fn direct_convolution_paths_agree() {
+        // The portable loop and (where the CPU has it) the AVX-512 kernel, on a width that
+        // needs two column blocks and on stacked channels.
+        for (channels, height, width) in [(1, 96, 96), (3, 40, 110)] {
+            let g = Geometry::new(channels, height, width).unwrap();
+            let mut rng = Pcg64::from_seed(5);
+            let input: Vec<f32> = (0..2 * g.state_len())
+                .map(|_| rng.uniform(-1.0, 1.0) as f32)
+                .collect();
+            let kernels: Vec<f32> = (0..12 * channels * 49)
+                .map(|_| rng.uniform(-1.0, 1.0) as f32)
+                .collect();
+            let phased = PhasedInput::new(&input, &g, 2);
+            let mut portable = vec![0f32; 2 * 12 * g.conv1.0 * g.conv1.1];
+            conv1_direct_portable::<12>(&phased, &kernels, &mut portable);
+            // Against the definition, one output at a time.
+            for (i, &got) in portable.iter().enumerate().step_by(37) {
+                let (x, y) = (i % g.conv1.1, i / g.conv1.1 % g.conv1.0);
+                let (f, b) = (
+                    i / (g.conv1.0 * g.conv1.1) % 12,
+                    i / (12 * g.conv1.0 * g.conv1.1),
+                );
+                let mut want = 0f32;
+                for (c, ky, tap, _, _) in conv1_taps(channels) {
+                    let kx = tap % 7;
+                    let pixel = ((b * channels + c) * height + 3 * y + ky) * width + 3 * x + kx;
+                    want += kernels[f * channels * 49 + tap] * input[pixel];
+                }
+                assert!((got - want).abs() < 1e-4, "output {i}: {got} vs {want}");
+            }
+            assert_close(
+                "dispatch",
+                &conv1_direct::<12>(&phased, &kernels),
+                &portable,
+            );
+        }
     }
 }
