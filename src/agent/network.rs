@@ -165,10 +165,6 @@ impl Geometry {
         CONV2_FILTERS * self.pool2.0 * self.pool2.1
     }
 
-    fn conv2_cols(&self) -> usize {
-        CONV1_FILTERS * CONV2_KERNEL * CONV2_KERNEL
-    }
-
     /// Shapes of the parameters, in [`PARAM_NAMES`] order.
     pub fn param_shapes(&self) -> [Vec<usize>; 8] {
         [
@@ -203,9 +199,9 @@ pub struct ForwardCache {
 /// The cached activations after the first convolution.
 struct Tail {
     arg1: Vec<u8>,
+    /// Channel-first, followed by 16 zeros.
     pooled1: Vec<f32>,
-    cols2: Tensor,
-    arg2: Vec<u32>,
+    arg2: Vec<u8>,
     flat: Tensor,
     hidden: Tensor,
 }
@@ -385,21 +381,15 @@ impl QNetwork {
             || pool_planar_bias_relu(conv1, conv1_dims, first, &self.values[1]),
         );
 
-        let pool1_dims = Dims::new(batch, CONV1_FILTERS, g.pool1);
-        let cols2 = simd::fast(
-            #[inline(always)]
-            || im2col::<CONV2_KERNEL>(&pooled1, pool1_dims, 1),
-        );
-        let cols2 = matrix(cols2, g.conv2_cols())?;
-        let conv2 = cols2.matmul(&self.weight_matrix(2)?.t()?)?;
+        let (mut pooled1, arg1) = (pooled1, arg1);
+        // Zeros after the last row, for conv2's full-register reads.
+        pooled1.extend([0.0; VECTOR]);
+        let conv2 = conv2_direct(&pooled1, g, batch, &self.values[2]);
         let conv2_dims = Dims::new(batch, CONV2_FILTERS, g.conv2);
-        let bias2 = &self.values[3];
-        let (flat, arg2) = with_slice(&conv2, |c| {
-            simd::fast(
-                #[inline(always)]
-                || pool_bias_relu(c, conv2_dims, bias2),
-            )
-        })?;
+        let (flat, arg2) = simd::fast(
+            #[inline(always)]
+            || pool_planar_bias_relu(&conv2, conv2_dims, 0, &self.values[3]),
+        );
 
         let flat = matrix(flat, g.flat_len())?;
         let hidden = dense(&flat, &self.tensors[4], &self.values[5], true)?;
@@ -408,7 +398,6 @@ impl QNetwork {
         let tail = Tail {
             arg1,
             pooled1,
-            cols2,
             arg2,
             flat,
             hidden,
@@ -442,18 +431,11 @@ impl QNetwork {
         let d_flat = with_both(&d_flat, &cache.tail.flat, relu_grad)?;
         let pool2_dims = Dims::new(batch, CONV2_FILTERS, g.pool2);
         let d_conv2_bias = channel_sums(&d_flat, pool2_dims);
-        let conv2_len = batch * g.conv2.0 * g.conv2.1 * CONV2_FILTERS;
-        let d_conv2 = matrix(unpool(&d_flat, &cache.tail.arg2, conv2_len), CONV2_FILTERS)?;
-        let dw_conv2 = cache.tail.cols2.t()?.matmul(&d_conv2)?.t()?.contiguous()?;
-
-        let d_cols2 = d_conv2.matmul(&self.weight_matrix(2)?)?;
+        let (dw_conv2, mut d_pooled1) = simd::fast(
+            #[inline(always)]
+            || conv2_backward(g, &cache.tail, &self.values[2], &d_flat),
+        );
         let pool1_dims = Dims::new(batch, CONV1_FILTERS, g.pool1);
-        let mut d_pooled1 = with_slice(&d_cols2, |d| {
-            simd::fast(
-                #[inline(always)]
-                || col2im(d, pool1_dims, CONV2_KERNEL),
-            )
-        })?;
         relu_grad_in_place(&mut d_pooled1, &cache.tail.pooled1);
         let d_conv1_bias = channel_sums(&d_pooled1, pool1_dims);
         let dw_conv1 = simd::fast(
@@ -464,20 +446,13 @@ impl QNetwork {
         Ok(vec![
             dw_conv1,
             d_conv1_bias,
-            to_vec(&dw_conv2)?,
+            dw_conv2,
             d_conv2_bias,
             to_vec(&dw_fc1)?,
             d_fc1,
             to_vec(&dw_fc2)?,
             d_fc2,
         ])
-    }
-
-    /// A conv weight as the (filters, cols) matrix its im2col multiplies.
-    fn weight_matrix(&self, index: usize) -> Result<Tensor> {
-        let w = &self.tensors[index];
-        let rows = w.dim(0)?;
-        Ok(w.reshape((rows, w.elem_count() / rows))?)
     }
 }
 
@@ -524,66 +499,11 @@ fn with_both(grad: &Tensor, out: &Tensor, f: fn(&[f32], &[f32]) -> Vec<f32>) -> 
     with_slice(grad, |g| with_slice(out, |o| f(g, o)))?
 }
 
-/// Rows of a conv's patches, one per output position (batch, y, x); columns (c, ky, kx), the
-/// order of a PyTorch (out, in, kh, kw) kernel. Input is channel-first.
-/// The kernel size is a const parameter so that each row copy is a fixed-size move, not a
-/// `memcpy` call for a handful of floats.
-#[inline(always)]
-fn im2col<const K: usize>(src: &[f32], d: Dims, stride: usize) -> Vec<f32> {
-    let oh = valid(d.h, K, stride);
-    let ow = valid(d.w, K, stride);
-    let plane = d.h * d.w;
-    // Filled by appending, so the (large) buffer is never zeroed first.
-    let mut out = Vec::with_capacity(d.batch * oh * ow * d.channels * K * K);
-    for sample in src.chunks_exact(d.channels * plane).take(d.batch) {
-        for oy in 0..oh {
-            for ox in 0..ow {
-                for c in 0..d.channels {
-                    for ky in 0..K {
-                        let start = c * plane + (oy * stride + ky) * d.w + ox * stride;
-                        if let Some(run) = sample.get(start..start + K) {
-                            out.extend_from_slice(run);
-                        }
-                    }
-                }
-            }
-        }
-    }
-    out
-}
-
 /// Appends each byte times `scale`, rounded to f32. Computed rather than looked up in a table
 /// of the 256 values (the same numbers) because a conversion vectorises and a lookup does not.
 #[inline(always)]
 fn scale_bytes(bytes: &[u8], scale: f64, out: &mut Vec<f32>) {
     out.extend(bytes.iter().map(|&v| (f64::from(v) * scale) as f32));
-}
-
-/// The adjoint of [`im2col`] (stride 1): sums patch gradients back onto the input map.
-#[inline(always)]
-fn col2im(cols: &[f32], d: Dims, kernel: usize) -> Vec<f32> {
-    let oh = valid(d.h, kernel, 1);
-    let ow = valid(d.w, kernel, 1);
-    let plane = d.h * d.w;
-    let mut out = vec![0f32; d.batch * d.channels * plane];
-    let mut rows = cols.chunks_exact(d.channels * kernel * kernel);
-    for b in 0..d.batch {
-        let sample = &mut out[b * d.channels * plane..(b + 1) * d.channels * plane];
-        for oy in 0..oh {
-            for ox in 0..ow {
-                let Some(row) = rows.next() else { return out };
-                for (c, per_channel) in row.chunks_exact(kernel * kernel).enumerate() {
-                    for (ky, taps) in per_channel.chunks_exact(kernel).enumerate() {
-                        let start = c * plane + (oy + ky) * d.w + ox;
-                        for (dst, &v) in sample[start..start + kernel].iter_mut().zip(taps) {
-                            *dst += v;
-                        }
-                    }
-                }
-            }
-        }
-    }
-    out
 }
 
 /// Layer 1's input rearranged so that its stride-3 convolution reads contiguous runs: each
@@ -626,62 +546,73 @@ impl PhasedInput {
     /// The [`CONV1_LANES`] values of phase row `phase` of input row `row` (of channel
     /// `channel`, sample `sample`) starting at index `from`.
     #[inline(always)]
-    fn run(
-        &self,
-        sample: usize,
-        channel: usize,
-        row: usize,
-        phase: usize,
-        from: usize,
-    ) -> &[f32; CONV1_LANES] {
+    fn run(&self, sample: usize, channel: usize, row: usize, phase: usize, from: usize) -> &[f32] {
         let g = &self.geometry;
         let phase_row = ((sample * g.channels + channel) * g.height + row) * CONV1_STRIDE + phase;
         let start = phase_row * self.row_len + from;
-        self.data[start..start + CONV1_LANES]
-            .as_array()
-            .expect("a run of CONV1_LANES floats")
+        &self.data[start..start + CONV1_LANES]
     }
 }
 
-/// Layer 1's convolution (no bias) with `F` filters `kernels` (F, channels, 7, 7), computed
-/// directly: per output row and block of [`CONV1_LANES`] columns, every filter keeps one
-/// accumulator per column that each kernel tap adds a shifted phase run to. Output
-/// channel-first (batch, F, y, x). Far faster than patches + matmul for so few filters,
-/// whose matmul is a thin (positions × 49) · (49 × F) product. With AVX-512 the
-/// accumulators live in registers and each tap is fused multiply-adds (so the results differ
-/// from the portable loop in the last bits).
-fn conv1_direct<const F: usize>(input: &PhasedInput, kernels: &[f32]) -> Vec<f32> {
-    let g = &input.geometry;
-    let mut out = vec![0f32; input.batch * F * g.conv1.0 * g.conv1.1];
+/// Vector width, in floats, of the direct convolutions' accumulators (one AVX-512 register).
+const VECTOR: usize = 16;
+
+/// The sizes of one direct convolution (no bias, 'valid').
+#[derive(Clone, Copy, Debug)]
+struct ConvShape {
+    batch: usize,
+    channels: usize,
+    kernel: usize,
+    /// Output (rows, cols).
+    out: (usize, usize),
+}
+
+/// A valid convolution with `F` filters `kernels` (F, channels, k, k), computed directly:
+/// per output row and block of `R`·16 columns, every filter keeps one accumulator per column
+/// and each kernel tap adds a run of input values times the tap's weight to it.
+/// `run(sample, channel, out_row, ky, kx, first_col)` gives the (at least `R`·16) input values
+/// that tap multiplies for those output columns. Output channel-first (batch, F, y, x).
+///
+/// For these layers' handful of filters this is far faster than patches + matmul, whose
+/// product is (positions × taps)·(taps × F) with F = 6 or 12. With AVX-512 the accumulators
+/// live in registers and each tap is fused multiply-adds (so the results differ from the
+/// portable loop in the last bits).
+fn conv_direct<'a, const F: usize, const R: usize>(
+    shape: ConvShape,
+    kernels: &[f32],
+    run: impl Fn(usize, usize, usize, usize, usize, usize) -> &'a [f32],
+) -> Vec<f32> {
+    let mut out = vec![0f32; shape.batch * F * shape.out.0 * shape.out.1];
     #[cfg(target_arch = "x86_64")]
     if simd::has_avx512() {
         // SAFETY: the CPU has AVX-512F, checked just above.
-        unsafe { conv1_direct_avx512::<F>(input, kernels, &mut out) };
+        unsafe { conv_direct_avx512::<F, R>(shape, kernels, &run, &mut out) };
         return out;
     }
     simd::fast(
         #[inline(always)]
-        || conv1_direct_portable::<F>(input, kernels, &mut out),
+        || conv_direct_portable::<F, R>(shape, kernels, &run, &mut out),
     );
     out
 }
 
-/// Calls `block(sample, output row, first column)` for every block of [`CONV1_LANES`]
-/// outputs of layer 1, and stores the `F` accumulator rows it returns.
+/// Calls `block(sample, output row, first column)` for every block of `R`·16 outputs and
+/// stores the `F` accumulator rows it returns.
 #[inline(always)]
-fn for_conv1_blocks<const F: usize>(
-    input: &PhasedInput,
+fn for_output_blocks<const F: usize, const R: usize>(
+    shape: ConvShape,
     out: &mut [f32],
-    mut block: impl FnMut(usize, usize, usize) -> [[f32; CONV1_LANES]; F],
+    mut block: impl FnMut(usize, usize, usize) -> [[[f32; VECTOR]; R]; F],
 ) {
-    let (oh, ow) = input.geometry.conv1;
-    for b in 0..input.batch {
+    let (oh, ow) = shape.out;
+    for b in 0..shape.batch {
         for oy in 0..oh {
-            for x0 in (0..ow).step_by(CONV1_LANES) {
+            for x0 in (0..ow).step_by(R * VECTOR) {
                 let acc = block(b, oy, x0);
-                let width = CONV1_LANES.min(ow - x0);
+                let width = (R * VECTOR).min(ow - x0);
                 for (f, lanes) in acc.iter().enumerate() {
                     let at = ((b * F + f) * oh + oy) * ow + x0;
+                    let lanes = lanes.as_flattened();
                     out[at..at + width].copy_from_slice(&lanes[..width]);
                 }
             }
@@ -689,73 +620,130 @@ fn for_conv1_blocks<const F: usize>(
     }
 }
 
-/// The kernel taps of layer 1 in the order the direct convolution visits them: (channel, ky,
-/// kx) with the tap's index in a kernel, its phase and its shift.
-fn conv1_taps(channels: usize) -> impl Iterator<Item = (usize, usize, usize, usize, usize)> {
-    (0..channels).flat_map(|c| {
-        (0..CONV1_KERNEL).flat_map(move |ky| {
-            (0..CONV1_KERNEL).map(move |kx| {
-                let tap = (c * CONV1_KERNEL + ky) * CONV1_KERNEL + kx;
-                (c, ky, tap, kx % CONV1_STRIDE, kx / CONV1_STRIDE)
-            })
-        })
+/// The taps of a (channels, k, k) kernel in the order the direct convolutions visit them:
+/// (channel, ky, kx, index within one filter's kernel).
+#[inline(always)]
+fn kernel_taps(shape: ConvShape) -> impl Iterator<Item = (usize, usize, usize, usize)> {
+    let k = shape.kernel;
+    (0..shape.channels).flat_map(move |c| {
+        (0..k).flat_map(move |ky| (0..k).map(move |kx| (c, ky, kx, (c * k + ky) * k + kx)))
     })
 }
 
-/// [`conv1_direct`] for any CPU.
+/// [`conv_direct`] for any CPU.
 #[inline(always)]
-fn conv1_direct_portable<const F: usize>(input: &PhasedInput, kernels: &[f32], out: &mut [f32]) {
-    let per_filter = input.geometry.channels * CONV1_KERNEL * CONV1_KERNEL;
-    for_conv1_blocks::<F>(input, out, |b, oy, x0| {
-        let mut acc = [[0f32; CONV1_LANES]; F];
-        for (c, ky, tap, phase, shift) in conv1_taps(input.geometry.channels) {
-            let run = input.run(b, c, CONV1_STRIDE * oy + ky, phase, x0 + shift);
-            for (f, lanes) in acc.iter_mut().enumerate() {
-                *lanes = multiply_add(*lanes, kernels[f * per_filter + tap], run);
+fn conv_direct_portable<'a, const F: usize, const R: usize>(
+    shape: ConvShape,
+    kernels: &[f32],
+    run: &impl Fn(usize, usize, usize, usize, usize, usize) -> &'a [f32],
+    out: &mut [f32],
+) {
+    let per_filter = shape.channels * shape.kernel * shape.kernel;
+    for_output_blocks::<F, R>(shape, out, |b, oy, x0| {
+        let mut acc = [[[0f32; VECTOR]; R]; F];
+        for (c, ky, kx, tap) in kernel_taps(shape) {
+            let values = run(b, c, oy, ky, kx, x0);
+            for (f, registers) in acc.iter_mut().enumerate() {
+                let w = kernels[f * per_filter + tap];
+                for (register, part) in registers.iter_mut().zip(values.chunks_exact(VECTOR)) {
+                    if let Some(part) = part.as_array() {
+                        *register = multiply_add(*register, w, part);
+                    }
+                }
             }
         }
         acc
     });
 }
 
-/// [`conv1_direct`] with AVX-512: 2·F accumulator registers (24 of the 32 for the paired
-/// forward), two input loads and F broadcast weights per tap.
+/// [`conv_direct`] with AVX-512: `R`·F accumulator registers (24 of the 32 for the paired
+/// first layer), `R` input loads and F broadcast weights per tap.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-fn conv1_direct_avx512<const F: usize>(input: &PhasedInput, kernels: &[f32], out: &mut [f32]) {
+fn conv_direct_avx512<'a, const F: usize, const R: usize>(
+    shape: ConvShape,
+    kernels: &[f32],
+    run: &impl Fn(usize, usize, usize, usize, usize, usize) -> &'a [f32],
+    out: &mut [f32],
+) {
     use std::arch::x86_64::{
         __m512, _mm512_fmadd_ps, _mm512_loadu_ps, _mm512_set1_ps, _mm512_setzero_ps,
         _mm512_storeu_ps,
     };
-    const HALF: usize = CONV1_LANES / 2;
-    let per_filter = input.geometry.channels * CONV1_KERNEL * CONV1_KERNEL;
-    for_conv1_blocks::<F>(input, out, |b, oy, x0| {
-        let mut acc: [[__m512; 2]; F] = [[_mm512_setzero_ps(); 2]; F];
-        for (c, ky, tap, phase, shift) in conv1_taps(input.geometry.channels) {
-            let run = input.run(b, c, CONV1_STRIDE * oy + ky, phase, x0 + shift);
-            // SAFETY: `run` holds CONV1_LANES = 2 × 16 floats.
-            let (lo, hi) = unsafe {
-                (
-                    _mm512_loadu_ps(run.as_ptr()),
-                    _mm512_loadu_ps(run.as_ptr().add(HALF)),
-                )
-            };
-            for (f, pair) in acc.iter_mut().enumerate() {
+    let per_filter = shape.channels * shape.kernel * shape.kernel;
+    for_output_blocks::<F, R>(shape, out, |b, oy, x0| {
+        let mut acc: [[__m512; R]; F] = [[_mm512_setzero_ps(); R]; F];
+        for (c, ky, kx, tap) in kernel_taps(shape) {
+            let values = &run(b, c, oy, ky, kx, x0)[..R * VECTOR];
+            // SAFETY: `values` holds R × 16 floats, checked by the slice just above.
+            let parts: [__m512; R] = std::array::from_fn(|r| unsafe {
+                _mm512_loadu_ps(values.as_ptr().add(r * VECTOR))
+            });
+            for (f, registers) in acc.iter_mut().enumerate() {
                 let w = _mm512_set1_ps(kernels[f * per_filter + tap]);
-                pair[0] = _mm512_fmadd_ps(w, lo, pair[0]);
-                pair[1] = _mm512_fmadd_ps(w, hi, pair[1]);
+                for (register, &part) in registers.iter_mut().zip(&parts) {
+                    *register = _mm512_fmadd_ps(w, part, *register);
+                }
             }
         }
-        let mut lanes = [[0f32; CONV1_LANES]; F];
-        for (row, pair) in lanes.iter_mut().zip(&acc) {
-            // SAFETY: each row holds 2 × 16 floats.
-            unsafe {
-                _mm512_storeu_ps(row.as_mut_ptr(), pair[0]);
-                _mm512_storeu_ps(row.as_mut_ptr().add(HALF), pair[1]);
+        let mut lanes = [[[0f32; VECTOR]; R]; F];
+        for (rows, registers) in lanes.iter_mut().zip(&acc) {
+            for (row, &register) in rows.iter_mut().zip(registers) {
+                // SAFETY: each row holds 16 floats.
+                unsafe { _mm512_storeu_ps(row.as_mut_ptr(), register) };
             }
         }
         lanes
     });
+}
+
+/// Layer 1 (stride 3) over phase-split rows, `F` filters: two registers cover the 30 output
+/// columns of a 96-wide input.
+fn conv1_direct<const F: usize>(input: &PhasedInput, kernels: &[f32]) -> Vec<f32> {
+    let (shape, run) = conv1_source(input);
+    conv_direct::<F, { CONV1_LANES / VECTOR }>(shape, kernels, run)
+}
+
+/// The shape of layer 1 and where each of its taps reads in the phase-split input.
+#[allow(clippy::type_complexity)]
+fn conv1_source<'a>(
+    input: &'a PhasedInput,
+) -> (
+    ConvShape,
+    impl Fn(usize, usize, usize, usize, usize, usize) -> &'a [f32],
+) {
+    let g = &input.geometry;
+    let shape = ConvShape {
+        batch: input.batch,
+        channels: g.channels,
+        kernel: CONV1_KERNEL,
+        out: g.conv1,
+    };
+    let run = move |b, c, oy, ky, kx: usize, x0| {
+        input.run(
+            b,
+            c,
+            CONV1_STRIDE * oy + ky,
+            kx % CONV1_STRIDE,
+            x0 + kx / CONV1_STRIDE,
+        )
+    };
+    (shape, run)
+}
+
+/// Layer 2 (stride 1) over the first pooled map (channel-first, followed by at least 16
+/// zeros): one register covers the 12 output columns of a 96-wide input.
+fn conv2_direct(pooled1: &[f32], g: &Geometry, batch: usize, kernels: &[f32]) -> Vec<f32> {
+    let shape = ConvShape {
+        batch,
+        channels: CONV1_FILTERS,
+        kernel: CONV2_KERNEL,
+        out: g.conv2,
+    };
+    let (h, w) = g.pool1;
+    conv_direct::<CONV2_FILTERS, 1>(shape, kernels, |b, c, oy, ky, kx, x0| {
+        &pooled1[((b * CONV1_FILTERS + c) * h + oy + ky) * w + x0 + kx..]
+    })
 }
 
 /// 2×2 max pooling (floor) of maps `first..first + bias.len()` of a channel-first conv output
@@ -788,52 +776,6 @@ fn pool_planar_bias_relu(conv: &[f32], d: Dims, first: usize, bias: &[f32]) -> (
                     out[o] = (best + bias_c).max(0.0);
                     arg[o] = k as u8;
                     o += 1;
-                }
-            }
-        }
-    }
-    (out, arg)
-}
-
-/// 2×2 max pooling (floor: an odd last row or column is dropped, as Keras 'valid') of a
-/// position-major conv output (batch, y, x, c), then bias and ReLU. Returns the channel-first
-/// pooled map and, per pooled value, the index of the conv output it came from (the first
-/// maximum in row-major window order).
-#[inline(always)]
-fn pool_bias_relu(conv: &[f32], d: Dims, bias: &[f32]) -> (Vec<f32>, Vec<u32>) {
-    let stride = d.channels;
-    let (ph, pw) = (d.h / POOL, d.w / POOL);
-    let len = d.batch * d.channels * ph * pw;
-    let mut out = vec![0f32; len];
-    let mut arg = vec![0u32; len];
-    let row_len = d.w * stride;
-    for b in 0..d.batch {
-        for py in 0..ph {
-            let top_row = (b * d.h + POOL * py) * d.w;
-            let top = &conv[top_row * stride..][..row_len];
-            let bottom = &conv[(top_row + d.w) * stride..][..row_len];
-            for px in 0..pw {
-                let at = POOL * px * stride;
-                let rows = [
-                    &top[at..at + d.channels],
-                    &top[at + stride..at + stride + d.channels],
-                    &bottom[at..at + d.channels],
-                    &bottom[at + stride..at + stride + d.channels],
-                ];
-                let top_pos = top_row + POOL * px;
-                let window = [top_pos, top_pos + 1, top_pos + d.w, top_pos + d.w + 1];
-                for (c, &bias_c) in bias.iter().enumerate().take(d.channels) {
-                    // Selects rather than branches: which of four values is largest is
-                    // unpredictable, and a mispredicted branch costs more than the compares.
-                    let (mut best, mut k) = (rows[0][c], 0);
-                    for (i, row) in rows.iter().enumerate().skip(1) {
-                        let better = row[c] > best;
-                        best = if better { row[c] } else { best };
-                        k = if better { i } else { k };
-                    }
-                    let o = ((b * d.channels + c) * ph + py) * pw + px;
-                    out[o] = (best + bias_c).max(0.0);
-                    arg[o] = (window[k] * d.channels + c) as u32;
                 }
             }
         }
@@ -890,6 +832,67 @@ fn conv1_weight_grad(g: &Geometry, input: &[f32], d_pooled: &[f32], arg: &[u8]) 
         .collect()
 }
 
+/// Layer 2's weight gradient (filters, 6, 4, 4) and its input's gradient (channel-first), from
+/// the second pooling's gradient alone: only each window's winner carries a gradient, which
+/// adds its input patch × gradient to its filter's weight gradient and its filter × gradient
+/// to the input gradient. A quarter of the outputs (fewer after the ReLU mask), each 24 rows of
+/// 4 taps, instead of two dense matmuls over every position.
+#[inline(always)]
+fn conv2_backward(
+    g: &Geometry,
+    tail: &Tail,
+    weights: &[f32],
+    d_pooled2: &[f32],
+) -> (Vec<f32>, Vec<f32>) {
+    const K: usize = CONV2_KERNEL;
+    let rows_per_filter = CONV1_FILTERS * K;
+    let (h, w) = g.pool1;
+    let (ph, pw) = g.pool2;
+    let batch = d_pooled2.len() / (CONV2_FILTERS * ph * pw);
+    let mut dw = vec![[0f32; K]; CONV2_FILTERS * rows_per_filter];
+    let mut d_input = vec![0f32; batch * CONV1_FILTERS * h * w];
+    let (kernel_rows, _) = weights.as_chunks::<K>();
+    let mut pooled = d_pooled2.iter().zip(&tail.arg2);
+    for b in 0..batch {
+        for (dw_rows, w_rows) in dw
+            .chunks_exact_mut(rows_per_filter)
+            .zip(kernel_rows.chunks_exact(rows_per_filter))
+        {
+            for py in 0..ph {
+                for px in 0..pw {
+                    let Some((&grad, &k)) = pooled.next() else {
+                        continue;
+                    };
+                    if grad == 0.0 {
+                        continue;
+                    }
+                    let y = POOL * py + usize::from(k) / POOL;
+                    let x = POOL * px + usize::from(k) % POOL;
+                    for (r, (dw_row, w_row)) in dw_rows.iter_mut().zip(w_rows).enumerate() {
+                        let (c, ky) = (r / K, r % K);
+                        let start = ((b * CONV1_FILTERS + c) * h + y + ky) * w + x;
+                        let Some(patch) = tail
+                            .pooled1
+                            .get(start..start + K)
+                            .and_then(|p| p.as_array())
+                        else {
+                            continue;
+                        };
+                        *dw_row = multiply_add(*dw_row, grad, patch);
+                        if let Some(dst) = d_input
+                            .get_mut(start..start + K)
+                            .and_then(|d| d.as_mut_array::<K>())
+                        {
+                            *dst = multiply_add(*dst, grad, w_row);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    (dw.into_flattened(), d_input)
+}
+
 /// `acc + w · x` lane by lane, on values rather than through references, so that LLVM sees
 /// no possible aliasing and emits one vector operation per step.
 #[inline(always)]
@@ -898,15 +901,6 @@ fn multiply_add<const N: usize>(mut acc: [f32; N], w: f32, x: &[f32; N]) -> [f32
         *a += w * v;
     }
     acc
-}
-
-/// Routes pooled gradients to the conv outputs that won the max.
-fn unpool(d_pooled: &[f32], arg: &[u32], conv_len: usize) -> Vec<f32> {
-    let mut out = vec![0f32; conv_len];
-    for (&g, &i) in d_pooled.iter().zip(arg) {
-        out[i as usize] += g;
-    }
-    out
 }
 
 /// y = x·Wᵀ + b, optionally ReLU'd; `weight` is (out, in).
@@ -1162,8 +1156,8 @@ mod tests {
 
     #[test]
     fn direct_convolution_paths_agree() {
-        // The portable loop and (where the CPU has it) the AVX-512 kernel, on a width that
-        // needs two column blocks and on stacked channels.
+        // The portable loop and (where the CPU has it) the AVX-512 kernel, against the
+        // definition, on a width that needs two column blocks and on stacked channels.
         for (channels, height, width) in [(1, 96, 96), (3, 40, 110)] {
             let g = Geometry::new(channels, height, width).unwrap();
             let mut rng = Pcg64::from_seed(5);
@@ -1174,18 +1168,14 @@ mod tests {
                 .map(|_| rng.uniform(-1.0, 1.0) as f32)
                 .collect();
             let phased = PhasedInput::new(&input, &g, 2);
+            let (shape, run) = conv1_source(&phased);
             let mut portable = vec![0f32; 2 * 12 * g.conv1.0 * g.conv1.1];
-            conv1_direct_portable::<12>(&phased, &kernels, &mut portable);
-            // Against the definition, one output at a time.
+            conv_direct_portable::<12, 2>(shape, &kernels, &run, &mut portable);
+            let (oh, ow) = g.conv1;
             for (i, &got) in portable.iter().enumerate().step_by(37) {
-                let (x, y) = (i % g.conv1.1, i / g.conv1.1 % g.conv1.0);
-                let (f, b) = (
-                    i / (g.conv1.0 * g.conv1.1) % 12,
-                    i / (12 * g.conv1.0 * g.conv1.1),
-                );
+                let (x, y, f, b) = (i % ow, i / ow % oh, i / (oh * ow) % 12, i / (12 * oh * ow));
                 let mut want = 0f32;
-                for (c, ky, tap, _, _) in conv1_taps(channels) {
-                    let kx = tap % 7;
+                for (c, ky, kx, tap) in kernel_taps(shape) {
                     let pixel = ((b * channels + c) * height + 3 * y + ky) * width + 3 * x + kx;
                     want += kernels[f * channels * 49 + tap] * input[pixel];
                 }
