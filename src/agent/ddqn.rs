@@ -92,9 +92,11 @@ static THREAD_DEFAULTS: Once = Once::new();
 
 /// candle's CPU matmul and its elementwise "barrier pool" size themselves from these variables;
 /// on a small shared machine the default spins and is bimodal, so one thread is the default
-/// unless the user chose otherwise.
+/// unless the user chose otherwise. Also keeps the allocator from handing the update's large
+/// buffers back to the OS (see [`keep_freed_memory`]).
 fn set_thread_defaults() {
     THREAD_DEFAULTS.call_once(|| {
+        keep_freed_memory();
         for var in ["RAYON_NUM_THREADS", "CANDLE_NUM_THREADS"] {
             if std::env::var_os(var).is_none() {
                 // SAFETY: runs once, before this process's first candle operation; a binary
@@ -103,6 +105,25 @@ fn set_thread_defaults() {
             }
         }
     });
+}
+
+/// A batch-64 update allocates and frees a dozen buffers of 0.1–3 MiB. glibc's malloc serves
+/// those with fresh `mmap`s (or trims them off the heap top) and the kernel zero-fills every
+/// page again on first touch: measured here as ~10% of a batch-64 update and the bimodal
+/// timings. Raising both thresholds keeps that memory in the heap for reuse. Process-wide,
+/// done once; other allocators need nothing.
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        const MMAP_THRESHOLD: libc::c_int = 256 << 20;
+        const TRIM_THRESHOLD: libc::c_int = 512 << 20;
+        // SAFETY: mallopt only changes allocator tuning parameters; it is safe to call at any
+        // time from any thread.
+        unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD);
+            libc::mallopt(libc::M_TRIM_THRESHOLD, TRIM_THRESHOLD);
+        }
+    }
 }
 
 impl DdqnAgent {

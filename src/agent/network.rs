@@ -528,11 +528,19 @@ impl PhasedInput {
         let mut data = vec![0f32; rows * CONV1_STRIDE * row_len];
         let source_rows = input.chunks_exact(g.width).take(rows);
         for (pixels, phases) in source_rows.zip(data.chunks_exact_mut(CONV1_STRIDE * row_len)) {
-            for (phase, dst) in phases.chunks_exact_mut(row_len).enumerate() {
-                let column = pixels.iter().skip(phase).step_by(CONV1_STRIDE);
-                for (d, &v) in dst.iter_mut().zip(column) {
-                    *d = v;
-                }
+            let (first, rest) = phases.split_at_mut(row_len);
+            let (second, third) = rest.split_at_mut(row_len);
+            // Whole triples as one interleaved loop (which LLVM turns into vector shuffles),
+            // then the one or two pixels of a width that is not a multiple of three.
+            let (triples, tail) = pixels.as_chunks::<CONV1_STRIDE>();
+            for (j, &[a, b, c]) in triples.iter().enumerate() {
+                first[j] = a;
+                second[j] = b;
+                third[j] = c;
+            }
+            let j = triples.len();
+            for (dst, &v) in [first, second].into_iter().zip(tail) {
+                dst[j] = v;
             }
         }
         PhasedInput {
@@ -620,14 +628,29 @@ fn for_output_blocks<const F: usize, const R: usize>(
     }
 }
 
-/// The taps of a (channels, k, k) kernel in the order the direct convolutions visit them:
-/// (channel, ky, kx, index within one filter's kernel).
+/// Calls `visit(channel, ky, kx, tap)` for the taps of a (channels, k, k) kernel in order,
+/// `tap` being the index within one filter's kernel. Plain nested loops: a chain of
+/// `flat_map`s here costs more than the multiply-adds it feeds.
 #[inline(always)]
-fn kernel_taps(shape: ConvShape) -> impl Iterator<Item = (usize, usize, usize, usize)> {
-    let k = shape.kernel;
-    (0..shape.channels).flat_map(move |c| {
-        (0..k).flat_map(move |ky| (0..k).map(move |kx| (c, ky, kx, (c * k + ky) * k + kx)))
-    })
+fn for_each_tap(shape: ConvShape, mut visit: impl FnMut(usize, usize, usize, usize)) {
+    let mut tap = 0;
+    for c in 0..shape.channels {
+        for ky in 0..shape.kernel {
+            for kx in 0..shape.kernel {
+                visit(c, ky, kx, tap);
+                tap += 1;
+            }
+        }
+    }
+}
+
+/// The weights of `F` filters (F, taps) regrouped tap-major, so that one tap's `F` weights are
+/// one array.
+fn weights_by_tap<const F: usize>(kernels: &[f32]) -> Vec<[f32; F]> {
+    let taps = kernels.len() / F;
+    (0..taps)
+        .map(|tap| std::array::from_fn(|f| kernels[f * taps + tap]))
+        .collect()
 }
 
 /// [`conv_direct`] for any CPU.
@@ -638,20 +661,19 @@ fn conv_direct_portable<'a, const F: usize, const R: usize>(
     run: &impl Fn(usize, usize, usize, usize, usize, usize) -> &'a [f32],
     out: &mut [f32],
 ) {
-    let per_filter = shape.channels * shape.kernel * shape.kernel;
+    let by_tap = weights_by_tap::<F>(kernels);
     for_output_blocks::<F, R>(shape, out, |b, oy, x0| {
         let mut acc = [[[0f32; VECTOR]; R]; F];
-        for (c, ky, kx, tap) in kernel_taps(shape) {
+        for_each_tap(shape, |c, ky, kx, tap| {
             let values = run(b, c, oy, ky, kx, x0);
-            for (f, registers) in acc.iter_mut().enumerate() {
-                let w = kernels[f * per_filter + tap];
+            for (registers, &w) in acc.iter_mut().zip(&by_tap[tap]) {
                 for (register, part) in registers.iter_mut().zip(values.chunks_exact(VECTOR)) {
                     if let Some(part) = part.as_array() {
                         *register = multiply_add(*register, w, part);
                     }
                 }
             }
-        }
+        });
         acc
     });
 }
@@ -670,22 +692,22 @@ fn conv_direct_avx512<'a, const F: usize, const R: usize>(
         __m512, _mm512_fmadd_ps, _mm512_loadu_ps, _mm512_set1_ps, _mm512_setzero_ps,
         _mm512_storeu_ps,
     };
-    let per_filter = shape.channels * shape.kernel * shape.kernel;
+    let by_tap = weights_by_tap::<F>(kernels);
     for_output_blocks::<F, R>(shape, out, |b, oy, x0| {
         let mut acc: [[__m512; R]; F] = [[_mm512_setzero_ps(); R]; F];
-        for (c, ky, kx, tap) in kernel_taps(shape) {
+        for_each_tap(shape, |c, ky, kx, tap| {
             let values = &run(b, c, oy, ky, kx, x0)[..R * VECTOR];
             // SAFETY: `values` holds R × 16 floats, checked by the slice just above.
             let parts: [__m512; R] = std::array::from_fn(|r| unsafe {
                 _mm512_loadu_ps(values.as_ptr().add(r * VECTOR))
             });
-            for (f, registers) in acc.iter_mut().enumerate() {
-                let w = _mm512_set1_ps(kernels[f * per_filter + tap]);
+            for (registers, &w) in acc.iter_mut().zip(&by_tap[tap]) {
+                let w = _mm512_set1_ps(w);
                 for (register, &part) in registers.iter_mut().zip(&parts) {
                     *register = _mm512_fmadd_ps(w, part, *register);
                 }
             }
-        }
+        });
         let mut lanes = [[[0f32; VECTOR]; R]; F];
         for (rows, registers) in lanes.iter_mut().zip(&acc) {
             for (row, &register) in rows.iter_mut().zip(registers) {
@@ -1175,10 +1197,10 @@ mod tests {
             for (i, &got) in portable.iter().enumerate().step_by(37) {
                 let (x, y, f, b) = (i % ow, i / ow % oh, i / (oh * ow) % 12, i / (12 * oh * ow));
                 let mut want = 0f32;
-                for (c, ky, kx, tap) in kernel_taps(shape) {
+                for_each_tap(shape, |c, ky, kx, tap| {
                     let pixel = ((b * channels + c) * height + 3 * y + ky) * width + 3 * x + kx;
                     want += kernels[f * channels * 49 + tap] * input[pixel];
-                }
+                });
                 assert!((got - want).abs() < 1e-4, "output {i}: {got} vs {want}");
             }
             assert_close(
