@@ -5,6 +5,8 @@
 //! θ ← θ − lr · m̂ / (√v̂ + ε) with bias-corrected moments and a configurable ε (Keras uses
 //! 1e-7, PyTorch 1e-8).
 
+use super::simd;
+
 /// Adam's hyperparameters and state: first and second moments per parameter, and the step count.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Adam {
@@ -79,13 +81,29 @@ impl Adam {
             .zip(grads)
             .zip(self.m.iter_mut().zip(&mut self.v));
         for ((p, g), (m, v)) in layers {
-            for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
-                *m = b1 * *m + (1.0 - b1) * g;
-                *v = b2 * *v + (1.0 - b2) * g * g;
-                *p -= step_size * *m / (v.sqrt() * inv_sqrt_c2 + eps);
-            }
+            simd::fast(
+                #[inline(always)]
+                || {
+                    for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut())
+                    {
+                        *m = flush_subnormal(b1 * *m + (1.0 - b1) * g);
+                        *v = flush_subnormal(b2 * *v + (1.0 - b2) * g * g);
+                        *p -= step_size * *m / (v.sqrt() * inv_sqrt_c2 + eps);
+                    }
+                },
+            );
         }
     }
+}
+
+/// Zero for a subnormal moment. The moments of a weight whose gradient stays zero (a dead
+/// ReLU unit, a filter that never wins a pooling window) decay geometrically, and once
+/// subnormal every operation on them takes a slow microcode path: in a long run that made the
+/// Adam step a quarter of the whole training loop. TensorFlow (the seed code's Keras) flushes
+/// subnormals to zero on CPU for the same reason; values under 1.2e-38 change no update.
+#[inline(always)]
+fn flush_subnormal(x: f32) -> f32 {
+    if x.abs() < f32::MIN_POSITIVE { 0.0 } else { x }
 }
 
 /// Scales `grads` so their global L2 norm is at most `max_norm` (PyTorch's
