@@ -9,3 +9,4 @@ pub mod env;
 pub mod plot;
 pub mod run;
 pub mod service;
+mod simd;

@@ -8,7 +8,6 @@ pub mod network;
 pub mod optim;
 pub mod preprocess;
 pub mod replay;
-mod simd;
 
 pub use config::AgentConfig;
 pub use ddqn::{AgentError, DdqnAgent, Decision};

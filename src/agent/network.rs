@@ -14,9 +14,9 @@
 //!
 //! Parameters use PyTorch layouts and stable names ([`PARAM_NAMES`]); see `docs/CHECKPOINTS.md`.
 
-use super::simd;
 use crate::env::PAPER_ACTION_COUNT;
 use crate::env::rng::Pcg64;
+use crate::simd;
 use candle_core::{CpuStorage, Device, Storage, Tensor};
 use thiserror::Error;
 

@@ -5,7 +5,7 @@
 //! θ ← θ − lr · m̂ / (√v̂ + ε) with bias-corrected moments and a configurable ε (Keras uses
 //! 1e-7, PyTorch 1e-8).
 
-use super::simd;
+use crate::simd;
 
 /// Adam's hyperparameters and state: first and second moments per parameter, and the step count.
 #[derive(Clone, Debug, PartialEq)]

@@ -971,7 +971,7 @@ fn expand(mask: Mask) -> Samples {
     BYTE_MASK[usize::from(mask)]
 }
 
-/// Per-pixel coverage state of one frame, plus the span scratch of the polygon being filled.
+/// Per-pixel coverage state of one frame, plus the edge scratch of the polygon being filled.
 #[derive(Clone, Debug)]
 struct Coverage {
     width: usize,
@@ -980,9 +980,10 @@ struct Coverage {
     flat: Vec<u8>,
     /// The sample indices (one byte each) of [`EDGE`] pixels; stale elsewhere.
     samples: Vec<Samples>,
-    /// Leftmost and rightmost polygon crossing of each sub-row ([`SAMPLES`] per pixel row).
-    span_left: Vec<f32>,
-    span_right: Vec<f32>,
+    /// Every pixel that became [`EDGE`] this frame (some may be flat again since).
+    edge_pixels: Vec<usize>,
+    /// The non-horizontal edges of the polygon being filled.
+    edges: Vec<Edge>,
 }
 
 /// Horizontal sample offsets as f32, the precision the per-row work runs in (a sixteenth
@@ -1002,15 +1003,312 @@ const SAMPLE_X_MIN: f32 = 0.5 / SAMPLES as f32;
 const SAMPLE_X_MAX: f32 = 1.0 - SAMPLE_X_MIN;
 
 /// Which of pixel `c`'s samples lie inside the sub-row spans `[left[s], right[s]]`.
-fn sample_mask(left: &[f32; SAMPLES], right: &[f32; SAMPLES], c: i32) -> Mask {
+#[inline(always)]
+fn sample_mask(left: [f32; SAMPLES], right: [f32; SAMPLES], c: i32) -> Mask {
     let base = c as f32;
-    let mut mask: Mask = 0;
-    for s in 0..SAMPLES {
+    let inside: [bool; SAMPLES] = std::array::from_fn(|s| {
         let x = base + SAMPLE_X32[s];
-        let inside = (left[s] <= x) & (x <= right[s]);
-        mask |= Mask::from(inside) << s;
+        (left[s] <= x) & (x <= right[s])
+    });
+    inside
+        .iter()
+        .enumerate()
+        .fold(0, |mask, (s, &inside)| mask | (Mask::from(inside) << s))
+}
+
+/// `op` folded over the lanes pairwise (halves, then quarters), which vectorises where a
+/// running fold would not: min and max give the same result in any order.
+#[inline(always)]
+fn reduce(lanes: [f32; SAMPLES], op: fn(f32, f32) -> f32) -> f32 {
+    let quad: [f32; 4] = std::array::from_fn(|i| op(lanes[i], lanes[i + 4]));
+    let pair: [f32; 2] = std::array::from_fn(|i| op(quad[i], quad[i + 2]));
+    op(pair[0], pair[1])
+}
+
+/// One polygon edge as the per-row sampler reads it. Sample lines are counted in sub-rows:
+/// sub-row k's line is at y = (k + ½)/[`SAMPLES`], and the edge owns the lines with
+/// `top ≤ k + ½ < bottom` (its y extent scaled by [`SAMPLES`]), so a vertex on a line is
+/// counted once.
+#[derive(Clone, Copy, Debug)]
+struct Edge {
+    top: f64,
+    bottom: f64,
+    /// The edge's line: x = x0 + (y − y0)·slope.
+    x0: f64,
+    y0: f64,
+    slope: f64,
+}
+
+impl Edge {
+    /// Edge p→q, or `None` when it is horizontal (it owns no sample line).
+    fn between(p: [f64; 2], q: [f64; 2]) -> Option<Edge> {
+        let (top, bottom) = if p[1] <= q[1] { (p, q) } else { (q, p) };
+        (top[1] != bottom[1]).then(|| Edge {
+            top: top[1] * SAMPLES as f64,
+            bottom: bottom[1] * SAMPLES as f64,
+            x0: top[0],
+            y0: top[1],
+            slope: (bottom[0] - top[0]) / (bottom[1] - top[1]),
+        })
     }
-    mask
+}
+
+/// A run of sub-rows above or below a grown polygon that takes the x range of its top or
+/// bottom vertices (in sub-row units as [`Edge`]).
+#[derive(Clone, Copy, Debug)]
+struct Cap {
+    top: f64,
+    bottom: f64,
+    x: [f64; 2],
+}
+
+/// Lane values of one pixel row's sub-row lines: k + ½ for its [`SAMPLES`] sub-rows k.
+#[inline(always)]
+fn sub_row_lines(r: usize) -> [f64; SAMPLES] {
+    // One integer conversion and exact additions (small integers plus ½ are exact in f64).
+    let first = (r * SAMPLES) as f64;
+    std::array::from_fn(|s| first + (s as f64 + 0.5))
+}
+
+/// Whether any of the lines in `lines` (ascending) falls in [top, bottom).
+#[inline(always)]
+fn meets_lines(lines: &[f64; SAMPLES], top: f64, bottom: f64) -> bool {
+    top <= lines[SAMPLES - 1] && lines[0] < bottom
+}
+
+/// One pixel row's sub-row spans, grown, and the columns they reach.
+#[derive(Clone, Copy, Debug)]
+struct RowSpans {
+    left: [f32; SAMPLES],
+    right: [f32; SAMPLES],
+    /// The first and last column that can hold an inside sample, and the first and last
+    /// whose samples all are inside, clamped to the frame (`[0, w]`, `[−1, w − 1]`).
+    columns: [i32; 4],
+}
+
+/// [`RowSpans::columns`] from the span extremes, for a frame `width` pixels wide.
+#[inline(always)]
+fn span_columns(
+    [left_min, left_max]: [f32; 2],
+    [right_min, right_max]: [f32; 2],
+    width: i32,
+) -> [i32; 4] {
+    [
+        ceil_i32(f64::from(left_min - SAMPLE_X_MAX), 0, width),
+        floor_i32(f64::from(right_max - SAMPLE_X_MIN), -1, width - 1),
+        ceil_i32(f64::from(left_max - SAMPLE_X_MIN), 0, width),
+        floor_i32(f64::from(right_min - SAMPLE_X_MAX), -1, width - 1),
+    ]
+}
+
+/// The leftmost and rightmost crossing of each of row `r`'s sub-row lines with `edges` and
+/// `caps` (±∞ where nothing crosses), widened by `grow` on each side. Every lane is
+/// computed and the unowned ones masked out, so the loops run as straight vector code, a
+/// row at a time; edges and caps that own none of the row's lines are skipped. The lanes
+/// stay f64 until the end: rounding to f32 is monotonic, so the extremes round to the same
+/// values as the rounded crossings would, and one lane type keeps the loops in whole vectors.
+#[inline(always)]
+fn row_spans(r: usize, edges: &[Edge], caps: &[Cap], band: &RowBand) -> RowSpans {
+    let lines = sub_row_lines(r);
+    let mut left = [f64::INFINITY; SAMPLES];
+    let mut right = [f64::NEG_INFINITY; SAMPLES];
+    // Selects and non-short-circuit `&` keep the lane loops free of branches.
+    let mut cross = |top: f64, bottom: f64, x: [f64; SAMPLES], x_right: [f64; SAMPLES]| {
+        for s in 0..SAMPLES {
+            let owned = (top <= lines[s]) & (lines[s] < bottom);
+            left[s] = min64(left[s], if owned { x[s] } else { f64::INFINITY });
+            right[s] = max64(right[s], if owned { x_right[s] } else { f64::NEG_INFINITY });
+        }
+    };
+    for e in edges
+        .iter()
+        .filter(|e| meets_lines(&lines, e.top, e.bottom))
+    {
+        let x = std::array::from_fn(|s| e.x0 + (lines[s] / SAMPLES as f64 - e.y0) * e.slope);
+        cross(e.top, e.bottom, x, x);
+    }
+    for c in caps.iter().filter(|c| meets_lines(&lines, c.top, c.bottom)) {
+        cross(c.top, c.bottom, [c.x[0]; SAMPLES], [c.x[1]; SAMPLES]);
+    }
+    let left = left.map(|x| x as f32 - band.grow);
+    let right = right.map(|x| x as f32 + band.grow);
+    let columns = span_columns(
+        [reduce(left, min32), reduce(left, max32)],
+        [reduce(right, min32), reduce(right, max32)],
+        band.width,
+    );
+    RowSpans {
+        left,
+        right,
+        columns,
+    }
+}
+
+/// Which row kernels a fill runs: the fastest this CPU has, or the portable ones.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Kernels {
+    Fastest,
+    #[cfg_attr(not(test), allow(dead_code))]
+    Portable,
+}
+
+/// The pixel rows one polygon covers, its palette index and its horizontal growth, and
+/// the frame width.
+struct RowBand {
+    rows: std::ops::Range<usize>,
+    idx: u8,
+    grow: f32,
+    width: i32,
+}
+
+/// [`row_spans`] and [`sample_mask`] written with AVX2 intrinsics: the same operations in
+/// the same order (no FMA), so the same bits, in a few vector instructions per edge.
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::{
+        Cap, Edge, Mask, RowBand, RowSpans, SAMPLE_X32, SAMPLES, meets_lines, sub_row_lines,
+    };
+    use std::arch::x86_64::*;
+
+    /// Half a row's sub-row lanes.
+    const HALF: usize = SAMPLES / 2;
+
+    /// Where each of the half-row lanes `lines` owned by [top, bottom) gets `x_left` and
+    /// `x_right` folded into `left` (min) and `right` (max).
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn cross(
+        lines: __m256d,
+        [top, bottom]: [f64; 2],
+        [x_left, x_right]: [__m256d; 2],
+        [left, right]: &mut [__m256d; 2],
+    ) {
+        let owned = _mm256_and_pd(
+            _mm256_cmp_pd::<_CMP_LE_OQ>(_mm256_set1_pd(top), lines),
+            _mm256_cmp_pd::<_CMP_LT_OQ>(lines, _mm256_set1_pd(bottom)),
+        );
+        *left = _mm256_blendv_pd(*left, _mm256_min_pd(x_left, *left), owned);
+        *right = _mm256_blendv_pd(*right, _mm256_max_pd(x_right, *right), owned);
+    }
+
+    /// [`super::row_spans`] for row `r`, its lanes in two halves of four.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    pub(super) fn row_spans(r: usize, edges: &[Edge], caps: &[Cap], band: &RowBand) -> RowSpans {
+        let lines = sub_row_lines(r);
+        // SAFETY: `lines` holds 2·HALF values.
+        let l = unsafe {
+            [
+                _mm256_loadu_pd(lines.as_ptr()),
+                _mm256_loadu_pd(lines.as_ptr().add(HALF)),
+            ]
+        };
+        let eighth = _mm256_set1_pd(1.0 / SAMPLES as f64);
+        let y = l.map(|l| _mm256_mul_pd(l, eighth));
+        let mut spans = [[
+            _mm256_set1_pd(f64::INFINITY),
+            _mm256_set1_pd(f64::NEG_INFINITY),
+        ]; 2];
+        for e in edges
+            .iter()
+            .filter(|e| meets_lines(&lines, e.top, e.bottom))
+        {
+            let (x0, y0, slope) = (
+                _mm256_set1_pd(e.x0),
+                _mm256_set1_pd(e.y0),
+                _mm256_set1_pd(e.slope),
+            );
+            for h in 0..2 {
+                let x = _mm256_add_pd(x0, _mm256_mul_pd(_mm256_sub_pd(y[h], y0), slope));
+                cross(l[h], [e.top, e.bottom], [x, x], &mut spans[h]);
+            }
+        }
+        for c in caps.iter().filter(|c| meets_lines(&lines, c.top, c.bottom)) {
+            let x = [_mm256_set1_pd(c.x[0]), _mm256_set1_pd(c.x[1])];
+            for h in 0..2 {
+                cross(l[h], [c.top, c.bottom], x, &mut spans[h]);
+            }
+        }
+        let grow = _mm_set1_ps(band.grow);
+        let left = spans.map(|[l, _]| _mm_sub_ps(_mm256_cvtpd_ps(l), grow));
+        let right = spans.map(|[_, r]| _mm_add_ps(_mm256_cvtpd_ps(r), grow));
+        let extremes = [
+            horizontal(_mm_min_ps(left[0], left[1]), _mm_min_ps),
+            horizontal(_mm_max_ps(right[0], right[1]), _mm_max_ps),
+            horizontal(_mm_max_ps(left[0], left[1]), _mm_max_ps),
+            horizontal(_mm_min_ps(right[0], right[1]), _mm_min_ps),
+        ];
+        let mut out = RowSpans {
+            left: [0.0; SAMPLES],
+            right: [0.0; SAMPLES],
+            columns: columns(extremes, band.width),
+        };
+        // SAFETY: each array holds 2·HALF f32s.
+        unsafe {
+            for h in 0..2 {
+                _mm_storeu_ps(out.left.as_mut_ptr().add(h * HALF), left[h]);
+                _mm_storeu_ps(out.right.as_mut_ptr().add(h * HALF), right[h]);
+            }
+        }
+        out
+    }
+
+    /// [`super::span_columns`] of the extremes (left min, right max, left max, right min)
+    /// in one vector: ceil, floor, ceil, floor of the sample-offset shifted values, then the
+    /// clamps. Rounding in f32 gives the integers rounding in f64 would, and clamping
+    /// before or after rounding to integer bounds is the same.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn columns([left_min, right_max, left_max, right_min]: [f32; 4], width: i32) -> [i32; 4] {
+        use super::{SAMPLE_X_MAX, SAMPLE_X_MIN};
+        let v = _mm_sub_ps(
+            _mm_setr_ps(left_min, right_max, left_max, right_min),
+            _mm_setr_ps(SAMPLE_X_MAX, SAMPLE_X_MIN, SAMPLE_X_MIN, SAMPLE_X_MAX),
+        );
+        let up = _mm_round_ps::<{ _MM_FROUND_TO_POS_INF | _MM_FROUND_NO_EXC }>(v);
+        let down = _mm_round_ps::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(v);
+        let rounded = _mm_blend_ps::<0b1010>(up, down);
+        let w = width as f32;
+        let clamped = _mm_max_ps(
+            _mm_min_ps(rounded, _mm_setr_ps(w, w - 1.0, w, w - 1.0)),
+            _mm_setr_ps(0.0, -1.0, 0.0, -1.0),
+        );
+        let mut out = [0; 4];
+        // SAFETY: `out` holds four i32s.
+        unsafe { _mm_storeu_si128(out.as_mut_ptr().cast(), _mm_cvttps_epi32(clamped)) };
+        out
+    }
+
+    /// `op` (min or max) over the four lanes of `v`.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn horizontal(v: __m128, op: unsafe fn(__m128, __m128) -> __m128) -> f32 {
+        // SAFETY: `op` is an SSE intrinsic, and SSE is part of AVX2.
+        unsafe {
+            let v = op(v, _mm_movehl_ps(v, v));
+            _mm_cvtss_f32(op(v, _mm_shuffle_ps::<0b01>(v, v)))
+        }
+    }
+
+    /// [`super::sample_mask`] for pixel `c`.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    pub(super) fn sample_mask(left: [f32; SAMPLES], right: [f32; SAMPLES], c: i32) -> Mask {
+        // SAFETY: the arrays hold SAMPLES (8) f32s, one AVX vector each.
+        let (left, right, offsets) = unsafe {
+            (
+                _mm256_loadu_ps(left.as_ptr()),
+                _mm256_loadu_ps(right.as_ptr()),
+                _mm256_loadu_ps(SAMPLE_X32.as_ptr()),
+            )
+        };
+        let x = _mm256_add_ps(_mm256_set1_ps(c as f32), offsets);
+        let inside = _mm256_and_ps(
+            _mm256_cmp_ps::<_CMP_LE_OQ>(left, x),
+            _mm256_cmp_ps::<_CMP_LE_OQ>(x, right),
+        );
+        _mm256_movemask_ps(inside) as Mask
+    }
 }
 
 impl Coverage {
@@ -1020,13 +1318,14 @@ impl Coverage {
             height,
             flat: vec![0; width * height],
             samples: vec![0; width * height],
-            span_left: vec![0.0; height * SAMPLES],
-            span_right: vec![0.0; height * SAMPLES],
+            edge_pixels: Vec::new(),
+            edges: Vec::with_capacity(MAX_VERTICES),
         }
     }
 
     fn clear(&mut self, idx: u8) {
         self.flat.fill(idx);
+        self.edge_pixels.clear();
     }
 
     /// Fills a convex polygon (output pixel coordinates, either winding) with palette index
@@ -1041,6 +1340,18 @@ impl Coverage {
         rows: std::ops::Range<usize>,
         grow: [f64; 2],
     ) {
+        self.fill_convex_with(points, idx, rows, grow, Kernels::Fastest);
+    }
+
+    /// [`Self::fill_convex`] with a choice of row kernels (the tests compare them).
+    fn fill_convex_with(
+        &mut self,
+        points: &[[f64; 2]],
+        idx: u8,
+        rows: std::ops::Range<usize>,
+        grow: [f64; 2],
+        kernels: Kernels,
+    ) {
         let Some(bounds) = Bounds::of(points) else {
             return;
         };
@@ -1054,24 +1365,63 @@ impl Coverage {
             self.flat[r0 * self.width..r1 * self.width].fill(idx);
             return;
         }
-        let (k0, k1) = (r0 * SAMPLES, r1 * SAMPLES);
-        self.span_left[k0..k1].fill(f32::INFINITY);
-        self.span_right[k0..k1].fill(f32::NEG_INFINITY);
-        for (i, &p) in points.iter().enumerate() {
-            let q = points[(i + 1) % points.len()];
-            self.add_edge(p, q, k0, k1);
+        let mut edges = std::mem::take(&mut self.edges);
+        edges.clear();
+        edges.extend(
+            points
+                .iter()
+                .zip(points.iter().cycle().skip(1))
+                .filter_map(|(&p, &q)| Edge::between(p, q)),
+        );
+        let caps = bounds.caps(grow[1]);
+        let caps = if grow[1] > 0.0 { &caps[..] } else { &[] };
+        let gx = grow[0].max(0.0) as f32;
+        let band = RowBand {
+            rows: r0..r1,
+            idx,
+            grow: gx,
+            width: self.width as i32,
+        };
+        #[cfg(target_arch = "x86_64")]
+        if kernels == Kernels::Fastest && crate::simd::has_avx2() {
+            // SAFETY: the CPU has AVX2, all `cover_rows_avx2` needs.
+            unsafe { self.cover_rows_avx2(&band, &edges, caps) };
+            self.edges = edges;
+            return;
         }
-        let [gx, gy] = grow;
-        if gy > 0.0 {
-            let above = sub_rows(bounds.y[0] - gy, bounds.y[0], k0, k1);
-            self.add_cap(above, bounds.top_x);
-            let below = sub_rows(bounds.y[1], bounds.y[1] + gy, k0, k1);
-            self.add_cap(below, bounds.bottom_x);
+        self.cover_rows(&band, &edges, caps, row_spans, sample_mask);
+        self.edges = edges;
+    }
+
+    /// Covers the rows of `band` with the polygon of `edges` and `caps`, `spans` and `mask`
+    /// being the lane kernels ([`row_spans`] and [`sample_mask`] or their AVX2 forms,
+    /// which give the same bits).
+    #[inline(always)]
+    fn cover_rows(
+        &mut self,
+        band: &RowBand,
+        edges: &[Edge],
+        caps: &[Cap],
+        spans: impl Fn(usize, &[Edge], &[Cap], &RowBand) -> RowSpans,
+        mask: impl Fn([f32; SAMPLES], [f32; SAMPLES], i32) -> Mask,
+    ) {
+        for r in band.rows.clone() {
+            self.cover_row(r, spans(r, edges, caps, band), band.idx, &mask);
         }
-        let gx = gx.max(0.0) as f32;
-        for r in r0..r1 {
-            self.cover_row(r, idx, gx);
-        }
+    }
+
+    /// [`Self::cover_rows`] with the AVX2 kernels, compiled for AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn cover_rows_avx2(&mut self, band: &RowBand, edges: &[Edge], caps: &[Cap]) {
+        // Closures inherit the enclosing function's target features, so these calls are safe.
+        self.cover_rows(
+            band,
+            edges,
+            caps,
+            |r, edges, caps, band| avx2::row_spans(r, edges, caps, band),
+            |left, right, c| avx2::sample_mask(left, right, c),
+        );
     }
 
     /// The pixel rows the (grown) polygon's bounding box meets within `rows`, or `None` when
@@ -1093,67 +1443,21 @@ impl Coverage {
         (r0 < r1).then_some((r0, r1))
     }
 
-    /// Records where edge p→q crosses the sample lines of sub-rows `k0..k1`. Sub-row k's
-    /// line is at y = (k + ½)/16; an edge owns the lines in [top, bottom), so a vertex on
-    /// a line is counted once.
-    fn add_edge(&mut self, p: [f64; 2], q: [f64; 2], k0: usize, k1: usize) {
-        let (top, bottom) = if p[1] <= q[1] { (p, q) } else { (q, p) };
-        if top[1] == bottom[1] {
-            return;
-        }
-        let slope = (bottom[0] - top[0]) / (bottom[1] - top[1]);
-        let ks = sub_rows(top[1], bottom[1], k0, k1);
-        // x at the first sample line, then one step per sub-row (a multiply-add saved per
-        // line; the drift over a frame's height is ~1e-13 px, far below a sample's 1/8).
-        let y = (ks.start as f64 + 0.5) / SAMPLES as f64;
-        let mut x = top[0] + (y - top[1]) * slope;
-        let step = slope / SAMPLES as f64;
-        let (left, right) = (&mut self.span_left[ks.clone()], &mut self.span_right[ks]);
-        for (l, r) in left.iter_mut().zip(right) {
-            let xf = x as f32;
-            *l = min32(*l, xf);
-            *r = max32(*r, xf);
-            x += step;
-        }
-    }
-
-    /// Gives sub-rows `ks` the span `[x0, x1]`.
-    fn add_cap(&mut self, ks: std::ops::Range<usize>, [x0, x1]: [f64; 2]) {
-        let (x0, x1) = (x0 as f32, x1 as f32);
-        for k in ks {
-            self.span_left[k] = min32(self.span_left[k], x0);
-            self.span_right[k] = max32(self.span_right[k], x1);
-        }
-    }
-
-    /// Applies one polygon to row `r`: flat colour on the pixels every sub-row span covers
-    /// whole, sample updates on the pixels a span ends in.
-    /// The spans are widened by `grow` pixels on each side here, as they are read, rather
-    /// than in a pass of their own.
-    fn cover_row(&mut self, r: usize, idx: u8, grow: f32) {
-        let k = r * SAMPLES;
-        // Fixed-size copies compile to a few vector moves (a slice copy calls memmove).
-        let sub_row_array = |spans: &[f32], by: f32| -> [f32; SAMPLES] {
-            std::array::from_fn(|s| spans[k + s] + by)
-        };
-        let (left, right) = (
-            sub_row_array(&self.span_left, -grow),
-            sub_row_array(&self.span_right, grow),
-        );
-        let (mut left_min, mut left_max) = (f32::INFINITY, f32::NEG_INFINITY);
-        let (mut right_min, mut right_max) = (f32::INFINITY, f32::NEG_INFINITY);
-        for s in 0..SAMPLES {
-            left_min = min32(left_min, left[s]);
-            left_max = max32(left_max, left[s]);
-            right_min = min32(right_min, right[s]);
-            right_max = max32(right_max, right[s]);
-        }
-        let w = self.width as i32;
-        // Pixels that can hold an inside sample, and those whose samples all are inside.
-        let lo = ceil_i32(f64::from(left_min - SAMPLE_X_MAX), 0, w);
-        let hi = floor_i32(f64::from(right_max - SAMPLE_X_MIN), -1, w - 1);
-        let full_lo = ceil_i32(f64::from(left_max - SAMPLE_X_MIN), 0, w);
-        let full_hi = floor_i32(f64::from(right_min - SAMPLE_X_MAX), -1, w - 1);
+    /// Applies one polygon to row `r`, given its sub-row spans: flat colour on the pixels
+    /// every span covers whole, sample updates on the pixels a span ends in.
+    #[inline(always)]
+    fn cover_row(
+        &mut self,
+        r: usize,
+        spans: RowSpans,
+        idx: u8,
+        mask: impl Fn([f32; SAMPLES], [f32; SAMPLES], i32) -> Mask,
+    ) {
+        let RowSpans {
+            left,
+            right,
+            columns: [lo, hi, full_lo, full_hi],
+        } = spans;
         let row = r * self.width;
         // The pixels a span ends in: one run when no pixel is covered whole, else the two
         // on either side of the flat run. One loop over both keeps it a single inlined body.
@@ -1164,12 +1468,12 @@ impl Coverage {
             (lo..=full_lo - 1, full_hi + 1..=hi)
         };
         for c in ends_left.chain(ends_right) {
-            let mask = sample_mask(&left, &right, c);
-            self.cover_pixel(row + c as usize, mask, idx);
+            self.cover_pixel(row + c as usize, mask(left, right, c), idx);
         }
     }
 
     /// Overwrites the samples in `mask` of pixel `i` with `idx`.
+    #[inline(always)]
     fn cover_pixel(&mut self, i: usize, mask: Mask, idx: u8) {
         match mask {
             0 => {}
@@ -1177,7 +1481,10 @@ impl Coverage {
             _ => {
                 let old = match self.flat[i] {
                     EDGE => self.samples[i],
-                    flat => splat(flat),
+                    flat => {
+                        self.edge_pixels.push(i);
+                        splat(flat)
+                    }
                 };
                 let keep = expand(mask);
                 self.samples[i] = (old & !keep) | (splat(idx) & keep);
@@ -1186,30 +1493,33 @@ impl Coverage {
         }
     }
 
-    /// Writes the frame: flat pixels from the biased palette, edge pixels as the rounded
-    /// mean of their samples, biased the same way.
-    /// Every pixel but the last is written as one 4-byte store whose fourth byte the next
-    /// pixel overwrites: one load and one store per flat pixel, where a 3-byte copy takes
-    /// two of each.
+    /// Writes the frame: flat pixels from the biased palette, then edge pixels as the
+    /// rounded mean of their samples, biased the same way. The flat pass is branch-free
+    /// (an edge pixel gets a stand-in that the second pass overwrites) and writes four
+    /// pixels as an 8-byte and a 4-byte store.
     fn resolve(&self, palette: &Palette, out: &mut [u8]) {
         let n = self.flat.len().min(out.len() / 3);
-        let Some(last) = n.checked_sub(1) else {
-            return;
-        };
-        for i in 0..last {
-            out[3 * i..3 * i + 4].copy_from_slice(&self.colour(palette, i));
+        let (out, flat) = (&mut out[..3 * n], &self.flat[..n]);
+        let mut pixels = out.chunks_exact_mut(12);
+        let mut indices = flat.chunks_exact(4);
+        let colour = |idx: u8| u64::from(u32::from_le_bytes(palette.biased[usize::from(idx)]));
+        for (dst, quad) in (&mut pixels).zip(&mut indices) {
+            let [a, b, c, d] = [quad[0], quad[1], quad[2], quad[3]].map(colour);
+            let (low, high) = (a | b << 24 | c << 48, c >> 16 | d << 8);
+            dst[..8].copy_from_slice(&low.to_le_bytes());
+            dst[8..].copy_from_slice(&(high as u32).to_le_bytes());
         }
-        out[3 * last..3 * last + 3].copy_from_slice(&self.colour(palette, last)[..3]);
-    }
-
-    /// Pixel `i`'s biased colour (and a padding byte). Inlined into the resolve loop so a
-    /// flat pixel costs a load and a store, not a call; the edge-pixel mean stays out of
-    /// line ([`mean_colour`]) so that the inlined body is small.
-    #[inline(always)]
-    fn colour(&self, palette: &Palette, i: usize) -> [u8; 4] {
-        match self.flat[i] {
-            EDGE => mean_colour(palette, self.samples[i]),
-            idx => palette.biased[usize::from(idx)],
+        for (dst, &idx) in pixels
+            .into_remainder()
+            .chunks_exact_mut(3)
+            .zip(indices.remainder())
+        {
+            dst.copy_from_slice(&palette.biased[usize::from(idx)][..3]);
+        }
+        for &i in &self.edge_pixels {
+            if i < n && self.flat[i] == EDGE {
+                out[3 * i..3 * i + 3].copy_from_slice(&mean_colour(palette, self.samples[i])[..3]);
+            }
         }
     }
 }
@@ -1219,12 +1529,26 @@ impl Coverage {
 // the per-sub-row loops, where a compare-and-select is one `minss`.
 
 /// The smaller of two non-NaN values.
+#[inline(always)]
 fn min32(a: f32, b: f32) -> f32 {
     if b < a { b } else { a }
 }
 
 /// The larger of two non-NaN values.
+#[inline(always)]
 fn max32(a: f32, b: f32) -> f32 {
+    if b > a { b } else { a }
+}
+
+/// [`min32`] for f64.
+#[inline(always)]
+fn min64(a: f64, b: f64) -> f64 {
+    if b < a { b } else { a }
+}
+
+/// [`max32`] for f64.
+#[inline(always)]
+fn max64(a: f64, b: f64) -> f64 {
     if b > a { b } else { a }
 }
 
@@ -1237,6 +1561,7 @@ fn trunc(x: f64) -> f64 {
 }
 
 /// ⌊x⌋ clamped to [lo, hi] (NaN gives lo or 0, whichever is in range).
+#[inline(always)]
 fn floor_i32(x: f64, lo: i32, hi: i32) -> i32 {
     let x = x.clamp(f64::from(lo), f64::from(hi));
     let t = x as i32;
@@ -1245,6 +1570,7 @@ fn floor_i32(x: f64, lo: i32, hi: i32) -> i32 {
 }
 
 /// ⌈x⌉ clamped to [lo, hi].
+#[inline(always)]
 fn ceil_i32(x: f64, lo: i32, hi: i32) -> i32 {
     let x = x.clamp(f64::from(lo), f64::from(hi));
     let t = x as i32;
@@ -1322,6 +1648,23 @@ impl Bounds {
     }
 }
 
+impl Bounds {
+    /// The sub-rows within `grow` above and below the polygon, which take the x range of
+    /// its top and bottom vertices.
+    fn caps(&self, grow: f64) -> [Cap; 2] {
+        let n = SAMPLES as f64;
+        let cap = |y0: f64, y1: f64, x: [f64; 2]| Cap {
+            top: y0 * n,
+            bottom: y1 * n,
+            x,
+        };
+        [
+            cap(self.y[0] - grow, self.y[0], self.top_x),
+            cap(self.y[1], self.y[1] + grow, self.bottom_x),
+        ]
+    }
+}
+
 /// Tracks the x range of the vertices at an extreme y: a new extreme restarts it, a tie
 /// extends it.
 fn extreme_x(range: [f64; 2], extreme: &mut f64, x: f64, y: f64, beyond: bool) -> [f64; 2] {
@@ -1335,17 +1678,8 @@ fn extreme_x(range: [f64; 2], extreme: &mut f64, x: f64, y: f64, beyond: bool) -
     }
 }
 
-/// The sub-rows (within `k0..k1`) whose sample lines lie in [y0, y1).
-fn sub_rows(y0: f64, y1: f64, k0: usize, k1: usize) -> std::ops::Range<usize> {
-    let n = SAMPLES as f64;
-    let first = ceil_within(y0 * n - 0.5, k0, k1);
-    let end = ceil_within(y1 * n - 0.5, k0, k1);
-    first..end.max(first)
-}
-
-/// The biased mean colour of a pixel's samples (and a padding byte). Only the ~7% edge
-/// pixels come here; kept out of line so the flat path of [`Coverage::colour`] stays small.
-#[inline(never)]
+/// The biased mean colour of a pixel's samples (and a padding byte), for the ~7% edge
+/// pixels that the second pass of [`Coverage::resolve`] visits.
 fn mean_colour(palette: &Palette, samples: Samples) -> [u8; 4] {
     let sum: u64 = samples
         .to_le_bytes()
@@ -1396,6 +1730,52 @@ mod tests {
     fn pixel(frame: &[u8], width: usize, r: usize, c: usize) -> [u8; 3] {
         let i = (r * width + c) * 3;
         [frame[i], frame[i + 1], frame[i + 2]]
+    }
+
+    /// Random convex quads (rotated rectangles, some grown, some partly off the frame)
+    /// filled with the AVX2 row kernels and the portable ones give the same coverage.
+    #[test]
+    fn vector_and_portable_row_kernels_agree() {
+        if !crate::simd::has_avx2() {
+            eprintln!("no AVX2 on this CPU: only the portable kernels exist here");
+            return;
+        }
+        let mut rng = crate::env::rng::Pcg64::from_seed(7);
+        let mut fast = Coverage::new(96, 96);
+        let mut portable = Coverage::new(96, 96);
+        let mut edge_pixels = 0;
+        for round in 0..400 {
+            fast.clear(0);
+            portable.clear(0);
+            for idx in 1..=6 {
+                let [cx, cy] = [rng.uniform(-10.0, 106.0), rng.uniform(-10.0, 106.0)];
+                let [hw, hh] = [rng.uniform(0.2, 30.0), rng.uniform(0.2, 30.0)];
+                let (sin, cos) = rng.uniform(0.0, std::f64::consts::TAU).sin_cos();
+                let quad = [[-hw, -hh], [hw, -hh], [hw, hh], [-hw, hh]]
+                    .map(|[x, y]| [cx + cos * x - sin * y, cy + sin * x + cos * y]);
+                let grow = if round % 2 == 0 {
+                    [0.0; 2]
+                } else {
+                    [0.08, 0.12]
+                };
+                fast.fill_convex_with(&quad, idx, 0..96, grow, Kernels::Fastest);
+                portable.fill_convex_with(&quad, idx, 0..96, grow, Kernels::Portable);
+            }
+            assert_eq!(fast.flat, portable.flat, "round {round}");
+            for (i, &f) in fast.flat.iter().enumerate() {
+                if f == EDGE {
+                    assert_eq!(
+                        fast.samples[i], portable.samples[i],
+                        "round {round} pixel {i}"
+                    );
+                    edge_pixels += 1;
+                }
+            }
+        }
+        assert!(
+            edge_pixels > 10_000,
+            "the quads should leave many edge pixels"
+        );
     }
 
     #[test]

@@ -64,22 +64,7 @@ impl Convex {
 
     /// Axis-aligned bounds: [min_x, min_y, max_x, max_y].
     pub fn bounds(&self) -> [f64; 4] {
-        self.points().iter().fold(
-            [
-                f64::INFINITY,
-                f64::INFINITY,
-                f64::NEG_INFINITY,
-                f64::NEG_INFINITY,
-            ],
-            |b, p| {
-                [
-                    b[0].min(p[0]),
-                    b[1].min(p[1]),
-                    b[2].max(p[0]),
-                    b[3].max(p[1]),
-                ]
-            },
-        )
+        bounds_of(self.points())
     }
 }
 
@@ -87,23 +72,63 @@ fn cross(o: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
     (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
 }
 
+/// Most vertices a polygon's axes are kept for ([`Convex`]'s limit).
+const MAX_AXES: usize = 8;
+
+/// Each edge's outward normal (of a CCW polygon) and its length, the separating axes of the
+/// polygon. Kept per tile and computed once per query part, so a candidate pair costs
+/// dot products only; the values are those the test would compute on the spot.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct EdgeAxes {
+    normals: [[f64; 3]; MAX_AXES],
+    len: usize,
+}
+
+impl EdgeAxes {
+    /// The axes of `points` (at most [`MAX_AXES`] of them are used).
+    fn of(points: &[[f64; 2]]) -> EdgeAxes {
+        let mut axes = EdgeAxes {
+            normals: [[0.0; 3]; MAX_AXES],
+            len: points.len().min(MAX_AXES),
+        };
+        for (i, normal) in axes.normals[..axes.len].iter_mut().enumerate() {
+            *normal = edge_normal(points[i], points[(i + 1) % points.len()]);
+        }
+        axes
+    }
+
+    /// True when some edge of `a` (whose axes these are) separates `a` from `b` by at least
+    /// `margin`.
+    fn separate(&self, a: &[[f64; 2]], b: &[[f64; 2]], margin: f64) -> bool {
+        self.normals[..self.len]
+            .iter()
+            .zip(a)
+            .any(|(&normal, &p)| separated_along(p, normal, b, margin))
+    }
+}
+
+/// Outward normal of the CCW edge p→q, unnormalised, with its length.
+fn edge_normal(p: [f64; 2], q: [f64; 2]) -> [f64; 3] {
+    let (nx, ny) = (q[1] - p[1], p[0] - q[0]);
+    [nx, ny, nx.hypot(ny)]
+}
+
+/// Whether every vertex of `b` lies at least `margin` beyond the edge through `p` with
+/// outward normal `[nx, ny, len]` (gaps normalised so they are distances).
+fn separated_along(p: [f64; 2], [nx, ny, len]: [f64; 3], b: &[[f64; 2]], margin: f64) -> bool {
+    if len == 0.0 {
+        return false;
+    }
+    let gap = b
+        .iter()
+        .map(|v| ((v[0] - p[0]) * nx + (v[1] - p[1]) * ny) / len)
+        .fold(f64::INFINITY, f64::min);
+    gap >= margin
+}
+
 /// True when some edge normal of `a` separates `a` from `b` by at least `margin`.
 fn separated_by_edges_of(a: &[[f64; 2]], b: &[[f64; 2]], margin: f64) -> bool {
-    (0..a.len()).any(|i| {
-        let p = a[i];
-        let q = a[(i + 1) % a.len()];
-        // Outward normal of a CCW edge, normalised so gaps are distances.
-        let (nx, ny) = (q[1] - p[1], p[0] - q[0]);
-        let len = nx.hypot(ny);
-        if len == 0.0 {
-            return false;
-        }
-        let gap = b
-            .iter()
-            .map(|v| ((v[0] - p[0]) * nx + (v[1] - p[1]) * ny) / len)
-            .fold(f64::INFINITY, f64::min);
-        gap >= margin
-    })
+    (0..a.len()).any(|i| separated_along(a[i], edge_normal(a[i], a[(i + 1) % a.len()]), b, margin))
 }
 
 /// Whether two convex polygons (CCW) are within `margin` of each other, by the separating-axis
@@ -111,6 +136,26 @@ fn separated_by_edges_of(a: &[[f64; 2]], b: &[[f64; 2]], margin: f64) -> bool {
 /// is well below anything the reward or friction can notice.
 pub fn overlaps(a: &[[f64; 2]], b: &[[f64; 2]], margin: f64) -> bool {
     !separated_by_edges_of(a, b, margin) && !separated_by_edges_of(b, a, margin)
+}
+
+/// Axis-aligned bounds of `points`: [min_x, min_y, max_x, max_y] (those of their hull).
+fn bounds_of(points: &[[f64; 2]]) -> [f64; 4] {
+    points.iter().fold(
+        [
+            f64::INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NEG_INFINITY,
+        ],
+        |b, p| {
+            [
+                b[0].min(p[0]),
+                b[1].min(p[1]),
+                b[2].max(p[0]),
+                b[3].max(p[1]),
+            ]
+        },
+    )
 }
 
 fn bounds_touch(a: &[f64; 4], b: &[f64; 4], margin: f64) -> bool {
@@ -121,6 +166,7 @@ fn bounds_touch(a: &[f64; 4], b: &[f64; 4], margin: f64) -> bool {
 #[derive(Clone, Debug)]
 pub struct TileField {
     hulls: Vec<Convex>,
+    axes: Vec<EdgeAxes>,
     bounds: Vec<[f64; 4]>,
     origin: [f64; 2],
     cols: usize,
@@ -135,6 +181,7 @@ impl TileField {
     pub fn new<'a>(quads: impl IntoIterator<Item = &'a [[f64; 2]; 4]>) -> TileField {
         let hulls: Vec<Convex> = quads.into_iter().map(|q| Convex::hull(q)).collect();
         let bounds: Vec<[f64; 4]> = hulls.iter().map(Convex::bounds).collect();
+        let axes = hulls.iter().map(|h| EdgeAxes::of(h.points())).collect();
         let all = bounds.iter().fold(
             [
                 f64::INFINITY,
@@ -166,6 +213,7 @@ impl TileField {
         let (cols, rows) = (span(all[0], all[2]), span(all[1], all[3]));
         let mut field = TileField {
             hulls,
+            axes,
             bounds,
             origin,
             cols,
@@ -230,9 +278,20 @@ impl TileField {
     /// polygon `part` touches.
     pub fn touching(&self, part: &[[f64; 2]], out: &mut Vec<u32>) {
         let start = out.len();
-        let b = Convex::bounds(&Convex::hull(part));
+        let b = bounds_of(part);
         let Some((xs, ys)) = self.cell_range(&b) else {
             return;
+        };
+        let part_axes = (part.len() <= MAX_AXES).then(|| EdgeAxes::of(part));
+        let meets = |t: usize| {
+            let tile = self.hulls[t].points();
+            match &part_axes {
+                Some(axes) => {
+                    !axes.separate(part, tile, CONTACT_SKIN)
+                        && !self.axes[t].separate(tile, part, CONTACT_SKIN)
+                }
+                None => overlaps(part, tile, CONTACT_SKIN),
+            }
         };
         for y in ys[0]..=ys[1] {
             for x in xs[0]..=xs[1] {
@@ -240,9 +299,7 @@ impl TileField {
                 let cell = &self.items[self.starts[c] as usize..self.starts[c + 1] as usize];
                 for &tile in cell {
                     let t = tile as usize;
-                    if bounds_touch(&self.bounds[t], &b, CONTACT_SKIN)
-                        && overlaps(part, self.hulls[t].points(), CONTACT_SKIN)
-                    {
+                    if bounds_touch(&self.bounds[t], &b, CONTACT_SKIN) && meets(t) {
                         out.push(tile);
                     }
                 }

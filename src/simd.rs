@@ -1,12 +1,12 @@
-//! Runtime choice of vector width for the network's hand-written loops.
+//! Runtime choice of vector width for the hand-written hot loops (the Q-network's and the
+//! rasterizer's).
 //!
-//! The crate is built for the baseline x86-64 target (SSE2), so LLVM vectorises the pooling,
-//! im2col, convolution and weight-gradient loops 4 lanes wide. [`fast`] runs a closure inside
-//! a function compiled with AVX-512 (16 lanes, 32 registers) or else AVX2 and FMA (8 lanes)
-//! when the CPU has them, so the same loops, inlined there, get wide code; otherwise it runs
-//! the closure as it is. The arithmetic is the same either
-//! way: Rust never contracts a multiply and an add into an FMA on its own, so enabling `fma`
-//! changes which instructions move data, not any result.
+//! The crate is built for the baseline x86-64 target (SSE2), so LLVM vectorises those loops
+//! 4 lanes wide (2 for f64). [`fast`] runs a closure inside a function compiled with AVX-512
+//! (16 lanes, 32 registers) or else AVX2 and FMA (8 lanes) when the CPU has them, so the same
+//! loops, inlined there, get wide code; otherwise it runs the closure as it is. The arithmetic
+//! is the same either way: Rust never contracts a multiply and an add into an FMA on its own,
+//! so enabling `fma` changes which instructions move data, not any result.
 
 use std::sync::OnceLock;
 
@@ -22,6 +22,11 @@ enum Width {
 /// Whether this CPU has AVX-512F (for kernels written with its intrinsics).
 pub(crate) fn has_avx512() -> bool {
     width() == Width::Avx512
+}
+
+/// Whether this CPU has AVX2 and FMA (for kernels written with their intrinsics).
+pub(crate) fn has_avx2() -> bool {
+    width() != Width::Baseline
 }
 
 fn width() -> Width {
