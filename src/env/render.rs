@@ -1152,6 +1152,43 @@ enum Kernels {
     Portable,
 }
 
+/// `run.fill(idx)` for the flat run of one polygon row. Runs of up to 96 bytes (any run of
+/// the observation) are written with a few fixed-size, possibly overlapping stores that
+/// compile inline (no `memset` call, which in the AVX2 frame also costs a `vzeroupper` and
+/// register spills around it); longer runs (video frames) call `fill`.
+#[inline(always)]
+fn fill_run(run: &mut [u8], idx: u8) {
+    let n = run.len();
+    let v = [idx; 32];
+    match n {
+        97.. => run.fill(idx),
+        32.. => {
+            run[..32].copy_from_slice(&v);
+            if n > 64 {
+                run[32..64].copy_from_slice(&v);
+            }
+            run[n - 32..].copy_from_slice(&v);
+        }
+        16.. => {
+            run[..16].copy_from_slice(&v[..16]);
+            run[n - 16..].copy_from_slice(&v[..16]);
+        }
+        8.. => {
+            run[..8].copy_from_slice(&v[..8]);
+            run[n - 8..].copy_from_slice(&v[..8]);
+        }
+        4.. => {
+            run[..4].copy_from_slice(&v[..4]);
+            run[n - 4..].copy_from_slice(&v[..4]);
+        }
+        // A loop here would become a `memset` call again.
+        3 => run.copy_from_slice(&v[..3]),
+        2 => run.copy_from_slice(&v[..2]),
+        1 => run[0] = idx,
+        _ => {}
+    }
+}
+
 /// The pixel rows one polygon covers, its palette index and its horizontal growth, and
 /// the frame width.
 struct RowBand {
@@ -1464,7 +1501,10 @@ impl Coverage {
         let (ends_left, ends_right) = if full_lo > full_hi {
             (lo..=hi, hi + 1..=hi)
         } else {
-            self.flat[row + full_lo as usize..=row + full_hi as usize].fill(idx);
+            fill_run(
+                &mut self.flat[row + full_lo as usize..=row + full_hi as usize],
+                idx,
+            );
             (lo..=full_lo - 1, full_hi + 1..=hi)
         };
         for c in ends_left.chain(ends_right) {
@@ -1776,6 +1816,19 @@ mod tests {
             edge_pixels > 10_000,
             "the quads should leave many edge pixels"
         );
+    }
+
+    #[test]
+    fn fill_run_writes_exactly_its_run() {
+        for len in 0..=120 {
+            for start in 0..3 {
+                let mut buf = vec![7u8; 130];
+                fill_run(&mut buf[start..start + len], 9);
+                let mut want = vec![7u8; 130];
+                want[start..start + len].fill(9);
+                assert_eq!(buf, want, "length {len} at {start}");
+            }
+        }
     }
 
     #[test]
