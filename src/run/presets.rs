@@ -173,19 +173,26 @@ fn paper() -> Hyperparameters {
     h
 }
 
+/// The configuration of the `kerb` runs in docs/RESULTS.md. What differs from the seed code,
+/// each tried against the alternatives there: n-step (3) Double-DQN targets on uniform
+/// replay of 50,000 decisions, the taken action's loss only, a copied target synced every 1,000
+/// updates, batch 32, Adam 2.5e-4 (ε 1e-8) with gradient-norm clip 10, ε linear to 0.02 over
+/// 50,000 decisions, standard episodes cut by `kerb-train` rules and the env's termination
+/// honoured. The seed code's input (full 96×96 frame, its gray, one frame) and its 3-frame
+/// action repeat stay: cropped gray with 3-frame stacks and batch 64 learnt more slowly here.
 fn kerb() -> Hyperparameters {
     let mut h = seed();
     h.agent = AgentConfig {
-        preprocess: PreprocessMode::Gray,
-        gray_crop: true,
-        frame_stack: 3,
+        preprocess: PreprocessMode::Seed,
+        gray_crop: false,
+        frame_stack: 1,
         learning_rate: 2.5e-4,
         adam_epsilon: 1e-8,
-        gamma: 0.98,
-        batch_size: 64,
+        gamma: 0.99,
+        batch_size: 32,
         buffer_size: 50_000,
-        learning_starts: 2_000,
-        train_frequency: 2,
+        learning_starts: 1_000,
+        train_frequency: 1,
         n_step: 3,
         target_update_interval: 1_000,
         target_update_unit: TargetUpdateUnit::Steps,
@@ -200,14 +207,16 @@ fn kerb() -> Hyperparameters {
         exploration_steps: 50_000,
     };
     h.run = RunConfig {
-        episodes: 600,
+        episodes: 2000,
         train_rules: EpisodeRules::KerbTrain,
-        action_repeat: 4,
+        action_repeat: 3,
         ignore_env_termination: false,
         max_episode_steps: Some(crate::env::constants::MAX_EPISODE_STEPS),
         lap_rule: LapRule::Reference,
-        checkpoint_interval: 50,
-        eval_interval: 100,
+        checkpoint_interval: 100,
+        // Evaluations are run on the checkpoints afterwards (scripts/evaluate_run.sh), on
+        // 100 tracks rather than a handful; set `eval_interval` to watch them during training.
+        eval_interval: 0,
         eval_episodes: 20,
         eval_rules: EpisodeRules::Standard,
         eval_seed: 1_000_000,
