@@ -114,16 +114,12 @@ fn edge_normal(p: [f64; 2], q: [f64; 2]) -> [f64; 3] {
 }
 
 /// Whether every vertex of `b` lies at least `margin` beyond the edge through `p` with
-/// outward normal `[nx, ny, len]` (gaps normalised so they are distances).
+/// outward normal `[nx, ny, len]` (gaps normalised so they are distances). Stops at the
+/// first vertex within the margin: the smallest gap is ≥ `margin` exactly when every gap is.
 fn separated_along(p: [f64; 2], [nx, ny, len]: [f64; 3], b: &[[f64; 2]], margin: f64) -> bool {
-    if len == 0.0 {
-        return false;
-    }
-    let gap = b
-        .iter()
-        .map(|v| ((v[0] - p[0]) * nx + (v[1] - p[1]) * ny) / len)
-        .fold(f64::INFINITY, f64::min);
-    gap >= margin
+    len != 0.0
+        && b.iter()
+            .all(|v| ((v[0] - p[0]) * nx + (v[1] - p[1]) * ny) / len >= margin)
 }
 
 /// True when some edge normal of `a` separates `a` from `b` by at least `margin`.
