@@ -1116,8 +1116,8 @@ fn row_spans(r: usize, edges: &[Edge], caps: &[Cap], band: &RowBand) -> RowSpans
     let mut cross = |top: f64, bottom: f64, x: [f64; SAMPLES], x_right: [f64; SAMPLES]| {
         for s in 0..SAMPLES {
             let owned = (top <= lines[s]) & (lines[s] < bottom);
-            left[s] = min64(left[s], if owned { x[s] } else { f64::INFINITY });
-            right[s] = max64(right[s], if owned { x_right[s] } else { f64::NEG_INFINITY });
+            left[s] = lesser(left[s], if owned { x[s] } else { f64::INFINITY });
+            right[s] = greater(right[s], if owned { x_right[s] } else { f64::NEG_INFINITY });
         }
     };
     for e in edges
@@ -1133,8 +1133,8 @@ fn row_spans(r: usize, edges: &[Edge], caps: &[Cap], band: &RowBand) -> RowSpans
     let left = left.map(|x| x as f32 - band.grow);
     let right = right.map(|x| x as f32 + band.grow);
     let columns = span_columns(
-        [reduce(left, min32), reduce(left, max32)],
-        [reduce(right, min32), reduce(right, max32)],
+        [reduce(left, lesser), reduce(left, greater)],
+        [reduce(right, lesser), reduce(right, greater)],
         band.width,
     );
     RowSpans {
@@ -1419,15 +1419,18 @@ impl Coverage {
             grow: gx,
             width: self.width as i32,
         };
+        self.cover_band(&band, &edges, caps, kernels);
+        self.edges = edges;
+    }
+
+    /// Covers the rows of `band` with the fastest row kernels that `kernels` allows here.
+    fn cover_band(&mut self, band: &RowBand, edges: &[Edge], caps: &[Cap], kernels: Kernels) {
         #[cfg(target_arch = "x86_64")]
         if kernels == Kernels::Fastest && crate::simd::has_avx2() {
             // SAFETY: the CPU has AVX2, all `cover_rows_avx2` needs.
-            unsafe { self.cover_rows_avx2(&band, &edges, caps) };
-            self.edges = edges;
-            return;
+            return unsafe { self.cover_rows_avx2(band, edges, caps) };
         }
-        self.cover_rows(&band, &edges, caps, row_spans, sample_mask);
-        self.edges = edges;
+        self.cover_rows(band, edges, caps, row_spans, sample_mask);
     }
 
     /// Covers the rows of `band` with the polygon of `edges` and `caps`, `spans` and `mask`
@@ -1570,25 +1573,13 @@ impl Coverage {
 
 /// The smaller of two non-NaN values.
 #[inline(always)]
-fn min32(a: f32, b: f32) -> f32 {
+fn lesser<T: PartialOrd>(a: T, b: T) -> T {
     if b < a { b } else { a }
 }
 
 /// The larger of two non-NaN values.
 #[inline(always)]
-fn max32(a: f32, b: f32) -> f32 {
-    if b > a { b } else { a }
-}
-
-/// [`min32`] for f64.
-#[inline(always)]
-fn min64(a: f64, b: f64) -> f64 {
-    if b < a { b } else { a }
-}
-
-/// [`max32`] for f64.
-#[inline(always)]
-fn max64(a: f64, b: f64) -> f64 {
+fn greater<T: PartialOrd>(a: T, b: T) -> T {
     if b > a { b } else { a }
 }
 

@@ -134,24 +134,29 @@ pub fn overlaps(a: &[[f64; 2]], b: &[[f64; 2]], margin: f64) -> bool {
     !separated_by_edges_of(a, b, margin) && !separated_by_edges_of(b, a, margin)
 }
 
+/// The bounds of nothing: the identity of [`union`].
+const NO_BOUNDS: [f64; 4] = [
+    f64::INFINITY,
+    f64::INFINITY,
+    f64::NEG_INFINITY,
+    f64::NEG_INFINITY,
+];
+
+/// The smallest box holding boxes `a` and `b` ([min_x, min_y, max_x, max_y]).
+fn union(a: [f64; 4], b: [f64; 4]) -> [f64; 4] {
+    [
+        a[0].min(b[0]),
+        a[1].min(b[1]),
+        a[2].max(b[2]),
+        a[3].max(b[3]),
+    ]
+}
+
 /// Axis-aligned bounds of `points`: [min_x, min_y, max_x, max_y] (those of their hull).
 fn bounds_of(points: &[[f64; 2]]) -> [f64; 4] {
-    points.iter().fold(
-        [
-            f64::INFINITY,
-            f64::INFINITY,
-            f64::NEG_INFINITY,
-            f64::NEG_INFINITY,
-        ],
-        |b, p| {
-            [
-                b[0].min(p[0]),
-                b[1].min(p[1]),
-                b[2].max(p[0]),
-                b[3].max(p[1]),
-            ]
-        },
-    )
+    points
+        .iter()
+        .fold(NO_BOUNDS, |b, &[x, y]| union(b, [x, y, x, y]))
 }
 
 fn bounds_touch(a: &[f64; 4], b: &[f64; 4], margin: f64) -> bool {
@@ -178,22 +183,7 @@ impl TileField {
         let hulls: Vec<Convex> = quads.into_iter().map(|q| Convex::hull(q)).collect();
         let bounds: Vec<[f64; 4]> = hulls.iter().map(Convex::bounds).collect();
         let axes = hulls.iter().map(|h| EdgeAxes::of(h.points())).collect();
-        let all = bounds.iter().fold(
-            [
-                f64::INFINITY,
-                f64::INFINITY,
-                f64::NEG_INFINITY,
-                f64::NEG_INFINITY,
-            ],
-            |a, b| {
-                [
-                    a[0].min(b[0]),
-                    a[1].min(b[1]),
-                    a[2].max(b[2]),
-                    a[3].max(b[3]),
-                ]
-            },
-        );
+        let all = bounds.iter().fold(NO_BOUNDS, |a, &b| union(a, b));
         let origin = if bounds.is_empty() {
             [0.0; 2]
         } else {
