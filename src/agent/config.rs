@@ -79,8 +79,15 @@ pub struct AgentConfig {
     pub gray_crop: bool,
     /// Frames stacked as channels (1 = no stacking).
     pub frame_stack: usize,
-    /// Adam learning rate (`learning_rate`).
+    /// Adam learning rate (`learning_rate`); the starting rate when it decays.
     pub learning_rate: f64,
+    /// Rate reached by a linear decay over `learning_rate_decay_steps` gradient steps and kept
+    /// after (SB3's `learning_rate` schedule, linear); none for a constant rate.
+    #[serde(default)]
+    pub learning_rate_final: Option<f64>,
+    /// Gradient steps over which the rate decays to `learning_rate_final`.
+    #[serde(default)]
+    pub learning_rate_decay_steps: u64,
     /// Adam ε (Keras 1e-7, PyTorch 1e-8).
     pub adam_epsilon: f64,
     /// Discount factor (`gamma`).

@@ -342,6 +342,7 @@ impl DdqnAgent {
             clip_grad_norm(&mut grads, max_norm);
         }
         let adam = &mut self.adam;
+        adam.learning_rate = scheduled_learning_rate(&self.config, self.progress.gradient_steps);
         self.online.update(|params| adam.step(params, &grads))?;
         Ok(loss)
     }
@@ -461,11 +462,34 @@ fn validate(c: &AgentConfig) -> Result<(), AgentError> {
 
 /// ε of the linear schedule after `decisions` decisions.
 pub fn linear_epsilon(c: &AgentConfig, decisions: u64) -> f64 {
-    if decisions >= c.exploration_steps {
-        return c.exploration_final_eps;
+    linear_schedule(
+        c.exploration_initial_eps,
+        c.exploration_final_eps,
+        c.exploration_steps,
+        decisions,
+    )
+}
+
+/// Adam's rate for the gradient step after `gradient_steps` steps: constant, or linear from
+/// `learning_rate` to `learning_rate_final` over `learning_rate_decay_steps`.
+pub fn scheduled_learning_rate(c: &AgentConfig, gradient_steps: u64) -> f64 {
+    match c.learning_rate_final {
+        Some(last) => linear_schedule(
+            c.learning_rate,
+            last,
+            c.learning_rate_decay_steps,
+            gradient_steps,
+        ),
+        None => c.learning_rate,
     }
-    let progress = decisions as f64 / c.exploration_steps as f64;
-    c.exploration_initial_eps + progress * (c.exploration_final_eps - c.exploration_initial_eps)
+}
+
+/// `start` moved linearly to `end` over `steps`, held at `end` from then on.
+fn linear_schedule(start: f64, end: f64, steps: u64, t: u64) -> f64 {
+    if t >= steps {
+        return end;
+    }
+    start + (t as f64 / steps as f64) * (end - start)
 }
 
 /// Index of the largest value; the first one on ties (NumPy's `argmax`).
@@ -570,6 +594,15 @@ mod tests {
         assert_eq!(linear_epsilon(&c, 0), 1.0);
         assert!((linear_epsilon(&c, 50) - 0.51).abs() < 1e-12);
         assert_eq!(linear_epsilon(&c, 500), 0.02);
+        c.learning_rate_final = None;
+        assert_eq!(scheduled_learning_rate(&c, 10_000), c.learning_rate);
+        c.learning_rate = 1e-3;
+        c.learning_rate_final = Some(1e-4);
+        c.learning_rate_decay_steps = 1_000;
+        assert_eq!(scheduled_learning_rate(&c, 0), 1e-3);
+        assert!((scheduled_learning_rate(&c, 500) - 5.5e-4).abs() < 1e-15);
+        assert_eq!(scheduled_learning_rate(&c, 1_000), 1e-4);
+        assert_eq!(scheduled_learning_rate(&c, 5_000), 1e-4);
     }
 
     #[test]

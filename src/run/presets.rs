@@ -129,6 +129,8 @@ fn seed() -> Hyperparameters {
             gray_crop: false,
             frame_stack: 1,
             learning_rate: 3e-4,
+            learning_rate_final: None,
+            learning_rate_decay_steps: 0,
             adam_epsilon: 1e-7,
             gamma: 0.99,
             batch_size: 10,
@@ -187,6 +189,8 @@ fn kerb() -> Hyperparameters {
         gray_crop: false,
         frame_stack: 1,
         learning_rate: 2.5e-4,
+        learning_rate_final: None,
+        learning_rate_decay_steps: 0,
         adam_epsilon: 1e-8,
         gamma: 0.99,
         batch_size: 32,
@@ -276,6 +280,14 @@ impl Hyperparameters {
             "target_update_interval",
             1..=10_000_000,
         )?;
+        if let Some(rate) = a.learning_rate_final {
+            check_f(rate, "learning_rate_final", 1e-10, 1.0)?;
+            check(
+                a.learning_rate_decay_steps,
+                "learning_rate_decay_steps",
+                1..=1_000_000_000,
+            )?;
+        }
         if let Some(norm) = a.max_grad_norm {
             check_f(norm, "max_grad_norm", 1e-6, 1e6)?;
         }
