@@ -1144,7 +1144,7 @@ fn row_spans(r: usize, edges: &[Edge], caps: &[Cap], band: &RowBand) -> RowSpans
     }
 }
 
-/// Which row kernels a fill runs: the fastest this CPU has, or the portable ones.
+/// Which kernels a fill or resolve runs: the fastest this CPU has, or the portable ones.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Kernels {
     Fastest,
@@ -1203,7 +1203,8 @@ struct RowBand {
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use super::{
-        Cap, Edge, Mask, RowBand, RowSpans, SAMPLE_X32, SAMPLES, meets_lines, sub_row_lines,
+        Cap, Edge, Mask, Palette, RowBand, RowSpans, SAMPLE_X32, SAMPLES, meets_lines,
+        sub_row_lines,
     };
     use std::arch::x86_64::*;
 
@@ -1345,6 +1346,73 @@ mod avx2 {
             _mm256_cmp_ps::<_CMP_LE_OQ>(x, right),
         );
         _mm256_movemask_ps(inside) as Mask
+    }
+
+    /// Palette entries [`flat_colours`] can look up: two 16-byte `pshufb` tables a channel.
+    pub(super) const FLAT_COLOURS: usize = 32;
+
+    /// Where byte `i` of output vector `k` (of a 16-pixel, 48-byte group) comes from in the
+    /// plane of channel `c`: pixel (16k + i) / 3 if (16k + i) mod 3 = c, else nothing (0x80).
+    const INTERLEAVE: [[[i8; 16]; 3]; 3] = {
+        let mut t = [[[i8::MIN; 16]; 3]; 3];
+        let mut k = 0;
+        while k < 3 {
+            let mut i = 0;
+            while i < 16 {
+                let j = 16 * k + i;
+                t[k][j % 3][i] = (j / 3) as i8;
+                i += 1;
+            }
+            k += 1;
+        }
+        t
+    };
+
+    /// [`super::flat_colours`] for the first whole groups of 16 pixels, which it returns the
+    /// length of. Each channel's plane is two `pshufb` lookups (indices 0–15 and 16–31; the
+    /// other half and [`super::EDGE`] give 0, which the edge pass overwrites), and the three
+    /// planes are interleaved into RGB, three `pshufb`s per 16-byte store. `palette` must hold at
+    /// most [`FLAT_COLOURS`] colours.
+    #[target_feature(enable = "avx2")]
+    pub(super) fn flat_colours(palette: &Palette, flat: &[u8], out: &mut [u8]) -> usize {
+        debug_assert!(palette.len <= FLAT_COLOURS);
+        let table = |channel: usize, half: usize| {
+            let bytes: [u8; 16] = std::array::from_fn(|i| palette.biased[16 * half + i][channel]);
+            // SAFETY: `bytes` holds 16 bytes.
+            unsafe { _mm_loadu_si128(bytes.as_ptr().cast()) }
+        };
+        let tables: [[__m128i; 2]; 3] = std::array::from_fn(|c| [table(c, 0), table(c, 1)]);
+        // SAFETY: each pattern holds 16 bytes.
+        let picks: [[__m128i; 3]; 3] = std::array::from_fn(|k| {
+            std::array::from_fn(|c| unsafe { _mm_loadu_si128(INTERLEAVE[k][c].as_ptr().cast()) })
+        });
+        // Indices ≥ 16 saturate past 0x7F in the low lookup; indices < 16 (and EDGE) wrap
+        // past 0x7F in the high one: a set top bit makes `pshufb` give 0.
+        let (to_low, to_high) = (_mm_set1_epi8(0x70), _mm_set1_epi8(16));
+        let groups = flat.len().min(out.len() / 3) / 16;
+        for g in 0..groups {
+            // SAFETY: group g's 16 indices and 48 output bytes are in bounds (`groups`).
+            let idx = unsafe { _mm_loadu_si128(flat.as_ptr().add(16 * g).cast()) };
+            let (low, high) = (_mm_adds_epu8(idx, to_low), _mm_sub_epi8(idx, to_high));
+            let planes: [__m128i; 3] = std::array::from_fn(|c| {
+                _mm_or_si128(
+                    _mm_shuffle_epi8(tables[c][0], low),
+                    _mm_shuffle_epi8(tables[c][1], high),
+                )
+            });
+            for (k, pick) in picks.iter().enumerate() {
+                let rgb = _mm_or_si128(
+                    _mm_or_si128(
+                        _mm_shuffle_epi8(planes[0], pick[0]),
+                        _mm_shuffle_epi8(planes[1], pick[1]),
+                    ),
+                    _mm_shuffle_epi8(planes[2], pick[2]),
+                );
+                // SAFETY: as above.
+                unsafe { _mm_storeu_si128(out.as_mut_ptr().add(48 * g + 16 * k).cast(), rgb) };
+            }
+        }
+        16 * groups
     }
 }
 
@@ -1537,33 +1605,57 @@ impl Coverage {
     }
 
     /// Writes the frame: flat pixels from the biased palette, then edge pixels as the
-    /// rounded mean of their samples, biased the same way. The flat pass is branch-free
-    /// (an edge pixel gets a stand-in that the second pass overwrites) and writes four
-    /// pixels as an 8-byte and a 4-byte store.
+    /// rounded mean of their samples, biased the same way. The flat pass is branch-free:
+    /// an edge pixel gets a stand-in that the second pass overwrites.
     fn resolve(&self, palette: &Palette, out: &mut [u8]) {
+        self.resolve_with(palette, out, Kernels::Fastest);
+    }
+
+    /// [`Self::resolve`] with a choice of flat-pass kernels (the tests compare them).
+    fn resolve_with(&self, palette: &Palette, out: &mut [u8], kernels: Kernels) {
         let n = self.flat.len().min(out.len() / 3);
         let (out, flat) = (&mut out[..3 * n], &self.flat[..n]);
-        let mut pixels = out.chunks_exact_mut(12);
-        let mut indices = flat.chunks_exact(4);
-        let colour = |idx: u8| u64::from(u32::from_le_bytes(palette.biased[usize::from(idx)]));
-        for (dst, quad) in (&mut pixels).zip(&mut indices) {
-            let [a, b, c, d] = [quad[0], quad[1], quad[2], quad[3]].map(colour);
-            let (low, high) = (a | b << 24 | c << 48, c >> 16 | d << 8);
-            dst[..8].copy_from_slice(&low.to_le_bytes());
-            dst[8..].copy_from_slice(&(high as u32).to_le_bytes());
-        }
-        for (dst, &idx) in pixels
-            .into_remainder()
-            .chunks_exact_mut(3)
-            .zip(indices.remainder())
-        {
-            dst.copy_from_slice(&palette.biased[usize::from(idx)][..3]);
-        }
+        let done = vector_flat_colours(palette, flat, out, kernels);
+        flat_colours(palette, &flat[done..], &mut out[3 * done..]);
         for &i in &self.edge_pixels {
             if i < n && self.flat[i] == EDGE {
                 out[3 * i..3 * i + 3].copy_from_slice(&mean_colour(palette, self.samples[i])[..3]);
             }
         }
+    }
+}
+
+/// Writes the first pixels of `flat` with the fastest flat-colour kernel that `kernels`
+/// allows here and returns how many it wrote (none without AVX2, or with more colours
+/// than its tables hold).
+fn vector_flat_colours(palette: &Palette, flat: &[u8], out: &mut [u8], kernels: Kernels) -> usize {
+    #[cfg(target_arch = "x86_64")]
+    if kernels == Kernels::Fastest && palette.len <= avx2::FLAT_COLOURS && crate::simd::has_avx2() {
+        // SAFETY: the CPU has AVX2, all `flat_colours` needs.
+        return unsafe { avx2::flat_colours(palette, flat, out) };
+    }
+    let _ = (palette, flat, out, kernels);
+    0
+}
+
+/// The biased colour of each index in `flat`, written to `out` (3 bytes a pixel), four
+/// pixels as an 8-byte and a 4-byte store.
+fn flat_colours(palette: &Palette, flat: &[u8], out: &mut [u8]) {
+    let mut pixels = out.chunks_exact_mut(12);
+    let mut indices = flat.chunks_exact(4);
+    let colour = |idx: u8| u64::from(u32::from_le_bytes(palette.biased[usize::from(idx)]));
+    for (dst, quad) in (&mut pixels).zip(&mut indices) {
+        let [a, b, c, d] = [quad[0], quad[1], quad[2], quad[3]].map(colour);
+        let (low, high) = (a | b << 24 | c << 48, c >> 16 | d << 8);
+        dst[..8].copy_from_slice(&low.to_le_bytes());
+        dst[8..].copy_from_slice(&(high as u32).to_le_bytes());
+    }
+    for (dst, &idx) in pixels
+        .into_remainder()
+        .chunks_exact_mut(3)
+        .zip(indices.remainder())
+    {
+        dst.copy_from_slice(&palette.biased[usize::from(idx)][..3]);
     }
 }
 
@@ -1848,6 +1940,42 @@ mod tests {
         assert_eq!(text(12345.0), "12345");
         assert_eq!(text(f64::NAN), "0000");
         assert_eq!(text(-1e300), "-9999999");
+    }
+
+    #[test]
+    fn vector_and_portable_resolves_agree() {
+        let mut rng = crate::env::rng::Pcg64::from_seed(11);
+        // Sizes that end mid-group and mid-quad; palettes that fill one table, both, or
+        // overflow them (the vector pass then leaves everything to the portable one).
+        for (round, (width, height, colours)) in [(96, 96, 1), (96, 96, 16), (96, 96, 17)]
+            .into_iter()
+            .chain([(96, 96, 32), (7, 5, 32), (13, 3, 9), (96, 96, 40)])
+            .enumerate()
+        {
+            let mut palette = Palette::default();
+            for _ in 0..colours {
+                palette.intern([0; 3].map(|_| rng.uniform(0.0, 255.0).floor()));
+            }
+            let mut cover = Coverage::new(width, height);
+            for i in 0..width * height {
+                let pick = rng.uniform(0.0, colours as f64 + 1.0) as usize;
+                cover.flat[i] = if pick >= colours { EDGE } else { pick as u8 };
+                if cover.flat[i] == EDGE {
+                    cover.edge_pixels.push(i);
+                    cover.samples[i] = Samples::from_le_bytes(
+                        [0; 8].map(|_| rng.uniform(0.0, palette.len as f64) as u8),
+                    );
+                }
+            }
+            let [mut fast, mut portable] =
+                [vec![1; width * height * 3], vec![2; width * height * 3]];
+            cover.resolve_with(&palette, &mut fast, Kernels::Fastest);
+            cover.resolve_with(&palette, &mut portable, Kernels::Portable);
+            assert_eq!(
+                fast, portable,
+                "round {round}: {width}×{height}, {colours} colours"
+            );
+        }
     }
 
     #[test]
