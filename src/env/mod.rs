@@ -153,15 +153,9 @@ impl Episode {
         let mut tile_draw_index = Vec::with_capacity(track.tile_count());
         for tile in &track.tiles {
             tile_draw_index.push(road.len());
-            road.push(RoadPolygon {
-                quad: tile.quad,
-                colour: tile.colour,
-            });
+            road.push(RoadPolygon::new(tile.quad, tile.colour));
             if let Some(curb) = tile.curb {
-                road.push(RoadPolygon {
-                    quad: curb,
-                    colour: tile.curb_colour,
-                });
+                road.push(RoadPolygon::new(curb, tile.curb_colour));
             }
         }
         let start = track.points[0];
@@ -488,7 +482,10 @@ mod tests {
         assert_eq!(e.road.len(), e.track.tile_count() + e.track.curb_count());
         let with_curb = e.track.tiles.iter().position(|t| t.curb.is_some()).unwrap();
         let at = e.tile_draw_index[with_curb];
-        assert_eq!(e.road[at + 1].quad, e.track.tiles[with_curb].curb.unwrap());
+        assert_eq!(
+            *e.road[at + 1].quad(),
+            e.track.tiles[with_curb].curb.unwrap()
+        );
         e.recolour(2);
         assert_eq!(e.road[e.tile_draw_index[2]].colour, ROAD_COLOUR);
         assert_ne!(e.road[e.tile_draw_index[1]].colour, ROAD_COLOUR);

@@ -63,10 +63,28 @@ pub struct CarView {
 /// One road polygon of the draw list, with its live colour.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RoadPolygon {
-    /// The four world-space vertices.
-    pub quad: [[f64; 2]; 4],
+    quad: [[f64; 2]; 4],
+    /// The quad's bounding box, kept beside it: every frame tests each of the ~600
+    /// polygons against the view, and four compares are all that test needs then.
+    bounds: WorldBox,
     /// Current colour (tiles lose their stripe when touched).
     pub colour: Colour,
+}
+
+impl RoadPolygon {
+    /// A polygon with world-space vertices `quad` drawn in `colour`.
+    pub fn new(quad: [[f64; 2]; 4], colour: Colour) -> RoadPolygon {
+        RoadPolygon {
+            quad,
+            bounds: WorldBox::around(&quad),
+            colour,
+        }
+    }
+
+    /// The four world-space vertices.
+    pub fn quad(&self) -> &[[f64; 2]; 4] {
+        &self.quad
+    }
 }
 
 /// Everything one frame shows.
@@ -274,7 +292,7 @@ impl Renderer {
             self.fill_world(&camera, &square, idx, rows.clone());
         }
 
-        for poly in scene.road.iter().filter(|poly| view.meets(&poly.quad)) {
+        for poly in scene.road.iter().filter(|poly| view.meets(&poly.bounds)) {
             let idx = self.palette.intern(poly.colour);
             self.fill_world(&camera, &poly.quad, idx, rows.clone());
         }
@@ -554,15 +572,21 @@ impl Camera {
 struct WorldBox([f64; 4]);
 
 impl WorldBox {
-    /// Whether any part of the quad's bounding box lies in this box.
-    fn meets(&self, quad: &[[f64; 2]; 4]) -> bool {
-        let [x0, y0, x1, y1] = self.0;
+    /// The bounding box of `quad`.
+    fn around(quad: &[[f64; 2]; 4]) -> WorldBox {
         let (mut lo, mut hi) = (quad[0], quad[0]);
         for p in &quad[1..] {
             lo = [lo[0].min(p[0]), lo[1].min(p[1])];
             hi = [hi[0].max(p[0]), hi[1].max(p[1])];
         }
-        lo[0] <= x1 && hi[0] >= x0 && lo[1] <= y1 && hi[1] >= y0
+        WorldBox([lo[0], lo[1], hi[0], hi[1]])
+    }
+
+    /// Whether the two boxes share a point.
+    fn meets(&self, other: &WorldBox) -> bool {
+        let [x0, y0, x1, y1] = self.0;
+        let [lo_x, lo_y, hi_x, hi_y] = other.0;
+        lo_x <= x1 && hi_x >= x0 && lo_y <= y1 && hi_y >= y0
     }
 }
 

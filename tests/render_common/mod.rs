@@ -84,22 +84,22 @@ pub fn road(points: &[Point], visited: &[usize]) -> Vec<RoadPolygon> {
         } else {
             ROAD_COLOUR.map(|c| c + stripe)
         };
-        list.push(RoadPolygon {
-            quad: [at(a, ra, -w), at(a, ra, w), at(b, rb, w), at(b, rb, -w)],
+        list.push(RoadPolygon::new(
+            [at(a, ra, -w), at(a, ra, w), at(b, rb, w), at(b, rb, -w)],
             colour,
-        });
+        ));
         if flags[i] {
             let side = (b.beta - a.beta).signum();
             let (inner, outer) = (side * w, side * (w + BORDER));
-            list.push(RoadPolygon {
-                quad: [
+            list.push(RoadPolygon::new(
+                [
                     at(a, ra, inner),
                     at(a, ra, outer),
                     at(b, rb, outer),
                     at(b, rb, inner),
                 ],
-                colour: if i % 2 == 0 { CURB_WHITE } else { CURB_RED },
-            });
+                if i % 2 == 0 { CURB_WHITE } else { CURB_RED },
+            ));
         }
     }
     list
