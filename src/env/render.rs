@@ -995,7 +995,7 @@ fn expand(mask: Mask) -> Samples {
     BYTE_MASK[usize::from(mask)]
 }
 
-/// Per-pixel coverage state of one frame, plus the edge scratch of the polygon being filled.
+/// Per-pixel coverage state of one frame.
 #[derive(Clone, Debug)]
 struct Coverage {
     width: usize,
@@ -1006,8 +1006,6 @@ struct Coverage {
     samples: Vec<Samples>,
     /// Every pixel that became [`EDGE`] this frame (some may be flat again since).
     edge_pixels: Vec<usize>,
-    /// The non-horizontal edges of the polygon being filled.
-    edges: Vec<Edge>,
 }
 
 /// Horizontal sample offsets as f32, the precision the per-row work runs in (a sixteenth
@@ -1064,6 +1062,15 @@ struct Edge {
 }
 
 impl Edge {
+    /// A stand-in for the unused slots of an edge array: it owns no sample line.
+    const HORIZONTAL: Edge = Edge {
+        top: 0.0,
+        bottom: 0.0,
+        x0: 0.0,
+        y0: 0.0,
+        slope: 0.0,
+    };
+
     /// Edge p→q, or `None` when it is horizontal (it owns no sample line).
     fn between(p: [f64; 2], q: [f64; 2]) -> Option<Edge> {
         let (top, bottom) = if p[1] <= q[1] { (p, q) } else { (q, p) };
@@ -1448,7 +1455,6 @@ impl Coverage {
             flat: vec![0; width * height],
             samples: vec![0; width * height],
             edge_pixels: Vec::new(),
-            edges: Vec::with_capacity(MAX_VERTICES),
         }
     }
 
@@ -1461,7 +1467,7 @@ impl Coverage {
     /// `idx`, touching only `rows`. `grow` widens it by that many output pixels on each side
     /// (x) and above and below (y), the way a scanline fill that includes its boundary
     /// pixels does: every row's span is widened horizontally, and the extreme rows take the
-    /// span of the top or bottom vertices.
+    /// span of the top or bottom vertices. Points past the first [`MAX_VERTICES`] are ignored.
     fn fill_convex(
         &mut self,
         points: &[[f64; 2]],
@@ -1481,6 +1487,8 @@ impl Coverage {
         grow: [f64; 2],
         kernels: Kernels,
     ) {
+        // Our polygons have at most MAX_VERTICES corners; the edges live on the stack.
+        let points = &points[..points.len().min(MAX_VERTICES)];
         let Some(bounds) = Bounds::of(points) else {
             return;
         };
@@ -1494,14 +1502,15 @@ impl Coverage {
             self.flat[r0 * self.width..r1 * self.width].fill(idx);
             return;
         }
-        let mut edges = std::mem::take(&mut self.edges);
-        edges.clear();
-        edges.extend(
-            points
-                .iter()
-                .zip(points.iter().cycle().skip(1))
-                .filter_map(|(&p, &q)| Edge::between(p, q)),
-        );
+        let mut edges = [Edge::HORIZONTAL; MAX_VERTICES];
+        let mut count = 0;
+        for (i, &p) in points.iter().enumerate() {
+            let q = points[(i + 1) % points.len()];
+            if let Some(edge) = Edge::between(p, q) {
+                edges[count] = edge;
+                count += 1;
+            }
+        }
         let caps = bounds.caps(grow[1]);
         let caps = if grow[1] > 0.0 { &caps[..] } else { &[] };
         let gx = grow[0].max(0.0) as f32;
@@ -1511,8 +1520,7 @@ impl Coverage {
             grow: gx,
             width: self.width as i32,
         };
-        self.cover_band(&band, &edges, caps, kernels);
-        self.edges = edges;
+        self.cover_band(&band, &edges[..count], caps, kernels);
     }
 
     /// Covers the rows of `band` with the fastest row kernels that `kernels` allows here.
