@@ -1062,15 +1062,6 @@ struct Edge {
 }
 
 impl Edge {
-    /// A stand-in for the unused slots of an edge array: it owns no sample line.
-    const HORIZONTAL: Edge = Edge {
-        top: 0.0,
-        bottom: 0.0,
-        x0: 0.0,
-        y0: 0.0,
-        slope: 0.0,
-    };
-
     /// Edge p→q, or `None` when it is horizontal (it owns no sample line).
     fn between(p: [f64; 2], q: [f64; 2]) -> Option<Edge> {
         let (top, bottom) = if p[1] <= q[1] { (p, q) } else { (q, p) };
@@ -1502,15 +1493,18 @@ impl Coverage {
             self.flat[r0 * self.width..r1 * self.width].fill(idx);
             return;
         }
-        let mut edges = [Edge::HORIZONTAL; MAX_VERTICES];
+        // Left uninitialised: zeroing the array costs a `memset` call per polygon.
+        let mut slots = [std::mem::MaybeUninit::<Edge>::uninit(); MAX_VERTICES];
         let mut count = 0;
         for (i, &p) in points.iter().enumerate() {
             let q = points[(i + 1) % points.len()];
             if let Some(edge) = Edge::between(p, q) {
-                edges[count] = edge;
+                slots[count].write(edge);
                 count += 1;
             }
         }
+        // SAFETY: the first `count` slots were written just above.
+        let edges = unsafe { std::slice::from_raw_parts(slots.as_ptr().cast::<Edge>(), count) };
         let caps = bounds.caps(grow[1]);
         let caps = if grow[1] > 0.0 { &caps[..] } else { &[] };
         let gx = grow[0].max(0.0) as f32;
@@ -1520,7 +1514,7 @@ impl Coverage {
             grow: gx,
             width: self.width as i32,
         };
-        self.cover_band(&band, &edges[..count], caps, kernels);
+        self.cover_band(&band, edges, caps, kernels);
     }
 
     /// Covers the rows of `band` with the fastest row kernels that `kernels` allows here.
@@ -1600,18 +1594,21 @@ impl Coverage {
         } = spans;
         let row = r * self.width;
         // The pixels a span ends in: one run when no pixel is covered whole, else the two
-        // on either side of the flat run. One loop over both keeps it a single inlined body.
-        let (ends_left, ends_right) = if full_lo > full_hi {
-            (lo..=hi, hi + 1..=hi)
+        // on either side of the flat run. One loop over both keeps it a single inlined body;
+        // half-open ranges in an array, not a `Chain` of inclusive ones, keep its step cheap.
+        let (left_end, right_start) = if full_lo > full_hi {
+            (hi + 1, hi + 1)
         } else {
             fill_run(
                 &mut self.flat[row + full_lo as usize..=row + full_hi as usize],
                 idx,
             );
-            (lo..=full_lo - 1, full_hi + 1..=hi)
+            (full_lo, full_hi + 1)
         };
-        for c in ends_left.chain(ends_right) {
-            self.cover_pixel(row + c as usize, mask(left, right, c), idx);
+        for ends in [lo..left_end, right_start..hi + 1] {
+            for c in ends {
+                self.cover_pixel(row + c as usize, mask(left, right, c), idx);
+            }
         }
     }
 
