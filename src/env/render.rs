@@ -1225,7 +1225,7 @@ struct RowBand {
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use super::{
-        Cap, Edge, Mask, Palette, RowBand, RowSpans, SAMPLE_X32, SAMPLES, meets_lines,
+        Cap, Edge, Mask, Palette, RowBand, RowSpans, SAMPLE_X32, SAMPLES, Samples, meets_lines,
         sub_row_lines,
     };
     use std::arch::x86_64::*;
@@ -1398,30 +1398,16 @@ mod avx2 {
     #[target_feature(enable = "avx2")]
     pub(super) fn flat_colours(palette: &Palette, flat: &[u8], out: &mut [u8]) -> usize {
         debug_assert!(palette.len <= FLAT_COLOURS);
-        let table = |channel: usize, half: usize| {
-            let bytes: [u8; 16] = std::array::from_fn(|i| palette.biased[16 * half + i][channel]);
-            // SAFETY: `bytes` holds 16 bytes.
-            unsafe { _mm_loadu_si128(bytes.as_ptr().cast()) }
-        };
-        let tables: [[__m128i; 2]; 3] = std::array::from_fn(|c| [table(c, 0), table(c, 1)]);
+        let tables = channel_tables(|i| palette.biased[i]);
         // SAFETY: each pattern holds 16 bytes.
         let picks: [[__m128i; 3]; 3] = std::array::from_fn(|k| {
             std::array::from_fn(|c| unsafe { _mm_loadu_si128(INTERLEAVE[k][c].as_ptr().cast()) })
         });
-        // Indices ≥ 16 saturate past 0x7F in the low lookup; indices < 16 (and EDGE) wrap
-        // past 0x7F in the high one: a set top bit makes `pshufb` give 0.
-        let (to_low, to_high) = (_mm_set1_epi8(0x70), _mm_set1_epi8(16));
         let groups = flat.len().min(out.len() / 3) / 16;
         for g in 0..groups {
             // SAFETY: group g's 16 indices and 48 output bytes are in bounds (`groups`).
             let idx = unsafe { _mm_loadu_si128(flat.as_ptr().add(16 * g).cast()) };
-            let (low, high) = (_mm_adds_epu8(idx, to_low), _mm_sub_epi8(idx, to_high));
-            let planes: [__m128i; 3] = std::array::from_fn(|c| {
-                _mm_or_si128(
-                    _mm_shuffle_epi8(tables[c][0], low),
-                    _mm_shuffle_epi8(tables[c][1], high),
-                )
-            });
+            let planes = look_up(&tables, idx);
             for (k, pick) in picks.iter().enumerate() {
                 let rgb = _mm_or_si128(
                     _mm_or_si128(
@@ -1435,6 +1421,78 @@ mod avx2 {
             }
         }
         16 * groups
+    }
+
+    /// A channel's palette lookup: colours 0–15 and 16–31 as two `pshufb` tables.
+    type ChannelTable = [__m128i; 2];
+
+    /// The lookup tables of the three channels of `colour(i)` for palette slots 0–31.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn channel_tables(colour: impl Fn(usize) -> [u8; 4]) -> [ChannelTable; 3] {
+        let colours: [[u8; 4]; FLAT_COLOURS] = std::array::from_fn(colour);
+        std::array::from_fn(|c| {
+            std::array::from_fn(|half| {
+                let bytes: [u8; 16] = std::array::from_fn(|i| colours[16 * half + i][c]);
+                // SAFETY: `bytes` holds 16 bytes.
+                unsafe { _mm_loadu_si128(bytes.as_ptr().cast()) }
+            })
+        })
+    }
+
+    /// Each channel of the palette colours of the 16 indices in `idx` (0 for an index past
+    /// 31, such as [`super::EDGE`]). Indices ≥ 16 saturate past 0x7F for the low table and
+    /// indices < 16 wrap past it for the high one: a set top bit makes `pshufb` give 0.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn look_up(tables: &[ChannelTable; 3], idx: __m128i) -> [__m128i; 3] {
+        let low = _mm_adds_epu8(idx, _mm_set1_epi8(0x70));
+        let high = _mm_sub_epi8(idx, _mm_set1_epi8(16));
+        std::array::from_fn(|c| {
+            _mm_or_si128(
+                _mm_shuffle_epi8(tables[c][0], low),
+                _mm_shuffle_epi8(tables[c][1], high),
+            )
+        })
+    }
+
+    /// [`super::mean_colour`] for the edge pixels `pixels`, two at a time: their 16 sample
+    /// indices looked up per channel, each pixel's 8 values summed with one `psadbw`, then
+    /// rounded, divided and biased in the vector. `palette` must hold at most
+    /// [`FLAT_COLOURS`] colours and every pixel of `pixels` must have an output pixel.
+    #[target_feature(enable = "avx2")]
+    pub(super) fn edge_colours(
+        palette: &Palette,
+        samples: &[Samples],
+        mut pixels: impl Iterator<Item = usize>,
+        out: &mut [u8],
+    ) {
+        debug_assert!(palette.len <= FLAT_COLOURS);
+        let tables = channel_tables(|i| {
+            let raw = palette.packed[i];
+            [raw as u8, (raw >> 16) as u8, (raw >> 32) as u8, 0]
+        });
+        let (half, bias) = (_mm_set1_epi64x(SAMPLES as i64 / 2), _mm_set1_epi8(2));
+        while let Some(first) = pixels.next() {
+            let second = pixels.next();
+            let pair = _mm_set_epi64x(
+                samples[second.unwrap_or(first)] as i64,
+                samples[first] as i64,
+            );
+            let [r, g, b] = look_up(&tables, pair).map(|plane| {
+                let sum = _mm_sad_epu8(plane, _mm_setzero_si128());
+                let mean = _mm_srli_epi64::<3>(_mm_add_epi64(sum, half));
+                _mm_subs_epu8(mean, bias)
+            });
+            let rgb = _mm_or_si128(
+                _mm_or_si128(r, _mm_slli_epi64::<8>(g)),
+                _mm_slli_epi64::<16>(b),
+            );
+            let lanes = [_mm_cvtsi128_si64(rgb), _mm_extract_epi64::<1>(rgb)];
+            for (i, lane) in std::iter::once(first).chain(second).zip(lanes) {
+                out[3 * i..3 * i + 3].copy_from_slice(&lane.to_le_bytes()[..3]);
+            }
+        }
     }
 }
 
@@ -1646,12 +1704,24 @@ impl Coverage {
         let (out, flat) = (&mut out[..3 * n], &self.flat[..n]);
         let done = vector_flat_colours(palette, flat, out, kernels);
         flat_colours(palette, &flat[done..], &mut out[3 * done..]);
-        for &i in &self.edge_pixels {
-            if i < n && self.flat[i] == EDGE {
-                out[3 * i..3 * i + 3].copy_from_slice(&mean_colour(palette, self.samples[i])[..3]);
-            }
+        let edges = self.edge_pixels.iter().copied();
+        let edges = edges.filter(|&i| i < n && flat[i] == EDGE);
+        #[cfg(target_arch = "x86_64")]
+        if kernels == Kernels::Fastest && vector_palette(palette) {
+            // SAFETY: `vector_palette` found AVX2, all `edge_colours` needs.
+            return unsafe { avx2::edge_colours(palette, &self.samples, edges, out) };
+        }
+        for i in edges {
+            out[3 * i..3 * i + 3].copy_from_slice(&mean_colour(palette, self.samples[i])[..3]);
         }
     }
+}
+
+/// Whether the AVX2 resolve kernels can serve `palette` on this CPU (their lookup tables
+/// hold [`avx2::FLAT_COLOURS`] colours).
+#[cfg(target_arch = "x86_64")]
+fn vector_palette(palette: &Palette) -> bool {
+    palette.len <= avx2::FLAT_COLOURS && crate::simd::has_avx2()
 }
 
 /// Writes the first pixels of `flat` with the fastest flat-colour kernel that `kernels`
@@ -1659,8 +1729,8 @@ impl Coverage {
 /// than its tables hold).
 fn vector_flat_colours(palette: &Palette, flat: &[u8], out: &mut [u8], kernels: Kernels) -> usize {
     #[cfg(target_arch = "x86_64")]
-    if kernels == Kernels::Fastest && palette.len <= avx2::FLAT_COLOURS && crate::simd::has_avx2() {
-        // SAFETY: the CPU has AVX2, all `flat_colours` needs.
+    if kernels == Kernels::Fastest && vector_palette(palette) {
+        // SAFETY: `vector_palette` found AVX2, all `flat_colours` needs.
         return unsafe { avx2::flat_colours(palette, flat, out) };
     }
     let _ = (palette, flat, out, kernels);
