@@ -396,4 +396,30 @@ mod tests {
             .unwrap_err();
         assert_eq!(e.field(), "batch_size");
     }
+
+    #[test]
+    fn a_decaying_rate_needs_a_valid_end_and_a_length() {
+        let h = Preset::Kerb
+            .resolve(&map(
+                json!({"learning_rate_final": 2.5e-5, "learning_rate_decay_steps": 400000}),
+            ))
+            .unwrap();
+        assert_eq!(h.agent.learning_rate_final, Some(2.5e-5));
+        let e = Preset::Kerb
+            .resolve(&map(
+                json!({"learning_rate_final": -1.0, "learning_rate_decay_steps": 10}),
+            ))
+            .unwrap_err();
+        assert_eq!(e.field(), "learning_rate_final");
+        let e = Preset::Kerb
+            .resolve(&map(json!({"learning_rate_final": 1e-5})))
+            .unwrap_err();
+        assert_eq!(e.field(), "learning_rate_decay_steps");
+        // Checkpoints written before the schedule existed lack both keys: a constant rate.
+        let mut old = Preset::Kerb.hyperparameters().to_map();
+        old.remove("learning_rate_final");
+        old.remove("learning_rate_decay_steps");
+        let h: Hyperparameters = serde_json::from_value(Value::Object(old)).unwrap();
+        assert_eq!(h.agent.learning_rate_final, None);
+    }
 }
