@@ -574,12 +574,7 @@ struct WorldBox([f64; 4]);
 impl WorldBox {
     /// The bounding box of `quad`.
     fn around(quad: &[[f64; 2]; 4]) -> WorldBox {
-        let (mut lo, mut hi) = (quad[0], quad[0]);
-        for p in &quad[1..] {
-            lo = [lo[0].min(p[0]), lo[1].min(p[1])];
-            hi = [hi[0].max(p[0]), hi[1].max(p[1])];
-        }
-        WorldBox([lo[0], lo[1], hi[0], hi[1]])
+        WorldBox(super::tiles::bounds_of(quad))
     }
 
     /// Whether the two boxes share a point.
@@ -1698,19 +1693,23 @@ impl Coverage {
         self.resolve_with(palette, out, Kernels::Fastest);
     }
 
-    /// [`Self::resolve`] with a choice of flat-pass kernels (the tests compare them).
+    /// [`Self::resolve`] with a choice of kernels (the tests compare them): with AVX2 and a
+    /// palette its tables hold, the vector passes (the few pixels past the last whole group
+    /// of 16 by the portable flat pass), else the portable passes.
     fn resolve_with(&self, palette: &Palette, out: &mut [u8], kernels: Kernels) {
         let n = self.flat.len().min(out.len() / 3);
         let (out, flat) = (&mut out[..3 * n], &self.flat[..n]);
-        let done = vector_flat_colours(palette, flat, out, kernels);
-        flat_colours(palette, &flat[done..], &mut out[3 * done..]);
         let edges = self.edge_pixels.iter().copied();
         let edges = edges.filter(|&i| i < n && flat[i] == EDGE);
         #[cfg(target_arch = "x86_64")]
         if kernels == Kernels::Fastest && vector_palette(palette) {
-            // SAFETY: `vector_palette` found AVX2, all `edge_colours` needs.
+            // SAFETY: `vector_palette` found AVX2, all the two kernels need.
+            let done = unsafe { avx2::flat_colours(palette, flat, out) };
+            flat_colours(palette, &flat[done..], &mut out[3 * done..]);
+            // SAFETY: as above.
             return unsafe { avx2::edge_colours(palette, &self.samples, edges, out) };
         }
+        flat_colours(palette, flat, out);
         for i in edges {
             out[3 * i..3 * i + 3].copy_from_slice(&mean_colour(palette, self.samples[i])[..3]);
         }
@@ -1722,19 +1721,6 @@ impl Coverage {
 #[cfg(target_arch = "x86_64")]
 fn vector_palette(palette: &Palette) -> bool {
     palette.len <= avx2::FLAT_COLOURS && crate::simd::has_avx2()
-}
-
-/// Writes the first pixels of `flat` with the fastest flat-colour kernel that `kernels`
-/// allows here and returns how many it wrote (none without AVX2, or with more colours
-/// than its tables hold).
-fn vector_flat_colours(palette: &Palette, flat: &[u8], out: &mut [u8], kernels: Kernels) -> usize {
-    #[cfg(target_arch = "x86_64")]
-    if kernels == Kernels::Fastest && vector_palette(palette) {
-        // SAFETY: `vector_palette` found AVX2, all `flat_colours` needs.
-        return unsafe { avx2::flat_colours(palette, flat, out) };
-    }
-    let _ = (palette, flat, out, kernels);
-    0
 }
 
 /// The biased colour of each index in `flat`, written to `out` (3 bytes a pixel), four

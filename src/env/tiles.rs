@@ -153,7 +153,7 @@ fn union(a: [f64; 4], b: [f64; 4]) -> [f64; 4] {
 }
 
 /// Axis-aligned bounds of `points`: [min_x, min_y, max_x, max_y] (those of their hull).
-fn bounds_of(points: &[[f64; 2]]) -> [f64; 4] {
+pub(crate) fn bounds_of(points: &[[f64; 2]]) -> [f64; 4] {
     points
         .iter()
         .fold(NO_BOUNDS, |b, &[x, y]| union(b, [x, y, x, y]))
