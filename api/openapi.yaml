@@ -215,7 +215,10 @@ components:
         episodes: { type: integer, minimum: 1, description: "Episodes (train: overrides the preset; eval: default 10)." }
         hyperparameters:
           type: object
-          description: Overrides by key of the preset's hyperparameters (train); eval accepts only max_episode_steps.
+          description: >-
+            Overrides by key of the preset's hyperparameters (train). Eval accepts only
+            max_episode_steps (1 or more) and action_repeat (env frames per decision, 1–16;
+            default the checkpoint's eval_action_repeat, else its action_repeat).
         checkpoint:
           type: object
           description: Eval only, required.

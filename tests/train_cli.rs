@@ -143,3 +143,48 @@ fn eval_reports_the_papers_statistics_and_writes_csv() {
     assert_eq!(summary["std"].as_f64().unwrap(), stats.std);
     assert_eq!(summary["max"].as_f64().unwrap(), stats.max);
 }
+
+/// (frames, decisions) of each episode in an eval CSV.
+fn frames_and_decisions(csv_path: &Path) -> Vec<(u64, u64)> {
+    csv::Reader::from_path(csv_path)
+        .unwrap()
+        .deserialize::<kerb::run::EpisodeRecord>()
+        .map(|r| r.unwrap())
+        .map(|r| (r.steps, r.decisions))
+        .collect()
+}
+
+#[test]
+fn eval_holds_each_action_for_the_checkpoints_repeat_or_the_one_asked_for() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("run");
+    train(&dir, "1");
+    let checkpoint = dir.join("checkpoints/latest.safetensors");
+    let csv_path = tmp.path().join("eval.csv");
+    let eval = |extra: &[&str]| {
+        let mut args = vec![
+            "eval",
+            "--checkpoint",
+            checkpoint.to_str().unwrap(),
+            "--episodes",
+            "1",
+            "--out",
+            csv_path.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        kerb(&args);
+        frames_and_decisions(&csv_path)[0]
+    };
+    // The seed preset trains at 3 frames per decision and names no other for evaluation.
+    let (frames, decisions) = eval(&[]);
+    assert_eq!(decisions, frames.div_ceil(3), "{frames} frames");
+    let (frames, decisions) = eval(&["--action-repeat", "2"]);
+    assert_eq!(decisions, frames.div_ceil(2), "{frames} frames");
+    let refused = Command::new(env!("CARGO_BIN_EXE_kerb"))
+        .args(["eval", "--checkpoint", checkpoint.to_str().unwrap()])
+        .args(["--action-repeat", "0"])
+        .output()
+        .unwrap();
+    assert!(!refused.status.success());
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("action-repeat"));
+}

@@ -141,6 +141,10 @@ pub struct EvalArgs {
     /// Episode rules.
     #[arg(long, value_enum, default_value_t = EvalRulesArg::Standard)]
     pub rules: EvalRulesArg,
+    /// Env frames per decision under `standard` rules (default: the checkpoint's
+    /// `eval_action_repeat`, else its training `action_repeat`).
+    #[arg(long, value_parser = clap::value_parser!(u8).range(1..=16))]
+    pub action_repeat: Option<u8>,
     /// Per-episode CSV output.
     #[arg(long)]
     pub out: Option<PathBuf>,

@@ -290,6 +290,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         episodes: args.episodes,
         seed: args.seed,
         rules,
+        action_repeat: args.action_repeat.map(usize::from),
         max_episode_steps: None,
         record_gif: args.gif.clone(),
     };

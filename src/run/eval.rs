@@ -25,6 +25,10 @@ pub struct EvalRequest {
     pub seed: u64,
     /// Episode rules.
     pub rules: EpisodeRules,
+    /// Env frames per decision; `None` takes the checkpoint's
+    /// ([`RunConfig::evaluation_action_repeat`](super::presets::RunConfig::evaluation_action_repeat)),
+    /// or 1 for weights that carry no run settings. `seed-test` rules always decide every frame.
+    pub action_repeat: Option<usize>,
     /// Env step limit; `None` takes the rules' own ([`EpisodeRules::default_step_limit`]:
     /// 1000 for `standard`, none for `seed-test`).
     pub max_episode_steps: Option<u32>,
@@ -48,7 +52,7 @@ pub struct EvalOutcome {
 pub struct EvalSettings {
     /// The agent's input pipeline.
     pub agent: AgentConfig,
-    /// Frames per decision the agent was trained with.
+    /// Frames per decision (the rules may override it: `seed-test` decides every frame).
     pub action_repeat: usize,
     /// Rules.
     pub rules: EpisodeRules,
@@ -67,7 +71,7 @@ impl EvalSettings {
     pub fn for_training(h: &Hyperparameters) -> Self {
         EvalSettings {
             agent: h.agent.clone(),
-            action_repeat: h.run.action_repeat,
+            action_repeat: h.run.evaluation_action_repeat(),
             rules: h.run.eval_rules,
             env: EnvOptions {
                 max_episode_steps: h.run.eval_rules.default_step_limit(),
@@ -100,7 +104,10 @@ pub fn evaluate(
     let settings = EvalSettings {
         agent: agent.config().clone(),
         // Weights brought from elsewhere carry no run settings: decide every frame.
-        action_repeat: trained.as_ref().map_or(1, |h| h.run.action_repeat),
+        action_repeat: request
+            .action_repeat
+            .or(trained.as_ref().map(|h| h.run.evaluation_action_repeat()))
+            .unwrap_or(1),
         rules: request.rules,
         env: EnvOptions {
             max_episode_steps: request

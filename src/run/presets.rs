@@ -33,6 +33,11 @@ pub struct RunConfig {
     pub train_rules: EpisodeRules,
     /// Env frames per decision (the action is repeated; rewards are summed).
     pub action_repeat: usize,
+    /// Env frames per decision in `standard` evaluation episodes (`None`: `action_repeat`).
+    /// The learnt values carry over to a shorter hold: an agent trained at 3 frames per
+    /// decision steers finer, and scores higher, deciding every 2 (docs/RESULTS.md).
+    #[serde(default)]
+    pub eval_action_repeat: Option<usize>,
     /// Ignore the env's own termination in training, as the seed code's `done` bug did.
     pub ignore_env_termination: bool,
     /// Env step limit (`None`: none, as the seed code's unwrapped env).
@@ -154,6 +159,7 @@ fn seed() -> Hyperparameters {
             episodes: 1500,
             train_rules: EpisodeRules::SeedTrain,
             action_repeat: 3,
+            eval_action_repeat: None,
             ignore_env_termination: true,
             max_episode_steps: None,
             lap_rule: LapRule::Reference,
@@ -214,6 +220,7 @@ fn kerb() -> Hyperparameters {
         episodes: 2000,
         train_rules: EpisodeRules::KerbTrain,
         action_repeat: 3,
+        eval_action_repeat: None,
         ignore_env_termination: false,
         max_episode_steps: Some(crate::env::constants::MAX_EPISODE_STEPS),
         lap_rule: LapRule::Reference,
@@ -226,6 +233,13 @@ fn kerb() -> Hyperparameters {
         eval_seed: 1_000_000,
     };
     h
+}
+
+impl RunConfig {
+    /// Env frames per decision when evaluating: `eval_action_repeat`, else `action_repeat`.
+    pub fn evaluation_action_repeat(&self) -> usize {
+        self.eval_action_repeat.unwrap_or(self.action_repeat)
+    }
 }
 
 impl Hyperparameters {
@@ -308,6 +322,9 @@ impl Hyperparameters {
         check(a.exploration_steps, "exploration_steps", 1..=1_000_000_000)?;
         check(r.episodes, "episodes", 1..=1_000_000)?;
         check(r.action_repeat, "action_repeat", 1..=16)?;
+        if let Some(repeat) = r.eval_action_repeat {
+            check(repeat, "eval_action_repeat", 1..=16)?;
+        }
         if let Some(steps) = r.max_episode_steps {
             check(steps, "max_episode_steps", 1..=1_000_000)?;
         }
@@ -421,5 +438,21 @@ mod tests {
         old.remove("learning_rate_decay_steps");
         let h: Hyperparameters = serde_json::from_value(Value::Object(old)).unwrap();
         assert_eq!(h.agent.learning_rate_final, None);
+    }
+
+    #[test]
+    fn evaluation_decides_at_its_own_repeat_or_the_training_one() {
+        let h = Preset::Seed.hyperparameters();
+        assert_eq!(h.run.evaluation_action_repeat(), 3);
+        let h = Preset::Seed
+            .resolve(&map(json!({"eval_action_repeat": 2})))
+            .unwrap();
+        assert_eq!(h.run.evaluation_action_repeat(), 2);
+        for bad in [0, 17] {
+            let e = Preset::Seed
+                .resolve(&map(json!({"eval_action_repeat": bad})))
+                .unwrap_err();
+            assert_eq!(e.field(), "eval_action_repeat");
+        }
     }
 }

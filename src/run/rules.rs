@@ -31,7 +31,7 @@ pub enum EpisodeRules {
 }
 
 /// Decisions without a positive reward after which `kerb-train` gives up on an episode: with
-/// 4 frames per decision that is 4 s of driving without reaching a new tile.
+/// the `kerb` preset's 3 frames per decision that is 3 s of driving without reaching a new tile.
 pub const KERB_TRAIN_PATIENCE: u64 = 50;
 
 /// The concrete parameters behind a rule name.

@@ -5,7 +5,7 @@
 use super::eval::{EvalSettings, evaluate_agent};
 use super::events::{CheckpointKind, CheckpointRecord, EpisodeRecord, EvaluationRecord};
 use super::rules::{Controller, Transition, play_episode};
-use super::{CancelToken, Hyperparameters, RunEvent, RunObserver};
+use super::{CancelToken, Hyperparameters, ReturnSummary, RunEvent, RunObserver};
 use crate::agent::ddqn::{DdqnAgent, Decision};
 use crate::agent::preprocess::Preprocessor;
 use crate::env::{CarRacing, EnvOptions};
@@ -163,6 +163,12 @@ fn save_for_resume(
     )
 }
 
+/// An evaluation cut short by a cancel covers fewer tracks than the others: it is not
+/// reported and cannot become the best.
+fn complete(summary: Option<ReturnSummary>, episodes: u64) -> Option<ReturnSummary> {
+    summary.filter(|s| s.count == episodes)
+}
+
 /// Checkpoints and evaluations due after an episode.
 fn after_episode(
     agent: &DdqnAgent,
@@ -176,7 +182,8 @@ fn after_episode(
     let mut measured = None;
     if run.eval_interval > 0 && done.is_multiple_of(run.eval_interval) {
         let settings = EvalSettings::for_training(&request.hyperparameters);
-        if let Some(summary) = evaluate_agent(agent, &settings, &mut |_| Ok(()), cancel)? {
+        let summary = evaluate_agent(agent, &settings, &mut |_| Ok(()), cancel)?;
+        if let Some(summary) = complete(summary, run.eval_episodes) {
             observer.on_event(&RunEvent::Evaluation(EvaluationRecord {
                 episode: done,
                 rules: run.eval_rules.name().to_string(),
@@ -368,5 +375,19 @@ impl Controller for Learner<'_> {
             self.loss_count += 1;
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_a_full_evaluation_counts() {
+        let full = ReturnSummary::of(&[800.0, 900.0, 700.0]);
+        assert_eq!(complete(full, 3), full);
+        let cut = ReturnSummary::of(&[950.0, 940.0]);
+        assert_eq!(complete(cut, 3), None);
+        assert_eq!(complete(None, 3), None);
     }
 }

@@ -127,6 +127,9 @@ pub struct EvalSettings {
     pub rules: EpisodeRules,
     /// Env step limit for `standard` rules.
     pub max_episode_steps: Option<u32>,
+    /// Env frames per decision (`None`: the checkpoint's own).
+    #[serde(default)]
+    pub action_repeat: Option<usize>,
     /// Keep the first episode as a GIF.
     pub record: bool,
     /// The checkpoint asked for.
@@ -228,8 +231,10 @@ const SUBMISSION_FIELDS: [&str; 10] = [
 ];
 const TRAIN_ONLY: [&str; 1] = ["preset"];
 const EVAL_ONLY: [&str; 3] = ["checkpoint", "record", "rules"];
-/// The one hyperparameter an evaluation accepts.
-const EVAL_HYPERPARAMETERS: [&str; 1] = ["max_episode_steps"];
+/// The hyperparameters an evaluation accepts.
+const EVAL_HYPERPARAMETERS: [&str; 2] = ["max_episode_steps", "action_repeat"];
+/// The longest hold of one action an evaluation accepts (the training range).
+const MAX_ACTION_REPEAT: usize = 16;
 /// The preset of a train job that names none: the CLI's default, so `kerb train` and a bare
 /// submission train the same thing.
 pub const DEFAULT_PRESET: Preset = Preset::Seed;
@@ -322,6 +327,31 @@ fn parse_train(
     Ok((seed, total, JobSettings::Train(Box::new(hyperparameters))))
 }
 
+/// An optional integer hyperparameter override within `range`, refused with its key named
+/// otherwise.
+fn bounded_override<T>(
+    overrides: &Map<String, Value>,
+    key: &str,
+    range: std::ops::RangeInclusive<T>,
+) -> Result<Option<T>, ConfigError>
+where
+    T: serde::de::DeserializeOwned + PartialOrd + std::fmt::Display,
+{
+    let refused = || ConfigError::InvalidValue {
+        field: key.to_string(),
+        message: format!(
+            "must be an integer within {}..={}",
+            range.start(),
+            range.end()
+        ),
+    };
+    let value: Option<T> = field(overrides, key).map_err(|_| refused())?;
+    match value {
+        Some(v) if !range.contains(&v) => Err(refused()),
+        _ => Ok(value),
+    }
+}
+
 fn parse_eval(
     map: &Map<String, Value>,
     overrides: Map<String, Value>,
@@ -332,18 +362,8 @@ fn parse_eval(
     {
         return Err(ConfigError::UnknownField { field: k.clone() }.into());
     }
-    let max_episode_steps: Option<u32> =
-        field(&overrides, "max_episode_steps").map_err(|_| ConfigError::InvalidValue {
-            field: "max_episode_steps".into(),
-            message: "must be a positive integer".into(),
-        })?;
-    if max_episode_steps == Some(0) {
-        return Err(ConfigError::InvalidValue {
-            field: "max_episode_steps".into(),
-            message: "must be at least 1".into(),
-        }
-        .into());
-    }
+    let max_episode_steps = bounded_override(&overrides, "max_episode_steps", 1..=u32::MAX)?;
+    let action_repeat = bounded_override(&overrides, "action_repeat", 1..=MAX_ACTION_REPEAT)?;
     let episodes: u64 = field(map, "episodes")?.unwrap_or(DEFAULT_EVAL_EPISODES);
     if !(1..=MAX_EVAL_EPISODES).contains(&episodes) {
         return Err(invalid(
@@ -362,6 +382,7 @@ fn parse_eval(
         seed: field(map, "seed")?.unwrap_or(DEFAULT_EVAL_SEED),
         rules,
         max_episode_steps,
+        action_repeat,
         record: field(map, "record")?.unwrap_or(false),
         checkpoint,
     };
@@ -415,6 +436,18 @@ mod tests {
             };
             assert_eq!(e.checkpoint.which, expected);
         }
+        let body = json!({"kind": "eval", "checkpoint": {"job_id": "j", "which": "latest"},
+            "hyperparameters": {"action_repeat": 2, "max_episode_steps": 500}});
+        let JobSettings::Eval(e) = NewJob::parse(&body).unwrap().settings else {
+            panic!("eval settings")
+        };
+        assert_eq!((e.action_repeat, e.max_episode_steps), (Some(2), Some(500)));
+        let body = json!({"kind": "eval", "checkpoint": {"job_id": "j", "which": "latest"},
+            "hyperparameters": {"action_repeat": 17}});
+        assert_eq!(
+            NewJob::parse(&body).unwrap_err().field(),
+            Some("action_repeat")
+        );
         let body = json!({"kind": "eval", "checkpoint": {"job_id": "j", "which": "worst"}});
         assert_eq!(
             NewJob::parse(&body).unwrap_err().field(),

@@ -392,6 +392,7 @@ impl Scheduler {
                     episodes: settings.episodes,
                     seed: settings.seed,
                     rules: settings.rules,
+                    action_repeat: settings.action_repeat,
                     max_episode_steps: settings.max_episode_steps,
                     record_gif: settings
                         .record

@@ -108,6 +108,18 @@ async fn bad_fields_are_named() {
             "unknown_hyperparameter",
             "gamma",
         ),
+        (
+            json!({"kind": "eval", "checkpoint": {"job_id": "x", "which": "latest"},
+                "hyperparameters": {"action_repeat": 0}}),
+            "invalid_hyperparameter",
+            "action_repeat",
+        ),
+        (
+            json!({"kind": "eval", "checkpoint": {"job_id": "x", "which": "latest"},
+                "hyperparameters": {"max_episode_steps": -3}}),
+            "invalid_hyperparameter",
+            "max_episode_steps",
+        ),
     ];
     for (body, code, field) in cases {
         let error = assert_error(app.post_job(&body).await, 422, code).await;
