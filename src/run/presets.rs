@@ -181,13 +181,16 @@ fn paper() -> Hyperparameters {
     h
 }
 
-/// The configuration of the `kerb` runs in docs/RESULTS.md. What differs from the seed code,
-/// each tried against the alternatives there: n-step (3) Double-DQN targets on uniform
-/// replay of 50,000 decisions, the taken action's loss only, a copied target synced every 1,000
-/// updates, batch 32, Adam 2.5e-4 (ε 1e-8) with gradient-norm clip 10, ε linear to 0.02 over
-/// 50,000 decisions, standard episodes cut by `kerb-train` rules and the env's termination
-/// honoured. The seed code's input (full 96×96 frame, its gray, one frame) and its 3-frame
-/// action repeat stay: cropped gray with 3-frame stacks and batch 64 learnt more slowly here.
+/// The configuration of the `kerb` run in docs/RESULTS.md that passes 900. What differs from
+/// the seed code, each tried against the alternatives there: the action held 2 frames while
+/// training and 1 (every frame) when evaluating; 4-step Double-DQN targets with γ 0.9933
+/// (0.99 per 3 frames) on uniform replay of 75,000 decisions; the taken action's loss only; a
+/// copied target synced every 1,500 updates; batch 32; Adam 2.5e-4 decayed linearly to 2.5e-5
+/// over 600,000 updates (ε 1e-8) with gradient-norm clip 10; ε linear to 0.02 over 75,000
+/// decisions; standard episodes cut by `kerb-train` rules, the env's termination honoured; every
+/// 50 episodes a greedy evaluation on 100 validation tracks (seeds 2,000,000+, disjoint from the
+/// test tracks from 1,000,000) keeps the best checkpoint. The seed code's input (full 96×96 frame,
+/// its gray, one frame) stays: cropped gray, 2- and 3-frame stacks and batch 64 did no better.
 fn kerb() -> Hyperparameters {
     let mut h = seed();
     h.agent = AgentConfig {
@@ -195,16 +198,16 @@ fn kerb() -> Hyperparameters {
         gray_crop: false,
         frame_stack: 1,
         learning_rate: 2.5e-4,
-        learning_rate_final: None,
-        learning_rate_decay_steps: 0,
+        learning_rate_final: Some(2.5e-5),
+        learning_rate_decay_steps: 600_000,
         adam_epsilon: 1e-8,
-        gamma: 0.99,
+        gamma: 0.9933,
         batch_size: 32,
-        buffer_size: 50_000,
+        buffer_size: 75_000,
         learning_starts: 1_000,
         train_frequency: 1,
-        n_step: 3,
-        target_update_interval: 1_000,
+        n_step: 4,
+        target_update_interval: 1_500,
         target_update_unit: TargetUpdateUnit::Steps,
         target_init: TargetInit::Copy,
         loss_reduction: LossReduction::TakenAction,
@@ -214,23 +217,21 @@ fn kerb() -> Hyperparameters {
         exploration_initial_eps: 1.0,
         exploration_final_eps: 0.02,
         exploration_decay: 0.9999,
-        exploration_steps: 50_000,
+        exploration_steps: 75_000,
     };
     h.run = RunConfig {
-        episodes: 2000,
+        episodes: 1500,
         train_rules: EpisodeRules::KerbTrain,
-        action_repeat: 3,
-        eval_action_repeat: None,
+        action_repeat: 2,
+        eval_action_repeat: Some(1),
         ignore_env_termination: false,
         max_episode_steps: Some(crate::env::constants::MAX_EPISODE_STEPS),
         lap_rule: LapRule::Reference,
-        checkpoint_interval: 100,
-        // Evaluations are run on the checkpoints afterwards (scripts/evaluate_run.sh), on
-        // 100 tracks rather than a handful; set `eval_interval` to watch them during training.
-        eval_interval: 0,
-        eval_episodes: 20,
+        checkpoint_interval: 50,
+        eval_interval: 50,
+        eval_episodes: 100,
         eval_rules: EpisodeRules::Standard,
-        eval_seed: 1_000_000,
+        eval_seed: 2_000_000,
     };
     h
 }
@@ -428,7 +429,7 @@ mod tests {
             ))
             .unwrap_err();
         assert_eq!(e.field(), "learning_rate_final");
-        let e = Preset::Kerb
+        let e = Preset::Seed
             .resolve(&map(json!({"learning_rate_final": 1e-5})))
             .unwrap_err();
         assert_eq!(e.field(), "learning_rate_decay_steps");

@@ -31,7 +31,8 @@ pub enum EpisodeRules {
 }
 
 /// Decisions without a positive reward after which `kerb-train` gives up on an episode: with
-/// the `kerb` preset's 3 frames per decision that is 3 s of driving without reaching a new tile.
+/// the `kerb` preset's 2 frames per decision that is 2 s of driving (100 frames at 50 per
+/// second) without reaching a new tile.
 pub const KERB_TRAIN_PATIENCE: u64 = 50;
 
 /// The concrete parameters behind a rule name.
