@@ -290,11 +290,22 @@ async fn exports_delete_and_metrics() {
     assert_eq!(at("best_return").parse::<f64>().unwrap(), best);
     assert_eq!(at("max_episode_steps"), "30", "hyperparameter columns");
 
-    let eval = json!({"kind": "eval", "episodes": 2, "hyperparameters": {"max_episode_steps": 30},
+    // The checkpoint trained at 3 frames per decision; the job asks for every frame.
+    let eval = json!({"kind": "eval", "episodes": 2,
+                      "hyperparameters": {"max_episode_steps": 30, "action_repeat": 1},
                       "checkpoint": {"job_id": id, "which": "latest"}});
     let eval_id = app.submit(&eval).await["id"].as_str().unwrap().to_string();
     app.wait_for(&eval_id, &["succeeded"], WAIT).await;
     assert_eq!(app.rows().await[3], 1, "the eval job's summary is stored");
+    let played: Value = app
+        .get(&format!("/v1/jobs/{eval_id}/episodes"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    for e in played["episodes"].as_array().unwrap() {
+        assert_eq!(e["decisions"], e["steps"], "one decision per frame: {e}");
+    }
 
     let metrics = app.get("/metrics").await.text().await.unwrap();
     assert!(
