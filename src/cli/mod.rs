@@ -5,6 +5,7 @@ mod env_render;
 mod plot_cmd;
 mod train_cmd;
 
+use crate::run::presets::MAX_ACTION_REPEAT;
 use clap::{Args, Parser, Subcommand};
 use std::path::PathBuf;
 
@@ -143,7 +144,7 @@ pub struct EvalArgs {
     pub rules: EvalRulesArg,
     /// Env frames per decision under `standard` rules (default: the checkpoint's
     /// `eval_action_repeat`, else its training `action_repeat`).
-    #[arg(long, value_parser = clap::value_parser!(u8).range(1..=16))]
+    #[arg(long, value_parser = clap::value_parser!(u8).range(1..=MAX_ACTION_REPEAT as i64))]
     pub action_repeat: Option<u8>,
     /// Per-episode CSV output.
     #[arg(long)]

@@ -12,6 +12,9 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 use thiserror::Error;
 
+/// The longest hold of one action, in env frames, that training or evaluation accepts.
+pub const MAX_ACTION_REPEAT: usize = 16;
+
 /// A named starting configuration.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
@@ -34,8 +37,8 @@ pub struct RunConfig {
     /// Env frames per decision (the action is repeated; rewards are summed).
     pub action_repeat: usize,
     /// Env frames per decision in `standard` evaluation episodes (`None`: `action_repeat`).
-    /// The learnt values carry over to a shorter hold: an agent trained at 3 frames per
-    /// decision steers finer, and scores higher, deciding every 2 (docs/RESULTS.md).
+    /// The learnt values carry over to a shorter hold: the `kerb` preset trains at 2 frames
+    /// and scores higher deciding every frame (docs/RESULTS.md).
     #[serde(default)]
     pub eval_action_repeat: Option<usize>,
     /// Ignore the env's own termination in training, as the seed code's `done` bug did.
@@ -322,9 +325,9 @@ impl Hyperparameters {
         check_f(a.exploration_decay, "exploration_decay", 0.0, 1.0)?;
         check(a.exploration_steps, "exploration_steps", 1..=1_000_000_000)?;
         check(r.episodes, "episodes", 1..=1_000_000)?;
-        check(r.action_repeat, "action_repeat", 1..=16)?;
+        check(r.action_repeat, "action_repeat", 1..=MAX_ACTION_REPEAT)?;
         if let Some(repeat) = r.eval_action_repeat {
-            check(repeat, "eval_action_repeat", 1..=16)?;
+            check(repeat, "eval_action_repeat", 1..=MAX_ACTION_REPEAT)?;
         }
         if let Some(steps) = r.max_episode_steps {
             check(steps, "max_episode_steps", 1..=1_000_000)?;

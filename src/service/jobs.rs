@@ -1,6 +1,7 @@
 //! The job domain: kinds, states, and parsing a submission into a checked job once, so the
 //! store and scheduler never see unchecked input.
 
+use crate::run::presets::MAX_ACTION_REPEAT;
 use crate::run::{ConfigError, EpisodeRules, Hyperparameters, Preset};
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
@@ -233,8 +234,6 @@ const TRAIN_ONLY: [&str; 1] = ["preset"];
 const EVAL_ONLY: [&str; 3] = ["checkpoint", "record", "rules"];
 /// The hyperparameters an evaluation accepts.
 const EVAL_HYPERPARAMETERS: [&str; 2] = ["max_episode_steps", "action_repeat"];
-/// The longest hold of one action an evaluation accepts (the training range).
-const MAX_ACTION_REPEAT: usize = 16;
 /// The preset of a train job that names none: the CLI's default, so `kerb train` and a bare
 /// submission train the same thing.
 pub const DEFAULT_PRESET: Preset = Preset::Seed;

@@ -134,6 +134,11 @@ impl TestApp {
             .expect("request")
     }
 
+    /// GET `path`, read as JSON.
+    pub async fn get_json(&self, path: &str) -> Value {
+        self.get(path).await.json().await.expect("JSON body")
+    }
+
     pub async fn post(&self, path: &str) -> reqwest::Response {
         self.authed(self.client.post(self.url(path)))
             .send()
@@ -163,11 +168,7 @@ impl TestApp {
     }
 
     pub async fn job(&self, id: &str) -> Value {
-        self.get(&format!("/v1/jobs/{id}"))
-            .await
-            .json()
-            .await
-            .expect("job json")
+        self.get_json(&format!("/v1/jobs/{id}")).await
     }
 
     /// Polls until the job is in one of `statuses`.

@@ -249,12 +249,7 @@ async fn pages_cover_every_job_once() {
     for id in &ids {
         app.wait_for(id, &["succeeded"], WAIT).await;
     }
-    let filtered: Value = app
-        .get("/v1/jobs?status=succeeded&kind=train")
-        .await
-        .json()
-        .await
-        .unwrap();
+    let filtered = app.get_json("/v1/jobs?status=succeeded&kind=train").await;
     assert_eq!(filtered["jobs"].as_array().unwrap().len(), 5);
     let none: Value = app.get("/v1/jobs?kind=eval").await.json().await.unwrap();
     assert!(none["jobs"].as_array().unwrap().is_empty());
@@ -266,12 +261,7 @@ async fn exports_delete_and_metrics() {
     let app = spawn_app().await;
     let id = submit_train(&app, 3, 0).await;
     app.wait_for(&id, &["succeeded"], WAIT).await;
-    let episodes: Value = app
-        .get(&format!("/v1/jobs/{id}/episodes"))
-        .await
-        .json()
-        .await
-        .unwrap();
+    let episodes = app.get_json(&format!("/v1/jobs/{id}/episodes")).await;
     let best = episodes["episodes"]
         .as_array()
         .unwrap()
@@ -297,12 +287,7 @@ async fn exports_delete_and_metrics() {
     let eval_id = app.submit(&eval).await["id"].as_str().unwrap().to_string();
     app.wait_for(&eval_id, &["succeeded"], WAIT).await;
     assert_eq!(app.rows().await[3], 1, "the eval job's summary is stored");
-    let played: Value = app
-        .get(&format!("/v1/jobs/{eval_id}/episodes"))
-        .await
-        .json()
-        .await
-        .unwrap();
+    let played = app.get_json(&format!("/v1/jobs/{eval_id}/episodes")).await;
     for e in played["episodes"].as_array().unwrap() {
         assert_eq!(e["decisions"], e["steps"], "one decision per frame: {e}");
     }

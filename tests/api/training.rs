@@ -40,12 +40,7 @@ async fn train_then_evaluate_its_checkpoint() {
     assert!(done["progress"]["steps_per_second"].as_f64().unwrap() > 0.0);
 
     // JSON, CSV and the database agree.
-    let json: Value = app
-        .get(&format!("/v1/jobs/{id}/episodes"))
-        .await
-        .json()
-        .await
-        .unwrap();
+    let json = app.get_json(&format!("/v1/jobs/{id}/episodes")).await;
     let episodes = json["episodes"].as_array().unwrap();
     assert_eq!(episodes.len(), 3);
     let csv = app
@@ -75,12 +70,7 @@ async fn train_then_evaluate_its_checkpoint() {
         }
     }
     assert_eq!(app.stored_episodes(&id).await, [0, 1, 2]);
-    let summary: Value = app
-        .get(&format!("/v1/jobs/{id}/summary"))
-        .await
-        .json()
-        .await
-        .unwrap();
+    let summary = app.get_json(&format!("/v1/jobs/{id}/summary")).await;
     assert_eq!(summary["count"], 3);
     let summary_csv = app
         .get(&format!("/v1/jobs/{id}/summary?format=csv"))
@@ -91,12 +81,7 @@ async fn train_then_evaluate_its_checkpoint() {
     assert!(summary_csv.starts_with("count,max,min,mean,std,variance\n3,"));
 
     // Checkpoints list and download.
-    let checkpoints: Value = app
-        .get(&format!("/v1/jobs/{id}/checkpoints"))
-        .await
-        .json()
-        .await
-        .unwrap();
+    let checkpoints = app.get_json(&format!("/v1/jobs/{id}/checkpoints")).await;
     let list = checkpoints["checkpoints"].as_array().unwrap();
     let latest = list
         .iter()
