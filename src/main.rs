@@ -1,8 +1,13 @@
-//! The `kerb` binary: parse the command line, set up logging, dispatch.
+//! The `kerb` binary: apply the process-wide defaults, parse the command line, set up logging,
+//! dispatch.
+
+mod cli;
 
 use clap::Parser;
 
 fn main() -> anyhow::Result<()> {
+    // SAFETY: nothing has started a thread yet.
+    unsafe { kerb_agent::process::set_process_defaults() };
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
@@ -10,5 +15,5 @@ fn main() -> anyhow::Result<()> {
         )
         .with_writer(std::io::stderr)
         .init();
-    kerb::cli::run(kerb::cli::Cli::parse())
+    cli::run(cli::Cli::parse())
 }

@@ -115,10 +115,10 @@ fn eval_reports_the_papers_statistics_and_writes_csv() {
     assert_eq!(summary["rules"], "seed-test");
     let returns: Vec<f64> = csv::Reader::from_path(&csv_path)
         .unwrap()
-        .deserialize::<kerb::run::EpisodeRecord>()
+        .deserialize::<kerb_agent::run::EpisodeRecord>()
         .map(|r| r.unwrap().episodic_return)
         .collect();
-    let stats = kerb::run::ReturnSummary::of(&returns).unwrap();
+    let stats = kerb_agent::run::ReturnSummary::of(&returns).unwrap();
     // Standard rules bring Gymnasium's 1000-step limit with them, so even an agent that never
     // finishes a lap ends its episodes.
     let standard = kerb(&[
@@ -135,7 +135,7 @@ fn eval_reports_the_papers_statistics_and_writes_csv() {
     assert!(standard.contains("\"rules\":\"standard\""));
     let steps: Vec<u64> = csv::Reader::from_path(&csv_path)
         .unwrap()
-        .deserialize::<kerb::run::EpisodeRecord>()
+        .deserialize::<kerb_agent::run::EpisodeRecord>()
         .map(|r| r.unwrap().steps)
         .collect();
     assert!(steps.len() == 1 && steps[0] <= 1000, "{steps:?}");
@@ -148,7 +148,7 @@ fn eval_reports_the_papers_statistics_and_writes_csv() {
 fn frames_and_decisions(csv_path: &Path) -> Vec<(u64, u64)> {
     csv::Reader::from_path(csv_path)
         .unwrap()
-        .deserialize::<kerb::run::EpisodeRecord>()
+        .deserialize::<kerb_agent::run::EpisodeRecord>()
         .map(|r| r.unwrap())
         .map(|r| (r.steps, r.decisions))
         .collect()

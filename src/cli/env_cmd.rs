@@ -6,11 +6,11 @@
 //! ```
 
 use super::{EnvBenchArgs, TracksArgs};
-use crate::env::render::render_observation;
-use crate::env::rng::Pcg64;
-use crate::env::track::Track;
-use crate::env::{Action, CarRacing, Controls, EnvOptions, FRAME_BYTES};
 use anyhow::{Context, bail};
+use kerb_env::render::render_observation;
+use kerb_env::rng::Pcg64;
+use kerb_env::track::Track;
+use kerb_env::{Action, CarRacing, Controls, EnvOptions, FRAME_BYTES};
 use std::ops::Range;
 use std::time::{Duration, Instant};
 

@@ -10,10 +10,10 @@ use std::path::PathBuf;
 use anyhow::{Context, bail};
 
 use super::{RenderArgs, RenderPolicy};
-use crate::env::picture::{GifRecorder, RgbImage, write_png};
-use crate::env::render::Renderer;
-use crate::env::rng::Pcg64;
-use crate::env::{Action, CarRacing, EnvOptions, PAPER_ACTION_COUNT, STATE_H, STATE_W};
+use kerb_env::picture::{GifRecorder, RgbImage, write_png};
+use kerb_env::render::Renderer;
+use kerb_env::rng::Pcg64;
+use kerb_env::{Action, CarRacing, EnvOptions, PAPER_ACTION_COUNT, STATE_H, STATE_W};
 
 /// Paper action 4: full gas, no steering, no brake.
 const STRAIGHT_GAS: usize = 4;
@@ -173,7 +173,7 @@ impl Policy {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::env::PAPER_ACTIONS;
+    use kerb_env::PAPER_ACTIONS;
 
     #[test]
     fn policies_pick_the_documented_actions() {
@@ -228,7 +228,7 @@ mod tests {
         let mut video = args(Some(png.clone()), 2, true);
         video.steps = 60;
         render(&video).unwrap();
-        let image = crate::env::picture::read_png(&png).unwrap();
+        let image = kerb_env::picture::read_png(&png).unwrap();
         assert_eq!((image.width(), image.height()), (1200, 800));
         // The camera keeps the hull upright at the centre column, a quarter of the surface
         // up from the bottom (row 600 of 800); its cabin covers the pixels just below.

@@ -5,9 +5,12 @@ mod env_render;
 mod plot_cmd;
 mod train_cmd;
 
-use crate::run::presets::MAX_ACTION_REPEAT;
+use clap::builder::{PossibleValuesParser, TypedValueParser};
 use clap::{Args, Parser, Subcommand};
+use kerb_agent::run::Preset;
+use kerb_agent::run::presets::MAX_ACTION_REPEAT;
 use std::path::PathBuf;
+use std::str::FromStr;
 
 /// kerb: train and evaluate Double DQN agents on a fast Rust CarRacing.
 #[derive(Debug, Parser)]
@@ -22,7 +25,7 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Run the HTTP training service (the default).
-    Serve(crate::service::config::ServiceConfig),
+    Serve(kerb_service::config::ServiceConfig),
     /// Work with the environment on its own.
     #[command(subcommand)]
     Env(EnvCommand),
@@ -105,8 +108,8 @@ pub struct RenderArgs {
 #[derive(Debug, Args)]
 pub struct TrainArgs {
     /// Starting hyperparameter set.
-    #[arg(long, value_enum, default_value_t = crate::run::Preset::Seed)]
-    pub preset: crate::run::Preset,
+    #[arg(long, default_value_t = Preset::Seed, value_parser = named::<Preset>())]
+    pub preset: Preset,
     /// Training episodes (overrides the preset).
     #[arg(long)]
     pub episodes: Option<u64>,
@@ -174,7 +177,7 @@ pub struct PlotArgs {
     #[arg(long, default_value = "human baseline")]
     pub reference_label: String,
     /// Episodes in the moving average.
-    #[arg(long, default_value_t = crate::plot::DEFAULT_WINDOW)]
+    #[arg(long, default_value_t = kerb_service::plot::DEFAULT_WINDOW)]
     pub window: usize,
     /// Title (default: the run directory's name).
     #[arg(long)]
@@ -193,10 +196,8 @@ pub enum EvalRulesArg {
 /// Runs the parsed command line.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        None => {
-            crate::service::serve(crate::service::config::ServiceConfig::from_env_and_defaults())
-        }
-        Some(Command::Serve(config)) => crate::service::serve(config),
+        None => kerb_service::serve(kerb_service::config::ServiceConfig::from_env_and_defaults()),
+        Some(Command::Serve(config)) => kerb_service::serve(config),
         Some(Command::Env(EnvCommand::Tracks(args))) => env_cmd::tracks(&args),
         Some(Command::Env(EnvCommand::Bench(args))) => env_cmd::bench(&args),
         Some(Command::Env(EnvCommand::Render(args))) => env_render::render(&args),
@@ -204,4 +205,14 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Some(Command::Eval(args)) => train_cmd::eval(&args),
         Some(Command::Plot(args)) => plot_cmd::plot(&args),
     }
+}
+
+/// A parser for an enum whose names `strum` defines: `--help` lists them, and clap refuses any
+/// other before the value is parsed.
+fn named<T>() -> impl TypedValueParser<Value = T>
+where
+    T: FromStr + strum::VariantNames + Clone + Send + Sync + 'static,
+{
+    PossibleValuesParser::new(T::VARIANTS)
+        .map(|name| T::from_str(&name).unwrap_or_else(|_| unreachable!("{name} is listed")))
 }

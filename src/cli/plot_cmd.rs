@@ -2,9 +2,9 @@
 //! PNG, the picture the paper's Figure 2 shows.
 
 use super::PlotArgs;
-use crate::plot::{EvalPoint, LearningCurve};
-use crate::run::{EpisodeRecord, ReturnSummary};
 use anyhow::{Context, bail};
+use kerb_agent::run::{EpisodeRecord, ReturnSummary};
+use kerb_service::plot::{EvalPoint, LearningCurve};
 use std::path::{Path, PathBuf};
 
 /// Draws the curve and writes it to `--out`.

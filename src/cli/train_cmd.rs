@@ -1,13 +1,13 @@
 //! `kerb train` and `kerb eval`: the runners with a progress bar and CSV files.
 
 use super::{EvalArgs, EvalRulesArg, TrainArgs};
-use crate::run::train::{TrainRequest, latest_checkpoint};
-use crate::run::{
+use anyhow::{Context, bail};
+use indicatif::{ProgressBar, ProgressStyle};
+use kerb_agent::run::train::{TrainRequest, latest_checkpoint};
+use kerb_agent::run::{
     CancelToken, EpisodeRecord, EpisodeRules, EvalRequest, Hyperparameters, Preset, ReturnSummary,
     RunEvent,
 };
-use anyhow::{Context, bail};
-use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 use std::fs::{File, OpenOptions};
@@ -86,7 +86,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         Ok(())
     };
     let cancel = cancel_on_ctrl_c()?;
-    let outcome = crate::run::train(&request, &mut observer, &cancel)?;
+    let outcome = kerb_agent::run::train(&request, &mut observer, &cancel)?;
     bar.finish_and_clear();
     eprintln!(
         "{} after {} episodes, {} env steps, {:.0} s; checkpoints in {}",
@@ -94,7 +94,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         outcome.episodes_done,
         outcome.global_step,
         started.elapsed().as_secs_f64(),
-        crate::run::train::checkpoint_dir(&dir).display()
+        kerb_agent::run::train::checkpoint_dir(&dir).display()
     );
     Ok(())
 }
@@ -263,7 +263,7 @@ impl EvaluationCsv {
         })
     }
 
-    fn write(&mut self, ev: &crate::run::events::EvaluationRecord) -> anyhow::Result<()> {
+    fn write(&mut self, ev: &kerb_agent::run::events::EvaluationRecord) -> anyhow::Result<()> {
         let s = &ev.summary;
         self.writer.serialize(EvaluationRow {
             episode: ev.episode,
@@ -320,7 +320,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         }
         Ok(())
     };
-    let outcome = crate::run::evaluate(&request, &mut observer, &cancel_on_ctrl_c()?)?;
+    let outcome = kerb_agent::run::evaluate(&request, &mut observer, &cancel_on_ctrl_c()?)?;
     match outcome.summary {
         Some(s) => print_summary(&s, rules, &args.checkpoint, outcome.trained_episodes),
         None => eprintln!("no episode finished"),

@@ -3,12 +3,12 @@
 //! a crash between its commit and its checkpoint replaces its row instead of duplicating it.
 
 use crate::helpers::{Options, TestApp, short_train, spawn_app_with};
-use kerb::agent::ddqn::DdqnAgent;
-use kerb::run::{
+use kerb_agent::ddqn::DdqnAgent;
+use kerb_agent::run::{
     self, CancelToken, EpisodeRecord, EvalOutcome, EvalRequest, RunEvent, TrainOutcome,
     TrainRequest,
 };
-use kerb::service::JobRunner;
+use kerb_service::JobRunner;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};

@@ -1,7 +1,7 @@
 //! `spawn_app()` and friends: a fresh data directory, database and port per test.
 
-use kerb::service::config::ServiceConfig;
-use kerb::service::{Application, JobRunner};
+use kerb_service::config::ServiceConfig;
+use kerb_service::{Application, JobRunner};
 use serde_json::{Value, json};
 use std::sync::{Arc, Once};
 use std::time::{Duration, Instant};
@@ -65,7 +65,7 @@ pub struct Options {
 impl Default for Options {
     fn default() -> Self {
         Options {
-            runner: Arc::new(kerb::service::CoreRunner),
+            runner: Arc::new(kerb_service::CoreRunner),
             max_jobs: 1,
             token: None,
             data_dir: None,

@@ -35,7 +35,7 @@ fn documented() -> BTreeSet<(String, String)> {
 }
 
 fn routed() -> BTreeSet<(String, String)> {
-    kerb::service::http::route_table()
+    kerb_service::http::route_table()
         .into_iter()
         .flat_map(|(path, methods)| {
             methods

@@ -1,0 +1,599 @@
+//! The Double DQN agent: ε-greedy acting, the replay buffer, the TD target, the train step and
+//! target syncs, in one readable place (`act`, `td_targets`, `train_step`).
+//!
+//! Target (van Hasselt's Double DQN): the online network picks a* = argmax Q_online(s′) and the
+//! target network values it, y = R + γ^m · Q_target(s′, a*), with γ^m = 0 after a terminal step.
+//! Loss: Huber (δ = 1) on the taken action, averaged over the batch, or, as the seed code's Keras
+//! `fit` on a full target vector did, averaged over all 12 outputs (11 with zero error).
+
+use super::checkpoint;
+use super::config::{
+    AgentConfig, ExplorationSchedule, LossReduction, TargetInit, TargetUpdateUnit,
+};
+use super::network::{Geometry, N_ACTIONS, NetworkError, QNetwork};
+use super::optim::{Adam, clip_grad_norm};
+use super::preprocess::Preprocessor;
+use super::replay::{Batch, ReplayBuffer, ReplayConfig, ReplayError, ReplayFileError};
+use kerb_env::rng::Pcg64;
+use std::collections::BTreeMap;
+use std::path::Path;
+use thiserror::Error;
+
+/// Errors of the agent.
+#[derive(Debug, Error)]
+pub enum AgentError {
+    /// The network refused its input or parameters.
+    #[error(transparent)]
+    Network(#[from] NetworkError),
+    /// The replay buffer refused a transition or a draw.
+    #[error(transparent)]
+    Replay(#[from] ReplayError),
+    /// The configuration cannot be used.
+    #[error("invalid agent config: {0}")]
+    Config(String),
+    /// A state has the wrong size.
+    #[error("state has {got} bytes, expected {expected}")]
+    StateSize {
+        /// Bytes given.
+        got: usize,
+        /// Bytes of one state.
+        expected: usize,
+    },
+    /// A checkpoint could not be written or read.
+    #[error(transparent)]
+    Checkpoint(#[from] checkpoint::CheckpointError),
+    /// A replay file is damaged or belongs to another layout.
+    #[error("{path}: {source}")]
+    ReplayFile {
+        /// The file.
+        path: std::path::PathBuf,
+        /// What is wrong with it.
+        source: ReplayFileError,
+    },
+}
+
+/// One ε-greedy decision.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Decision {
+    /// Action index into the paper's table.
+    pub action: usize,
+    /// The largest Q-value of the state (logged as `q_values`).
+    pub max_q: f32,
+    /// True when the action was drawn at random.
+    pub explored: bool,
+}
+
+/// Counters and exploration state that a checkpoint carries besides the weights.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Progress {
+    /// `learn` calls so far (one per decision).
+    pub decisions: u64,
+    /// Gradient steps so far.
+    pub gradient_steps: u64,
+    /// Current ε.
+    pub epsilon: f64,
+}
+
+/// The learner: online and target networks, Adam, replay and its own seeded RNG.
+#[derive(Clone, Debug)]
+pub struct DdqnAgent {
+    config: AgentConfig,
+    online: QNetwork,
+    target: QNetwork,
+    adam: Adam,
+    replay: ReplayBuffer,
+    rng: Pcg64,
+    progress: Progress,
+    batch: Batch,
+}
+
+impl DdqnAgent {
+    /// A fresh agent: weights, exploration and sampling all from `Pcg64::from_seed(seed)`.
+    pub fn new(config: &AgentConfig, seed: u64) -> Result<Self, AgentError> {
+        let mut rng = Pcg64::from_seed(seed);
+        let geometry = geometry_of(config)?;
+        let scale = config.preprocess.input_scale();
+        let online = QNetwork::glorot(geometry, scale, &mut rng)?;
+        let target = match config.target_init {
+            TargetInit::Copy => online.clone(),
+            TargetInit::Random => QNetwork::glorot(geometry, scale, &mut rng)?,
+        };
+        let progress = Progress {
+            decisions: 0,
+            gradient_steps: 0,
+            epsilon: config.exploration_initial_eps,
+        };
+        let adam = fresh_adam(config, &online);
+        Self::from_parts(config, online, target, adam, rng, progress)
+    }
+
+    /// Assembles an agent from restored parts (an empty replay buffer).
+    pub(crate) fn from_parts(
+        config: &AgentConfig,
+        online: QNetwork,
+        target: QNetwork,
+        adam: Adam,
+        rng: Pcg64,
+        progress: Progress,
+    ) -> Result<Self, AgentError> {
+        validate(config)?;
+        let geometry = *online.geometry();
+        let replay = ReplayBuffer::new(ReplayConfig {
+            capacity: config.buffer_size,
+            planes: geometry.channels,
+            plane_len: geometry.height * geometry.width,
+            n_step: config.n_step,
+            gamma: config.gamma,
+            sampling: config.replay_sampling,
+        })?;
+        Ok(DdqnAgent {
+            config: config.clone(),
+            online,
+            target,
+            adam,
+            replay,
+            rng,
+            progress,
+            batch: Batch::default(),
+        })
+    }
+
+    /// The configuration it was built with.
+    pub fn config(&self) -> &AgentConfig {
+        &self.config
+    }
+
+    /// The online network.
+    pub fn online(&self) -> &QNetwork {
+        &self.online
+    }
+
+    /// The target network.
+    pub fn target(&self) -> &QNetwork {
+        &self.target
+    }
+
+    /// The optimizer and its state.
+    pub fn adam(&self) -> &Adam {
+        &self.adam
+    }
+
+    /// Counters and ε.
+    pub fn progress(&self) -> Progress {
+        self.progress
+    }
+
+    /// The RNG's current state (saved in checkpoints).
+    pub fn rng(&self) -> &Pcg64 {
+        &self.rng
+    }
+
+    /// The replay buffer.
+    pub fn replay(&self) -> &ReplayBuffer {
+        &self.replay
+    }
+
+    /// Current ε.
+    pub fn epsilon(&self) -> f64 {
+        self.progress.epsilon
+    }
+
+    /// Decisions so far (`learn` calls).
+    pub fn decisions(&self) -> u64 {
+        self.progress.decisions
+    }
+
+    /// Gradient steps so far.
+    pub fn gradient_steps(&self) -> u64 {
+        self.progress.gradient_steps
+    }
+
+    // ---------------------------------------------------------------- acting
+
+    /// Q-values of one state under the online network.
+    pub fn q_values(&self, state: &[u8]) -> Result<[f32; N_ACTIONS], AgentError> {
+        self.check_state(state)?;
+        let q = self.online.q_values(state, 1)?;
+        let mut out = [0f32; N_ACTIONS];
+        out.copy_from_slice(&q);
+        Ok(out)
+    }
+
+    /// The greedy decision (ε = 0).
+    pub fn greedy(&self, state: &[u8]) -> Result<Decision, AgentError> {
+        let q = self.q_values(state)?;
+        let action = argmax(&q);
+        Ok(Decision {
+            action,
+            max_q: q[action],
+            explored: false,
+        })
+    }
+
+    /// The ε-greedy decision. The forward pass always runs, so `max_q` is logged either way.
+    pub fn act(&mut self, state: &[u8]) -> Result<Decision, AgentError> {
+        let mut decision = self.greedy(state)?;
+        if self.rng.next_f64() < self.progress.epsilon {
+            decision.action = self.rng.below(N_ACTIONS as u32) as usize;
+            decision.explored = true;
+        }
+        Ok(decision)
+    }
+
+    // ---------------------------------------------------------------- memory
+
+    /// Stores a step. `terminal`: the env really ended (no bootstrap); `episode_end`: the
+    /// episode stops here for any reason, so the n-step window is flushed.
+    pub fn remember(
+        &mut self,
+        state: &[u8],
+        action: usize,
+        reward: f32,
+        next_state: &[u8],
+        terminal: bool,
+        episode_end: bool,
+    ) -> Result<(), AgentError> {
+        if action >= N_ACTIONS {
+            return Err(ReplayError::Action(action).into());
+        }
+        self.replay.push(
+            state,
+            action,
+            reward as f64,
+            next_state,
+            terminal,
+            episode_end,
+        )?;
+        Ok(())
+    }
+
+    // ---------------------------------------------------------------- learning
+
+    /// Call once per decision: counts it, trains every `train_frequency` decisions once the
+    /// buffer holds more than `learning_starts` transitions (and at least a batch), moves ε
+    /// along its schedule, and syncs the target when its unit is gradient steps. Returns the
+    /// loss of the step taken, if any.
+    pub fn learn(&mut self) -> Result<Option<f32>, AgentError> {
+        self.progress.decisions += 1;
+        let c = &self.config;
+        let ready = self.replay.len() > c.learning_starts && self.replay.len() >= c.batch_size;
+        let due = self
+            .progress
+            .decisions
+            .is_multiple_of(c.train_frequency as u64);
+        let linear = c.exploration_schedule == ExplorationSchedule::Linear;
+        let loss = if ready && due {
+            let loss = self.train_step()?;
+            self.after_gradient_step();
+            Some(loss)
+        } else {
+            None
+        };
+        if linear {
+            self.progress.epsilon = linear_epsilon(&self.config, self.progress.decisions);
+        }
+        Ok(loss)
+    }
+
+    /// One gradient step on a sampled batch; returns its loss.
+    pub fn train_step(&mut self) -> Result<f32, AgentError> {
+        let mut batch = std::mem::take(&mut self.batch);
+        let result = self.train_on(&mut batch);
+        self.batch = batch;
+        result
+    }
+
+    fn train_on(&mut self, batch: &mut Batch) -> Result<f32, AgentError> {
+        let n = self.config.batch_size;
+        self.replay.sample_into(n, &mut self.rng, batch)?;
+        let (q_online_next, q_target_next) =
+            QNetwork::q_values_pair(&self.online, &self.target, &batch.next_states, n)?;
+        let targets = td_targets(
+            &q_online_next,
+            &q_target_next,
+            &batch.returns,
+            &batch.discounts,
+        );
+        let (q, cache) = self.online.forward(&batch.states, n)?;
+        let (loss, dq) = huber_loss(&q, &batch.actions, &targets, self.config.loss_reduction);
+        let mut grads = self.online.backward(&cache, &dq)?;
+        if let Some(max_norm) = self.config.max_grad_norm {
+            clip_grad_norm(&mut grads, max_norm);
+        }
+        let adam = &mut self.adam;
+        adam.learning_rate = scheduled_learning_rate(&self.config, self.progress.gradient_steps);
+        self.online.update(|params| adam.step(params, &grads))?;
+        Ok(loss)
+    }
+
+    fn after_gradient_step(&mut self) {
+        self.progress.gradient_steps += 1;
+        let c = &self.config;
+        if c.exploration_schedule == ExplorationSchedule::Multiplicative
+            && self.progress.epsilon > c.exploration_final_eps
+        {
+            self.progress.epsilon *= c.exploration_decay;
+        }
+        if c.target_update_unit == TargetUpdateUnit::Steps
+            && self
+                .progress
+                .gradient_steps
+                .is_multiple_of(c.target_update_interval)
+        {
+            self.sync_target();
+        }
+    }
+
+    /// Ends episode `episode` (0-based): flushes any n-step window still open and syncs the
+    /// target if its unit is episodes and `episode` is a multiple of the interval (the seed
+    /// code syncs after episodes 0, 5, 10, …).
+    pub fn end_episode(&mut self, episode: u64) {
+        self.replay.end_episode();
+        let c = &self.config;
+        if c.target_update_unit == TargetUpdateUnit::Episodes
+            && episode.is_multiple_of(c.target_update_interval)
+        {
+            self.sync_target();
+        }
+    }
+
+    /// Empties the replay buffer (and its open n-step window), as after a load.
+    pub fn clear_replay(&mut self) {
+        self.replay.clear();
+    }
+
+    /// Copies the online weights into the target network.
+    pub fn sync_target(&mut self) {
+        self.target.copy_from(&self.online);
+    }
+
+    // ---------------------------------------------------------------- checkpoints
+
+    /// Writes weights, optimizer state, counters, ε, RNG state, config and `extra` to one
+    /// safetensors file, atomically. The replay buffer is not included.
+    pub fn save(&self, path: &Path, extra: &BTreeMap<String, String>) -> Result<(), AgentError> {
+        Ok(checkpoint::save(self, path, extra)?)
+    }
+
+    /// Restores an agent saved by [`DdqnAgent::save`] and returns the caller's metadata with it.
+    pub fn load(path: &Path) -> Result<(DdqnAgent, BTreeMap<String, String>), AgentError> {
+        checkpoint::load(path)
+    }
+
+    /// Writes the replay buffer (frames, transitions and the open n-step window) to its own
+    /// file, atomically; with [`DdqnAgent::save`] and [`DdqnAgent::load_replay`] a resumed run
+    /// trains on exactly what the uninterrupted run would have. See `docs/CHECKPOINTS.md`.
+    pub fn save_replay(&self, path: &Path) -> Result<(), AgentError> {
+        Ok(checkpoint::write_atomically(path, &self.replay.to_bytes())?)
+    }
+
+    /// Replaces the replay buffer with one written by [`DdqnAgent::save_replay`] for the same
+    /// buffer layout. A damaged, truncated or foreign file is an error and leaves the buffer
+    /// as it was.
+    pub fn load_replay(&mut self, path: &Path) -> Result<(), AgentError> {
+        let bytes = std::fs::read(path).map_err(checkpoint::io("read", path))?;
+        self.replay
+            .restore_from_bytes(&bytes, N_ACTIONS)
+            .map_err(|source| AgentError::ReplayFile {
+                path: path.to_path_buf(),
+                source,
+            })
+    }
+
+    fn check_state(&self, state: &[u8]) -> Result<(), AgentError> {
+        let expected = self.online.geometry().state_len();
+        if state.len() == expected {
+            Ok(())
+        } else {
+            Err(AgentError::StateSize {
+                got: state.len(),
+                expected,
+            })
+        }
+    }
+}
+
+/// The network geometry of a config's preprocessing.
+pub fn geometry_of(config: &AgentConfig) -> Result<Geometry, AgentError> {
+    let (c, h, w) = Preprocessor::new(config).shape();
+    Ok(Geometry::new(c, h, w)?)
+}
+
+/// A zeroed Adam for `network`'s parameters with the config's learning rate and ε.
+pub(crate) fn fresh_adam(config: &AgentConfig, network: &QNetwork) -> Adam {
+    let lens: Vec<usize> = network.values().iter().map(Vec::len).collect();
+    Adam::new(config.learning_rate, config.adam_epsilon, &lens)
+}
+
+fn validate(c: &AgentConfig) -> Result<(), AgentError> {
+    let bad = |m: &str| Err(AgentError::Config(m.to_string()));
+    if c.batch_size == 0 || c.train_frequency == 0 || c.target_update_interval == 0 {
+        return bad("batch_size, train_frequency and target_update_interval must be positive");
+    }
+    if c.buffer_size < c.batch_size {
+        return bad("buffer_size must be at least batch_size");
+    }
+    if !(0.0..=1.0).contains(&c.gamma) {
+        return bad("gamma must be in [0, 1]");
+    }
+    Ok(())
+}
+
+/// ε of the linear schedule after `decisions` decisions.
+pub fn linear_epsilon(c: &AgentConfig, decisions: u64) -> f64 {
+    linear_schedule(
+        c.exploration_initial_eps,
+        c.exploration_final_eps,
+        c.exploration_steps,
+        decisions,
+    )
+}
+
+/// Adam's rate for the gradient step after `gradient_steps` steps: constant, or linear from
+/// `learning_rate` to `learning_rate_final` over `learning_rate_decay_steps`.
+pub fn scheduled_learning_rate(c: &AgentConfig, gradient_steps: u64) -> f64 {
+    match c.learning_rate_final {
+        Some(last) => linear_schedule(
+            c.learning_rate,
+            last,
+            c.learning_rate_decay_steps,
+            gradient_steps,
+        ),
+        None => c.learning_rate,
+    }
+}
+
+/// `start` moved linearly to `end` over `steps`, held at `end` from then on.
+fn linear_schedule(start: f64, end: f64, steps: u64, t: u64) -> f64 {
+    if t >= steps {
+        return end;
+    }
+    start + (t as f64 / steps as f64) * (end - start)
+}
+
+/// Index of the largest value; the first one on ties (NumPy's `argmax`).
+pub fn argmax(q: &[f32]) -> usize {
+    let mut best = 0;
+    for (i, &v) in q.iter().enumerate() {
+        if v > q[best] {
+            best = i;
+        }
+    }
+    best
+}
+
+/// Double DQN targets: y_b = R_b + d_b · Q_target(s′_b, argmax_a Q_online(s′_b, a)), with the
+/// Q-matrices row-major (batch, 12).
+pub fn td_targets(
+    q_online_next: &[f32],
+    q_target_next: &[f32],
+    returns: &[f32],
+    discounts: &[f32],
+) -> Vec<f32> {
+    q_online_next
+        .chunks_exact(N_ACTIONS)
+        .zip(q_target_next.chunks_exact(N_ACTIONS))
+        .zip(returns.iter().zip(discounts))
+        .map(|((on, tg), (&r, &d))| r + d * tg[argmax(on)])
+        .collect()
+}
+
+/// Huber loss (δ = 1) of an error and its derivative.
+pub fn huber(error: f32) -> (f32, f32) {
+    if error.abs() <= 1.0 {
+        (0.5 * error * error, error)
+    } else {
+        (error.abs() - 0.5, error.signum())
+    }
+}
+
+/// The batch loss and dLoss/dQ (batch, 12): Huber on Q(s, a) − y for the taken actions,
+/// averaged over the batch, and over the 12 outputs too for [`LossReduction::AllOutputs`].
+pub fn huber_loss(
+    q: &[f32],
+    actions: &[usize],
+    targets: &[f32],
+    reduction: LossReduction,
+) -> (f32, Vec<f32>) {
+    let per_output = match reduction {
+        LossReduction::TakenAction => 1.0,
+        LossReduction::AllOutputs => N_ACTIONS as f32,
+    };
+    let norm = 1.0 / (actions.len() as f32 * per_output);
+    let mut dq = vec![0f32; q.len()];
+    let mut loss = 0f32;
+    for (b, (&a, &y)) in actions.iter().zip(targets).enumerate() {
+        let (l, g) = huber(q[b * N_ACTIONS + a] - y);
+        loss += l * norm;
+        dq[b * N_ACTIONS + a] = g * norm;
+    }
+    (loss, dq)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::run::Preset;
+
+    #[test]
+    fn double_dqn_target_uses_online_argmax_and_target_value() {
+        let mut on = vec![0f32; 24];
+        let mut tg = vec![0f32; 24];
+        on[3] = 5.0; // online prefers action 3 in row 0 …
+        tg[3] = 2.0;
+        tg[7] = 9.0; // … although the target's max is elsewhere.
+        on[12 + 11] = 1.0;
+        tg[12 + 11] = -4.0;
+        let y = td_targets(&on, &tg, &[1.0, 0.5], &[0.99, 0.0]);
+        assert_eq!(y, vec![1.0 + 0.99 * 2.0, 0.5]);
+        // Ties go to the first index.
+        assert_eq!(argmax(&[1.0, 3.0, 3.0]), 1);
+    }
+
+    #[test]
+    fn huber_and_its_gradient() {
+        assert_eq!(huber(0.5), (0.125, 0.5));
+        assert_eq!(huber(-3.0), (2.5, -1.0));
+        let mut q = vec![0f32; 24];
+        q[2] = 1.5; // error 1.5 - 1.0 = 0.5
+        q[12 + 4] = -2.0; // error −2 − 1 = −3
+        let (loss, dq) = huber_loss(&q, &[2, 4], &[1.0, 1.0], LossReduction::TakenAction);
+        assert!((loss - (0.125 + 2.5) / 2.0).abs() < 1e-7);
+        assert_eq!((dq[2], dq[16]), (0.25, -0.5));
+        assert_eq!(dq.iter().filter(|&&g| g != 0.0).count(), 2);
+        let (loss12, dq12) = huber_loss(&q, &[2, 4], &[1.0, 1.0], LossReduction::AllOutputs);
+        assert!((loss12 - loss / 12.0).abs() < 1e-7);
+        assert!((dq12[2] - 0.25 / 12.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn schedules_follow_the_config() {
+        let mut c = Preset::Kerb.hyperparameters().agent;
+        c.exploration_steps = 100;
+        assert_eq!(linear_epsilon(&c, 0), 1.0);
+        assert!((linear_epsilon(&c, 50) - 0.51).abs() < 1e-12);
+        assert_eq!(linear_epsilon(&c, 500), 0.02);
+        c.learning_rate_final = None;
+        assert_eq!(scheduled_learning_rate(&c, 10_000), c.learning_rate);
+        c.learning_rate = 1e-3;
+        c.learning_rate_final = Some(1e-4);
+        c.learning_rate_decay_steps = 1_000;
+        assert_eq!(scheduled_learning_rate(&c, 0), 1e-3);
+        assert!((scheduled_learning_rate(&c, 500) - 5.5e-4).abs() < 1e-15);
+        assert_eq!(scheduled_learning_rate(&c, 1_000), 1e-4);
+        assert_eq!(scheduled_learning_rate(&c, 5_000), 1e-4);
+    }
+
+    #[test]
+    fn seed_agent_decays_epsilon_per_training_step_and_syncs_per_episode() {
+        let mut c = Preset::Seed.hyperparameters().agent;
+        c.buffer_size = 64;
+        let mut agent = DdqnAgent::new(&c, 1).unwrap();
+        assert_ne!(agent.online().values(), agent.target().values());
+        let s = vec![100u8; 96 * 96];
+        for i in 0..12 {
+            agent.remember(&s, i % 12, -0.1, &s, false, false).unwrap();
+            let stepped = agent.learn().unwrap();
+            // Training starts with the 11th stored transition (len > 10).
+            assert_eq!(stepped.is_some(), i >= 10, "decision {i}");
+        }
+        assert_eq!(agent.gradient_steps(), 2);
+        assert!((agent.epsilon() - 0.9999f64.powi(2)).abs() < 1e-12);
+        agent.end_episode(1);
+        assert_ne!(agent.online().values(), agent.target().values());
+        agent.end_episode(5);
+        assert_eq!(agent.online().values(), agent.target().values());
+    }
+
+    #[test]
+    fn bad_inputs_are_errors() {
+        let c = Preset::Seed.hyperparameters().agent;
+        let mut agent = DdqnAgent::new(&c, 0).unwrap();
+        assert!(matches!(
+            agent.act(&[0; 3]),
+            Err(AgentError::StateSize { .. })
+        ));
+        let s = vec![0u8; 96 * 96];
+        assert!(agent.remember(&s, 12, 0.0, &s, false, false).is_err());
+    }
+}

@@ -1,0 +1,174 @@
+//! Adam with a state that checkpoints can save and restore, and global gradient-norm clipping.
+//!
+//! candle's `AdamW` keeps its moments private (a resumed run would restart them) and defaults to
+//! weight decay 0.01, so the optimizer is written here: the PyTorch `Adam` formula
+//! θ ← θ − lr · m̂ / (√v̂ + ε) with bias-corrected moments and a configurable ε (Keras uses
+//! 1e-7, PyTorch 1e-8).
+
+use kerb_env::simd;
+
+/// Adam's hyperparameters and state: first and second moments per parameter, and the step count.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Adam {
+    /// Step size.
+    pub learning_rate: f64,
+    /// First-moment decay (0.9).
+    pub beta1: f64,
+    /// Second-moment decay (0.999).
+    pub beta2: f64,
+    /// Added to √v̂.
+    pub epsilon: f64,
+    step: u64,
+    m: Vec<Vec<f32>>,
+    v: Vec<Vec<f32>>,
+}
+
+impl Adam {
+    /// A fresh optimizer (zero moments, step 0) for parameters of the given lengths.
+    pub fn new(learning_rate: f64, epsilon: f64, param_lens: &[usize]) -> Self {
+        let zeros = || param_lens.iter().map(|&n| vec![0.0; n]).collect();
+        Adam {
+            learning_rate,
+            beta1: 0.9,
+            beta2: 0.999,
+            epsilon,
+            step: 0,
+            m: zeros(),
+            v: zeros(),
+        }
+    }
+
+    /// Restores a saved state; the moment lists must match the parameters they will update.
+    pub fn with_state(mut self, step: u64, m: Vec<Vec<f32>>, v: Vec<Vec<f32>>) -> Option<Self> {
+        let same = |a: &[Vec<f32>], b: &[Vec<f32>]| {
+            a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.len() == y.len())
+        };
+        if !same(&m, &self.m) || !same(&v, &self.v) {
+            return None;
+        }
+        self.step = step;
+        self.m = m;
+        self.v = v;
+        Some(self)
+    }
+
+    /// Steps taken so far (the bias-correction exponent).
+    pub fn step_count(&self) -> u64 {
+        self.step
+    }
+
+    /// First moments, one list per parameter.
+    pub fn first_moments(&self) -> &[Vec<f32>] {
+        &self.m
+    }
+
+    /// Second moments, one list per parameter.
+    pub fn second_moments(&self) -> &[Vec<f32>] {
+        &self.v
+    }
+
+    /// One update of `params` with `grads` (same shapes as at construction).
+    pub fn step(&mut self, params: &mut [Vec<f32>], grads: &[Vec<f32>]) {
+        self.step += 1;
+        let t = self.step as i32;
+        let correction1 = 1.0 - self.beta1.powi(t);
+        let correction2 = 1.0 - self.beta2.powi(t);
+        let step_size = (self.learning_rate / correction1) as f32;
+        let inv_sqrt_c2 = (1.0 / correction2.sqrt()) as f32;
+        let (b1, b2, eps) = (self.beta1 as f32, self.beta2 as f32, self.epsilon as f32);
+        let layers = params
+            .iter_mut()
+            .zip(grads)
+            .zip(self.m.iter_mut().zip(&mut self.v));
+        for ((p, g), (m, v)) in layers {
+            simd::fast(
+                #[inline(always)]
+                || {
+                    for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut())
+                    {
+                        *m = flush_subnormal(b1 * *m + (1.0 - b1) * g);
+                        *v = flush_subnormal(b2 * *v + (1.0 - b2) * g * g);
+                        *p -= step_size * *m / (v.sqrt() * inv_sqrt_c2 + eps);
+                    }
+                },
+            );
+        }
+    }
+}
+
+/// Zero for a subnormal moment. The moments of a weight whose gradient stays zero (a dead
+/// ReLU unit, a filter that never wins a pooling window) decay geometrically, and once
+/// subnormal every operation on them takes a slow microcode path: in a long run that made the
+/// Adam step a quarter of the whole training loop. TensorFlow (the seed code's Keras) flushes
+/// subnormals to zero on CPU for the same reason; values under 1.2e-38 change no update.
+#[inline(always)]
+fn flush_subnormal(x: f32) -> f32 {
+    if x.abs() < f32::MIN_POSITIVE { 0.0 } else { x }
+}
+
+/// Scales `grads` so their global L2 norm is at most `max_norm` (PyTorch's
+/// `clip_grad_norm_`, with its 1e-6 guard); returns the norm before clipping.
+pub fn clip_grad_norm(grads: &mut [Vec<f32>], max_norm: f64) -> f64 {
+    let norm = grads
+        .iter()
+        .flatten()
+        .map(|&g| g as f64 * g as f64)
+        .sum::<f64>()
+        .sqrt();
+    if norm > max_norm {
+        let scale = (max_norm / (norm + 1e-6)) as f32;
+        grads.iter_mut().flatten().for_each(|g| *g *= scale);
+    }
+    norm
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn two_adam_steps_match_the_hand_computed_values() {
+        // Step 1: m = 0.05, v = 0.00025, m̂ = 0.5, v̂ = 0.25 → θ = 1 − 0.1·0.5/0.5 = 0.9.
+        // Step 2 (g = −1): m = −0.055, v = 0.00124975, m̂ = −0.2894737, √v̂ = 0.7906880
+        // → θ = 0.9 + 0.1·0.2894737/0.7906880 = 0.9366104.
+        let mut adam = Adam::new(0.1, 1e-8, &[1]);
+        let mut p = vec![vec![1.0f32]];
+        adam.step(&mut p, &[vec![0.5]]);
+        assert!((p[0][0] - 0.9).abs() < 1e-6, "{}", p[0][0]);
+        adam.step(&mut p, &[vec![-1.0]]);
+        assert!((p[0][0] - 0.936_610_4).abs() < 1e-6, "{}", p[0][0]);
+        assert_eq!(adam.step_count(), 2);
+        assert!((adam.first_moments()[0][0] + 0.055).abs() < 1e-7);
+    }
+
+    #[test]
+    fn restored_state_continues_identically() {
+        let grads = [vec![0.3f32, -0.2], vec![1.0]];
+        let mut a = Adam::new(1e-3, 1e-7, &[2, 1]);
+        let mut pa = vec![vec![0.1f32, 0.2], vec![0.3]];
+        a.step(&mut pa, &grads);
+        let b = Adam::new(1e-3, 1e-7, &[2, 1]);
+        let mut b = b
+            .with_state(1, a.first_moments().to_vec(), a.second_moments().to_vec())
+            .unwrap();
+        let mut pb = pa.clone();
+        a.step(&mut pa, &grads);
+        b.step(&mut pb, &grads);
+        assert_eq!(pa, pb);
+        assert!(
+            Adam::new(1e-3, 1e-7, &[2])
+                .with_state(1, vec![], vec![])
+                .is_none()
+        );
+    }
+
+    #[test]
+    fn clipping_scales_to_the_max_norm() {
+        let mut g = vec![vec![3.0f32], vec![4.0]];
+        assert_eq!(clip_grad_norm(&mut g, 1.0), 5.0);
+        assert!((g[0][0] - 0.6).abs() < 1e-6 && (g[1][0] - 0.8).abs() < 1e-6);
+        let mut small = vec![vec![0.3f32]];
+        clip_grad_norm(&mut small, 1.0);
+        assert_eq!(small[0][0], 0.3);
+    }
+}

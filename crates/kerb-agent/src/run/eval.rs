@@ -1,0 +1,220 @@
+//! The evaluation runner: greedy episodes of an agent on fixed seeds under chosen rules. Used
+//! on a checkpoint file ([`evaluate`]) and inside training ([`evaluate_agent`]).
+
+use super::events::EpisodeRecord;
+use super::rules::{Controller, RuleParams, Transition, play_episode};
+use super::train::{env_options, meta};
+use super::{CancelToken, EpisodeRules, Hyperparameters, ReturnSummary, RunEvent, RunObserver};
+use crate::AgentConfig;
+use crate::ddqn::{DdqnAgent, Decision};
+use crate::preprocess::Preprocessor;
+use anyhow::Context;
+use kerb_env::picture::{GifRecorder, PictureError};
+use kerb_env::{CarRacing, EnvOptions, STATE_H, STATE_W};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// What to evaluate.
+#[derive(Clone, Debug)]
+pub struct EvalRequest {
+    /// The checkpoint file.
+    pub checkpoint: PathBuf,
+    /// Number of episodes.
+    pub episodes: u64,
+    /// Track seed of episode 0; episode i uses `seed + i`.
+    pub seed: u64,
+    /// Episode rules.
+    pub rules: EpisodeRules,
+    /// Env frames per decision; `None` takes the checkpoint's
+    /// ([`RunConfig::evaluation_action_repeat`](super::presets::RunConfig::evaluation_action_repeat)),
+    /// or 1 for weights that carry no run settings. `seed-test` rules always decide every frame.
+    pub action_repeat: Option<usize>,
+    /// Env step limit; `None` takes the rules' own ([`EpisodeRules::default_step_limit`]:
+    /// 1000 for `standard`, none for `seed-test`).
+    pub max_episode_steps: Option<u32>,
+    /// Write the first episode as an animated GIF here.
+    pub record_gif: Option<PathBuf>,
+}
+
+/// How an evaluation ended.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EvalOutcome {
+    /// Statistics of the finished episodes' returns (`None` if cancelled before the first).
+    pub summary: Option<ReturnSummary>,
+    /// True when it stopped because of the cancel token.
+    pub cancelled: bool,
+    /// Training episodes behind the checkpoint, when it came from a kerb training run.
+    pub trained_episodes: Option<u64>,
+}
+
+/// Everything an evaluation needs besides the agent.
+#[derive(Clone, Debug)]
+pub struct EvalSettings {
+    /// The agent's input pipeline.
+    pub agent: AgentConfig,
+    /// Frames per decision (the rules may override it: `seed-test` decides every frame).
+    pub action_repeat: usize,
+    /// Rules.
+    pub rules: EpisodeRules,
+    /// Env options.
+    pub env: EnvOptions,
+    /// Episodes.
+    pub episodes: u64,
+    /// Track seed of episode 0.
+    pub seed: u64,
+    /// Record the first episode's frames as a GIF here.
+    pub record_gif: Option<PathBuf>,
+}
+
+impl EvalSettings {
+    /// The periodic evaluation of a training run.
+    pub fn for_training(h: &Hyperparameters) -> Self {
+        EvalSettings {
+            agent: h.agent.clone(),
+            action_repeat: h.run.evaluation_action_repeat(),
+            rules: h.run.eval_rules,
+            env: EnvOptions {
+                max_episode_steps: h.run.eval_rules.default_step_limit(),
+                ..env_options(h)
+            },
+            episodes: h.run.eval_episodes,
+            seed: h.run.eval_seed,
+            record_gif: None,
+        }
+    }
+
+    fn rule_params(&self) -> RuleParams {
+        self.rules.params(self.action_repeat, false)
+    }
+}
+
+/// Evaluates the checkpoint of `request`, reporting each episode to `observer`.
+pub fn evaluate(
+    request: &EvalRequest,
+    observer: &mut dyn RunObserver,
+    cancel: &CancelToken,
+) -> anyhow::Result<EvalOutcome> {
+    let (agent, metadata) = DdqnAgent::load(&request.checkpoint)
+        .with_context(|| format!("Failed to load {}", request.checkpoint.display()))?;
+    let trained: Option<Hyperparameters> = metadata
+        .get(meta::HYPERPARAMETERS)
+        .map(|json| serde_json::from_str(json))
+        .transpose()
+        .context("checkpoint hyperparameters are not valid JSON")?;
+    let settings = EvalSettings {
+        agent: agent.config().clone(),
+        // Weights brought from elsewhere carry no run settings: decide every frame.
+        action_repeat: request
+            .action_repeat
+            .or(trained.as_ref().map(|h| h.run.evaluation_action_repeat()))
+            .unwrap_or(1),
+        rules: request.rules,
+        env: EnvOptions {
+            max_episode_steps: request
+                .max_episode_steps
+                .or(request.rules.default_step_limit()),
+            lap_rule: trained
+                .as_ref()
+                .map_or(Default::default(), |h| h.run.lap_rule),
+            ..EnvOptions::default()
+        },
+        episodes: request.episodes,
+        seed: request.seed,
+        record_gif: request.record_gif.clone(),
+    };
+    let mut report = |record: EpisodeRecord| observer.on_event(&RunEvent::Episode(record));
+    let summary = evaluate_agent(&agent, &settings, &mut report, cancel)?;
+    Ok(EvalOutcome {
+        summary,
+        cancelled: cancel.is_cancelled(),
+        trained_episodes: metadata.get(meta::EPISODE).and_then(|e| e.parse().ok()),
+    })
+}
+
+/// Plays `settings.episodes` greedy episodes, handing each record to `on_episode`. Returns the
+/// summary of the finished episodes (`None` if none finished).
+pub fn evaluate_agent(
+    agent: &DdqnAgent,
+    settings: &EvalSettings,
+    on_episode: &mut dyn FnMut(EpisodeRecord) -> anyhow::Result<()>,
+    cancel: &CancelToken,
+) -> anyhow::Result<Option<ReturnSummary>> {
+    let mut env = CarRacing::new(settings.env.clone());
+    let mut preprocessor = Preprocessor::new(&settings.agent);
+    let rules = settings.rule_params();
+    let mut returns = Vec::new();
+    let mut global_step = 0;
+    for episode in 0..settings.episodes {
+        let seed = settings.seed.wrapping_add(episode);
+        let started = Instant::now();
+        let mut recorder = match (&settings.record_gif, episode) {
+            (Some(path), 0) => Some(ReplayRecorder::create(path)?),
+            _ => None,
+        };
+        let played = play_episode(
+            &mut env,
+            &mut preprocessor,
+            &rules,
+            seed,
+            &mut Greedy(agent),
+            cancel,
+            |env| {
+                if let Some(r) = recorder.as_mut() {
+                    r.push(env.observation());
+                }
+            },
+        )?;
+        let Some(outcome) = played else { break };
+        if let Some(r) = recorder {
+            r.finish()?;
+        }
+        global_step += outcome.frames;
+        returns.push(outcome.raw_return);
+        on_episode(outcome.record(episode, seed, global_step, started.elapsed().as_secs_f64()))?;
+    }
+    Ok(ReturnSummary::of(&returns))
+}
+
+/// Upscale of the recorded 96×96 observations.
+const REPLAY_SCALE: usize = 2;
+
+/// Records an episode's observations as a GIF; the first write error is kept and reported at
+/// the end, since frames arrive inside the episode loop.
+struct ReplayRecorder {
+    gif: GifRecorder,
+    error: Option<PictureError>,
+}
+
+impl ReplayRecorder {
+    fn create(path: &Path) -> anyhow::Result<Self> {
+        let gif = GifRecorder::create(path, STATE_W, STATE_H, REPLAY_SCALE)
+            .with_context(|| format!("Failed to create {}", path.display()))?;
+        Ok(ReplayRecorder { gif, error: None })
+    }
+
+    fn push(&mut self, frame: &[u8]) {
+        if self.error.is_none() {
+            self.error = self.gif.push(frame).err();
+        }
+    }
+
+    fn finish(self) -> anyhow::Result<()> {
+        if let Some(e) = self.error {
+            return Err(e).context("Failed to record the replay GIF");
+        }
+        self.gif.finish().context("Failed to write the replay GIF")
+    }
+}
+
+/// The evaluation controller: greedy, learns nothing.
+struct Greedy<'a>(&'a DdqnAgent);
+
+impl Controller for Greedy<'_> {
+    fn decide(&mut self, state: &[u8]) -> anyhow::Result<Decision> {
+        Ok(self.0.greedy(state)?)
+    }
+
+    fn observe(&mut self, _: Transition<'_>) -> anyhow::Result<()> {
+        Ok(())
+    }
+}

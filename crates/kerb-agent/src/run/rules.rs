@@ -1,0 +1,508 @@
+//! Episode rules: how decisions map to env frames, how rewards are shaped, and when an episode
+//! ends. Each rule set is named and defined once here, and one loop, [`play_episode`], plays
+//! every rule set for both training and evaluation.
+
+use super::CancelToken;
+use super::events::EpisodeRecord;
+use crate::ddqn::Decision;
+use crate::preprocess::{Preprocessor, road_visible};
+use kerb_env::{Action, CarRacing};
+
+/// A named set of episode rules.
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    PartialEq,
+    Eq,
+    strum::EnumString,
+    strum::IntoStaticStr,
+    strum::Display,
+    serde_with::SerializeDisplay,
+    serde_with::DeserializeFromStr,
+)]
+#[strum(serialize_all = "kebab-case")]
+pub enum EpisodeRules {
+    /// The seed code's training loop: action held `action_repeat` (3) frames with rewards summed;
+    /// 100 negative decisions in a row end it (that decision is not stored); decision rewards
+    /// clipped to [−10, +1]; ends when the clipped total drops to −5 or no road is visible; env
+    /// termination ignored while `ignore_env_termination` is set (the seed code's `done` bug).
+    SeedTrain,
+    /// The seed code's test loop: one frame per decision, raw rewards; ends after 300
+    /// consecutive negative frames, on env termination, or when the total reaches −5.
+    SeedTest,
+    /// The full Gymnasium episode: until terminated or truncated at the step limit, no early
+    /// stop. "Solved" (≥ 900 mean over 100 episodes) is defined under these rules.
+    Standard,
+    /// `standard` for training, but an episode that has gone [`KERB_TRAIN_PATIENCE`] decisions
+    /// without a positive reward (the car is lost) is cut short (a truncation: its last state
+    /// still bootstraps).
+    KerbTrain,
+}
+
+/// Decisions without a positive reward after which `kerb-train` gives up on an episode: with
+/// the `kerb` preset's 2 frames per decision that is 2 s of driving (100 frames at 50 per
+/// second) without reaching a new tile.
+pub const KERB_TRAIN_PATIENCE: u64 = 50;
+
+/// The concrete parameters behind a rule name.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RuleParams {
+    /// Env frames per decision.
+    pub action_repeat: usize,
+    /// Consecutive negative rewards that end the episode, and whether they count decisions
+    /// (`true`) or frames.
+    pub negative_streak: Option<(u64, bool)>,
+    /// Clip each decision reward into this range before learning and totalling.
+    pub reward_clip: Option<(f64, f64)>,
+    /// End when the (clipped, if clipping) total falls to this value or below.
+    pub stop_at_total: Option<f64>,
+    /// End when the preprocessed view shows no road.
+    pub require_road: bool,
+    /// End on the env's own termination (and cut the bootstrap there).
+    pub honour_termination: bool,
+}
+
+impl EpisodeRules {
+    /// The stable name used in configs, CSV and the API.
+    pub fn name(self) -> &'static str {
+        self.into()
+    }
+
+    /// The env step limit these rules imply when none is given: Gymnasium's 1000 for the
+    /// standard episode, none for the seed code's loops (they end by their own rules).
+    pub fn default_step_limit(self) -> Option<u32> {
+        match self {
+            EpisodeRules::Standard | EpisodeRules::KerbTrain => {
+                Some(kerb_env::constants::MAX_EPISODE_STEPS)
+            }
+            EpisodeRules::SeedTrain | EpisodeRules::SeedTest => None,
+        }
+    }
+
+    /// The parameters of these rules for an agent that repeats each action `action_repeat`
+    /// frames (`seed-test` always decides every frame, as the seed code's test did).
+    pub fn params(self, action_repeat: usize, ignore_env_termination: bool) -> RuleParams {
+        let open = RuleParams {
+            action_repeat,
+            negative_streak: None,
+            reward_clip: None,
+            stop_at_total: None,
+            require_road: false,
+            honour_termination: true,
+        };
+        match self {
+            EpisodeRules::SeedTrain => RuleParams {
+                negative_streak: Some((100, true)),
+                reward_clip: Some((-10.0, 1.0)),
+                stop_at_total: Some(-5.0),
+                require_road: true,
+                honour_termination: !ignore_env_termination,
+                ..open
+            },
+            EpisodeRules::SeedTest => RuleParams {
+                action_repeat: 1,
+                negative_streak: Some((300, false)),
+                stop_at_total: Some(-5.0),
+                ..open
+            },
+            EpisodeRules::Standard => open,
+            EpisodeRules::KerbTrain => RuleParams {
+                negative_streak: Some((KERB_TRAIN_PATIENCE, true)),
+                ..open
+            },
+        }
+    }
+}
+
+/// One decision's experience, as a learner sees it.
+#[derive(Debug)]
+pub struct Transition<'a> {
+    /// State the decision was taken in.
+    pub state: &'a [u8],
+    /// Paper action index.
+    pub action: usize,
+    /// Shaped (clipped where the rules clip) decision reward.
+    pub reward: f64,
+    /// State after the decision.
+    pub next_state: &'a [u8],
+    /// The env terminated and the rules honour it: no bootstrap from `next_state`.
+    pub terminal: bool,
+    /// The episode ends after this transition.
+    pub episode_end: bool,
+}
+
+/// Picks actions and, when training, learns from each transition.
+pub trait Controller {
+    /// Chooses the action for `state`.
+    fn decide(&mut self, state: &[u8]) -> anyhow::Result<Decision>;
+    /// Receives each stored transition (evaluation ignores them).
+    fn observe(&mut self, transition: Transition<'_>) -> anyhow::Result<()>;
+}
+
+/// What one played episode amounted to.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EpisodeOutcome {
+    /// Env frames stepped.
+    pub frames: u64,
+    /// Decisions taken.
+    pub decisions: u64,
+    /// Sum of raw env rewards.
+    pub raw_return: f64,
+    /// Sum of shaped rewards, when the rules clip.
+    pub clipped_return: Option<f64>,
+    /// Tiles visited at the end.
+    pub tiles_visited: u64,
+    /// Tiles on the track.
+    pub total_tiles: u64,
+    /// Mean of the chosen decisions' max Q.
+    pub mean_max_q: Option<f64>,
+    /// Why it ended.
+    pub end_reason: &'static str,
+}
+
+impl EpisodeOutcome {
+    /// The event record of this outcome (evaluation values for ε and loss; training sets its
+    /// own).
+    pub fn record(
+        &self,
+        episode: u64,
+        seed: u64,
+        global_step: u64,
+        wall_time_s: f64,
+    ) -> EpisodeRecord {
+        EpisodeRecord {
+            episode,
+            seed,
+            steps: self.frames,
+            decisions: self.decisions,
+            episodic_return: self.raw_return,
+            clipped_return: self.clipped_return,
+            tiles_visited: self.tiles_visited,
+            total_tiles: self.total_tiles,
+            exploration_rate: 0.0,
+            td_loss: None,
+            q_values: self.mean_max_q,
+            global_step,
+            wall_time_s,
+            end_reason: self.end_reason.to_string(),
+        }
+    }
+}
+
+/// Per-decision result of stepping the env `action_repeat` frames.
+struct DecisionStep {
+    raw_reward: f64,
+    frames: u64,
+    terminated: bool,
+    truncated: bool,
+    negative_frame_streak_hit: bool,
+}
+
+/// Mutable bookkeeping of one episode in progress.
+#[derive(Default)]
+struct Tally {
+    frames: u64,
+    decisions: u64,
+    raw_return: f64,
+    shaped_return: f64,
+    negative_decisions: u64,
+    negative_frames: u64,
+    q_sum: f64,
+}
+
+/// Plays one episode on the track of `seed` under `rules`, feeding `controller`. Returns
+/// `None` if `cancel` was set before the episode ended (the partial episode is dropped).
+pub fn play_episode(
+    env: &mut CarRacing,
+    preprocessor: &mut Preprocessor,
+    rules: &RuleParams,
+    seed: u64,
+    controller: &mut dyn Controller,
+    cancel: &CancelToken,
+    mut on_frame: impl FnMut(&CarRacing),
+) -> anyhow::Result<Option<EpisodeOutcome>> {
+    let first = env.reset(seed);
+    let mut state = preprocessor.reset(first)?.to_vec();
+    on_frame(env);
+    let mut tally = Tally::default();
+    loop {
+        if cancel.is_cancelled() {
+            return Ok(None);
+        }
+        let decision = controller.decide(&state)?;
+        tally.q_sum += decision.max_q as f64;
+        let step = step_decision(env, rules, decision.action, &mut tally, &mut on_frame)?;
+        tally.frames += step.frames;
+        tally.decisions += 1;
+        if step.negative_frame_streak_hit {
+            return finish(env, &tally, rules, "negative-streak").map(Some);
+        }
+        tally.raw_return += step.raw_reward;
+        let streak_end = match rules.negative_streak {
+            Some((limit, true)) => {
+                tally.negative_decisions = if step.raw_reward < 0.0 {
+                    tally.negative_decisions + 1
+                } else {
+                    0
+                };
+                tally.negative_decisions >= limit
+            }
+            _ => false,
+        };
+        if streak_end && rules.reward_clip.is_some() {
+            // The seed code breaks before storing this decision.
+            return finish(env, &tally, rules, "negative-streak").map(Some);
+        }
+        let shaped = match rules.reward_clip {
+            Some((low, high)) => step.raw_reward.clamp(low, high),
+            None => step.raw_reward,
+        };
+        tally.shaped_return += shaped;
+        let next_state = preprocessor.push(env.observation())?.to_vec();
+        let terminal = step.terminated && rules.honour_termination;
+        let end_reason = end_reason(env, rules, &tally, &step, terminal, streak_end);
+        controller.observe(Transition {
+            state: &state,
+            action: decision.action,
+            reward: shaped,
+            next_state: &next_state,
+            terminal,
+            episode_end: end_reason.is_some(),
+        })?;
+        if let Some(reason) = end_reason {
+            return finish(env, &tally, rules, reason).map(Some);
+        }
+        state = next_state;
+    }
+}
+
+/// Steps the env up to `action_repeat` frames with one action, stopping early when the env
+/// reports done (as the seed code's frame-skip loop) or a frame-counted streak runs out.
+fn step_decision(
+    env: &mut CarRacing,
+    rules: &RuleParams,
+    action: usize,
+    tally: &mut Tally,
+    on_frame: &mut impl FnMut(&CarRacing),
+) -> anyhow::Result<DecisionStep> {
+    let mut out = DecisionStep {
+        raw_reward: 0.0,
+        frames: 0,
+        terminated: false,
+        truncated: false,
+        negative_frame_streak_hit: false,
+    };
+    for _ in 0..rules.action_repeat {
+        let step = env.step(Action::Paper(action))?;
+        let (reward, terminated, truncated) = (step.reward, step.terminated, step.truncated);
+        out.frames += 1;
+        on_frame(env);
+        if let Some((limit, false)) = rules.negative_streak {
+            tally.negative_frames = if reward < 0.0 {
+                tally.negative_frames + 1
+            } else {
+                0
+            };
+            if tally.negative_frames >= limit {
+                out.negative_frame_streak_hit = true;
+                return Ok(out);
+            }
+        }
+        out.raw_reward += reward;
+        out.terminated |= terminated;
+        out.truncated |= truncated;
+        if terminated || truncated {
+            break;
+        }
+    }
+    Ok(out)
+}
+
+/// Why the episode ends after this decision, if it does.
+fn end_reason(
+    env: &CarRacing,
+    rules: &RuleParams,
+    tally: &Tally,
+    step: &DecisionStep,
+    terminal: bool,
+    streak_end: bool,
+) -> Option<&'static str> {
+    let total = if rules.reward_clip.is_some() {
+        tally.shaped_return
+    } else {
+        tally.raw_return
+    };
+    if terminal {
+        Some("terminated")
+    } else if step.truncated {
+        Some("truncated")
+    } else if streak_end {
+        Some("negative-streak")
+    } else if rules.stop_at_total.is_some_and(|floor| total <= floor) {
+        Some("total-floor")
+    } else if rules.require_road && !road_visible(env.observation()) {
+        Some("road-not-visible")
+    } else {
+        None
+    }
+}
+
+fn finish(
+    env: &CarRacing,
+    tally: &Tally,
+    rules: &RuleParams,
+    reason: &'static str,
+) -> anyhow::Result<EpisodeOutcome> {
+    let info = env.info()?;
+    Ok(EpisodeOutcome {
+        frames: tally.frames,
+        decisions: tally.decisions,
+        raw_return: tally.raw_return,
+        clipped_return: rules.reward_clip.map(|_| tally.shaped_return),
+        tiles_visited: info.tiles_visited as u64,
+        total_tiles: info.total_tiles as u64,
+        mean_max_q: (tally.decisions > 0).then(|| tally.q_sum / tally.decisions as f64),
+        end_reason: reason,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::PreprocessMode;
+    use kerb_env::EnvOptions;
+
+    /// A scripted driver: always the same paper action, learns nothing.
+    struct Always(usize, Vec<(f64, bool, bool)>);
+
+    impl Controller for Always {
+        fn decide(&mut self, _: &[u8]) -> anyhow::Result<Decision> {
+            Ok(Decision {
+                action: self.0,
+                max_q: 0.0,
+                explored: false,
+            })
+        }
+
+        fn observe(&mut self, t: Transition<'_>) -> anyhow::Result<()> {
+            self.1.push((t.reward, t.terminal, t.episode_end));
+            Ok(())
+        }
+    }
+
+    /// Coasting (paper action 10) on track 0 under `rules`.
+    fn coast(
+        rules: EpisodeRules,
+        max_steps: Option<u32>,
+    ) -> (EpisodeOutcome, Vec<(f64, bool, bool)>) {
+        let mut env = CarRacing::new(EnvOptions {
+            max_episode_steps: max_steps,
+            ..EnvOptions::default()
+        });
+        let mut config = crate::run::Preset::Seed.hyperparameters().agent;
+        config.preprocess = PreprocessMode::Seed;
+        let mut pre = Preprocessor::new(&config);
+        let mut driver = Always(10, Vec::new());
+        let params = rules.params(3, true);
+        let outcome = play_episode(
+            &mut env,
+            &mut pre,
+            &params,
+            0,
+            &mut driver,
+            &CancelToken::new(),
+            |_| {},
+        )
+        .unwrap()
+        .unwrap();
+        (outcome, driver.1)
+    }
+
+    /// Index of the first decision at which the running total of `rewards` is ≤ −5.
+    fn first_floor_crossing(rewards: impl Iterator<Item = f64>) -> Option<usize> {
+        let mut total = 0.0;
+        rewards.enumerate().find_map(|(i, r)| {
+            total += r;
+            (total <= -5.0).then_some(i)
+        })
+    }
+
+    #[test]
+    fn seed_train_stops_when_the_clipped_total_reaches_minus_five() {
+        // First decision: 2000/319 − 0.3 clipped to +1; then −0.3 each, so the floor is met
+        // after about 20 more decisions (exactly where depends on float rounding, as in Python).
+        let (outcome, stored) = coast(EpisodeRules::SeedTrain, None);
+        assert_eq!(outcome.end_reason, "total-floor");
+        assert_eq!(stored.len() as u64, outcome.decisions);
+        assert_eq!(outcome.frames, 3 * outcome.decisions);
+        assert!((21..=22).contains(&outcome.decisions));
+        let crossing = first_floor_crossing(stored.iter().map(|s| s.0)).unwrap();
+        assert_eq!(crossing + 1, stored.len());
+        assert_eq!(stored[0].0, 1.0);
+        assert!((stored[1].0 + 0.3).abs() < 1e-9);
+        let expected_raw = 2000.0 / 319.0 - 0.1 * outcome.frames as f64;
+        assert!((outcome.raw_return - expected_raw).abs() < 1e-9);
+        assert!(stored.iter().all(|&(_, terminal, _)| !terminal));
+        assert!(stored.last().unwrap().2 && !stored[0].2);
+    }
+
+    #[test]
+    fn seed_test_counts_frames_and_raw_rewards() {
+        // 2000/319 − 0.1·n ≤ −5 first at n = 113 frames.
+        let (outcome, _) = coast(EpisodeRules::SeedTest, None);
+        assert_eq!(outcome.frames, 113);
+        assert_eq!(outcome.decisions, 113);
+        assert_eq!(outcome.end_reason, "total-floor");
+        assert_eq!(outcome.clipped_return, None);
+    }
+
+    #[test]
+    fn standard_runs_to_the_step_limit() {
+        let (outcome, stored) = coast(EpisodeRules::Standard, Some(50));
+        assert_eq!(outcome.frames, 50);
+        assert_eq!(outcome.decisions, 17);
+        assert_eq!(outcome.end_reason, "truncated");
+        // A truncation still bootstraps.
+        assert!(!stored.last().unwrap().1 && stored.last().unwrap().2);
+    }
+
+    #[test]
+    fn kerb_train_gives_up_on_a_lost_car() {
+        let (outcome, stored) = coast(EpisodeRules::KerbTrain, None);
+        assert_eq!(outcome.decisions, 1 + KERB_TRAIN_PATIENCE);
+        assert_eq!(outcome.end_reason, "negative-streak");
+        assert_eq!(stored.len() as u64, outcome.decisions);
+    }
+
+    #[test]
+    fn seed_test_decides_every_frame_whatever_the_training_repeat() {
+        let p = EpisodeRules::SeedTest.params(3, true);
+        assert_eq!(p.action_repeat, 1);
+        assert_eq!(p.negative_streak, Some((300, false)));
+        assert!(p.honour_termination);
+    }
+
+    #[test]
+    fn seed_train_ignores_termination_only_behind_the_flag() {
+        assert!(!EpisodeRules::SeedTrain.params(3, true).honour_termination);
+        assert!(EpisodeRules::SeedTrain.params(3, false).honour_termination);
+        assert_eq!(
+            EpisodeRules::SeedTrain.params(3, true).reward_clip,
+            Some((-10.0, 1.0))
+        );
+    }
+
+    #[test]
+    fn rule_names_round_trip_through_serde() {
+        for r in [
+            EpisodeRules::SeedTrain,
+            EpisodeRules::SeedTest,
+            EpisodeRules::Standard,
+            EpisodeRules::KerbTrain,
+        ] {
+            let json = serde_json::to_string(&r).unwrap();
+            assert_eq!(json, format!("\"{}\"", r.name()));
+        }
+    }
+}

@@ -1,0 +1,500 @@
+//! The CarRacing task: Gymnasium's `CarRacing-v3`, seed for seed, on rapier2d physics with a
+//! direct 96×96 rasteriser.
+//!
+//! ```no_run
+//! use kerb_env::{Action, CarRacing, EnvOptions};
+//! let mut env = CarRacing::new(EnvOptions::default());
+//! let first_frame = env.reset(0).to_vec();
+//! let step = env.step(Action::Paper(4)).unwrap();
+//! println!("{} {} {}", first_frame.len(), step.reward, step.info.tiles_visited);
+//! ```
+
+pub mod actions;
+pub mod car;
+pub mod constants;
+pub mod picture;
+pub mod render;
+pub mod rng;
+pub mod simd;
+mod tiles;
+pub mod track;
+
+pub use actions::{Action, ActionError, Controls, PAPER_ACTION_COUNT, PAPER_ACTIONS};
+pub use constants::{FRAME_BYTES, STATE_H, STATE_W};
+
+pub use car::WheelPlacement;
+
+use car::Car;
+use constants::{
+    BACKGROUND_COLOUR, FRICTION_LIMIT, GRASS_COLOUR, GRASS_FRICTION_FACTOR, OFF_PLAYFIELD_REWARD,
+    PLAYFIELD, ROAD_COLOUR, STEP_PENALTY, TRACK_REWARD,
+};
+use render::{CarView, RoadPolygon, Scene};
+use rng::Pcg64;
+use thiserror::Error;
+use tiles::TileField;
+use track::Track;
+
+/// When an episode counts as a finished lap.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LapRule {
+    /// The reference behaviour (spec §5.6): the lap check never fires, so an episode ends
+    /// only when every tile is visited.
+    #[default]
+    Reference,
+    /// The fixed rule (Gymnasium PR #1670): touching tile 0 with more than
+    /// `lap_complete_percent` of the tiles visited finishes the lap.
+    Fixed,
+}
+
+/// How the environment is built.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EnvOptions {
+    /// Truncate after this many agent steps (Gymnasium's TimeLimit, 1000); `None` for no limit
+    /// (the seed code's `.env`).
+    pub max_episode_steps: Option<u32>,
+    /// Lap completion rule.
+    pub lap_rule: LapRule,
+    /// Visited fraction the fixed lap rule needs.
+    pub lap_complete_percent: f64,
+    /// Render the observation every step (turn off for physics-only rollouts).
+    pub render_observation: bool,
+    /// Where the wheels start (the reference's unrotated placement by default).
+    pub wheel_placement: WheelPlacement,
+}
+
+impl Default for EnvOptions {
+    fn default() -> Self {
+        EnvOptions {
+            max_episode_steps: Some(constants::MAX_EPISODE_STEPS),
+            lap_rule: LapRule::Reference,
+            lap_complete_percent: constants::LAP_COMPLETE_PERCENT,
+            render_observation: true,
+            wheel_placement: WheelPlacement::Reference,
+        }
+    }
+}
+
+/// What `step` reports besides the observation and reward.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct StepInfo {
+    /// Tiles visited so far this episode (2 right after reset).
+    pub tiles_visited: usize,
+    /// Tiles on this track (N).
+    pub total_tiles: usize,
+    /// |hull linear velocity| in units/s.
+    pub speed: f64,
+    /// True when no wheel touches a road tile.
+    pub on_grass: bool,
+    /// Agent steps taken this episode.
+    pub steps: u32,
+    /// On termination: whether the lap was finished (false when the car left the playfield).
+    pub lap_finished: Option<bool>,
+}
+
+/// One step's outcome. The observation borrows the env's frame buffer.
+#[derive(Debug)]
+pub struct Step<'a> {
+    /// The 96×96 RGB frame after this step (H×W×3).
+    pub observation: &'a [u8],
+    /// This step's reward.
+    pub reward: f64,
+    /// Every tile visited (or lap finished), or the car left the playfield.
+    pub terminated: bool,
+    /// The step limit was reached.
+    pub truncated: bool,
+    /// Counters and car state.
+    pub info: StepInfo,
+}
+
+/// Errors from the environment's API.
+#[derive(Debug, Error, PartialEq)]
+pub enum EnvError {
+    /// The action was refused.
+    #[error(transparent)]
+    Action(#[from] ActionError),
+    /// `step` was called before the first `reset`.
+    #[error("step called before reset")]
+    NotReset,
+}
+
+/// One episode's world: the track, its tiles and their live colours, the car, and the reward
+/// bookkeeping of spec §5.
+struct Episode {
+    track: Track,
+    field: TileField,
+    /// Tiles and curbs in draw order (tile 0, curb 0, tile 1, …), with live colours.
+    road: Vec<RoadPolygon>,
+    /// Index of tile i in `road`, so recolouring is one store.
+    tile_draw_index: Vec<usize>,
+    visited: Vec<bool>,
+    visited_count: usize,
+    /// Tiles each wheel touched at the last contact update (sorted).
+    wheel_tiles: [Vec<u32>; 4],
+    car: Car,
+    /// Gymnasium's `env.reward`: the running score shown in the HUD.
+    reward: f64,
+    prev_reward: f64,
+    /// Sum of the rewards `step` returned this episode.
+    episode_return: f64,
+    time: f64,
+    steps: u32,
+    new_lap: bool,
+    lap_rule: LapRule,
+    lap_complete_percent: f64,
+    /// Scratch buffer for overlap queries.
+    touched: Vec<u32>,
+}
+
+impl Episode {
+    fn new(track: Track, options: &EnvOptions) -> Episode {
+        let mut road = Vec::with_capacity(track.tile_count() + track.curb_count());
+        let mut tile_draw_index = Vec::with_capacity(track.tile_count());
+        for tile in &track.tiles {
+            tile_draw_index.push(road.len());
+            road.push(RoadPolygon::new(tile.quad, tile.colour));
+            if let Some(curb) = tile.curb {
+                road.push(RoadPolygon::new(curb, tile.curb_colour));
+            }
+        }
+        let start = track.points[0];
+        let n = track.tile_count();
+        Episode {
+            field: TileField::new(track.tiles.iter().map(|t| &t.quad)),
+            car: Car::new(start.x, start.y, start.beta, options.wheel_placement),
+            track,
+            road,
+            tile_draw_index,
+            visited: vec![false; n],
+            visited_count: 0,
+            wheel_tiles: Default::default(),
+            reward: 0.0,
+            prev_reward: 0.0,
+            episode_return: 0.0,
+            time: 0.0,
+            steps: 0,
+            new_lap: false,
+            lap_rule: options.lap_rule,
+            lap_complete_percent: options.lap_complete_percent,
+            touched: Vec::with_capacity(16),
+        }
+    }
+
+    fn friction_limits(&self) -> [f64; 4] {
+        self.wheel_tiles.each_ref().map(|tiles| {
+            if tiles.is_empty() {
+                FRICTION_LIMIT * GRASS_FRICTION_FACTOR
+            } else {
+                FRICTION_LIMIT
+            }
+        })
+    }
+
+    /// Any begin or end contact with a car part strips the tile's stripe (spec §5.3). A tile
+    /// can only end a contact it began, so recolouring on every overlap is the same.
+    fn recolour(&mut self, tile: usize) {
+        self.road[self.tile_draw_index[tile]].colour = ROAD_COLOUR;
+    }
+
+    /// A wheel began touching `tile` (spec §5.2 and the lap rules of §5.6).
+    fn begin_wheel_contact(&mut self, tile: usize) {
+        let fraction_done = |e: &Episode| e.visited_count as f64 / e.visited.len() as f64;
+        if !self.visited[tile] {
+            self.visited[tile] = true;
+            self.reward += TRACK_REWARD / self.visited.len() as f64;
+            self.visited_count += 1;
+            if self.lap_rule == LapRule::Reference
+                && tile == 0
+                && fraction_done(self) > self.lap_complete_percent
+            {
+                self.new_lap = true;
+            }
+        }
+        if self.lap_rule == LapRule::Fixed
+            && tile == 0
+            && fraction_done(self) > self.lap_complete_percent
+        {
+            self.new_lap = true;
+        }
+    }
+
+    /// The contact update Box2D runs at the start of a step, on the current poses (§5.1).
+    fn update_contacts(&mut self) {
+        for part in self.car.hull_parts_world() {
+            self.touched.clear();
+            self.field.touching(part.points(), &mut self.touched);
+            for k in 0..self.touched.len() {
+                self.recolour(self.touched[k] as usize);
+            }
+        }
+        for wheel in 0..4 {
+            let mut now = std::mem::take(&mut self.touched);
+            now.clear();
+            self.field.touching(&self.car.wheel_world(wheel), &mut now);
+            let before = std::mem::replace(&mut self.wheel_tiles[wheel], now);
+            for k in 0..self.wheel_tiles[wheel].len() {
+                let tile = self.wheel_tiles[wheel][k] as usize;
+                self.recolour(tile);
+                if before.binary_search(&(tile as u32)).is_err() {
+                    self.begin_wheel_contact(tile);
+                }
+            }
+            for &tile in &before {
+                if self.wheel_tiles[wheel].binary_search(&tile).is_err() {
+                    self.recolour(tile as usize);
+                }
+            }
+            self.touched = before;
+        }
+    }
+
+    /// Car update, contact update, integration: one physics step in the reference's order.
+    fn physics_step(&mut self) {
+        self.car.update(self.friction_limits());
+        self.update_contacts();
+        self.car.step_physics();
+        self.time += constants::DT;
+    }
+
+    fn scene(&self) -> Scene<'_> {
+        Scene {
+            road: &self.road,
+            background: BACKGROUND_COLOUR,
+            grass: GRASS_COLOUR,
+            car: self.car.view(),
+            time: self.time,
+            score: self.reward,
+        }
+    }
+
+    fn off_playfield(&self) -> bool {
+        let hull = self.car.hull_pose();
+        hull.x.abs() > PLAYFIELD || hull.y.abs() > PLAYFIELD
+    }
+
+    fn info(&self, lap_finished: Option<bool>) -> StepInfo {
+        StepInfo {
+            tiles_visited: self.visited_count,
+            total_tiles: self.visited.len(),
+            speed: self.car.speed(),
+            on_grass: self.wheel_tiles.iter().all(Vec::is_empty),
+            steps: self.steps,
+            lap_finished,
+        }
+    }
+}
+
+/// The CarRacing environment. Cheap to create and `Send`, so each worker thread can own one.
+pub struct CarRacing {
+    options: EnvOptions,
+    rng: Pcg64,
+    episode: Option<Episode>,
+    frame: Vec<u8>,
+}
+
+impl CarRacing {
+    /// Creates an environment; call [`CarRacing::reset`] before stepping.
+    pub fn new(options: EnvOptions) -> Self {
+        CarRacing {
+            options,
+            rng: Pcg64::from_seed(0),
+            episode: None,
+            frame: vec![0; FRAME_BYTES],
+        }
+    }
+
+    /// The options it was built with.
+    pub fn options(&self) -> &EnvOptions {
+        &self.options
+    }
+
+    /// Starts an episode on the track of `seed` (the same track as Gymnasium's
+    /// `reset(seed=seed)`) and returns the first observation.
+    pub fn reset(&mut self, seed: u64) -> &[u8] {
+        self.rng = Pcg64::from_seed(seed);
+        self.reset_continue()
+    }
+
+    /// Starts an episode on the next track of the current random stream, as Gymnasium's
+    /// `reset()` without a seed (the stream of a fresh env is that of seed 0).
+    pub fn reset_continue(&mut self) -> &[u8] {
+        let track = Track::generate(&mut self.rng);
+        let mut episode = Episode::new(track, &self.options);
+        // The reset step (spec §6.1): physics without controls, no reward paid, no checks.
+        episode.physics_step();
+        self.episode = Some(episode);
+        self.render();
+        &self.frame
+    }
+
+    fn render(&mut self) {
+        if let (true, Some(episode)) = (self.options.render_observation, &self.episode) {
+            render::render_observation(&episode.scene(), &mut self.frame);
+        }
+    }
+
+    /// Advances one physics step (1/50 s) with the given action.
+    pub fn step(&mut self, action: Action) -> Result<Step<'_>, EnvError> {
+        let controls = action.controls()?;
+        let episode = self.episode.as_mut().ok_or(EnvError::NotReset)?;
+        episode.car.steer(-controls.steer);
+        episode.car.gas(controls.gas);
+        episode.car.brake(controls.brake);
+        episode.physics_step();
+        episode.steps += 1;
+        episode.reward -= STEP_PENALTY;
+        let mut reward = episode.reward - episode.prev_reward;
+        episode.prev_reward = episode.reward;
+        let mut terminated = false;
+        let mut lap_finished = None;
+        if episode.visited_count == episode.visited.len() || episode.new_lap {
+            terminated = true;
+            lap_finished = Some(true);
+        }
+        if episode.off_playfield() {
+            terminated = true;
+            lap_finished = Some(false);
+            reward = OFF_PLAYFIELD_REWARD;
+        }
+        episode.episode_return += reward;
+        let truncated = self
+            .options
+            .max_episode_steps
+            .is_some_and(|limit| episode.steps >= limit);
+        let info = episode.info(lap_finished);
+        self.render();
+        Ok(Step {
+            observation: &self.frame,
+            reward,
+            terminated,
+            truncated,
+            info,
+        })
+    }
+
+    fn episode(&self) -> Result<&Episode, EnvError> {
+        self.episode.as_ref().ok_or(EnvError::NotReset)
+    }
+
+    /// The current track.
+    pub fn track(&self) -> Result<&Track, EnvError> {
+        Ok(&self.episode()?.track)
+    }
+
+    /// The car as the renderer draws it.
+    pub fn car_view(&self) -> Result<CarView, EnvError> {
+        Ok(self.episode()?.car.view())
+    }
+
+    /// Everything the current frame shows (draw list with live colours, car, time, score).
+    pub fn scene(&self) -> Result<Scene<'_>, EnvError> {
+        Ok(self.episode()?.scene())
+    }
+
+    /// Sum of the rewards `step` returned this episode (the reset step's tiles are paid in the
+    /// first step, so they are in here once that step is taken).
+    pub fn episode_return(&self) -> f64 {
+        self.episode.as_ref().map_or(0.0, |e| e.episode_return)
+    }
+
+    /// Gymnasium's running `env.reward` (the HUD score): tile rewards minus 0.1 per step.
+    pub fn score(&self) -> f64 {
+        self.episode.as_ref().map_or(0.0, |e| e.reward)
+    }
+
+    /// The latest observation (all zeros before the first render).
+    pub fn observation(&self) -> &[u8] {
+        &self.frame
+    }
+
+    /// The counters `step` reports, for the current state.
+    pub fn info(&self) -> Result<StepInfo, EnvError> {
+        Ok(self.episode()?.info(None))
+    }
+
+    /// Tiles each wheel touched at the last contact update (sorted tile indices).
+    pub fn wheel_tiles(&self) -> Result<&[Vec<u32>; 4], EnvError> {
+        Ok(&self.episode()?.wheel_tiles)
+    }
+
+    /// Simulated time since reset, the reset step included (0.02 right after reset).
+    pub fn time(&self) -> f64 {
+        self.episode.as_ref().map_or(0.0, |e| e.time)
+    }
+
+    /// Moves the car rigidly by (dx, dy) and sets every car body's velocity to `velocity`:
+    /// for tools and tests that need the car in a particular place.
+    pub fn displace_car(&mut self, dx: f64, dy: f64, velocity: [f64; 2]) -> Result<(), EnvError> {
+        let episode = self.episode.as_mut().ok_or(EnvError::NotReset)?;
+        episode.car.teleport(dx, dy, velocity);
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn physics_only() -> EnvOptions {
+        EnvOptions {
+            render_observation: false,
+            ..EnvOptions::default()
+        }
+    }
+
+    fn episode(seed: u64, options: &EnvOptions) -> Episode {
+        Episode::new(Track::generate(&mut Pcg64::from_seed(seed)), options)
+    }
+
+    #[test]
+    fn visiting_every_tile_pays_one_thousand_once() {
+        let mut e = episode(0, &physics_only());
+        let n = e.visited.len();
+        for tile in (0..n).chain(0..n) {
+            e.begin_wheel_contact(tile);
+        }
+        // N additions of 1000/N in f64: equal to 1000 up to rounding.
+        assert!((e.reward - 1000.0).abs() < 1e-9, "{}", e.reward);
+        assert_eq!(e.visited_count, n);
+        assert!(!e.new_lap, "the reference lap rule never fires");
+    }
+
+    #[test]
+    fn fixed_lap_rule_fires_on_returning_to_tile_zero() {
+        let options = EnvOptions {
+            lap_rule: LapRule::Fixed,
+            ..physics_only()
+        };
+        let mut e = episode(0, &options);
+        let n = e.visited.len();
+        for tile in 0..n - 1 {
+            e.begin_wheel_contact(tile);
+        }
+        assert!(!e.new_lap);
+        e.begin_wheel_contact(0);
+        assert!(e.new_lap);
+    }
+
+    #[test]
+    fn draw_list_interleaves_curbs_and_recolours_in_place() {
+        let mut e = episode(0, &physics_only());
+        assert_eq!(e.road.len(), e.track.tile_count() + e.track.curb_count());
+        let with_curb = e.track.tiles.iter().position(|t| t.curb.is_some()).unwrap();
+        let at = e.tile_draw_index[with_curb];
+        assert_eq!(
+            *e.road[at + 1].quad(),
+            e.track.tiles[with_curb].curb.unwrap()
+        );
+        e.recolour(2);
+        assert_eq!(e.road[e.tile_draw_index[2]].colour, ROAD_COLOUR);
+        assert_ne!(e.road[e.tile_draw_index[1]].colour, ROAD_COLOUR);
+    }
+
+    #[test]
+    fn env_is_send() {
+        fn assert_send<T: Send>() {}
+        assert_send::<CarRacing>();
+    }
+}

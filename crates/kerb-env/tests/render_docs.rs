@@ -1,0 +1,97 @@
+//! Writes the example frames of `docs/FRAMES.md` into `docs/frames/`. Ignored by default (it
+//! writes into the source tree); run it with
+//! `cargo test -p kerb-env --test render_docs -- --ignored`.
+
+mod render_common;
+
+use std::path::PathBuf;
+
+use kerb_env::picture::{RgbImage, write_png};
+use kerb_env::render::{Renderer, Scene};
+use kerb_env::{STATE_H, STATE_W};
+use render_common::*;
+
+fn out_dir() -> PathBuf {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../docs/frames");
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn save(name: &str, width: usize, height: usize, rgb: Vec<u8>, scale: usize) {
+    let image = RgbImage::new(width, height, rgb).unwrap().upscaled(scale);
+    let path = out_dir().join(name);
+    write_png(&path, image.width(), image.height(), image.pixels()).unwrap();
+    println!("wrote {}", path.display());
+}
+
+fn observation(scene: &Scene<'_>) -> Vec<u8> {
+    Renderer::observation().render_to_vec(scene)
+}
+
+#[test]
+#[ignore = "writes docs/frames; run on purpose"]
+fn write_doc_frames() {
+    let points = seed0_track();
+    let start_road = road(&points, &[0, 1]);
+    let scene = seed0_step60(&start_road, &points);
+
+    let ours = observation(&scene);
+    save("seed0_step60_x4.png", STATE_W, STATE_H, ours.clone(), 4);
+    save(
+        "gym_seed0_step60_x4.png",
+        STATE_W,
+        STATE_H,
+        reference_frame(),
+        4,
+    );
+    let diff: Vec<u8> = ours
+        .iter()
+        .zip(reference_frame())
+        .map(|(a, b)| (a.abs_diff(b)).saturating_mul(8))
+        .collect();
+    save("seed0_step60_diff_x8_x4.png", STATE_W, STATE_H, diff, 4);
+
+    let mut start = scene;
+    start.time = time_after(0);
+    save(
+        "seed0_reset_x4.png",
+        STATE_W,
+        STATE_H,
+        observation(&start),
+        4,
+    );
+
+    // A moving car on a curve: 150 tiles in, turned with the track, bars showing.
+    let i = 150;
+    let p = points[i];
+    let mut car = car_at(p.x, p.y, p.beta);
+    car.speed = 60.0;
+    car.steering_angle = -0.3;
+    car.angular_velocity = 0.8;
+    for (k, wheel) in car.wheels.iter_mut().enumerate() {
+        wheel.omega = 90.0 + 10.0 * k as f64;
+        wheel.phase = 2.0 + k as f64;
+    }
+    let curve_road = road(&points, &(0..=i).collect::<Vec<_>>());
+    let curve = Scene {
+        road: &curve_road,
+        car,
+        score: 432.1,
+        ..scene
+    };
+    save(
+        "seed0_tile150_x4.png",
+        STATE_W,
+        STATE_H,
+        observation(&curve),
+        4,
+    );
+    let mut video = Renderer::video();
+    save(
+        "seed0_tile150_video.png",
+        600,
+        400,
+        video.render_to_vec(&curve),
+        1,
+    );
+}

@@ -1,0 +1,97 @@
+//! Service configuration: flags and `KERB_*` environment variables, documented in place so
+//! `kerb serve --help` is the reference.
+
+use clap::Parser;
+use std::path::PathBuf;
+use std::time::Duration;
+
+/// How the service runs.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ServiceConfig {
+    /// Address to listen on (port 0 picks a free port).
+    #[arg(long, env = "KERB_BIND", default_value = "127.0.0.1:8080")]
+    pub bind: String,
+
+    /// Directory for the database (by default) and each job's files (`jobs/<id>/`).
+    #[arg(long, env = "KERB_DATA_DIR", default_value = "./kerb-data")]
+    pub data_dir: PathBuf,
+
+    /// Database URL; default `sqlite://<data-dir>/kerb.db`.
+    #[arg(long, env = "KERB_DATABASE_URL")]
+    pub database_url: Option<String>,
+
+    /// Jobs run at once. A training job keeps one core busy (acting and learning take turns on
+    /// its thread, and `kerb` holds candle to one thread unless `RAYON_NUM_THREADS` says
+    /// otherwise); each job also holds its own replay buffer in memory.
+    #[arg(long, env = "KERB_MAX_JOBS", default_value_t = 1)]
+    pub max_jobs: usize,
+
+    /// Bearer token required on `/v1/*` when set.
+    #[arg(long, env = "KERB_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+
+    /// Seconds a job's lease lasts without a heartbeat before another worker may take it over.
+    #[arg(long, env = "KERB_LEASE_SECS", default_value_t = 30)]
+    pub lease_secs: u64,
+
+    /// Milliseconds between scheduler ticks (claim, heartbeat, reclaim, cancel polling).
+    #[arg(long, env = "KERB_TICK_MS", default_value_t = 1000)]
+    pub tick_ms: u64,
+
+    /// Seconds a request may take before it is answered with 408 (SSE streams are exempt).
+    #[arg(long, env = "KERB_REQUEST_TIMEOUT_SECS", default_value_t = 30)]
+    pub request_timeout_secs: u64,
+}
+
+/// Parses only this config's flags, so defaults and env handling stay in one place.
+#[derive(Parser)]
+struct Standalone {
+    #[command(flatten)]
+    config: ServiceConfig,
+}
+
+impl ServiceConfig {
+    /// The configuration when no subcommand was given: environment variables, else defaults.
+    pub fn from_env_and_defaults() -> Self {
+        Standalone::parse_from(["kerb"]).config
+    }
+
+    /// The database URL, defaulting to a file in the data directory.
+    pub fn database_url(&self) -> String {
+        match &self.database_url {
+            Some(url) => url.clone(),
+            None => format!("sqlite://{}", self.data_dir.join("kerb.db").display()),
+        }
+    }
+
+    /// How long a lease lasts.
+    pub fn lease(&self) -> Duration {
+        Duration::from_secs(self.lease_secs.max(1))
+    }
+
+    /// Scheduler tick period.
+    pub fn tick(&self) -> Duration {
+        Duration::from_millis(self.tick_ms.max(10))
+    }
+
+    /// A config for `data_dir` with every other setting at its default and a free port.
+    pub fn for_data_dir(data_dir: impl Into<PathBuf>) -> Self {
+        let mut config = Self::from_env_and_defaults();
+        config.bind = "127.0.0.1:0".into();
+        config.data_dir = data_dir.into();
+        config.database_url = None;
+        config
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_database_lives_in_the_data_dir() {
+        let config = ServiceConfig::for_data_dir("/tmp/x");
+        assert_eq!(config.database_url(), "sqlite:///tmp/x/kerb.db");
+        assert_eq!(config.bind, "127.0.0.1:0");
+    }
+}

@@ -1,0 +1,382 @@
+//! `/v1/jobs`: submit, list, show, cancel, resume, delete, and the all-jobs CSV.
+
+use super::AppState;
+use super::Route;
+use super::csv;
+use super::error::{ApiError, ApiJson};
+use crate::jobs::{CheckpointRef, JobSettings, JobStatus, NewJob};
+use crate::scheduler::{eval_checkpoint_path, job_dir};
+use crate::store::{Inserted, JobRow, RecentPace};
+use axum::Json;
+use axum::extract::rejection::QueryRejection;
+use axum::extract::{Path, Query, State};
+use axum::http::{StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use serde_json::{Value, json};
+use std::collections::{BTreeSet, HashMap};
+
+/// Episodes over which steps/s and the ETA are measured.
+const PACE_WINDOW: i64 = 10;
+const DEFAULT_LIMIT: i64 = 20;
+const MAX_LIMIT: i64 = 100;
+
+/// The job routes.
+pub fn routes() -> Vec<Route> {
+    vec![
+        Route::new("/v1/jobs", &["POST", "GET"], post(submit).get(list)),
+        Route::new("/v1/jobs.csv", &["GET"], get(jobs_csv)),
+        Route::new(
+            "/v1/jobs/{id}",
+            &["GET", "DELETE"],
+            get(show).delete(remove),
+        ),
+        Route::new("/v1/jobs/{id}/cancel", &["POST"], post(cancel)),
+        Route::new("/v1/jobs/{id}/resume", &["POST"], post(resume)),
+    ]
+}
+
+/// Loads a job or answers 404.
+pub async fn load_job(state: &AppState, id: &str) -> Result<JobRow, ApiError> {
+    state
+        .store
+        .job(id)
+        .await?
+        .ok_or_else(|| ApiError::not_found("job", id))
+}
+
+/// The JSON form of a job.
+pub async fn job_view(state: &AppState, row: &JobRow) -> Result<Value, ApiError> {
+    let pace = state.store.recent_pace(&row.id, PACE_WINDOW).await?;
+    let status = row.status()?;
+    let request: Value = serde_json::from_str(&row.request).unwrap_or(Value::Null);
+    let settings: Value = serde_json::from_str(&row.settings).unwrap_or(Value::Null);
+    let (hyperparameters, evaluation) = match row.kind()? {
+        crate::jobs::JobKind::Train => (settings, Value::Null),
+        crate::jobs::JobKind::Eval => (Value::Null, settings),
+    };
+    Ok(json!({
+        "id": row.id,
+        "kind": row.kind,
+        "status": status,
+        "priority": row.priority,
+        "seed": row.seed as u64,
+        "submission_id": row.submission_id,
+        "request": request,
+        "hyperparameters": hyperparameters,
+        "evaluation": evaluation,
+        "progress": progress(row, status, pace),
+        "latest_return": row.latest_return,
+        "best_return": row.best_return,
+        "attempts": row.attempts,
+        "cancel_requested": row.cancel_requested != 0,
+        "lease": {
+            "owner": row.lease_owner,
+            "expires_at": row.lease_expires_at,
+            "heartbeat_at": row.heartbeat_at,
+        },
+        "error": row.error,
+        "created_at": row.created_at,
+        "updated_at": row.updated_at,
+        "queued_at": row.queued_at,
+        "started_at": row.started_at,
+        "finished_at": row.finished_at,
+    }))
+}
+
+fn progress(row: &JobRow, status: JobStatus, pace: RecentPace) -> Value {
+    let sps = (pace.seconds > 0.0).then(|| pace.steps / pace.seconds);
+    let remaining = (row.total_episodes - row.episodes_done).max(0) as f64;
+    let eta = (status == JobStatus::Running && pace.episodes > 0.0)
+        .then(|| remaining * pace.seconds / pace.episodes);
+    json!({
+        "episodes_done": row.episodes_done,
+        "episodes_total": row.total_episodes,
+        "steps": row.global_step,
+        "steps_per_second": sps,
+        "eta_seconds": eta,
+    })
+}
+
+async fn submit(
+    State(state): State<AppState>,
+    ApiJson(body): ApiJson<Value>,
+) -> Result<Response, ApiError> {
+    let job = NewJob::parse(&body)?;
+    let id = uuid::Uuid::new_v4().to_string();
+    if let JobSettings::Eval(settings) = &job.settings {
+        stage_checkpoint(&state, &id, &settings.checkpoint).await?;
+    }
+    let inserted = state.store.insert_job(&id, &job).await;
+    let (status, row) = match inserted {
+        Ok(Inserted::Created(row)) => (StatusCode::CREATED, row),
+        Ok(Inserted::Existing(row)) => {
+            discard_files(&state, &id).await;
+            (StatusCode::OK, row)
+        }
+        Ok(Inserted::Conflict(row)) => {
+            discard_files(&state, &id).await;
+            return Err(ApiError::new(
+                StatusCode::CONFLICT,
+                "submission_conflict",
+                format!(
+                    "submission_id was used for job {} with a different body",
+                    row.id
+                ),
+            )
+            .with_field("submission_id"));
+        }
+        Err(e) => {
+            discard_files(&state, &id).await;
+            return Err(e.into());
+        }
+    };
+    if status == StatusCode::CREATED {
+        state.scheduler.publish_status(&row.id, JobStatus::Queued);
+        state.scheduler.wake();
+    }
+    let location = format!("/v1/jobs/{}", row.id);
+    let view = job_view(&state, &row).await?;
+    Ok((status, [(header::LOCATION, location)], Json(view)).into_response())
+}
+
+/// Copies the referenced checkpoint into the new eval job's directory, so the evaluation
+/// sees a fixed file even while training overwrites its `latest`.
+async fn stage_checkpoint(
+    state: &AppState,
+    eval_id: &str,
+    reference: &CheckpointRef,
+) -> Result<(), ApiError> {
+    let source = state
+        .store
+        .job(&reference.job_id)
+        .await?
+        .filter(|row| row.kind == "train")
+        .ok_or_else(|| {
+            ApiError::not_found("training job", &reference.job_id).with_field("checkpoint.job_id")
+        })?;
+    let checkpoint = state
+        .store
+        .find_checkpoint(&source.id, &reference.which)
+        .await?
+        .ok_or_else(|| {
+            ApiError::new(
+                StatusCode::CONFLICT,
+                "checkpoint_unavailable",
+                format!("job {} has no such checkpoint", source.id),
+            )
+            .with_field("checkpoint.which")
+        })?;
+    let target = eval_checkpoint_path(&state.data_dir, eval_id);
+    let copied = async {
+        if let Some(parent) = target.parent() {
+            tokio::fs::create_dir_all(parent).await?;
+        }
+        tokio::fs::copy(&checkpoint.path, &target).await
+    };
+    if let Err(e) = copied.await {
+        discard_files(state, eval_id).await;
+        return Err(ApiError::new(
+            StatusCode::CONFLICT,
+            "checkpoint_unavailable",
+            format!("checkpoint file could not be read: {e}"),
+        )
+        .with_field("checkpoint.which"));
+    }
+    Ok(())
+}
+
+async fn discard_files(state: &AppState, id: &str) {
+    let dir = job_dir(&state.data_dir, id);
+    match tokio::fs::remove_dir_all(&dir).await {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+        Err(e) => tracing::warn!(dir = %dir.display(), error = %e, "could not remove job files"),
+    }
+}
+
+/// Query parameters, refused when unknown so typos do not silently match everything.
+pub fn query_params(
+    query: Result<Query<HashMap<String, String>>, QueryRejection>,
+    allowed: &[&str],
+) -> Result<HashMap<String, String>, ApiError> {
+    let Query(params) = query.map_err(|e| ApiError::bad_query("query", e.body_text()))?;
+    if let Some(unknown) = params.keys().find(|k| !allowed.contains(&k.as_str())) {
+        return Err(ApiError::bad_query(
+            unknown,
+            format!("unknown query parameter `{unknown}`"),
+        ));
+    }
+    Ok(params)
+}
+
+async fn list(
+    State(state): State<AppState>,
+    query: Result<Query<HashMap<String, String>>, QueryRejection>,
+) -> Result<Json<Value>, ApiError> {
+    let params = query_params(query, &["status", "kind", "limit", "cursor"])?;
+    let status = params.get("status").map(String::as_str);
+    if let Some(s) = status
+        && JobStatus::parse(s).is_none()
+    {
+        return Err(ApiError::bad_query(
+            "status",
+            format!("unknown status `{s}`"),
+        ));
+    }
+    let kind = params.get("kind").map(String::as_str);
+    if let Some(k) = kind
+        && crate::jobs::JobKind::parse(k).is_none()
+    {
+        return Err(ApiError::bad_query("kind", format!("unknown kind `{k}`")));
+    }
+    let limit = match params.get("limit") {
+        None => DEFAULT_LIMIT,
+        Some(l) => l
+            .parse::<i64>()
+            .ok()
+            .filter(|l| (1..=MAX_LIMIT).contains(l))
+            .ok_or_else(|| {
+                ApiError::bad_query("limit", format!("limit must be 1..={MAX_LIMIT}"))
+            })?,
+    };
+    let cursor = params.get("cursor").map(String::as_str);
+    let rows = state
+        .store
+        .list_jobs(status, kind, limit + 1, cursor)
+        .await?
+        .ok_or_else(|| ApiError::bad_query("cursor", "cursor names no job"))?;
+    let has_more = rows.len() as i64 > limit;
+    let page = &rows[..rows.len().min(limit as usize)];
+    let mut jobs = Vec::with_capacity(page.len());
+    for row in page {
+        jobs.push(job_view(&state, row).await?);
+    }
+    let next_cursor = has_more
+        .then(|| page.last().map(|r| r.id.clone()))
+        .flatten();
+    Ok(Json(json!({ "jobs": jobs, "next_cursor": next_cursor })))
+}
+
+async fn show(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<Value>, ApiError> {
+    let row = load_job(&state, &id).await?;
+    Ok(Json(job_view(&state, &row).await?))
+}
+
+async fn cancel(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<Value>, ApiError> {
+    let Some(row) = state.store.request_cancel(&id).await? else {
+        let row = load_job(&state, &id).await?;
+        return Err(ApiError::invalid_state(format!(
+            "job is {}; only queued or running jobs cancel",
+            row.status
+        )));
+    };
+    match row.status()? {
+        JobStatus::Running => state.scheduler.cancel_local(&id),
+        status => state.scheduler.publish_status(&id, status),
+    }
+    Ok(Json(job_view(&state, &row).await?))
+}
+
+async fn resume(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<Value>, ApiError> {
+    let Some(row) = state.store.resume(&id).await? else {
+        let row = load_job(&state, &id).await?;
+        return Err(ApiError::invalid_state(format!(
+            "job is a {} job in state {}; only cancelled or failed training jobs resume",
+            row.kind, row.status
+        )));
+    };
+    state.scheduler.publish_status(&id, JobStatus::Queued);
+    state.scheduler.wake();
+    Ok(Json(job_view(&state, &row).await?))
+}
+
+async fn remove(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<StatusCode, ApiError> {
+    if !state.store.delete_finished(&id).await? {
+        let row = load_job(&state, &id).await?;
+        return Err(ApiError::invalid_state(format!(
+            "job is {}; only finished jobs can be deleted",
+            row.status
+        )));
+    }
+    discard_files(&state, &id).await;
+    Ok(StatusCode::NO_CONTENT)
+}
+
+const JOB_CSV_COLUMNS: [&str; 12] = [
+    "id",
+    "kind",
+    "status",
+    "priority",
+    "seed",
+    "episodes_done",
+    "total_episodes",
+    "global_step",
+    "latest_return",
+    "best_return",
+    "created_at",
+    "finished_at",
+];
+
+async fn jobs_csv(State(state): State<AppState>) -> Result<Response, ApiError> {
+    let rows = state.store.all_jobs().await?;
+    let hyperparameters: Vec<Value> = rows
+        .iter()
+        .map(|r| match r.kind.as_str() {
+            "train" => serde_json::from_str(&r.settings).unwrap_or(Value::Null),
+            _ => Value::Null,
+        })
+        .collect();
+    let keys: BTreeSet<String> = hyperparameters
+        .iter()
+        .filter_map(Value::as_object)
+        .flat_map(|m| m.keys().cloned())
+        .collect();
+    let mut out = String::new();
+    csv::push_row(
+        &mut out,
+        JOB_CSV_COLUMNS
+            .iter()
+            .copied()
+            .chain(keys.iter().map(String::as_str)),
+    );
+    for (row, hp) in rows.iter().zip(&hyperparameters) {
+        let fixed = [
+            json!(row.id),
+            json!(row.kind),
+            json!(row.status),
+            json!(row.priority),
+            json!(row.seed as u64),
+            json!(row.episodes_done),
+            json!(row.total_episodes),
+            json!(row.global_step),
+            json!(row.latest_return),
+            json!(row.best_return),
+            json!(row.created_at),
+            json!(row.finished_at),
+        ];
+        let cells: Vec<String> = fixed
+            .iter()
+            .map(csv::cell)
+            .chain(
+                keys.iter()
+                    .map(|k| csv::cell(hp.get(k).unwrap_or(&Value::Null))),
+            )
+            .collect();
+        out.push_str(&cells.join(","));
+        out.push('\n');
+    }
+    Ok(([(header::CONTENT_TYPE, "text/csv; charset=utf-8")], out).into_response())
+}

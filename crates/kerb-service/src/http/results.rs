@@ -1,0 +1,211 @@
+//! A job's results: episodes and summary (JSON or CSV), checkpoints, the learning curve and
+//! the recorded replay.
+
+use super::AppState;
+use super::Route;
+use super::csv;
+use super::error::ApiError;
+use super::jobs::{load_job, query_params};
+use crate::plot;
+use crate::scheduler::replay_path;
+use crate::store::CheckpointRow;
+use axum::Json;
+use axum::extract::rejection::QueryRejection;
+use axum::extract::{Path, Query, State};
+use axum::http::{HeaderMap, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use axum::routing::get;
+use kerb_agent::run::ReturnSummary;
+use serde_json::{Value, json};
+use std::collections::HashMap;
+
+/// The result routes.
+pub fn routes() -> Vec<Route> {
+    vec![
+        Route::new("/v1/jobs/{id}/episodes", &["GET"], get(episodes)),
+        Route::new("/v1/jobs/{id}/summary", &["GET"], get(summary)),
+        Route::new("/v1/jobs/{id}/checkpoints", &["GET"], get(checkpoints)),
+        Route::new("/v1/jobs/{id}/curve.png", &["GET"], get(curve)),
+        Route::new("/v1/jobs/{id}/replay.gif", &["GET"], get(replay)),
+        Route::new("/v1/checkpoints/{id}", &["GET"], get(download)),
+    ]
+}
+
+/// Response formats of the tabular endpoints.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Format {
+    Json,
+    Csv,
+}
+
+/// `?format=` wins over `Accept`; JSON is the default.
+fn format(
+    headers: &HeaderMap,
+    query: Result<Query<HashMap<String, String>>, QueryRejection>,
+) -> Result<Format, ApiError> {
+    let params = query_params(query, &["format"])?;
+    match params.get("format").map(String::as_str) {
+        Some("csv") => return Ok(Format::Csv),
+        Some("json") => return Ok(Format::Json),
+        Some(other) => {
+            return Err(ApiError::bad_query(
+                "format",
+                format!("unknown format `{other}`; use json or csv"),
+            ));
+        }
+        None => {}
+    }
+    let accept = headers
+        .get(header::ACCEPT)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("");
+    Ok(if accept.contains("text/csv") {
+        Format::Csv
+    } else {
+        Format::Json
+    })
+}
+
+/// A CSV table of `rows` as a response.
+fn csv_response<T: serde::Serialize + for<'de> serde::Deserialize<'de>>(
+    rows: &[T],
+) -> Result<Response, ApiError> {
+    let body = csv::records(rows).map_err(ApiError::internal)?;
+    Ok(([(header::CONTENT_TYPE, "text/csv; charset=utf-8")], body).into_response())
+}
+
+async fn episodes(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+    query: Result<Query<HashMap<String, String>>, QueryRejection>,
+) -> Result<Response, ApiError> {
+    let format = format(&headers, query)?;
+    load_job(&state, &id).await?;
+    let rows = state.store.episodes(&id).await?;
+    Ok(match format {
+        Format::Json => Json(json!({ "episodes": rows })).into_response(),
+        Format::Csv => csv_response(&rows)?,
+    })
+}
+
+async fn summary(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+    query: Result<Query<HashMap<String, String>>, QueryRejection>,
+) -> Result<Response, ApiError> {
+    let format = format(&headers, query)?;
+    load_job(&state, &id).await?;
+    let returns: Vec<f64> = state
+        .store
+        .episodes(&id)
+        .await?
+        .iter()
+        .map(|e| e.episodic_return)
+        .collect();
+    let summary = ReturnSummary::of(&returns)
+        .ok_or_else(|| ApiError::invalid_state("the job has no episodes yet"))?;
+    Ok(match format {
+        Format::Json => Json(summary).into_response(),
+        Format::Csv => csv_response(&[summary])?,
+    })
+}
+
+fn checkpoint_view(row: &CheckpointRow) -> Value {
+    json!({
+        "id": row.id,
+        "job_id": row.job_id,
+        "kind": row.kind,
+        "episode": row.episode,
+        "global_step": row.global_step,
+        "size_bytes": row.size_bytes,
+        "eval_mean_return": row.eval_mean_return,
+        "created_at": row.created_at,
+        "download": format!("/v1/checkpoints/{}", row.id),
+    })
+}
+
+async fn checkpoints(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<Value>, ApiError> {
+    load_job(&state, &id).await?;
+    let rows = state.store.checkpoints(&id).await?;
+    let views: Vec<Value> = rows.iter().map(checkpoint_view).collect();
+    Ok(Json(json!({ "checkpoints": views })))
+}
+
+async fn download(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let row = state
+        .store
+        .checkpoint(&id)
+        .await?
+        .ok_or_else(|| ApiError::not_found("checkpoint", &id))?;
+    let bytes = tokio::fs::read(&row.path)
+        .await
+        .map_err(|_| ApiError::not_found("checkpoint file", &id))?;
+    let disposition = format!(
+        "attachment; filename=\"{}-{}-{}.safetensors\"",
+        row.job_id, row.kind, row.episode
+    );
+    Ok((
+        [
+            (header::CONTENT_TYPE, "application/octet-stream".to_string()),
+            (header::CONTENT_DISPOSITION, disposition),
+        ],
+        bytes,
+    )
+        .into_response())
+}
+
+async fn curve(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    load_job(&state, &id).await?;
+    let returns: Vec<f64> = state
+        .store
+        .episodes(&id)
+        .await?
+        .iter()
+        .map(|e| e.episodic_return)
+        .collect();
+    let evaluations: Vec<plot::EvalPoint> = state
+        .store
+        .evaluations(&id)
+        .await?
+        .iter()
+        .map(|e| plot::EvalPoint {
+            episode: e.episode as f64,
+            mean: e.mean_return,
+            std: e.std_return,
+        })
+        .collect();
+    let curve = plot::LearningCurve {
+        title: format!("job {id}"),
+        evaluations,
+        ..plot::LearningCurve::new("", returns)
+    };
+    let png = curve.to_png().map_err(ApiError::internal)?;
+    Ok(([(header::CONTENT_TYPE, "image/png")], png).into_response())
+}
+
+async fn replay(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    load_job(&state, &id).await?;
+    let path = replay_path(&state.data_dir, &id);
+    let bytes = tokio::fs::read(&path).await.map_err(|_| {
+        ApiError::new(
+            StatusCode::NOT_FOUND,
+            "not_found",
+            "no replay: only finished eval jobs submitted with `record: true` have one",
+        )
+    })?;
+    Ok(([(header::CONTENT_TYPE, "image/gif")], bytes).into_response())
+}

@@ -1,0 +1,495 @@
+//! The job domain: kinds, states, and parsing a submission into a checked job once, so the
+//! store and scheduler never see unchecked input.
+
+use kerb_agent::run::presets::MAX_ACTION_REPEAT;
+use kerb_agent::run::{ConfigError, EpisodeRules, Hyperparameters, Preset};
+use serde::{Deserialize, Serialize};
+use serde_json::{Map, Value};
+use thiserror::Error;
+
+/// What a job does.
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    PartialEq,
+    Eq,
+    strum::EnumString,
+    strum::IntoStaticStr,
+    strum::Display,
+    serde_with::SerializeDisplay,
+    serde_with::DeserializeFromStr,
+)]
+#[strum(serialize_all = "lowercase")]
+pub enum JobKind {
+    /// Train an agent.
+    Train,
+    /// Evaluate a checkpoint.
+    Eval,
+}
+
+/// Where a job is in its life. The only place job states are defined.
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    PartialEq,
+    Eq,
+    strum::EnumString,
+    strum::IntoStaticStr,
+    strum::Display,
+    strum::VariantArray,
+    serde_with::SerializeDisplay,
+    serde_with::DeserializeFromStr,
+)]
+#[strum(serialize_all = "lowercase")]
+pub enum JobStatus {
+    /// Waiting for a worker.
+    Queued,
+    /// Held by a worker's lease.
+    Running,
+    /// Finished its episode budget.
+    Succeeded,
+    /// Stopped by an error.
+    Failed,
+    /// Stopped on request.
+    Cancelled,
+}
+
+impl JobKind {
+    /// The stored and serialised name.
+    pub fn as_str(self) -> &'static str {
+        self.into()
+    }
+
+    /// Parses a stored or queried name.
+    pub fn parse(name: &str) -> Option<Self> {
+        name.parse().ok()
+    }
+}
+
+impl JobStatus {
+    /// The stored and serialised name.
+    pub fn as_str(self) -> &'static str {
+        self.into()
+    }
+
+    /// Parses a stored or queried name.
+    pub fn parse(name: &str) -> Option<Self> {
+        name.parse().ok()
+    }
+
+    /// Whether the job will not run again by itself.
+    pub fn is_finished(self) -> bool {
+        matches!(
+            self,
+            JobStatus::Succeeded | JobStatus::Failed | JobStatus::Cancelled
+        )
+    }
+}
+
+/// Which checkpoint of a training job an evaluation uses.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum CheckpointWhich {
+    /// A named slot: `latest` or `best`.
+    Slot(CheckpointSlot),
+    /// The checkpoint written after this many episodes.
+    Episode(u64),
+}
+
+/// Named checkpoint slots a reference may use.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CheckpointSlot {
+    /// The most recent checkpoint.
+    Latest,
+    /// The best-evaluating checkpoint.
+    Best,
+}
+
+/// A reference to a training job's checkpoint.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CheckpointRef {
+    /// The training job.
+    pub job_id: String,
+    /// Which of its checkpoints.
+    pub which: CheckpointWhich,
+}
+
+/// An evaluation job's settings, as stored.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EvalSettings {
+    /// Episodes to run.
+    pub episodes: u64,
+    /// Track seed of episode 0.
+    pub seed: u64,
+    /// Episode rules.
+    pub rules: EpisodeRules,
+    /// Env step limit for `standard` rules.
+    pub max_episode_steps: Option<u32>,
+    /// Env frames per decision (`None`: the checkpoint's own).
+    #[serde(default)]
+    pub action_repeat: Option<usize>,
+    /// Keep the first episode as a GIF.
+    pub record: bool,
+    /// The checkpoint asked for.
+    pub checkpoint: CheckpointRef,
+}
+
+/// What a job runs with, once checked.
+#[derive(Clone, Debug, PartialEq)]
+pub enum JobSettings {
+    /// Training with these hyperparameters.
+    Train(Box<Hyperparameters>),
+    /// Evaluation with these settings.
+    Eval(EvalSettings),
+}
+
+impl JobSettings {
+    /// The stored JSON form.
+    pub fn to_json(&self) -> Value {
+        match self {
+            JobSettings::Train(h) => Value::Object(h.to_map()),
+            JobSettings::Eval(e) => serde_json::to_value(e).unwrap_or(Value::Null),
+        }
+    }
+
+    /// Reads the stored JSON form back.
+    pub fn from_json(kind: JobKind, value: Value) -> Result<Self, serde_json::Error> {
+        Ok(match kind {
+            JobKind::Train => JobSettings::Train(Box::new(serde_json::from_value(value)?)),
+            JobKind::Eval => JobSettings::Eval(serde_json::from_value(value)?),
+        })
+    }
+}
+
+/// A checked submission, ready to store.
+#[derive(Clone, Debug, PartialEq)]
+pub struct NewJob {
+    /// Kind.
+    pub kind: JobKind,
+    /// Higher runs first; equal priorities run in submission order.
+    pub priority: i64,
+    /// Run seed (train) or first track seed (eval).
+    pub seed: u64,
+    /// Episodes the job will run.
+    pub total_episodes: u64,
+    /// Client key for idempotent submission.
+    pub submission_id: Option<String>,
+    /// The body as submitted, compared on a repeated `submission_id`.
+    pub request: Value,
+    /// Resolved settings.
+    pub settings: JobSettings,
+}
+
+/// Why a submission was refused, with the field named.
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum SubmissionError {
+    /// The body is not a JSON object.
+    #[error("the request body must be a JSON object")]
+    NotAnObject,
+    /// A key that a submission does not have.
+    #[error("unknown field `{0}`")]
+    UnknownField(String),
+    /// A field with a wrong type, value, or one that does not apply to this kind.
+    #[error("invalid value for `{field}`: {message}")]
+    Invalid {
+        /// The field.
+        field: String,
+        /// What is wrong.
+        message: String,
+    },
+    /// A hyperparameter override was refused.
+    #[error(transparent)]
+    Hyperparameter(#[from] ConfigError),
+}
+
+impl SubmissionError {
+    /// The field the error is about, if any.
+    pub fn field(&self) -> Option<&str> {
+        match self {
+            SubmissionError::NotAnObject => None,
+            SubmissionError::UnknownField(field) | SubmissionError::Invalid { field, .. } => {
+                Some(field)
+            }
+            SubmissionError::Hyperparameter(e) => Some(e.field()),
+        }
+    }
+}
+
+const SUBMISSION_FIELDS: [&str; 10] = [
+    "kind",
+    "preset",
+    "seed",
+    "episodes",
+    "hyperparameters",
+    "checkpoint",
+    "submission_id",
+    "priority",
+    "record",
+    "rules",
+];
+const TRAIN_ONLY: [&str; 1] = ["preset"];
+const EVAL_ONLY: [&str; 3] = ["checkpoint", "record", "rules"];
+/// The hyperparameters an evaluation accepts.
+const EVAL_HYPERPARAMETERS: [&str; 2] = ["max_episode_steps", "action_repeat"];
+/// The preset of a train job that names none: the CLI's default, so `kerb train` and a bare
+/// submission train the same thing.
+pub const DEFAULT_PRESET: Preset = Preset::Seed;
+const DEFAULT_EVAL_EPISODES: u64 = 10;
+const DEFAULT_EVAL_SEED: u64 = 1_000_000;
+const MAX_EVAL_EPISODES: u64 = 100_000;
+const PRIORITY_RANGE: std::ops::RangeInclusive<i64> = -1000..=1000;
+
+fn invalid(field: &str, message: impl Into<String>) -> SubmissionError {
+    SubmissionError::Invalid {
+        field: field.to_string(),
+        message: message.into(),
+    }
+}
+
+/// Reads an optional field as `T`, naming the field when it does not fit.
+fn field<T: serde::de::DeserializeOwned>(
+    body: &Map<String, Value>,
+    name: &str,
+) -> Result<Option<T>, SubmissionError> {
+    match body.get(name) {
+        None | Some(Value::Null) => Ok(None),
+        Some(v) => serde_json::from_value(v.clone())
+            .map(Some)
+            .map_err(|e| invalid(name, e.to_string())),
+    }
+}
+
+impl NewJob {
+    /// Checks a submission body and resolves its settings.
+    pub fn parse(body: &Value) -> Result<NewJob, SubmissionError> {
+        let map = body.as_object().ok_or(SubmissionError::NotAnObject)?;
+        if let Some(unknown) = map
+            .keys()
+            .find(|k| !SUBMISSION_FIELDS.contains(&k.as_str()))
+        {
+            return Err(SubmissionError::UnknownField(unknown.clone()));
+        }
+        let kind: JobKind =
+            field(map, "kind")?.ok_or_else(|| invalid("kind", "required: train or eval"))?;
+        let not_for = match kind {
+            JobKind::Train => &EVAL_ONLY[..],
+            JobKind::Eval => &TRAIN_ONLY[..],
+        };
+        if let Some(k) = not_for.iter().find(|k| map.contains_key(**k)) {
+            return Err(invalid(
+                k,
+                format!("not allowed for {} jobs", kind.as_str()),
+            ));
+        }
+        let priority: i64 = field(map, "priority")?.unwrap_or(0);
+        if !PRIORITY_RANGE.contains(&priority) {
+            return Err(invalid("priority", "must be within -1000..=1000"));
+        }
+        let submission_id: Option<String> = field(map, "submission_id")?;
+        if let Some(id) = &submission_id
+            && (id.is_empty() || id.len() > 128)
+        {
+            return Err(invalid("submission_id", "must be 1 to 128 characters"));
+        }
+        let overrides: Map<String, Value> = field(map, "hyperparameters")?.unwrap_or_default();
+        let (seed, total_episodes, settings) = match kind {
+            JobKind::Train => parse_train(map, overrides)?,
+            JobKind::Eval => parse_eval(map, overrides)?,
+        };
+        Ok(NewJob {
+            kind,
+            priority,
+            seed,
+            total_episodes,
+            submission_id,
+            request: body.clone(),
+            settings,
+        })
+    }
+}
+
+fn parse_train(
+    map: &Map<String, Value>,
+    mut overrides: Map<String, Value>,
+) -> Result<(u64, u64, JobSettings), SubmissionError> {
+    let preset: Preset = field(map, "preset")?.unwrap_or(DEFAULT_PRESET);
+    let seed: u64 = field(map, "seed")?.unwrap_or(0);
+    // The top-level `episodes` is a shorthand for the hyperparameter of the same name.
+    if let Some(episodes) = field::<u64>(map, "episodes")? {
+        overrides.insert("episodes".into(), Value::from(episodes));
+    }
+    let hyperparameters = preset.resolve(&overrides)?;
+    let total = hyperparameters.run.episodes;
+    Ok((seed, total, JobSettings::Train(Box::new(hyperparameters))))
+}
+
+/// An optional integer hyperparameter override within `range`, refused with its key named
+/// otherwise.
+fn bounded_override<T>(
+    overrides: &Map<String, Value>,
+    key: &str,
+    range: std::ops::RangeInclusive<T>,
+) -> Result<Option<T>, ConfigError>
+where
+    T: serde::de::DeserializeOwned + PartialOrd + std::fmt::Display,
+{
+    let refused = || ConfigError::InvalidValue {
+        field: key.to_string(),
+        message: format!(
+            "must be an integer within {}..={}",
+            range.start(),
+            range.end()
+        ),
+    };
+    let value: Option<T> = field(overrides, key).map_err(|_| refused())?;
+    match value {
+        Some(v) if !range.contains(&v) => Err(refused()),
+        _ => Ok(value),
+    }
+}
+
+fn parse_eval(
+    map: &Map<String, Value>,
+    overrides: Map<String, Value>,
+) -> Result<(u64, u64, JobSettings), SubmissionError> {
+    if let Some(k) = overrides
+        .keys()
+        .find(|k| !EVAL_HYPERPARAMETERS.contains(&k.as_str()))
+    {
+        return Err(ConfigError::UnknownField { field: k.clone() }.into());
+    }
+    let max_episode_steps = bounded_override(&overrides, "max_episode_steps", 1..=u32::MAX)?;
+    let action_repeat = bounded_override(&overrides, "action_repeat", 1..=MAX_ACTION_REPEAT)?;
+    let episodes: u64 = field(map, "episodes")?.unwrap_or(DEFAULT_EVAL_EPISODES);
+    if !(1..=MAX_EVAL_EPISODES).contains(&episodes) {
+        return Err(invalid(
+            "episodes",
+            format!("must be within 1..={MAX_EVAL_EPISODES}"),
+        ));
+    }
+    let rules: EpisodeRules = field(map, "rules")?.unwrap_or(EpisodeRules::Standard);
+    if rules == EpisodeRules::SeedTrain {
+        return Err(invalid("rules", "evaluation uses seed-test or standard"));
+    }
+    let checkpoint: CheckpointRef =
+        field(map, "checkpoint")?.ok_or_else(|| invalid("checkpoint", "required for eval jobs"))?;
+    let settings = EvalSettings {
+        episodes,
+        seed: field(map, "seed")?.unwrap_or(DEFAULT_EVAL_SEED),
+        rules,
+        max_episode_steps,
+        action_repeat,
+        record: field(map, "record")?.unwrap_or(false),
+        checkpoint,
+    };
+    Ok((settings.seed, episodes, JobSettings::Eval(settings)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    #[test]
+    fn train_defaults_and_episode_shorthand() {
+        let job = NewJob::parse(&json!({"kind": "train", "episodes": 3, "seed": 7})).unwrap();
+        assert_eq!(
+            (job.kind, job.seed, job.total_episodes),
+            (JobKind::Train, 7, 3)
+        );
+        let JobSettings::Train(h) = job.settings else {
+            panic!("train settings")
+        };
+        assert_eq!(h.run.episodes, 3);
+        let mut seed = Preset::Seed.hyperparameters();
+        seed.run.episodes = 3;
+        assert_eq!(*h, seed, "the default preset is the CLI's: seed");
+    }
+
+    #[test]
+    fn eval_needs_a_checkpoint_and_refuses_train_fields() {
+        let e = NewJob::parse(&json!({"kind": "eval"})).unwrap_err();
+        assert_eq!(e.field(), Some("checkpoint"));
+        let e = NewJob::parse(&json!({"kind": "eval", "preset": "seed"})).unwrap_err();
+        assert_eq!(e.field(), Some("preset"));
+        let e = NewJob::parse(&json!({"kind": "train", "record": true})).unwrap_err();
+        assert_eq!(e.field(), Some("record"));
+    }
+
+    #[test]
+    fn checkpoint_reference_forms() {
+        for (which, expected) in [
+            (
+                json!("latest"),
+                CheckpointWhich::Slot(CheckpointSlot::Latest),
+            ),
+            (json!("best"), CheckpointWhich::Slot(CheckpointSlot::Best)),
+            (json!(4), CheckpointWhich::Episode(4)),
+        ] {
+            let body = json!({"kind": "eval", "checkpoint": {"job_id": "j", "which": which}});
+            let JobSettings::Eval(e) = NewJob::parse(&body).unwrap().settings else {
+                panic!("eval settings")
+            };
+            assert_eq!(e.checkpoint.which, expected);
+        }
+        let body = json!({"kind": "eval", "checkpoint": {"job_id": "j", "which": "latest"},
+            "hyperparameters": {"action_repeat": 2, "max_episode_steps": 500}});
+        let JobSettings::Eval(e) = NewJob::parse(&body).unwrap().settings else {
+            panic!("eval settings")
+        };
+        assert_eq!((e.action_repeat, e.max_episode_steps), (Some(2), Some(500)));
+        let body = json!({"kind": "eval", "checkpoint": {"job_id": "j", "which": "latest"},
+            "hyperparameters": {"action_repeat": 17}});
+        assert_eq!(
+            NewJob::parse(&body).unwrap_err().field(),
+            Some("action_repeat")
+        );
+        let body = json!({"kind": "eval", "checkpoint": {"job_id": "j", "which": "worst"}});
+        assert_eq!(
+            NewJob::parse(&body).unwrap_err().field(),
+            Some("checkpoint")
+        );
+    }
+
+    #[test]
+    fn errors_name_their_field() {
+        let cases = [
+            (json!({"kind": "train", "colour": 1}), "colour"),
+            (json!({"kind": "walk"}), "kind"),
+            (json!({"kind": "train", "priority": 5000}), "priority"),
+            (
+                json!({"kind": "train", "hyperparameters": {"gamma": 2.0}}),
+                "gamma",
+            ),
+            (json!({"kind": "train", "hyperparameters": {"lr": 1}}), "lr"),
+            (
+                json!({"kind": "eval", "hyperparameters": {"gamma": 0.5},
+                    "checkpoint": {"job_id": "j", "which": "latest"}}),
+                "gamma",
+            ),
+            (json!({"kind": "train", "seed": -1}), "seed"),
+        ];
+        for (body, name) in cases {
+            assert_eq!(
+                NewJob::parse(&body).unwrap_err().field(),
+                Some(name),
+                "{body}"
+            );
+        }
+        assert_eq!(
+            NewJob::parse(&json!([1])).unwrap_err(),
+            SubmissionError::NotAnObject
+        );
+    }
+
+    #[test]
+    fn settings_round_trip_through_json() {
+        let job = NewJob::parse(&json!({"kind": "train", "preset": "seed"})).unwrap();
+        let back = JobSettings::from_json(JobKind::Train, job.settings.to_json()).unwrap();
+        assert_eq!(back, job.settings);
+    }
+}

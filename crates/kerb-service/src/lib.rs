@@ -1,0 +1,43 @@
+//! The training service: HTTP API (axum), job scheduler with leases, SQLite store (sqlx), and
+//! the learning-curve plots it serves.
+//!
+//! Run it with `cargo run --release` (or `kerb serve --help` for the settings), then:
+//!
+//! ```text
+//! curl -X POST localhost:8080/v1/jobs -H 'content-type: application/json' \
+//!      -d '{"kind": "train", "preset": "seed", "episodes": 50}'
+//! curl localhost:8080/v1/jobs/<id>
+//! curl -N localhost:8080/v1/jobs/<id>/events
+//! ```
+//!
+//! This is the only crate that uses tokio, axum or sqlx; it drives training and evaluation
+//! only through [`kerb_agent::run`].
+
+pub mod app;
+pub mod config;
+pub mod http;
+pub mod jobs;
+pub mod metrics;
+pub mod plot;
+pub mod scheduler;
+pub mod store;
+
+pub use app::Application;
+pub use http::{AppState, router};
+pub use scheduler::{CoreRunner, JobEvent, JobRunner, Scheduler};
+
+use anyhow::Context;
+
+/// Starts the service and blocks until it shuts down.
+pub fn serve(config: config::ServiceConfig) -> anyhow::Result<()> {
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("Failed to start the async runtime")?;
+    runtime.block_on(async {
+        let app = Application::build(config).await?;
+        // One stable line on stdout, so scripts (and tests) can find a port-0 server.
+        println!("kerb listening on http://{}", app.address());
+        app.run_until_stopped().await
+    })
+}

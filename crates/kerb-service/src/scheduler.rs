@@ -1,0 +1,723 @@
+//! The scheduler: claims queued jobs with a lease, runs each on its own OS thread, keeps the
+//! lease alive with heartbeats, and turns the run's events into stored rows and live events.
+//!
+//! Sync and async meet at one channel per job: the run's observer sends every [`RunEvent`]
+//! into it, and an async writer task drains it into the store and the broadcast channel. The
+//! observer waits for the writer's acknowledgement before it returns, so a reported episode
+//! is committed before the runner writes the checkpoint that skips it on resume: a kill -9 at
+//! any moment loses no episode, and one replayed after a crash between commit and checkpoint
+//! overwrites its row. The lease (owner, expiry, heartbeat, attempts, cancel flag) lives in
+//! the `jobs` row, so a job whose worker died is found by its expired lease and resumed from
+//! its latest checkpoint.
+
+use super::jobs::{EvalSettings, JobSettings, JobStatus};
+use super::store::{JobRow, Store, StoreError};
+use kerb_agent::run::events::EvaluationRecord;
+use kerb_agent::run::{
+    self, CancelToken, EvalOutcome, EvalRequest, ReturnSummary, RunEvent, RunObserver,
+    TrainOutcome, TrainRequest,
+};
+use serde::Serialize;
+use serde_json::Value;
+use std::collections::HashMap;
+use std::panic::{AssertUnwindSafe, catch_unwind};
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use tokio::sync::{broadcast, mpsc, oneshot, watch};
+use tokio_util::sync::CancellationToken;
+
+/// Runs the RL core for the scheduler; the seam where tests can drive a job step by step.
+pub trait JobRunner: Send + Sync + 'static {
+    /// Trains (see [`run::train`]).
+    fn train(
+        &self,
+        request: &TrainRequest,
+        observer: &mut dyn RunObserver,
+        cancel: &CancelToken,
+    ) -> anyhow::Result<TrainOutcome>;
+
+    /// Evaluates (see [`run::evaluate`]).
+    fn evaluate(
+        &self,
+        request: &EvalRequest,
+        observer: &mut dyn RunObserver,
+        cancel: &CancelToken,
+    ) -> anyhow::Result<EvalOutcome>;
+}
+
+/// The real runner: kerb's training and evaluation loops.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct CoreRunner;
+
+impl JobRunner for CoreRunner {
+    fn train(
+        &self,
+        request: &TrainRequest,
+        observer: &mut dyn RunObserver,
+        cancel: &CancelToken,
+    ) -> anyhow::Result<TrainOutcome> {
+        run::train(request, observer, cancel)
+    }
+
+    fn evaluate(
+        &self,
+        request: &EvalRequest,
+        observer: &mut dyn RunObserver,
+        cancel: &CancelToken,
+    ) -> anyhow::Result<EvalOutcome> {
+        run::evaluate(request, observer, cancel)
+    }
+}
+
+/// Something that happened to a job, as broadcast to SSE subscribers.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+#[serde(tag = "type", rename_all = "kebab-case")]
+pub enum JobEvent {
+    /// The job changed state.
+    Status {
+        /// Job.
+        job_id: String,
+        /// New state.
+        status: JobStatus,
+    },
+    /// An episode finished and was stored.
+    Episode {
+        /// Job.
+        job_id: String,
+        /// The episode.
+        record: run::EpisodeRecord,
+    },
+    /// A checkpoint was written and recorded.
+    Checkpoint {
+        /// Job.
+        job_id: String,
+        /// Id for `GET /v1/checkpoints/{id}`.
+        checkpoint_id: String,
+        /// The checkpoint.
+        record: run::CheckpointRecord,
+    },
+    /// An evaluation finished.
+    Evaluation {
+        /// Job.
+        job_id: String,
+        /// The evaluation.
+        record: EvaluationRecord,
+    },
+}
+
+impl JobEvent {
+    /// The job it is about.
+    pub fn job_id(&self) -> &str {
+        match self {
+            JobEvent::Status { job_id, .. }
+            | JobEvent::Episode { job_id, .. }
+            | JobEvent::Checkpoint { job_id, .. }
+            | JobEvent::Evaluation { job_id, .. } => job_id,
+        }
+    }
+
+    /// The SSE event name.
+    pub fn name(&self) -> &'static str {
+        match self {
+            JobEvent::Status { .. } => "status",
+            JobEvent::Episode { .. } => "episode",
+            JobEvent::Checkpoint { .. } => "checkpoint",
+            JobEvent::Evaluation { .. } => "evaluation",
+        }
+    }
+
+    /// Whether the job will send nothing more.
+    pub fn is_final(&self) -> bool {
+        matches!(self, JobEvent::Status { status, .. } if status.is_finished())
+    }
+}
+
+/// How the scheduler runs.
+#[derive(Clone, Debug)]
+pub struct SchedulerConfig {
+    /// Jobs at once.
+    pub max_jobs: usize,
+    /// Lease length.
+    pub lease: Duration,
+    /// Tick period.
+    pub tick: Duration,
+    /// Root of the per-job directories.
+    pub data_dir: PathBuf,
+}
+
+/// Why a local run was asked to stop; decides the state it is left in.
+#[derive(Clone, Debug, PartialEq)]
+enum StopReason {
+    /// A client cancelled it: `cancelled`.
+    User,
+    /// The service is shutting down: back to `queued`, to resume later.
+    Shutdown,
+    /// Another worker holds the lease now: leave the row alone.
+    LostLease,
+    /// Its events could not be stored: `failed`.
+    Store(String),
+}
+
+struct RunningJob {
+    cancel: CancelToken,
+    reason: Arc<Mutex<Option<StopReason>>>,
+}
+
+impl RunningJob {
+    /// Records the first reason only: a user's cancel wins over a later shutdown.
+    fn stop(&self, reason: StopReason) {
+        if let Ok(mut slot) = self.reason.lock()
+            && slot.is_none()
+        {
+            *slot = Some(reason);
+        }
+        self.cancel.cancel();
+    }
+
+    fn reason(&self) -> Option<StopReason> {
+        self.reason.lock().ok().and_then(|r| r.clone())
+    }
+}
+
+/// What the job thread sends.
+enum WorkerMsg {
+    /// An event, and where to say that it is stored (or why it is not).
+    Event(RunEvent, oneshot::Sender<Result<(), String>>),
+    Done(Result<RunEnd, String>),
+}
+
+/// How a run returned.
+struct RunEnd {
+    cancelled: bool,
+    eval_summary: Option<ReturnSummary>,
+}
+
+/// What a claimed job will run.
+enum Plan {
+    Train(TrainRequest),
+    Eval(EvalRequest, EvalSettings),
+}
+
+/// The directory holding a job's files.
+pub fn job_dir(data_dir: &Path, job_id: &str) -> PathBuf {
+    data_dir.join("jobs").join(job_id)
+}
+
+/// Where an eval job keeps its own copy of the checkpoint it evaluates.
+pub fn eval_checkpoint_path(data_dir: &Path, job_id: &str) -> PathBuf {
+    job_dir(data_dir, job_id).join("checkpoint.safetensors")
+}
+
+/// Where a recorded eval job keeps its first episode.
+pub fn replay_path(data_dir: &Path, job_id: &str) -> PathBuf {
+    job_dir(data_dir, job_id).join("replay.gif")
+}
+
+/// The job scheduler of one worker process.
+pub struct Scheduler {
+    store: Store,
+    runner: Arc<dyn JobRunner>,
+    config: SchedulerConfig,
+    owner: String,
+    events: broadcast::Sender<JobEvent>,
+    running: Mutex<HashMap<String, RunningJob>>,
+    running_count: watch::Sender<usize>,
+    wake: tokio::sync::Notify,
+}
+
+impl Scheduler {
+    /// A scheduler with a fresh worker identity.
+    pub fn new(store: Store, runner: Arc<dyn JobRunner>, config: SchedulerConfig) -> Arc<Self> {
+        let owner = format!(
+            "worker-{}-{}",
+            std::process::id(),
+            uuid::Uuid::new_v4().simple()
+        );
+        Arc::new(Scheduler {
+            store,
+            runner,
+            config,
+            owner,
+            events: broadcast::channel(1024).0,
+            running: Mutex::new(HashMap::new()),
+            running_count: watch::channel(0).0,
+            wake: tokio::sync::Notify::new(),
+        })
+    }
+
+    /// This worker's lease owner name.
+    pub fn owner(&self) -> &str {
+        &self.owner
+    }
+
+    /// Live job events.
+    pub fn subscribe(&self) -> broadcast::Receiver<JobEvent> {
+        self.events.subscribe()
+    }
+
+    /// Jobs running in this process.
+    pub fn running_jobs(&self) -> Vec<String> {
+        self.running
+            .lock()
+            .map(|r| r.keys().cloned().collect())
+            .unwrap_or_default()
+    }
+
+    /// Asks the loop to look at the queue now rather than at the next tick.
+    pub fn wake(&self) {
+        self.wake.notify_one();
+    }
+
+    /// Publishes a state change made outside a run (cancel of a queued job, resume).
+    pub fn publish_status(&self, job_id: &str, status: JobStatus) {
+        let _ = self.events.send(JobEvent::Status {
+            job_id: job_id.to_string(),
+            status,
+        });
+    }
+
+    /// Stops a job running here at its next step boundary, as cancelled.
+    pub fn cancel_local(&self, job_id: &str) {
+        if let Ok(running) = self.running.lock()
+            && let Some(job) = running.get(job_id)
+        {
+            job.stop(StopReason::User);
+        }
+    }
+
+    /// Runs until `shutdown`, then stops every local run (they go back to the queue) and
+    /// waits for them to write their final checkpoint.
+    pub async fn run(self: Arc<Self>, shutdown: CancellationToken) {
+        self.log_errors("reclaiming expired leases", self.reclaim().await);
+        let mut ticks = tokio::time::interval(self.config.tick);
+        ticks.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        loop {
+            tokio::select! {
+                _ = shutdown.cancelled() => break,
+                _ = ticks.tick() => {}
+                _ = self.wake.notified() => {}
+            }
+            let result = self.tick().await;
+            self.log_errors("scheduler tick", result);
+        }
+        self.stop_all().await;
+    }
+
+    /// One round: heartbeats, cancel requests, expired leases, then claims up to the limit.
+    /// Returns the ids it started.
+    pub async fn tick(self: &Arc<Self>) -> Result<Vec<String>, StoreError> {
+        self.heartbeat().await?;
+        for id in self.store.cancel_requests(&self.owner).await? {
+            self.cancel_local(&id);
+        }
+        self.reclaim().await?;
+        let mut started = Vec::new();
+        while self.running_jobs().len() < self.config.max_jobs {
+            let Some(row) = self
+                .store
+                .claim_next(&self.owner, self.config.lease)
+                .await?
+            else {
+                break;
+            };
+            started.push(row.id.clone());
+            self.start(row).await;
+        }
+        Ok(started)
+    }
+
+    /// Waits until no job runs in this process.
+    pub async fn wait_idle(&self) {
+        let mut rx = self.running_count.subscribe();
+        let _ = rx.wait_for(|n| *n == 0).await;
+    }
+
+    async fn stop_all(&self) {
+        if let Ok(running) = self.running.lock() {
+            for job in running.values() {
+                job.stop(StopReason::Shutdown);
+            }
+        }
+        self.wait_idle().await;
+    }
+
+    async fn reclaim(&self) -> Result<(), StoreError> {
+        for id in self.store.reclaim_expired().await? {
+            tracing::warn!(job = %id, "lease expired; job re-queued");
+            self.publish_status(&id, JobStatus::Queued);
+        }
+        Ok(())
+    }
+
+    async fn heartbeat(&self) -> Result<(), StoreError> {
+        for id in self.running_jobs() {
+            if !self
+                .store
+                .heartbeat(&id, &self.owner, self.config.lease)
+                .await?
+            {
+                tracing::warn!(job = %id, "lease lost; stopping the local run");
+                if let Ok(running) = self.running.lock()
+                    && let Some(job) = running.get(&id)
+                {
+                    job.stop(StopReason::LostLease);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn log_errors(&self, what: &str, result: Result<impl Sized, StoreError>) {
+        if let Err(e) = result {
+            tracing::error!(error = %e, "{what} failed");
+        }
+    }
+
+    fn plan(&self, row: &JobRow) -> Result<Plan, String> {
+        let kind = row.kind().map_err(|e| e.to_string())?;
+        let settings: Value = serde_json::from_str(&row.settings).map_err(|e| e.to_string())?;
+        let dir = job_dir(&self.config.data_dir, &row.id);
+        match JobSettings::from_json(kind, settings).map_err(|e| e.to_string())? {
+            JobSettings::Train(hyperparameters) => Ok(Plan::Train(TrainRequest {
+                hyperparameters: *hyperparameters,
+                seed: row.seed as u64,
+                out_dir: dir,
+                // Always resume: a job that never checkpointed simply starts fresh.
+                resume: true,
+            })),
+            JobSettings::Eval(settings) => Ok(Plan::Eval(
+                EvalRequest {
+                    checkpoint: eval_checkpoint_path(&self.config.data_dir, &row.id),
+                    episodes: settings.episodes,
+                    seed: settings.seed,
+                    rules: settings.rules,
+                    action_repeat: settings.action_repeat,
+                    max_episode_steps: settings.max_episode_steps,
+                    record_gif: settings
+                        .record
+                        .then(|| replay_path(&self.config.data_dir, &row.id)),
+                },
+                settings,
+            )),
+        }
+    }
+
+    async fn start(self: &Arc<Self>, row: JobRow) {
+        let id = row.id.clone();
+        let plan = match self.plan(&row) {
+            Ok(plan) => plan,
+            Err(message) => {
+                self.fail_unstarted(&id, &message).await;
+                return;
+            }
+        };
+        let eval_settings = match &plan {
+            Plan::Eval(_, settings) => Some(settings.clone()),
+            Plan::Train(_) => None,
+        };
+        let job = RunningJob {
+            cancel: CancelToken::new(),
+            reason: Arc::new(Mutex::new(None)),
+        };
+        let cancel = job.cancel.clone();
+        if row.cancel_requested != 0 {
+            job.stop(StopReason::User);
+        }
+        if let Ok(mut running) = self.running.lock() {
+            running.insert(id.clone(), job);
+        }
+        self.running_count.send_replace(self.running_jobs().len());
+        self.publish_status(&id, JobStatus::Running);
+        let (tx, rx) = mpsc::unbounded_channel();
+        let runner = Arc::clone(&self.runner);
+        let spawned = std::thread::Builder::new()
+            .name(format!("job-{}", &id[..id.len().min(8)]))
+            .spawn(move || execute(runner.as_ref(), plan, &cancel, tx));
+        if let Err(e) = spawned {
+            self.forget(&id);
+            self.fail_unstarted(&id, &format!("could not start a job thread: {e}"))
+                .await;
+            return;
+        }
+        tokio::spawn(Arc::clone(self).write_events(id, rx, eval_settings));
+    }
+
+    async fn fail_unstarted(&self, id: &str, message: &str) {
+        tracing::error!(job = %id, error = %message, "job could not start");
+        let released = self
+            .store
+            .release(id, &self.owner, JobStatus::Failed, Some(message))
+            .await;
+        self.log_errors("failing a job", released);
+        self.publish_status(id, JobStatus::Failed);
+    }
+
+    fn forget(&self, id: &str) -> Option<RunningJob> {
+        let job = self.running.lock().ok().and_then(|mut r| r.remove(id));
+        self.running_count.send_replace(self.running_jobs().len());
+        job
+    }
+
+    /// Drains one job's channel into the store and the broadcast, then settles its state.
+    async fn write_events(
+        self: Arc<Self>,
+        id: String,
+        mut rx: mpsc::UnboundedReceiver<WorkerMsg>,
+        eval: Option<EvalSettings>,
+    ) {
+        let mut end = Err("the job thread ended without reporting".to_string());
+        while let Some(msg) = rx.recv().await {
+            match msg {
+                WorkerMsg::Event(event, ack) => {
+                    let stored = self.store_event(&id, event).await.map_err(|e| {
+                        tracing::error!(job = %id, error = %e, "storing a run event failed");
+                        self.stop_local(&id, StopReason::Store(e.to_string()));
+                        e.to_string()
+                    });
+                    // The run may already have given up waiting; nothing is lost then.
+                    let _ = ack.send(stored);
+                }
+                WorkerMsg::Done(result) => {
+                    end = result;
+                    break;
+                }
+            }
+        }
+        let reason = self
+            .running
+            .lock()
+            .ok()
+            .and_then(|r| r.get(&id).and_then(|j| j.reason()));
+        let status = settle(&end, reason.as_ref());
+        if let (
+            Some(settings),
+            Ok(RunEnd {
+                eval_summary: Some(summary),
+                ..
+            }),
+        ) = (&eval, &end)
+        {
+            let record = EvaluationRecord {
+                episode: settings.episodes,
+                rules: settings.rules.name().to_string(),
+                summary: *summary,
+            };
+            let stored = self.store_event(&id, RunEvent::Evaluation(record)).await;
+            self.log_errors("storing an evaluation summary", stored);
+        }
+        if let Some((status, error)) = status {
+            match self
+                .store
+                .release(&id, &self.owner, status, error.as_deref())
+                .await
+            {
+                Ok(true) => self.publish_status(&id, status),
+                Ok(false) => tracing::warn!(job = %id, "lease lost before the job settled"),
+                Err(e) => tracing::error!(job = %id, error = %e, "settling a job failed"),
+            }
+            tracing::info!(job = %id, status = status.as_str(), "job stopped");
+        }
+        self.forget(&id);
+    }
+
+    fn stop_local(&self, id: &str, reason: StopReason) {
+        if let Ok(running) = self.running.lock()
+            && let Some(job) = running.get(id)
+        {
+            job.stop(reason);
+        }
+    }
+
+    async fn store_event(&self, id: &str, event: RunEvent) -> Result<(), StoreError> {
+        let live = match event {
+            RunEvent::Episode(record) => {
+                self.store.upsert_episode(id, &record).await?;
+                JobEvent::Episode {
+                    job_id: id.to_string(),
+                    record,
+                }
+            }
+            RunEvent::Checkpoint(record) => {
+                let row = self.store.record_checkpoint(id, &record).await?;
+                JobEvent::Checkpoint {
+                    job_id: id.to_string(),
+                    checkpoint_id: row.id,
+                    record,
+                }
+            }
+            RunEvent::Evaluation(record) => {
+                self.store.upsert_evaluation(id, &record).await?;
+                JobEvent::Evaluation {
+                    job_id: id.to_string(),
+                    record,
+                }
+            }
+        };
+        let _ = self.events.send(live);
+        Ok(())
+    }
+}
+
+/// The state a finished run leaves its job in; `None` when the row is no longer ours.
+fn settle(
+    end: &Result<RunEnd, String>,
+    reason: Option<&StopReason>,
+) -> Option<(JobStatus, Option<String>)> {
+    match (end, reason) {
+        (_, Some(StopReason::LostLease)) => None,
+        (_, Some(StopReason::Store(message))) => Some((JobStatus::Failed, Some(message.clone()))),
+        (Err(message), _) => Some((JobStatus::Failed, Some(message.clone()))),
+        (
+            Ok(RunEnd {
+                cancelled: false, ..
+            }),
+            _,
+        ) => Some((JobStatus::Succeeded, None)),
+        (Ok(_), Some(StopReason::Shutdown)) => Some((JobStatus::Queued, None)),
+        (Ok(_), _) => Some((JobStatus::Cancelled, None)),
+    }
+}
+
+/// The job thread's body: run the plan, forwarding events, and report how it ended. A panic
+/// in the run is caught so it fails the job instead of the worker.
+fn execute(
+    runner: &dyn JobRunner,
+    plan: Plan,
+    cancel: &CancelToken,
+    tx: mpsc::UnboundedSender<WorkerMsg>,
+) {
+    let events = tx.clone();
+    let mut observer = move |event: &RunEvent| report(&events, event);
+    let result = catch_unwind(AssertUnwindSafe(|| match &plan {
+        Plan::Train(request) => runner
+            .train(request, &mut observer, cancel)
+            .map(|o| RunEnd {
+                cancelled: o.cancelled,
+                eval_summary: None,
+            }),
+        Plan::Eval(request, _) => runner
+            .evaluate(request, &mut observer, cancel)
+            .map(|o| RunEnd {
+                cancelled: o.cancelled,
+                eval_summary: o.summary,
+            }),
+    }));
+    let end = match result {
+        Ok(Ok(end)) => Ok(end),
+        Ok(Err(e)) => Err(format!("{e:#}")),
+        Err(panic) => Err(format!("the run panicked: {}", panic_message(&panic))),
+    };
+    let _ = tx.send(WorkerMsg::Done(end));
+}
+
+/// Sends one event to the writer and blocks this (job) thread until it is committed, so the
+/// runner's next step, usually a checkpoint, happens strictly after the row exists.
+fn report(events: &mpsc::UnboundedSender<WorkerMsg>, event: &RunEvent) -> anyhow::Result<()> {
+    let (ack, stored) = oneshot::channel();
+    events
+        .send(WorkerMsg::Event(event.clone(), ack))
+        .map_err(|_| anyhow::anyhow!("the service stopped listening to this run"))?;
+    match stored.blocking_recv() {
+        Ok(Ok(())) => Ok(()),
+        Ok(Err(message)) => Err(anyhow::anyhow!("storing a run event failed: {message}")),
+        Err(_) => Err(anyhow::anyhow!(
+            "the service stopped before storing an event"
+        )),
+    }
+}
+
+fn panic_message(panic: &Box<dyn std::any::Any + Send>) -> String {
+    panic
+        .downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| panic.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "unknown panic".into())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ended(cancelled: bool) -> Result<RunEnd, String> {
+        Ok(RunEnd {
+            cancelled,
+            eval_summary: None,
+        })
+    }
+
+    #[test]
+    fn settled_states() {
+        assert_eq!(
+            settle(&ended(false), None),
+            Some((JobStatus::Succeeded, None))
+        );
+        assert_eq!(
+            settle(&ended(true), Some(&StopReason::Shutdown)),
+            Some((JobStatus::Queued, None))
+        );
+        assert_eq!(
+            settle(&ended(true), Some(&StopReason::User)),
+            Some((JobStatus::Cancelled, None))
+        );
+        assert_eq!(settle(&ended(true), Some(&StopReason::LostLease)), None);
+        let failed = settle(&Err("boom".into()), None);
+        assert_eq!(failed, Some((JobStatus::Failed, Some("boom".into()))));
+        // A user's cancel that arrives after the run finished leaves it succeeded.
+        assert_eq!(
+            settle(&ended(false), Some(&StopReason::User)),
+            Some((JobStatus::Succeeded, None))
+        );
+    }
+
+    fn evaluation_event() -> RunEvent {
+        RunEvent::Evaluation(EvaluationRecord {
+            episode: 1,
+            rules: "standard".into(),
+            summary: ReturnSummary::of(&[1.0]).unwrap(),
+        })
+    }
+
+    #[test]
+    fn report_returns_only_after_the_writer_acknowledges() {
+        let (tx, mut rx) = mpsc::unbounded_channel();
+        let returned = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let flag = Arc::clone(&returned);
+        let event = evaluation_event();
+        let sent = event.clone();
+        let thread = std::thread::spawn(move || {
+            let result = report(&tx, &sent);
+            flag.store(true, std::sync::atomic::Ordering::SeqCst);
+            result
+        });
+        let Some(WorkerMsg::Event(got, ack)) = rx.blocking_recv() else {
+            panic!("an event arrives")
+        };
+        assert_eq!(got, event);
+        std::thread::sleep(Duration::from_millis(50));
+        assert!(!returned.load(std::sync::atomic::Ordering::SeqCst));
+        ack.send(Err("disk full".into())).unwrap();
+        let error = thread.join().unwrap().unwrap_err();
+        assert!(error.to_string().contains("disk full"), "{error}");
+    }
+
+    #[test]
+    fn report_fails_when_the_writer_is_gone() {
+        let (tx, rx) = mpsc::unbounded_channel();
+        drop(rx);
+        let event = evaluation_event();
+        assert!(report(&tx, &event).is_err());
+    }
+
+    #[test]
+    fn the_first_stop_reason_wins() {
+        let job = RunningJob {
+            cancel: CancelToken::new(),
+            reason: Arc::new(Mutex::new(None)),
+        };
+        job.stop(StopReason::User);
+        job.stop(StopReason::Shutdown);
+        assert_eq!(job.reason(), Some(StopReason::User));
+        assert!(job.cancel.is_cancelled());
+    }
+}
