@@ -29,7 +29,7 @@ paths:
       summary: Prometheus metrics (jobs by status, episodes, env steps, HTTP requests and latencies).
       security: []
       responses:
-        "200": { description: Prometheus text format., content: { text/plain: { schema: { type: string } } } }
+        "200": { description: OpenMetrics text (Prometheus scrapes it)., content: { application/openmetrics-text: { schema: { type: string } } } }
   /v1/jobs:
     post:
       summary: Submit a training or evaluation job.

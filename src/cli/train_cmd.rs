@@ -238,9 +238,9 @@ struct EvaluationCsv {
 
 /// One row of `training_evaluations.csv`.
 #[derive(Serialize)]
-struct EvaluationRow<'a> {
+struct EvaluationCsvRow {
     episode: u64,
-    rules: &'a str,
+    rules: EpisodeRules,
     count: u64,
     mean: f64,
     std: f64,
@@ -265,9 +265,9 @@ impl EvaluationCsv {
 
     fn write(&mut self, ev: &kerb_agent::run::events::EvaluationRecord) -> anyhow::Result<()> {
         let s = &ev.summary;
-        self.writer.serialize(EvaluationRow {
+        self.writer.serialize(EvaluationCsvRow {
             episode: ev.episode,
-            rules: &ev.rules,
+            rules: ev.rules,
             count: s.count,
             mean: s.mean,
             std: s.std,

@@ -7,7 +7,7 @@
 //! fsync of the directory, so a reader never sees half a checkpoint.
 
 use super::config::AgentConfig;
-use super::ddqn::{AgentError, DdqnAgent, Progress, fresh_adam, geometry_of};
+use super::ddqn::{AgentError, AgentProgress, DdqnAgent, fresh_adam, geometry_of};
 use super::network::{PARAM_NAMES, QNetwork};
 use kerb_env::rng::{Pcg64, Pcg64State};
 use safetensors::tensor::{Dtype, TensorView};
@@ -200,7 +200,7 @@ pub fn load(path: &Path) -> Result<(DdqnAgent, BTreeMap<String, String>), AgentE
     }
     let config: AgentConfig = serde_json::from_str(get(CONFIG_KEY)?)
         .map_err(|e| invalid(format!("agent config: {e}")))?;
-    let progress = Progress {
+    let progress = AgentProgress {
         decisions: parse(get(DECISIONS_KEY)?, DECISIONS_KEY)?,
         gradient_steps: parse(get(GRADIENT_STEPS_KEY)?, GRADIENT_STEPS_KEY)?,
         epsilon: parse(get(EPSILON_KEY)?, EPSILON_KEY)?,

@@ -65,7 +65,7 @@ pub struct Decision {
 
 /// Counters and exploration state that a checkpoint carries besides the weights.
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Progress {
+pub struct AgentProgress {
     /// `learn` calls so far (one per decision).
     pub decisions: u64,
     /// Gradient steps so far.
@@ -83,7 +83,7 @@ pub struct DdqnAgent {
     adam: Adam,
     replay: ReplayBuffer,
     rng: Pcg64,
-    progress: Progress,
+    progress: AgentProgress,
     batch: Batch,
 }
 
@@ -98,7 +98,7 @@ impl DdqnAgent {
             TargetInit::Copy => online.clone(),
             TargetInit::Random => QNetwork::glorot(geometry, scale, &mut rng)?,
         };
-        let progress = Progress {
+        let progress = AgentProgress {
             decisions: 0,
             gradient_steps: 0,
             epsilon: config.exploration_initial_eps,
@@ -114,7 +114,7 @@ impl DdqnAgent {
         target: QNetwork,
         adam: Adam,
         rng: Pcg64,
-        progress: Progress,
+        progress: AgentProgress,
     ) -> Result<Self, AgentError> {
         validate(config)?;
         let geometry = *online.geometry();
@@ -159,7 +159,7 @@ impl DdqnAgent {
     }
 
     /// Counters and ε.
-    pub fn progress(&self) -> Progress {
+    pub fn progress(&self) -> AgentProgress {
         self.progress
     }
 

@@ -65,8 +65,10 @@ pub struct ReplayConfig {
     pub sampling: ReplaySampling,
 }
 
+/// One transition as the buffer keeps it: its states' planes by their ids in the frame ring, the
+/// n-step return and its discount already folded in.
 #[derive(Clone, Copy, Debug)]
-struct Transition {
+struct StoredTransition {
     state: [u64; MAX_STACK],
     next: [u64; MAX_STACK],
     action: u8,
@@ -105,7 +107,7 @@ pub struct ReplayBuffer {
     frame_capacity: usize,
     frames: Vec<u8>,
     next_frame: u64,
-    transitions: VecDeque<Transition>,
+    transitions: VecDeque<StoredTransition>,
     previous_next: Option<[u64; MAX_STACK]>,
     pending: VecDeque<Pending>,
     pending_next: [u64; MAX_STACK],
@@ -235,7 +237,7 @@ impl ReplayBuffer {
             discount *= gamma;
         }
         self.pending.pop_front();
-        self.transitions.push_back(Transition {
+        self.transitions.push_back(StoredTransition {
             state: first.state,
             next: self.pending_next,
             action: first.action,
@@ -338,7 +340,7 @@ impl ReplayBuffer {
     }
 }
 
-fn oldest(t: &Transition, planes: usize) -> u64 {
+fn oldest(t: &StoredTransition, planes: usize) -> u64 {
     t.state[..planes]
         .iter()
         .chain(&t.next[..planes])

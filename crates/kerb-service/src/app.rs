@@ -4,7 +4,7 @@
 
 use super::config::ServiceConfig;
 use super::http::{AppState, router};
-use super::metrics::HttpMetrics;
+use super::metrics::ServiceMetrics;
 use super::scheduler::{CoreRunner, JobRunner, Scheduler, SchedulerConfig};
 use super::store::Store;
 use anyhow::Context;
@@ -66,7 +66,7 @@ impl Application {
                 .as_deref()
                 .filter(|t| !t.is_empty())
                 .map(Arc::from),
-            metrics: Arc::new(HttpMetrics::default()),
+            metrics: Arc::new(ServiceMetrics::default()),
             shutdown: CancellationToken::new(),
             request_timeout: Duration::from_secs(config.request_timeout_secs.max(1)),
         };

@@ -56,29 +56,9 @@ pub enum JobStatus {
     Cancelled,
 }
 
-impl JobKind {
-    /// The stored and serialised name.
-    pub fn as_str(self) -> &'static str {
-        self.into()
-    }
-
-    /// Parses a stored or queried name.
-    pub fn parse(name: &str) -> Option<Self> {
-        name.parse().ok()
-    }
-}
+kerb_agent::try_from_name!(JobKind, JobStatus);
 
 impl JobStatus {
-    /// The stored and serialised name.
-    pub fn as_str(self) -> &'static str {
-        self.into()
-    }
-
-    /// Parses a stored or queried name.
-    pub fn parse(name: &str) -> Option<Self> {
-        name.parse().ok()
-    }
-
     /// Whether the job will not run again by itself.
     pub fn is_finished(self) -> bool {
         matches!(
@@ -120,7 +100,7 @@ pub struct CheckpointRef {
 
 /// An evaluation job's settings, as stored.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct EvalSettings {
+pub struct EvalJobSettings {
     /// Episodes to run.
     pub episodes: u64,
     /// Track seed of episode 0.
@@ -144,7 +124,7 @@ pub enum JobSettings {
     /// Training with these hyperparameters.
     Train(Box<Hyperparameters>),
     /// Evaluation with these settings.
-    Eval(EvalSettings),
+    Eval(EvalJobSettings),
 }
 
 impl JobSettings {
@@ -280,10 +260,7 @@ impl NewJob {
             JobKind::Eval => &TRAIN_ONLY[..],
         };
         if let Some(k) = not_for.iter().find(|k| map.contains_key(**k)) {
-            return Err(invalid(
-                k,
-                format!("not allowed for {} jobs", kind.as_str()),
-            ));
+            return Err(invalid(k, format!("not allowed for {kind} jobs")));
         }
         let priority: i64 = field(map, "priority")?.unwrap_or(0);
         if !PRIORITY_RANGE.contains(&priority) {
@@ -377,7 +354,7 @@ fn parse_eval(
     }
     let checkpoint: CheckpointRef =
         field(map, "checkpoint")?.ok_or_else(|| invalid("checkpoint", "required for eval jobs"))?;
-    let settings = EvalSettings {
+    let settings = EvalJobSettings {
         episodes,
         seed: field(map, "seed")?.unwrap_or(DEFAULT_EVAL_SEED),
         rules,

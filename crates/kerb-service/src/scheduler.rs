@@ -10,7 +10,7 @@
 //! the `jobs` row, so a job whose worker died is found by its expired lease and resumed from
 //! its latest checkpoint.
 
-use super::jobs::{EvalSettings, JobSettings, JobStatus};
+use super::jobs::{EvalJobSettings, JobSettings, JobStatus};
 use super::store::{JobRow, Store, StoreError};
 use kerb_agent::run::events::EvaluationRecord;
 use kerb_agent::run::{
@@ -196,7 +196,7 @@ struct RunEnd {
 /// What a claimed job will run.
 enum Plan {
     Train(TrainRequest),
-    Eval(EvalRequest, EvalSettings),
+    Eval(EvalRequest, EvalJobSettings),
 }
 
 /// The directory holding a job's files.
@@ -375,10 +375,9 @@ impl Scheduler {
     }
 
     fn plan(&self, row: &JobRow) -> Result<Plan, String> {
-        let kind = row.kind().map_err(|e| e.to_string())?;
         let settings: Value = serde_json::from_str(&row.settings).map_err(|e| e.to_string())?;
         let dir = job_dir(&self.config.data_dir, &row.id);
-        match JobSettings::from_json(kind, settings).map_err(|e| e.to_string())? {
+        match JobSettings::from_json(row.kind, settings).map_err(|e| e.to_string())? {
             JobSettings::Train(hyperparameters) => Ok(Plan::Train(TrainRequest {
                 hyperparameters: *hyperparameters,
                 seed: row.seed as u64,
@@ -464,7 +463,7 @@ impl Scheduler {
         self: Arc<Self>,
         id: String,
         mut rx: mpsc::UnboundedReceiver<WorkerMsg>,
-        eval: Option<EvalSettings>,
+        eval: Option<EvalJobSettings>,
     ) {
         let mut end = Err("the job thread ended without reporting".to_string());
         while let Some(msg) = rx.recv().await {
@@ -500,7 +499,7 @@ impl Scheduler {
         {
             let record = EvaluationRecord {
                 episode: settings.episodes,
-                rules: settings.rules.name().to_string(),
+                rules: settings.rules,
                 summary: *summary,
             };
             let stored = self.store_event(&id, RunEvent::Evaluation(record)).await;
@@ -516,7 +515,7 @@ impl Scheduler {
                 Ok(false) => tracing::warn!(job = %id, "lease lost before the job settled"),
                 Err(e) => tracing::error!(job = %id, error = %e, "settling a job failed"),
             }
-            tracing::info!(job = %id, status = status.as_str(), "job stopped");
+            tracing::info!(job = %id, %status, "job stopped");
         }
         self.forget(&id);
     }
@@ -673,7 +672,7 @@ mod tests {
     fn evaluation_event() -> RunEvent {
         RunEvent::Evaluation(EvaluationRecord {
             episode: 1,
-            rules: "standard".into(),
+            rules: kerb_agent::run::EpisodeRules::Standard,
             summary: ReturnSummary::of(&[1.0]).unwrap(),
         })
     }

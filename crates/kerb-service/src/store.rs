@@ -5,7 +5,9 @@
 use super::jobs::{CheckpointSlot, CheckpointWhich, JobKind, JobStatus, NewJob};
 use chrono::{DateTime, Duration as ChronoDuration, SecondsFormat, Utc};
 use kerb_agent::run::events::EvaluationRecord;
-use kerb_agent::run::{CheckpointKind, CheckpointRecord, EpisodeRecord, ReturnSummary};
+use kerb_agent::run::{
+    CheckpointKind, CheckpointRecord, EpisodeRecord, EpisodeRules, ReturnSummary,
+};
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
 use sqlx::{FromRow, SqlitePool};
 use std::path::Path;
@@ -49,10 +51,12 @@ fn later(by: Duration) -> String {
 pub struct JobRow {
     /// Id (UUID).
     pub id: String,
-    /// `train` or `eval`.
-    pub kind: String,
-    /// One of [`JobStatus`]'s names.
-    pub status: String,
+    /// What the job does.
+    #[sqlx(try_from = "String")]
+    pub kind: JobKind,
+    /// Where it is in its life.
+    #[sqlx(try_from = "String")]
+    pub status: JobStatus,
     /// Higher runs first.
     pub priority: i64,
     /// The submitted body (JSON).
@@ -97,20 +101,6 @@ pub struct JobRow {
     pub updated_at: String,
 }
 
-impl JobRow {
-    /// The parsed status.
-    pub fn status(&self) -> Result<JobStatus, StoreError> {
-        JobStatus::parse(&self.status)
-            .ok_or_else(|| StoreError::Corrupt(format!("job {} status {}", self.id, self.status)))
-    }
-
-    /// The parsed kind.
-    pub fn kind(&self) -> Result<JobKind, StoreError> {
-        JobKind::parse(&self.kind)
-            .ok_or_else(|| StoreError::Corrupt(format!("job {} kind {}", self.id, self.kind)))
-    }
-}
-
 /// One row of `checkpoints`.
 #[derive(Clone, Debug, FromRow, PartialEq)]
 pub struct CheckpointRow {
@@ -118,8 +108,9 @@ pub struct CheckpointRow {
     pub id: String,
     /// Owning job.
     pub job_id: String,
-    /// `latest`, `periodic` or `best`.
-    pub kind: String,
+    /// Which slot the file fills.
+    #[sqlx(try_from = "String")]
+    pub kind: CheckpointKind,
     /// Episodes completed when written.
     pub episode: i64,
     /// Env frames when written.
@@ -140,7 +131,8 @@ pub struct EvaluationRow {
     /// Training episodes completed when it ran.
     pub episode: i64,
     /// Rules.
-    pub rules: String,
+    #[sqlx(try_from = "String")]
+    pub rules: EpisodeRules,
     /// Episodes evaluated.
     pub count: i64,
     /// Max return.
@@ -234,7 +226,7 @@ pub enum Inserted {
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Totals {
     /// Jobs per status name.
-    pub jobs_by_status: Vec<(String, i64)>,
+    pub jobs_by_status: Vec<(JobStatus, i64)>,
     /// Stored episodes.
     pub episodes: i64,
     /// Env frames over all jobs.
@@ -314,7 +306,7 @@ impl Store {
                      (SELECT COALESCE(MAX(seq), 0) + 1 FROM jobs))",
         )
         .bind(id)
-        .bind(job.kind.as_str())
+        .bind(<&str>::from(job.kind))
         .bind(job.priority)
         .bind(job.request.to_string())
         .bind(job.settings.to_json().to_string())
@@ -372,8 +364,8 @@ impl Store {
     /// `Ok(None)` when the cursor names no job.
     pub async fn list_jobs(
         &self,
-        status: Option<&str>,
-        kind: Option<&str>,
+        status: Option<JobStatus>,
+        kind: Option<JobKind>,
         limit: i64,
         cursor: Option<&str>,
     ) -> Result<Option<Vec<JobRow>>, StoreError> {
@@ -391,10 +383,10 @@ impl Store {
              ORDER BY seq DESC LIMIT ?"
         ));
         let rows = sqlx::query_as(q)
-            .bind(status)
-            .bind(status)
-            .bind(kind)
-            .bind(kind)
+            .bind(status.map(<&str>::from))
+            .bind(status.map(<&str>::from))
+            .bind(kind.map(<&str>::from))
+            .bind(kind.map(<&str>::from))
             .bind(anchor)
             .bind(anchor)
             .bind(limit)
@@ -507,7 +499,7 @@ impl Store {
                finished_at = ?, updated_at = ? \
              WHERE id = ? AND lease_owner = ? AND status = 'running'",
         )
-        .bind(status.as_str())
+        .bind(<&str>::from(status))
         .bind(error)
         .bind(finished_at)
         .bind(&now)
@@ -689,7 +681,7 @@ impl Store {
         )
         .bind(job_id)
         .bind(e.episode as i64)
-        .bind(&e.rules)
+        .bind(<&str>::from(e.rules))
         .bind(s.count as i64)
         .bind(s.max)
         .bind(s.min)
@@ -794,10 +786,19 @@ impl Store {
 
     /// Counts for `/metrics`.
     pub async fn totals(&self) -> Result<Totals, StoreError> {
-        let jobs_by_status =
+        let counts: Vec<(String, i64)> =
             sqlx::query_as("SELECT status, COUNT(*) FROM jobs GROUP BY status ORDER BY status")
                 .fetch_all(&self.pool)
                 .await?;
+        let jobs_by_status = counts
+            .into_iter()
+            .map(|(status, n)| {
+                let parsed = JobStatus::try_from(status.clone());
+                parsed
+                    .map(|s| (s, n))
+                    .map_err(|_| StoreError::Corrupt(format!("a job's status is `{status}`")))
+            })
+            .collect::<Result<_, _>>()?;
         let (episodes, env_steps): (i64, Option<i64>) =
             sqlx::query_as("SELECT (SELECT COUNT(*) FROM episodes), SUM(global_step) FROM jobs")
                 .fetch_one(&self.pool)
@@ -941,9 +942,12 @@ mod tests {
         let (_dir, store) = store().await;
         store.insert_job("a", &train_job(0)).await.unwrap();
         let row = store.request_cancel("a").await.unwrap().unwrap();
-        assert_eq!(row.status, "cancelled");
+        assert_eq!(row.status, JobStatus::Cancelled);
         assert!(store.request_cancel("a").await.unwrap().is_none());
-        assert_eq!(store.resume("a").await.unwrap().unwrap().status, "queued");
+        assert_eq!(
+            store.resume("a").await.unwrap().unwrap().status,
+            JobStatus::Queued
+        );
         assert!(!store.delete_finished("a").await.unwrap());
         store.request_cancel("a").await.unwrap();
         assert!(store.delete_finished("a").await.unwrap());

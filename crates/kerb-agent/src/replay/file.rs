@@ -8,7 +8,7 @@
 //! state. Every count and id is checked against the layout before anything is indexed, so a
 //! damaged file is an error, never a panic or a buffer that reads the wrong frames.
 
-use super::{MAX_STACK, Pending, ReplayBuffer, Transition};
+use super::{MAX_STACK, Pending, ReplayBuffer, StoredTransition};
 use crate::config::ReplaySampling;
 use std::collections::VecDeque;
 use thiserror::Error;
@@ -255,7 +255,7 @@ impl ReplayBuffer {
         let n = r.count(16 * k + 9, self.config.capacity)?;
         self.transitions = VecDeque::with_capacity(n);
         for _ in 0..n {
-            let t = Transition {
+            let t = StoredTransition {
                 state: self.live_ids(r.ids(k)?)?,
                 next: self.live_ids(r.ids(k)?)?,
                 action: checked_action(r.u8()?, action_count)?,

@@ -1,6 +1,7 @@
 //! What a training or evaluation run reports while it works. The CLI prints and writes CSV from
 //! these; the service stores them. Field names are stable: they become CSV columns and JSON keys.
 
+use super::rules::EpisodeRules;
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 
@@ -81,7 +82,7 @@ pub struct EvaluationRecord {
     /// Episodes of training completed when it ran.
     pub episode: u64,
     /// Rules it ran under.
-    pub rules: String,
+    pub rules: EpisodeRules,
     /// Statistics of its returns.
     pub summary: super::summary::ReturnSummary,
 }

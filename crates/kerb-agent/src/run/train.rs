@@ -73,7 +73,7 @@ pub fn latest_checkpoint(out_dir: &Path) -> PathBuf {
 const REPLAY_FILE: &str = "replay.bin";
 
 /// Where training stands: what a checkpoint restores.
-struct Progress {
+struct RunProgress {
     next_episode: u64,
     global_step: u64,
     best_eval: Option<f64>,
@@ -144,7 +144,7 @@ pub fn train(
 fn save_for_resume(
     agent: &DdqnAgent,
     request: &TrainRequest,
-    progress: &Progress,
+    progress: &RunProgress,
     observer: &mut dyn RunObserver,
     eval_mean_return: Option<f64>,
 ) -> anyhow::Result<()> {
@@ -173,7 +173,7 @@ fn complete(summary: Option<ReturnSummary>, episodes: u64) -> Option<ReturnSumma
 fn after_episode(
     agent: &DdqnAgent,
     request: &TrainRequest,
-    progress: &mut Progress,
+    progress: &mut RunProgress,
     observer: &mut dyn RunObserver,
     cancel: &CancelToken,
 ) -> anyhow::Result<()> {
@@ -186,7 +186,7 @@ fn after_episode(
         if let Some(summary) = complete(summary, run.eval_episodes) {
             observer.on_event(&RunEvent::Evaluation(EvaluationRecord {
                 episode: done,
-                rules: run.eval_rules.name().to_string(),
+                rules: run.eval_rules,
                 summary,
             }))?;
             measured = Some(summary.mean);
@@ -230,7 +230,7 @@ fn after_episode(
     )
 }
 
-fn stopped(progress: &Progress, cancelled: bool) -> TrainOutcome {
+fn stopped(progress: &RunProgress, cancelled: bool) -> TrainOutcome {
     TrainOutcome {
         episodes_done: progress.next_episode,
         global_step: progress.global_step,
@@ -248,7 +248,7 @@ pub fn env_options(h: &Hyperparameters) -> EnvOptions {
 }
 
 /// A fresh agent, or the one in `out_dir`'s latest checkpoint when resuming.
-fn start_or_resume(request: &TrainRequest) -> anyhow::Result<(DdqnAgent, Progress)> {
+fn start_or_resume(request: &TrainRequest) -> anyhow::Result<(DdqnAgent, RunProgress)> {
     let latest = latest_checkpoint(&request.out_dir);
     if request.resume && latest.exists() {
         let (mut agent, metadata) = DdqnAgent::load(&latest)
@@ -259,7 +259,7 @@ fn start_or_resume(request: &TrainRequest) -> anyhow::Result<(DdqnAgent, Progres
                 .load_replay(&replay)
                 .with_context(|| format!("Failed to load {}", replay.display()))?;
         }
-        let progress = Progress {
+        let progress = RunProgress {
             next_episode: parse_meta(&metadata, meta::EPISODE)?,
             global_step: parse_meta(&metadata, meta::GLOBAL_STEP)?,
             best_eval: metadata.get(meta::BEST_EVAL).and_then(|v| v.parse().ok()),
@@ -275,7 +275,7 @@ fn start_or_resume(request: &TrainRequest) -> anyhow::Result<(DdqnAgent, Progres
         .context("Failed to build the agent")?;
     Ok((
         agent,
-        Progress {
+        RunProgress {
             next_episode: 0,
             global_step: 0,
             best_eval: None,
@@ -296,7 +296,7 @@ fn parse_meta(metadata: &BTreeMap<String, String>, key: &str) -> anyhow::Result<
 fn save(
     agent: &DdqnAgent,
     request: &TrainRequest,
-    progress: &Progress,
+    progress: &RunProgress,
     kind: CheckpointKind,
     observer: &mut dyn RunObserver,
     eval_mean_return: Option<f64>,

@@ -39,29 +39,28 @@ impl<'de> Deserializer<'de> for FieldProbe<'_> {
     }
 }
 
-/// One CSV cell: empty for null, JSON text for nested values, quoted when needed.
-pub fn cell(value: &Value) -> String {
-    let text = match value {
+/// The text of one CSV cell holding a JSON value: empty for null, a string as it is, JSON
+/// text for the rest. `csv::Writer` adds the quoting.
+pub fn cell_text(value: &Value) -> String {
+    match value {
         Value::Null => String::new(),
         Value::String(s) => s.clone(),
-        Value::Bool(_) | Value::Number(_) => value.to_string(),
-        Value::Array(_) | Value::Object(_) => value.to_string(),
-    };
-    if text.contains([',', '"', '\n', '\r']) {
-        format!("\"{}\"", text.replace('"', "\"\""))
-    } else {
-        text
+        Value::Bool(_) | Value::Number(_) | Value::Array(_) | Value::Object(_) => value.to_string(),
     }
 }
 
-/// Appends one row.
-pub fn push_row<'a>(out: &mut String, cells: impl IntoIterator<Item = &'a str>) {
-    let row: Vec<String> = cells
-        .into_iter()
-        .map(|c| cell(&Value::String(c.to_string())))
-        .collect();
-    out.push_str(&row.join(","));
-    out.push('\n');
+/// CSV of JSON values: `header`, then one record per row, each value written as
+/// [`cell_text`] and quoted by `csv::Writer` where it needs to be.
+pub fn value_table<'a>(
+    header: impl IntoIterator<Item = &'a str>,
+    rows: impl IntoIterator<Item = Vec<&'a Value>>,
+) -> Result<Vec<u8>, ::csv::Error> {
+    let mut writer = ::csv::Writer::from_writer(Vec::new());
+    writer.write_record(header)?;
+    for row in rows {
+        writer.write_record(row.into_iter().map(cell_text))?;
+    }
+    writer.into_inner().map_err(|e| e.into_error().into())
 }
 
 /// CSV of records whose type has a plain struct layout: a header of its field names, then
@@ -104,25 +103,31 @@ mod tests {
 
     #[test]
     fn cells_are_quoted_when_needed() {
-        assert_eq!(cell(&Value::Null), "");
-        assert_eq!(cell(&Value::from("a,b")), "\"a,b\"");
-        assert_eq!(cell(&Value::from("say \"hi\"")), "\"say \"\"hi\"\"\"");
-        assert_eq!(cell(&Value::from(1.5)), "1.5");
+        let values = [
+            Value::Null,
+            Value::from("a,b"),
+            Value::from("say \"hi\""),
+            Value::from(1.5),
+        ];
+        let text = value_table(["a", "b", "c", "d"], [values.iter().collect()]).unwrap();
+        assert_eq!(
+            String::from_utf8(text).unwrap(),
+            "a,b,c,d\n,\"a,b\",\"say \"\"hi\"\"\"\",1.5\n"
+        );
     }
 
     /// The JSON-cell rendering the typed writer replaced: a header, then each row's JSON
     /// values as cells.
     fn via_json<T: serde::Serialize + for<'de> Deserialize<'de>>(rows: &[T]) -> String {
         let fields = struct_fields::<T>();
-        let mut out = String::new();
-        push_row(&mut out, fields.iter().copied());
-        for row in rows {
-            let value = serde_json::to_value(row).unwrap();
-            let cells: Vec<String> = fields.iter().map(|f| cell(&value[*f])).collect();
-            out.push_str(&cells.join(","));
-            out.push('\n');
-        }
-        out
+        let values: Vec<Value> = rows
+            .iter()
+            .map(|row| serde_json::to_value(row).unwrap())
+            .collect();
+        let cells = values
+            .iter()
+            .map(|v| fields.iter().map(|f| &v[*f]).collect());
+        String::from_utf8(value_table(fields.iter().copied(), cells).unwrap()).unwrap()
     }
 
     #[test]

@@ -32,7 +32,7 @@ async fn events(
     // Subscribe before reading the status, so no change falls between the two.
     let live = BroadcastStream::new(state.scheduler.subscribe());
     let row = load_job(&state, &id).await?;
-    let status = row.status()?;
+    let status = row.status;
     let first = JobEvent::Status {
         job_id: id.clone(),
         status,

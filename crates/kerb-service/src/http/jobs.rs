@@ -4,7 +4,7 @@ use super::AppState;
 use super::Route;
 use super::csv;
 use super::error::{ApiError, ApiJson};
-use crate::jobs::{CheckpointRef, JobSettings, JobStatus, NewJob};
+use crate::jobs::{CheckpointRef, JobKind, JobSettings, JobStatus, NewJob};
 use crate::scheduler::{eval_checkpoint_path, job_dir};
 use crate::store::{Inserted, JobRow, RecentPace};
 use axum::Json;
@@ -13,8 +13,10 @@ use axum::extract::{Path, Query, State};
 use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
+use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 use std::collections::{BTreeSet, HashMap};
+use std::str::FromStr;
 
 /// Episodes over which steps/s and the ETA are measured.
 const PACE_WINDOW: i64 = 10;
@@ -48,10 +50,10 @@ pub async fn load_job(state: &AppState, id: &str) -> Result<JobRow, ApiError> {
 /// The JSON form of a job.
 pub async fn job_view(state: &AppState, row: &JobRow) -> Result<Value, ApiError> {
     let pace = state.store.recent_pace(&row.id, PACE_WINDOW).await?;
-    let status = row.status()?;
+    let status = row.status;
     let request: Value = serde_json::from_str(&row.request).unwrap_or(Value::Null);
     let settings: Value = serde_json::from_str(&row.settings).unwrap_or(Value::Null);
-    let (hyperparameters, evaluation) = match row.kind()? {
+    let (hyperparameters, evaluation) = match row.kind {
         crate::jobs::JobKind::Train => (settings, Value::Null),
         crate::jobs::JobKind::Eval => (Value::Null, settings),
     };
@@ -151,7 +153,7 @@ async fn stage_checkpoint(
         .store
         .job(&reference.job_id)
         .await?
-        .filter(|row| row.kind == "train")
+        .filter(|row| row.kind == JobKind::Train)
         .ok_or_else(|| {
             ApiError::not_found("training job", &reference.job_id).with_field("checkpoint.job_id")
         })?;
@@ -210,26 +212,28 @@ pub fn query_params(
     Ok(params)
 }
 
+/// The query parameter `name` parsed as one of a named enum's values, when it is given.
+fn parse_query<T: FromStr>(
+    params: &HashMap<String, String>,
+    name: &str,
+) -> Result<Option<T>, ApiError> {
+    params
+        .get(name)
+        .map(|value| {
+            value
+                .parse()
+                .map_err(|_| ApiError::bad_query(name, format!("unknown {name} `{value}`")))
+        })
+        .transpose()
+}
+
 async fn list(
     State(state): State<AppState>,
     query: Result<Query<HashMap<String, String>>, QueryRejection>,
 ) -> Result<Json<Value>, ApiError> {
     let params = query_params(query, &["status", "kind", "limit", "cursor"])?;
-    let status = params.get("status").map(String::as_str);
-    if let Some(s) = status
-        && JobStatus::parse(s).is_none()
-    {
-        return Err(ApiError::bad_query(
-            "status",
-            format!("unknown status `{s}`"),
-        ));
-    }
-    let kind = params.get("kind").map(String::as_str);
-    if let Some(k) = kind
-        && crate::jobs::JobKind::parse(k).is_none()
-    {
-        return Err(ApiError::bad_query("kind", format!("unknown kind `{k}`")));
-    }
+    let status: Option<JobStatus> = parse_query(&params, "status")?;
+    let kind: Option<JobKind> = parse_query(&params, "kind")?;
     let limit = match params.get("limit") {
         None => DEFAULT_LIMIT,
         Some(l) => l
@@ -277,7 +281,7 @@ async fn cancel(
             row.status
         )));
     };
-    match row.status()? {
+    match row.status {
         JobStatus::Running => state.scheduler.cancel_local(&id),
         status => state.scheduler.publish_status(&id, status),
     }
@@ -315,68 +319,68 @@ async fn remove(
     Ok(StatusCode::NO_CONTENT)
 }
 
-const JOB_CSV_COLUMNS: [&str; 12] = [
-    "id",
-    "kind",
-    "status",
-    "priority",
-    "seed",
-    "episodes_done",
-    "total_episodes",
-    "global_step",
-    "latest_return",
-    "best_return",
-    "created_at",
-    "finished_at",
-];
+/// The fixed columns of `/v1/jobs.csv`, in order; each train job's hyperparameters follow.
+#[derive(Serialize, Deserialize)]
+struct JobCsvRow {
+    id: String,
+    kind: JobKind,
+    status: JobStatus,
+    priority: i64,
+    seed: u64,
+    episodes_done: i64,
+    total_episodes: i64,
+    global_step: i64,
+    latest_return: Option<f64>,
+    best_return: Option<f64>,
+    created_at: String,
+    finished_at: Option<String>,
+}
+
+impl From<&JobRow> for JobCsvRow {
+    fn from(row: &JobRow) -> Self {
+        JobCsvRow {
+            id: row.id.clone(),
+            kind: row.kind,
+            status: row.status,
+            priority: row.priority,
+            seed: row.seed as u64,
+            episodes_done: row.episodes_done,
+            total_episodes: row.total_episodes,
+            global_step: row.global_step,
+            latest_return: row.latest_return,
+            best_return: row.best_return,
+            created_at: row.created_at.clone(),
+            finished_at: row.finished_at.clone(),
+        }
+    }
+}
 
 async fn jobs_csv(State(state): State<AppState>) -> Result<Response, ApiError> {
     let rows = state.store.all_jobs().await?;
     let hyperparameters: Vec<Value> = rows
         .iter()
-        .map(|r| match r.kind.as_str() {
-            "train" => serde_json::from_str(&r.settings).unwrap_or(Value::Null),
-            _ => Value::Null,
+        .map(|r| match r.kind {
+            JobKind::Train => serde_json::from_str(&r.settings).unwrap_or(Value::Null),
+            JobKind::Eval => Value::Null,
         })
         .collect();
-    let keys: BTreeSet<String> = hyperparameters
+    let keys: BTreeSet<&str> = hyperparameters
         .iter()
         .filter_map(Value::as_object)
-        .flat_map(|m| m.keys().cloned())
+        .flat_map(|m| m.keys().map(String::as_str))
         .collect();
-    let mut out = String::new();
-    csv::push_row(
-        &mut out,
-        JOB_CSV_COLUMNS
-            .iter()
-            .copied()
-            .chain(keys.iter().map(String::as_str)),
-    );
-    for (row, hp) in rows.iter().zip(&hyperparameters) {
-        let fixed = [
-            json!(row.id),
-            json!(row.kind),
-            json!(row.status),
-            json!(row.priority),
-            json!(row.seed as u64),
-            json!(row.episodes_done),
-            json!(row.total_episodes),
-            json!(row.global_step),
-            json!(row.latest_return),
-            json!(row.best_return),
-            json!(row.created_at),
-            json!(row.finished_at),
-        ];
-        let cells: Vec<String> = fixed
-            .iter()
-            .map(csv::cell)
-            .chain(
-                keys.iter()
-                    .map(|k| csv::cell(hp.get(k).unwrap_or(&Value::Null))),
-            )
-            .collect();
-        out.push_str(&cells.join(","));
-        out.push('\n');
-    }
-    Ok(([(header::CONTENT_TYPE, "text/csv; charset=utf-8")], out).into_response())
+    let fixed_columns = csv::struct_fields::<JobCsvRow>();
+    let fixed: Vec<Value> = rows
+        .iter()
+        .map(|row| serde_json::to_value(JobCsvRow::from(row)))
+        .collect::<Result<_, _>>()
+        .map_err(ApiError::internal)?;
+    let cells = fixed.iter().zip(&hyperparameters).map(|(job, hp)| {
+        let job_cells = fixed_columns.iter().map(|c| &job[*c]);
+        let hp_cells = keys.iter().map(|k| hp.get(*k).unwrap_or(&Value::Null));
+        job_cells.chain(hp_cells).collect()
+    });
+    let header = fixed_columns.iter().copied().chain(keys.iter().copied());
+    let body = csv::value_table(header, cells).map_err(ApiError::internal)?;
+    Ok(([(header::CONTENT_TYPE, "text/csv; charset=utf-8")], body).into_response())
 }

@@ -8,7 +8,7 @@ pub mod jobs;
 pub mod ops;
 pub mod results;
 
-use super::metrics::HttpMetrics;
+use super::metrics::ServiceMetrics;
 use super::scheduler::Scheduler;
 use super::store::Store;
 use axum::Router;
@@ -40,7 +40,7 @@ pub struct AppState {
     /// Bearer token required on `/v1`, if any.
     pub token: Option<Arc<str>>,
     /// Request metrics.
-    pub metrics: Arc<HttpMetrics>,
+    pub metrics: Arc<ServiceMetrics>,
     /// Cancelled when the service shuts down; ends SSE streams.
     pub shutdown: CancellationToken,
     /// Request timeout.

@@ -4,6 +4,7 @@
 use super::AppState;
 use super::Route;
 use super::error::ApiError;
+use crate::metrics;
 use axum::Json;
 use axum::extract::State;
 use axum::http::{StatusCode, header};
@@ -35,13 +36,6 @@ async fn readyz(State(state): State<AppState>) -> Result<Json<serde_json::Value>
 
 async fn metrics(State(state): State<AppState>) -> Result<Response, ApiError> {
     let totals = state.store.totals().await?;
-    let text = state.metrics.render(&totals);
-    Ok((
-        [(
-            header::CONTENT_TYPE,
-            "text/plain; version=0.0.4; charset=utf-8",
-        )],
-        text,
-    )
-        .into_response())
+    let text = state.metrics.render(&totals).map_err(ApiError::internal)?;
+    Ok(([(header::CONTENT_TYPE, metrics::CONTENT_TYPE)], text).into_response())
 }
