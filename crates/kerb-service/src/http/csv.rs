@@ -112,7 +112,7 @@ mod tests {
         let text = value_table(["a", "b", "c", "d"], [values.iter().collect()]).unwrap();
         assert_eq!(
             String::from_utf8(text).unwrap(),
-            "a,b,c,d\n,\"a,b\",\"say \"\"hi\"\"\"\",1.5\n"
+            "a,b,c,d\n,\"a,b\",\"say \"\"hi\"\"\",1.5\n"
         );
     }
 

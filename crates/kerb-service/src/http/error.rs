@@ -8,7 +8,7 @@ use axum::extract::FromRequest;
 use axum::extract::rejection::JsonRejection;
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
-use serde_json::json;
+use serde::Serialize;
 
 /// An API failure: a status, a stable code, a message, and the field at fault if any.
 #[derive(Debug)]
@@ -85,13 +85,30 @@ impl std::fmt::Display for ApiError {
     }
 }
 
+/// The JSON body of an error response: `{"error": {"code", "message", "field"?}}`.
+#[derive(Debug, Serialize)]
+pub struct ErrorBody<'a> {
+    error: ErrorDetail<'a>,
+}
+
+/// What went wrong, in [`ErrorBody`].
+#[derive(Debug, Serialize)]
+struct ErrorDetail<'a> {
+    code: &'a str,
+    message: &'a str,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    field: Option<&'a str>,
+}
+
 /// The JSON body of an error response.
-pub fn error_body(code: &str, message: &str, field: Option<&str>) -> serde_json::Value {
-    let mut error = json!({"code": code, "message": message});
-    if let Some(field) = field {
-        error["field"] = json!(field);
+pub fn error_body<'a>(code: &'a str, message: &'a str, field: Option<&'a str>) -> ErrorBody<'a> {
+    ErrorBody {
+        error: ErrorDetail {
+            code,
+            message,
+            field,
+        },
     }
-    json!({ "error": error })
 }
 
 impl IntoResponse for ApiError {
@@ -166,7 +183,8 @@ mod tests {
             (e.status, e.code, e.field.as_deref()),
             (StatusCode::UNPROCESSABLE_ENTITY, "unknown_field", Some("x"))
         );
-        let body = error_body(e.code, &e.message, e.field.as_deref());
+        let body =
+            serde_json::to_value(error_body(e.code, &e.message, e.field.as_deref())).unwrap();
         assert_eq!(body["error"]["field"], "x");
     }
 }

@@ -14,7 +14,7 @@ use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use serde::{Deserialize, Serialize};
-use serde_json::{Value, json};
+use serde_json::Value;
 use std::collections::{BTreeSet, HashMap};
 use std::str::FromStr;
 
@@ -48,56 +48,106 @@ pub async fn load_job(state: &AppState, id: &str) -> Result<JobRow, ApiError> {
 }
 
 /// The JSON form of a job.
-pub async fn job_view(state: &AppState, row: &JobRow) -> Result<Value, ApiError> {
-    let pace = state.store.recent_pace(&row.id, PACE_WINDOW).await?;
-    let status = row.status;
-    let request: Value = serde_json::from_str(&row.request).unwrap_or(Value::Null);
-    let settings: Value = serde_json::from_str(&row.settings).unwrap_or(Value::Null);
-    let (hyperparameters, evaluation) = match row.kind {
-        crate::jobs::JobKind::Train => (settings, Value::Null),
-        crate::jobs::JobKind::Eval => (Value::Null, settings),
-    };
-    Ok(json!({
-        "id": row.id,
-        "kind": row.kind,
-        "status": status,
-        "priority": row.priority,
-        "seed": row.seed as u64,
-        "submission_id": row.submission_id,
-        "request": request,
-        "hyperparameters": hyperparameters,
-        "evaluation": evaluation,
-        "progress": progress(row, status, pace),
-        "latest_return": row.latest_return,
-        "best_return": row.best_return,
-        "attempts": row.attempts,
-        "cancel_requested": row.cancel_requested != 0,
-        "lease": {
-            "owner": row.lease_owner,
-            "expires_at": row.lease_expires_at,
-            "heartbeat_at": row.heartbeat_at,
-        },
-        "error": row.error,
-        "created_at": row.created_at,
-        "updated_at": row.updated_at,
-        "queued_at": row.queued_at,
-        "started_at": row.started_at,
-        "finished_at": row.finished_at,
-    }))
+#[derive(Debug, Serialize)]
+pub struct JobView {
+    id: String,
+    kind: JobKind,
+    status: JobStatus,
+    priority: i64,
+    seed: u64,
+    submission_id: Option<String>,
+    /// The submitted body, as sent.
+    request: Value,
+    /// A train job's resolved hyperparameters (null for eval jobs).
+    hyperparameters: Value,
+    /// An eval job's resolved settings (null for train jobs).
+    evaluation: Value,
+    progress: ProgressView,
+    latest_return: Option<f64>,
+    best_return: Option<f64>,
+    attempts: i64,
+    cancel_requested: bool,
+    lease: LeaseView,
+    error: Option<String>,
+    created_at: String,
+    updated_at: String,
+    queued_at: String,
+    started_at: Option<String>,
+    finished_at: Option<String>,
 }
 
-fn progress(row: &JobRow, status: JobStatus, pace: RecentPace) -> Value {
-    let sps = (pace.seconds > 0.0).then(|| pace.steps / pace.seconds);
-    let remaining = (row.total_episodes - row.episodes_done).max(0) as f64;
-    let eta = (status == JobStatus::Running && pace.episodes > 0.0)
-        .then(|| remaining * pace.seconds / pace.episodes);
-    json!({
-        "episodes_done": row.episodes_done,
-        "episodes_total": row.total_episodes,
-        "steps": row.global_step,
-        "steps_per_second": sps,
-        "eta_seconds": eta,
+/// How far a job has come, and its recent pace.
+#[derive(Debug, Serialize)]
+struct ProgressView {
+    episodes_done: i64,
+    episodes_total: i64,
+    steps: i64,
+    steps_per_second: Option<f64>,
+    eta_seconds: Option<f64>,
+}
+
+/// Who holds a job's lease.
+#[derive(Debug, Serialize)]
+struct LeaseView {
+    owner: Option<String>,
+    expires_at: Option<String>,
+    heartbeat_at: Option<String>,
+}
+
+/// One page of `GET /v1/jobs`.
+#[derive(Debug, Serialize)]
+struct JobPage {
+    jobs: Vec<JobView>,
+    next_cursor: Option<String>,
+}
+
+/// The JSON form of a job, with its pace over the last [`PACE_WINDOW`] episodes.
+pub async fn job_view(state: &AppState, row: &JobRow) -> Result<JobView, ApiError> {
+    let pace = state.store.recent_pace(&row.id, PACE_WINDOW).await?;
+    let stored = |text: &str| serde_json::from_str(text).unwrap_or(Value::Null);
+    let (hyperparameters, evaluation) = match row.kind {
+        JobKind::Train => (stored(&row.settings), Value::Null),
+        JobKind::Eval => (Value::Null, stored(&row.settings)),
+    };
+    Ok(JobView {
+        id: row.id.clone(),
+        kind: row.kind,
+        status: row.status,
+        priority: row.priority,
+        seed: row.seed as u64,
+        submission_id: row.submission_id.clone(),
+        request: stored(&row.request),
+        hyperparameters,
+        evaluation,
+        progress: progress(row, pace),
+        latest_return: row.latest_return,
+        best_return: row.best_return,
+        attempts: row.attempts,
+        cancel_requested: row.cancel_requested != 0,
+        lease: LeaseView {
+            owner: row.lease_owner.clone(),
+            expires_at: row.lease_expires_at.clone(),
+            heartbeat_at: row.heartbeat_at.clone(),
+        },
+        error: row.error.clone(),
+        created_at: row.created_at.clone(),
+        updated_at: row.updated_at.clone(),
+        queued_at: row.queued_at.clone(),
+        started_at: row.started_at.clone(),
+        finished_at: row.finished_at.clone(),
     })
+}
+
+fn progress(row: &JobRow, pace: RecentPace) -> ProgressView {
+    let remaining = (row.total_episodes - row.episodes_done).max(0) as f64;
+    ProgressView {
+        episodes_done: row.episodes_done,
+        episodes_total: row.total_episodes,
+        steps: row.global_step,
+        steps_per_second: (pace.seconds > 0.0).then(|| pace.steps / pace.seconds),
+        eta_seconds: (row.status == JobStatus::Running && pace.episodes > 0.0)
+            .then(|| remaining * pace.seconds / pace.episodes),
+    }
 }
 
 async fn submit(
@@ -230,7 +280,7 @@ fn parse_query<T: FromStr>(
 async fn list(
     State(state): State<AppState>,
     query: Result<Query<HashMap<String, String>>, QueryRejection>,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<JobPage>, ApiError> {
     let params = query_params(query, &["status", "kind", "limit", "cursor"])?;
     let status: Option<JobStatus> = parse_query(&params, "status")?;
     let kind: Option<JobKind> = parse_query(&params, "kind")?;
@@ -259,13 +309,13 @@ async fn list(
     let next_cursor = has_more
         .then(|| page.last().map(|r| r.id.clone()))
         .flatten();
-    Ok(Json(json!({ "jobs": jobs, "next_cursor": next_cursor })))
+    Ok(Json(JobPage { jobs, next_cursor }))
 }
 
 async fn show(
     State(state): State<AppState>,
     Path(id): Path<String>,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<JobView>, ApiError> {
     let row = load_job(&state, &id).await?;
     Ok(Json(job_view(&state, &row).await?))
 }
@@ -273,7 +323,7 @@ async fn show(
 async fn cancel(
     State(state): State<AppState>,
     Path(id): Path<String>,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<JobView>, ApiError> {
     let Some(row) = state.store.request_cancel(&id).await? else {
         let row = load_job(&state, &id).await?;
         return Err(ApiError::invalid_state(format!(
@@ -291,7 +341,7 @@ async fn cancel(
 async fn resume(
     State(state): State<AppState>,
     Path(id): Path<String>,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<JobView>, ApiError> {
     let Some(row) = state.store.resume(&id).await? else {
         let row = load_job(&state, &id).await?;
         return Err(ApiError::invalid_state(format!(

@@ -10,7 +10,7 @@ use axum::extract::State;
 use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
-use serde_json::json;
+use serde::Serialize;
 
 /// The ops routes.
 pub fn routes() -> Vec<Route> {
@@ -21,14 +21,20 @@ pub fn routes() -> Vec<Route> {
     ]
 }
 
-async fn healthz() -> Json<serde_json::Value> {
-    Json(json!({"status": "ok"}))
+/// The body of a probe that passed.
+#[derive(Debug, Serialize)]
+struct ProbeStatus {
+    status: &'static str,
 }
 
-async fn readyz(State(state): State<AppState>) -> Result<Json<serde_json::Value>, ApiError> {
+async fn healthz() -> Json<ProbeStatus> {
+    Json(ProbeStatus { status: "ok" })
+}
+
+async fn readyz(State(state): State<AppState>) -> Result<Json<ProbeStatus>, ApiError> {
     let not_ready = |why: String| ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "not_ready", why);
     match state.store.ready().await {
-        Ok(true) => Ok(Json(json!({"status": "ready"}))),
+        Ok(true) => Ok(Json(ProbeStatus { status: "ready" })),
         Ok(false) => Err(not_ready("migrations are not all applied".into())),
         Err(e) => Err(not_ready(format!("database unreachable: {e}"))),
     }

@@ -15,8 +15,8 @@ use axum::extract::{Path, Query, State};
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
-use kerb_agent::run::ReturnSummary;
-use serde_json::{Value, json};
+use kerb_agent::run::{CheckpointKind, EpisodeRecord, ReturnSummary};
+use serde::Serialize;
 use std::collections::HashMap;
 
 /// The result routes.
@@ -84,7 +84,7 @@ async fn episodes(
     load_job(&state, &id).await?;
     let rows = state.store.episodes(&id).await?;
     Ok(match format {
-        Format::Json => Json(json!({ "episodes": rows })).into_response(),
+        Format::Json => Json(EpisodePage { episodes: rows }).into_response(),
         Format::Csv => csv_response(&rows)?,
     })
 }
@@ -112,28 +112,56 @@ async fn summary(
     })
 }
 
-fn checkpoint_view(row: &CheckpointRow) -> Value {
-    json!({
-        "id": row.id,
-        "job_id": row.job_id,
-        "kind": row.kind,
-        "episode": row.episode,
-        "global_step": row.global_step,
-        "size_bytes": row.size_bytes,
-        "eval_mean_return": row.eval_mean_return,
-        "created_at": row.created_at,
-        "download": format!("/v1/checkpoints/{}", row.id),
-    })
+/// `GET /v1/jobs/{id}/episodes` as JSON.
+#[derive(Debug, Serialize)]
+struct EpisodePage {
+    episodes: Vec<EpisodeRecord>,
+}
+
+/// The JSON form of a checkpoint, with where to download it.
+#[derive(Debug, Serialize)]
+struct CheckpointView {
+    id: String,
+    job_id: String,
+    kind: CheckpointKind,
+    episode: i64,
+    global_step: i64,
+    size_bytes: i64,
+    eval_mean_return: Option<f64>,
+    created_at: String,
+    download: String,
+}
+
+/// `GET /v1/jobs/{id}/checkpoints`.
+#[derive(Debug, Serialize)]
+struct CheckpointList {
+    checkpoints: Vec<CheckpointView>,
+}
+
+impl From<&CheckpointRow> for CheckpointView {
+    fn from(row: &CheckpointRow) -> Self {
+        CheckpointView {
+            id: row.id.clone(),
+            job_id: row.job_id.clone(),
+            kind: row.kind,
+            episode: row.episode,
+            global_step: row.global_step,
+            size_bytes: row.size_bytes,
+            eval_mean_return: row.eval_mean_return,
+            created_at: row.created_at.clone(),
+            download: format!("/v1/checkpoints/{}", row.id),
+        }
+    }
 }
 
 async fn checkpoints(
     State(state): State<AppState>,
     Path(id): Path<String>,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<CheckpointList>, ApiError> {
     load_job(&state, &id).await?;
     let rows = state.store.checkpoints(&id).await?;
-    let views: Vec<Value> = rows.iter().map(checkpoint_view).collect();
-    Ok(Json(json!({ "checkpoints": views })))
+    let checkpoints = rows.iter().map(CheckpointView::from).collect();
+    Ok(Json(CheckpointList { checkpoints }))
 }
 
 async fn download(
