@@ -152,6 +152,13 @@ paths:
       responses:
         "200": { description: PNG image., content: { image/png: { schema: { type: string, contentEncoding: binary } } } }
         "404": { $ref: "#/components/responses/Error" }
+  /v1/jobs/{id}/curve.svg:
+    parameters: [{ $ref: "#/components/parameters/JobId" }]
+    get:
+      summary: The same learning curve as an SVG document.
+      responses:
+        "200": { description: SVG image., content: { image/svg+xml: { schema: { type: string } } } }
+        "404": { $ref: "#/components/responses/Error" }
   /v1/jobs/{id}/replay.gif:
     parameters: [{ $ref: "#/components/parameters/JobId" }]
     get:

@@ -33,7 +33,7 @@ pub enum Command {
     Train(TrainArgs),
     /// Evaluate a checkpoint.
     Eval(EvalArgs),
-    /// Draw a run's learning curve (PNG) from its `episodes.csv`.
+    /// Draw a run's learning curve (PNG, or SVG for an `.svg` path) from its `episodes.csv`.
     Plot(PlotArgs),
 }
 
@@ -163,7 +163,7 @@ pub struct PlotArgs {
     /// Run directory written by `kerb train` (its `episodes.csv` is read).
     #[arg(long)]
     pub run: PathBuf,
-    /// Where to write the PNG.
+    /// Where to write the picture: SVG when the name ends in `.svg`, PNG otherwise.
     #[arg(long)]
     pub out: PathBuf,
     /// An evaluation's per-episode CSV (`kerb eval --out`), as `EPISODE=FILE`, or `FILE` whose

@@ -1,5 +1,5 @@
 //! `kerb plot`: a run directory's `episodes.csv` (and any evaluation CSVs) as a learning-curve
-//! PNG, the picture the paper's Figure 2 shows.
+//! PNG or SVG, the picture the paper's Figure 2 shows.
 
 use super::PlotArgs;
 use anyhow::{Context, bail};
@@ -23,8 +23,11 @@ pub fn plot(args: &PlotArgs) -> anyhow::Result<()> {
         reference: args.reference.map(|r| (r, args.reference_label.clone())),
         window: args.window,
     };
-    let png = curve.to_png()?;
-    std::fs::write(&args.out, png)
+    let picture = match args.out.extension().and_then(|e| e.to_str()) {
+        Some(e) if e.eq_ignore_ascii_case("svg") => curve.to_svg()?.into_bytes(),
+        _ => curve.to_png()?,
+    };
+    std::fs::write(&args.out, picture)
         .with_context(|| format!("Failed to write {}", args.out.display()))?;
     eprintln!(
         "{} episodes, {} evaluations -> {}",

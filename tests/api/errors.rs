@@ -154,6 +154,7 @@ async fn unknown_ids_routes_and_methods() {
         "/v1/jobs/nope/events",
         "/v1/jobs/nope/checkpoints",
         "/v1/jobs/nope/curve.png",
+        "/v1/jobs/nope/curve.svg",
         "/v1/jobs/nope/replay.gif",
         "/v1/checkpoints/nope",
         "/v2/anything",

@@ -98,6 +98,10 @@ async fn train_then_evaluate_its_checkpoint() {
         .await
         .unwrap();
     assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+    let svg = app.get(&format!("/v1/jobs/{id}/curve.svg")).await;
+    assert_eq!(svg.headers()["content-type"], "image/svg+xml");
+    let svg = svg.text().await.unwrap();
+    assert!(svg.starts_with("<svg") && svg.contains("episode"), "{svg}");
 
     // Evaluate the latest checkpoint, recording a replay.
     let eval = json!({"kind": "eval", "episodes": 2, "seed": 5, "rules": "standard", "record": true,

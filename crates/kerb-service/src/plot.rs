@@ -2,10 +2,10 @@
 //! episode, its moving average, the periodic evaluations (mean with a ±std bar) and a
 //! horizontal reference line such as the human baseline, on labelled axes with numeric ticks.
 //!
-//! Everything is drawn into an RGB buffer and written as PNG. The machines kerb runs on have
-//! no fonts, so text uses a small built-in 5×7 bitmap font (upper case, digits, common
-//! punctuation; lower case is drawn upper case). No HTTP, SQL or files here: the CLI and the
-//! service hand in numbers and get bytes back.
+//! Drawn with `plotters`, as PNG (its bitmap backend, encoded with `png`) or SVG. The machines
+//! kerb runs on may have no fonts, so the text face (DejaVu Sans, `assets/fonts/`, with its
+//! licence) is compiled in. No HTTP, SQL or files here: the CLI and the service hand in numbers
+//! and get bytes back.
 //!
 //! ```no_run
 //! use kerb_service::plot::{EvalPoint, LearningCurve};
@@ -17,35 +17,35 @@
 //!     window: 20,
 //! };
 //! let png: Vec<u8> = curve.to_png()?;
+//! let svg: String = curve.to_svg()?;
 //! # Ok::<(), kerb_service::plot::PlotError>(())
 //! ```
 
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use std::sync::Once;
 use thiserror::Error;
 
 /// Image width in pixels.
-pub const WIDTH: usize = 960;
+pub const WIDTH: u32 = 960;
 /// Image height in pixels.
-pub const HEIGHT: usize = 540;
+pub const HEIGHT: u32 = 540;
 /// The moving-average window callers use when they have no reason to pick another.
 pub const DEFAULT_WINDOW: usize = 20;
 
-/// Plot area, in pixels from the top-left corner: room on the left for the tick labels and the
-/// vertical axis title, at the top for the title, at the bottom for ticks and the axis title.
-const LEFT: i64 = 92;
-const RIGHT: i64 = WIDTH as i64 - 28;
-const TOP: i64 = 52;
-const BOTTOM: i64 = HEIGHT as i64 - 64;
 /// Ticks aimed for on each axis (the nice step decides the exact count).
 const TICKS: f64 = 6.0;
+/// The one face every label is set in, registered with plotters under this family name.
+const FONT_FAMILY: &str = "sans-serif";
+const FONT: &[u8] = include_bytes!("../assets/fonts/DejaVuSans.ttf");
 
-const BACKGROUND: [u8; 3] = [255, 255, 255];
-const GRID: [u8; 3] = [232, 232, 236];
-const AXIS: [u8; 3] = [90, 90, 96];
-const TEXT: [u8; 3] = [40, 40, 46];
-const RAW: [u8; 3] = [170, 196, 232];
-const AVERAGE: [u8; 3] = [25, 70, 170];
-const EVAL: [u8; 3] = [236, 120, 20];
-const REFERENCE: [u8; 3] = [200, 40, 60];
+const GRID: RGBColor = RGBColor(232, 232, 236);
+const AXIS: RGBColor = RGBColor(90, 90, 96);
+const TEXT: RGBColor = RGBColor(40, 40, 46);
+const RAW: RGBColor = RGBColor(170, 196, 232);
+const AVERAGE: RGBColor = RGBColor(25, 70, 170);
+const EVAL: RGBColor = RGBColor(236, 120, 20);
+const REFERENCE: RGBColor = RGBColor(200, 40, 60);
 
 /// An evaluation during training.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -76,6 +76,9 @@ pub struct LearningCurve {
 /// The picture could not be made.
 #[derive(Debug, Error)]
 pub enum PlotError {
+    /// plotters could not draw it.
+    #[error("could not draw the curve: {0}")]
+    Draw(String),
     /// The PNG encoder failed.
     #[error("could not encode the curve as PNG: {0}")]
     Encode(#[from] png::EncodingError),
@@ -95,40 +98,229 @@ impl LearningCurve {
 
     /// The picture as PNG bytes, `WIDTH`×`HEIGHT` RGB.
     pub fn to_png(&self) -> Result<Vec<u8>, PlotError> {
-        encode(&self.render().pixels)
+        let mut pixels = vec![0u8; (WIDTH * HEIGHT * 3) as usize];
+        {
+            let area = BitMapBackend::with_buffer(&mut pixels, (WIDTH, HEIGHT)).into_drawing_area();
+            self.draw(&area)?;
+            area.present().map_err(drawing)?;
+        }
+        encode_png(&pixels)
     }
 
-    fn render(&self) -> Canvas {
+    /// The picture as an SVG document of the same size and look.
+    pub fn to_svg(&self) -> Result<String, PlotError> {
+        let mut svg = String::new();
+        {
+            let area = SVGBackend::with_string(&mut svg, (WIDTH, HEIGHT)).into_drawing_area();
+            self.draw(&area)?;
+            area.present().map_err(drawing)?;
+        }
+        Ok(svg)
+    }
+
+    fn draw<DB: DrawingBackend>(&self, area: &DrawingArea<DB, Shift>) -> Result<(), PlotError> {
+        register_font();
         let frame = Frame::fit(self);
-        let mut canvas = Canvas::new();
-        grid_and_ticks(&mut canvas, &frame);
-        polyline(&mut canvas, &frame, &self.returns, 0, RAW);
-        let average = moving_average(&self.returns, self.window.max(1));
-        polyline(&mut canvas, &frame, &average, 1, AVERAGE);
-        if let Some((value, _)) = &self.reference {
-            reference_line(&mut canvas, &frame, *value);
-        }
-        evaluations(&mut canvas, &frame, &self.evaluations);
-        axes(&mut canvas);
-        labels(&mut canvas, &self.title);
-        legend(&mut canvas, &self.legend_entries());
-        canvas
+        area.fill(&WHITE).map_err(drawing)?;
+        let mut chart = ChartBuilder::on(area)
+            .caption(&self.title, (FONT_FAMILY, 24).into_font().color(&TEXT))
+            .margin_top(12)
+            .margin_right(28)
+            .margin_left(12)
+            .margin_bottom(8)
+            .x_label_area_size(52)
+            .y_label_area_size(76)
+            .build_cartesian_2d(frame.x.min..frame.x.max, frame.y.min..frame.y.max)
+            .map_err(drawing)?;
+        let label_style = (FONT_FAMILY, 15).into_font().color(&TEXT);
+        chart
+            .configure_mesh()
+            .disable_x_mesh()
+            .disable_y_mesh()
+            .x_labels(frame.x.ticks().len())
+            .y_labels(frame.y.ticks().len())
+            .x_label_formatter(&|x| tick_label(*x, frame.x.step))
+            .y_label_formatter(&|y| tick_label(*y, frame.y.step))
+            .label_style(label_style.clone())
+            .axis_desc_style((FONT_FAMILY, 17).into_font().color(&TEXT))
+            .x_desc("episode")
+            .y_desc("return")
+            .axis_style(AXIS)
+            .draw()
+            .map_err(drawing)?;
+        self.draw_grid(&mut chart, &frame)?;
+        self.draw_series(&mut chart)?;
+        chart
+            .configure_series_labels()
+            .position(self.legend_position(&frame))
+            .label_font(label_style)
+            .background_style(WHITE)
+            .border_style(AXIS)
+            .margin(12)
+            .draw()
+            .map_err(drawing)?;
+        Ok(())
     }
 
-    fn legend_entries(&self) -> Vec<(String, [u8; 3])> {
-        let mut entries = vec![("return per episode".to_string(), RAW)];
-        entries.push((format!("moving average ({})", self.window.max(1)), AVERAGE));
-        if !self.evaluations.is_empty() {
-            entries.push(("evaluation mean +/- std".to_string(), EVAL));
+    /// Grid lines at our own nice ticks (plotters' mesh would pick its own).
+    fn draw_grid<DB: DrawingBackend>(
+        &self,
+        chart: &mut Chart<'_, DB>,
+        frame: &Frame,
+    ) -> Result<(), PlotError> {
+        let vertical = frame
+            .x
+            .ticks()
+            .into_iter()
+            .map(|x| vec![(x, frame.y.min), (x, frame.y.max)]);
+        let horizontal = frame
+            .y
+            .ticks()
+            .into_iter()
+            .map(|y| vec![(frame.x.min, y), (frame.x.max, y)]);
+        chart
+            .draw_series(
+                vertical
+                    .chain(horizontal)
+                    .map(|line| PathElement::new(line, GRID)),
+            )
+            .map_err(drawing)?;
+        Ok(())
+    }
+
+    fn draw_series<DB: DrawingBackend>(&self, chart: &mut Chart<'_, DB>) -> Result<(), PlotError> {
+        let window = self.window.max(1);
+        chart
+            .draw_series(LineSeries::new(finite_points(&self.returns), RAW))
+            .map_err(drawing)?
+            .label("return per episode")
+            .legend(|(x, y)| legend_mark(x, y, RAW));
+        let average = moving_average(&self.returns, window);
+        chart
+            .draw_series(LineSeries::new(
+                finite_points(&average),
+                AVERAGE.stroke_width(3),
+            ))
+            .map_err(drawing)?
+            .label(format!("moving average ({window})"))
+            .legend(|(x, y)| legend_mark(x, y, AVERAGE));
+        if let Some((value, label)) = &self.reference
+            && value.is_finite()
+        {
+            let x = chart.x_range();
+            let line = [(x.start, *value), (x.end, *value)];
+            chart
+                .draw_series(DashedLineSeries::new(
+                    line,
+                    12,
+                    6,
+                    REFERENCE.stroke_width(2),
+                ))
+                .map_err(drawing)?
+                .label(label.clone())
+                .legend(|(x, y)| legend_mark(x, y, REFERENCE));
         }
-        if let Some((_, label)) = &self.reference {
-            entries.push((label.clone(), REFERENCE));
+        self.draw_evaluations(chart)
+    }
+
+    fn draw_evaluations<DB: DrawingBackend>(
+        &self,
+        chart: &mut Chart<'_, DB>,
+    ) -> Result<(), PlotError> {
+        let shown: Vec<&EvalPoint> = self
+            .evaluations
+            .iter()
+            .filter(|e| e.episode.is_finite() && e.mean.is_finite() && e.std.is_finite())
+            .collect();
+        if shown.is_empty() {
+            return Ok(());
         }
-        entries
+        let means = shown.iter().map(|e| (e.episode, e.mean));
+        chart
+            .draw_series(LineSeries::new(means.clone(), EVAL.stroke_width(2)))
+            .map_err(drawing)?
+            .label("evaluation mean ± std")
+            .legend(|(x, y)| legend_mark(x, y, EVAL));
+        let bars = shown.iter().map(|e| {
+            ErrorBar::new_vertical(
+                e.episode,
+                e.mean - e.std,
+                e.mean,
+                e.mean + e.std,
+                EVAL.filled(),
+                9,
+            )
+        });
+        chart.draw_series(bars).map_err(drawing)?;
+        let points = means.map(|p| Rectangle::new([(p.0, p.1), (p.0, p.1)], EVAL.stroke_width(9)));
+        chart.draw_series(points).map_err(drawing)?;
+        Ok(())
+    }
+
+    /// The plot corner (top-left first, as in the paper) whose quarter of the plot holds the
+    /// fewest points of the curve, so the legend hides the least of it.
+    fn legend_position(&self, frame: &Frame) -> SeriesLabelPosition {
+        let points = finite_points(&self.returns)
+            .chain(self.evaluations.iter().map(|e| (e.episode, e.mean)));
+        let (x_mid, y_mid) = (
+            (frame.x.min + frame.x.max) / 2.0,
+            (frame.y.min + frame.y.max) / 2.0,
+        );
+        let mut counts = [0usize; 4];
+        for (x, y) in points {
+            let corner = match (x >= x_mid, y >= y_mid) {
+                (false, true) => 0,
+                (true, true) => 1,
+                (true, false) => 2,
+                (false, false) => 3,
+            };
+            counts[corner] += 1;
+        }
+        match (0..4).min_by_key(|&c| counts[c]) {
+            Some(1) => SeriesLabelPosition::UpperRight,
+            Some(2) => SeriesLabelPosition::LowerRight,
+            Some(3) => SeriesLabelPosition::LowerLeft,
+            _ => SeriesLabelPosition::UpperLeft,
+        }
     }
 }
 
-// ----- data to pixels ---------------------------------------------------------------------
+/// The chart type every drawing step works on: episodes × returns.
+type Chart<'a, DB> = ChartContext<
+    'a,
+    DB,
+    Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+>;
+
+/// The legend's sample of a series: a short thick stroke in its colour.
+fn legend_mark(x: i32, y: i32, colour: RGBColor) -> PathElement<(i32, i32)> {
+    PathElement::new([(x, y), (x + 24, y)], colour.stroke_width(3))
+}
+
+/// `(index, value)` of every finite value.
+fn finite_points(values: &[f64]) -> impl Iterator<Item = (f64, f64)> + '_ {
+    values
+        .iter()
+        .enumerate()
+        .filter(|(_, v)| v.is_finite())
+        .map(|(i, v)| (i as f64, *v))
+}
+
+/// Registers the compiled-in face once per process (plotters keeps a global font table).
+fn register_font() {
+    static REGISTER: Once = Once::new();
+    REGISTER.call_once(|| {
+        // The bytes are a valid TrueType file checked in with the code; a failure here would
+        // show as missing text, never as a failed request.
+        let _ = plotters::style::register_font(FONT_FAMILY, FontStyle::Normal, FONT);
+    });
+}
+
+fn drawing<E: std::error::Error + Send + Sync>(e: DrawingAreaErrorKind<E>) -> PlotError {
+    PlotError::Draw(e.to_string())
+}
+
+// ----- data to axes -----------------------------------------------------------------------
 
 /// One axis: its data range (tick-aligned) and the tick step.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -160,12 +352,6 @@ impl Axis {
         (0..=count)
             .map(|i| self.min + i as f64 * self.step)
             .collect()
-    }
-
-    /// Where `value` falls between `from` (at `min`) and `to` (at `max`), in pixels.
-    fn map(&self, value: f64, from: i64, to: i64) -> i64 {
-        let t = (value - self.min) / (self.max - self.min);
-        (from as f64 + t * (to - from) as f64).round() as i64
     }
 }
 
@@ -199,7 +385,7 @@ fn tick_label(value: f64, step: f64) -> String {
     }
 }
 
-/// Maps data coordinates into the plot area.
+/// The data ranges of both axes.
 struct Frame {
     x: Axis,
     y: Axis,
@@ -238,10 +424,6 @@ impl Frame {
             y: Axis::covering(lo, hi),
         }
     }
-
-    fn point(&self, x: f64, y: f64) -> (i64, i64) {
-        (self.x.map(x, LEFT, RIGHT), self.y.map(y, BOTTOM, TOP))
-    }
 }
 
 fn moving_average(values: &[f64], window: usize) -> Vec<f64> {
@@ -268,132 +450,9 @@ fn moving_average(values: &[f64], window: usize) -> Vec<f64> {
         .collect()
 }
 
-// ----- drawing ----------------------------------------------------------------------------
-
-fn grid_and_ticks(canvas: &mut Canvas, frame: &Frame) {
-    for x in frame.x.ticks() {
-        let px = frame.x.map(x, LEFT, RIGHT);
-        canvas.fill(px, TOP, px, BOTTOM, GRID);
-        canvas.fill(px, BOTTOM, px, BOTTOM + 5, AXIS);
-        let label = tick_label(x, frame.x.step);
-        canvas.text(px - text_width(&label, 2) / 2, BOTTOM + 10, &label, 2, TEXT);
-    }
-    for y in frame.y.ticks() {
-        let py = frame.y.map(y, BOTTOM, TOP);
-        canvas.fill(LEFT, py, RIGHT, py, GRID);
-        canvas.fill(LEFT - 5, py, LEFT, py, AXIS);
-        let label = tick_label(y, frame.y.step);
-        let x = LEFT - 9 - text_width(&label, 2);
-        canvas.text(x, py - GLYPH_H as i64, &label, 2, TEXT);
-    }
-}
-
-fn axes(canvas: &mut Canvas) {
-    canvas.fill(LEFT, BOTTOM, RIGHT, BOTTOM + 1, AXIS);
-    canvas.fill(LEFT - 1, TOP, LEFT, BOTTOM, AXIS);
-}
-
-fn labels(canvas: &mut Canvas, title: &str) {
-    let centre = (LEFT + RIGHT) / 2;
-    canvas.text(centre - text_width(title, 3) / 2, 14, title, 3, TEXT);
-    let x_title = "episode";
-    canvas.text(
-        centre - text_width(x_title, 2) / 2,
-        BOTTOM + 34,
-        x_title,
-        2,
-        TEXT,
-    );
-    let y_title = "return";
-    let middle = (TOP + BOTTOM) / 2;
-    canvas.text_up(10, middle + text_width(y_title, 2) / 2, y_title, 2, TEXT);
-}
-
-fn polyline(canvas: &mut Canvas, frame: &Frame, values: &[f64], half: i64, colour: [u8; 3]) {
-    let points: Vec<(i64, i64)> = values
-        .iter()
-        .enumerate()
-        .filter(|(_, v)| v.is_finite())
-        .map(|(i, v)| frame.point(i as f64, *v))
-        .collect();
-    match points.as_slice() {
-        [only] => canvas.square(only.0, only.1, half + 2, colour),
-        _ => {
-            for pair in points.windows(2) {
-                canvas.line(pair[0], pair[1], half, colour);
-            }
-        }
-    }
-}
-
-fn reference_line(canvas: &mut Canvas, frame: &Frame, value: f64) {
-    if !value.is_finite() {
-        return;
-    }
-    let y = frame.y.map(value, BOTTOM, TOP);
-    let (dash, gap) = (12, 6);
-    let mut x = LEFT;
-    while x < RIGHT {
-        canvas.fill(x, y - 1, (x + dash).min(RIGHT), y, REFERENCE);
-        x += dash + gap;
-    }
-}
-
-fn evaluations(canvas: &mut Canvas, frame: &Frame, evals: &[EvalPoint]) {
-    let shown: Vec<&EvalPoint> = evals
-        .iter()
-        .filter(|e| e.episode.is_finite() && e.mean.is_finite() && e.std.is_finite())
-        .collect();
-    for pair in shown.windows(2) {
-        let from = frame.point(pair[0].episode, pair[0].mean);
-        let to = frame.point(pair[1].episode, pair[1].mean);
-        canvas.line(from, to, 1, EVAL);
-    }
-    for e in shown {
-        let (x, y) = frame.point(e.episode, e.mean);
-        let (_, top) = frame.point(e.episode, e.mean + e.std);
-        let (_, bottom) = frame.point(e.episode, e.mean - e.std);
-        canvas.fill(x, top, x, bottom, EVAL);
-        canvas.fill(x - 4, top, x + 4, top, EVAL);
-        canvas.fill(x - 4, bottom, x + 4, bottom, EVAL);
-        canvas.square(x, y, 4, EVAL);
-    }
-}
-
-fn legend(canvas: &mut Canvas, entries: &[(String, [u8; 3])]) {
-    let row = 22;
-    let width = entries
-        .iter()
-        .map(|(label, _)| text_width(label, 2))
-        .max()
-        .unwrap_or(0)
-        + 56;
-    let height = row * entries.len() as i64 + 8;
-    let (x0, y0) = legend_corner(canvas, width, height);
-    canvas.fill(x0, y0, x0 + width, y0 + height, BACKGROUND);
-    canvas.frame(x0, y0, x0 + width, y0 + height, AXIS);
-    for (i, (label, colour)) in entries.iter().enumerate() {
-        let y = y0 + 8 + row * i as i64;
-        canvas.fill(x0 + 10, y + 5, x0 + 38, y + 8, *colour);
-        canvas.text(x0 + 46, y, label, 2, TEXT);
-    }
-}
-
-/// The top-left corner of the plot-area corner (top-left first, as in the paper) where a
-/// `width`×`height` box hides the least of what is drawn.
-fn legend_corner(canvas: &Canvas, width: i64, height: i64) -> (i64, i64) {
-    let inset = 10;
-    let (left, right) = (LEFT + inset, RIGHT - inset - width);
-    let (top, bottom) = (TOP + inset, BOTTOM - inset - height);
-    [(left, top), (right, top), (right, bottom), (left, bottom)]
-        .into_iter()
-        .min_by_key(|&(x, y)| canvas.inked(x, y, x + width, y + height))
-        .unwrap_or((left, top))
-}
-
-fn encode(pixels: &[u8]) -> Result<Vec<u8>, PlotError> {
+fn encode_png(pixels: &[u8]) -> Result<Vec<u8>, PlotError> {
     let mut out = Vec::new();
-    let mut encoder = png::Encoder::new(&mut out, WIDTH as u32, HEIGHT as u32);
+    let mut encoder = png::Encoder::new(&mut out, WIDTH, HEIGHT);
     encoder.set_color(png::ColorType::Rgb);
     encoder.set_depth(png::BitDepth::Eight);
     let mut writer = encoder.write_header()?;
@@ -401,195 +460,6 @@ fn encode(pixels: &[u8]) -> Result<Vec<u8>, PlotError> {
     writer.finish()?;
     Ok(out)
 }
-
-// ----- the canvas -------------------------------------------------------------------------
-
-struct Canvas {
-    pixels: Vec<u8>,
-}
-
-impl Canvas {
-    fn new() -> Self {
-        Canvas {
-            pixels: BACKGROUND.repeat(WIDTH * HEIGHT),
-        }
-    }
-
-    fn put(&mut self, x: i64, y: i64, colour: [u8; 3]) {
-        if (0..WIDTH as i64).contains(&x) && (0..HEIGHT as i64).contains(&y) {
-            let i = (y as usize * WIDTH + x as usize) * 3;
-            self.pixels[i..i + 3].copy_from_slice(&colour);
-        }
-    }
-
-    /// Fills the rectangle between two corners, both included.
-    fn fill(&mut self, x0: i64, y0: i64, x1: i64, y1: i64, colour: [u8; 3]) {
-        for y in y0.min(y1)..=y0.max(y1) {
-            for x in x0.min(x1)..=x0.max(x1) {
-                self.put(x, y, colour);
-            }
-        }
-    }
-
-    /// Pixels in the rectangle that are neither background nor grid.
-    fn inked(&self, x0: i64, y0: i64, x1: i64, y1: i64) -> usize {
-        (y0.max(0)..=y1.min(HEIGHT as i64 - 1))
-            .flat_map(|y| (x0.max(0)..=x1.min(WIDTH as i64 - 1)).map(move |x| (x, y)))
-            .filter(|&(x, y)| {
-                let i = (y as usize * WIDTH + x as usize) * 3;
-                let p = &self.pixels[i..i + 3];
-                p != BACKGROUND && p != GRID
-            })
-            .count()
-    }
-
-    /// A one-pixel outline.
-    fn frame(&mut self, x0: i64, y0: i64, x1: i64, y1: i64, colour: [u8; 3]) {
-        self.fill(x0, y0, x1, y0, colour);
-        self.fill(x0, y1, x1, y1, colour);
-        self.fill(x0, y0, x0, y1, colour);
-        self.fill(x1, y0, x1, y1, colour);
-    }
-
-    fn square(&mut self, x: i64, y: i64, half: i64, colour: [u8; 3]) {
-        self.fill(x - half, y - half, x + half, y + half, colour);
-    }
-
-    /// Bresenham, thickened by drawing a small square per point.
-    fn line(&mut self, (x0, y0): (i64, i64), (x1, y1): (i64, i64), half: i64, colour: [u8; 3]) {
-        let (dx, dy) = ((x1 - x0).abs(), -(y1 - y0).abs());
-        let (sx, sy) = ((x1 - x0).signum(), (y1 - y0).signum());
-        let (mut x, mut y, mut err) = (x0, y0, dx + dy);
-        loop {
-            self.square(x, y, half, colour);
-            if x == x1 && y == y1 {
-                break;
-            }
-            let e2 = 2 * err;
-            if e2 >= dy {
-                err += dy;
-                x += sx;
-            }
-            if e2 <= dx {
-                err += dx;
-                y += sy;
-            }
-        }
-    }
-
-    /// Text with its top-left corner at (`x`, `y`), each font pixel `scale`² pixels.
-    fn text(&mut self, x: i64, y: i64, text: &str, scale: i64, colour: [u8; 3]) {
-        self.glyphs(text, scale, colour, |gx, gy| (x + gx, y + gy));
-    }
-
-    /// Text read bottom to top, starting at (`x`, `y`) (its bottom-left corner).
-    fn text_up(&mut self, x: i64, y: i64, text: &str, scale: i64, colour: [u8; 3]) {
-        self.glyphs(text, scale, colour, |gx, gy| (x + gy, y - gx));
-    }
-
-    /// Draws `text` left to right in font space, placing each pixel through `place`.
-    fn glyphs(
-        &mut self,
-        text: &str,
-        scale: i64,
-        colour: [u8; 3],
-        place: impl Fn(i64, i64) -> (i64, i64),
-    ) {
-        for (i, c) in text.chars().enumerate() {
-            let origin = i as i64 * ADVANCE as i64 * scale;
-            for (row, bits) in glyph(c).iter().enumerate() {
-                for col in 0..GLYPH_W {
-                    if bits & (1 << (GLYPH_W - 1 - col)) == 0 {
-                        continue;
-                    }
-                    for (sx, sy) in (0..scale).flat_map(|a| (0..scale).map(move |b| (a, b))) {
-                        let gx = origin + col as i64 * scale + sx;
-                        let gy = row as i64 * scale + sy;
-                        let (px, py) = place(gx, gy);
-                        self.put(px, py, colour);
-                    }
-                }
-            }
-        }
-    }
-}
-
-// ----- the font ---------------------------------------------------------------------------
-
-const GLYPH_W: usize = 5;
-const GLYPH_H: usize = 7;
-/// Glyph width plus one column of spacing.
-const ADVANCE: usize = GLYPH_W + 1;
-
-/// Width in pixels of `text` at `scale`, without the trailing spacing column.
-fn text_width(text: &str, scale: i64) -> i64 {
-    let n = text.chars().count() as i64;
-    (n * ADVANCE as i64 - 1).max(0) * scale
-}
-
-/// The 5×7 bitmap of `c`: one byte per row, bit 4 the leftmost column. Lower case is drawn
-/// as upper case; a character the font lacks is drawn as `?`.
-fn glyph(c: char) -> [u8; GLYPH_H] {
-    let c = c.to_ascii_uppercase();
-    match c {
-        ' ' => [0; 7],
-        '0' => [0x0E, 0x11, 0x13, 0x15, 0x19, 0x11, 0x0E],
-        '1' => [0x04, 0x0C, 0x04, 0x04, 0x04, 0x04, 0x0E],
-        '2' => [0x0E, 0x11, 0x01, 0x02, 0x04, 0x08, 0x1F],
-        '3' => [0x1F, 0x02, 0x04, 0x02, 0x01, 0x11, 0x0E],
-        '4' => [0x02, 0x06, 0x0A, 0x12, 0x1F, 0x02, 0x02],
-        '5' => [0x1F, 0x10, 0x1E, 0x01, 0x01, 0x11, 0x0E],
-        '6' => [0x06, 0x08, 0x10, 0x1E, 0x11, 0x11, 0x0E],
-        '7' => [0x1F, 0x01, 0x02, 0x04, 0x08, 0x08, 0x08],
-        '8' => [0x0E, 0x11, 0x11, 0x0E, 0x11, 0x11, 0x0E],
-        '9' => [0x0E, 0x11, 0x11, 0x0F, 0x01, 0x02, 0x0C],
-        'A'..='Z' => LETTERS[c as usize - 'A' as usize],
-        '-' => [0x00, 0x00, 0x00, 0x0E, 0x00, 0x00, 0x00],
-        '.' => [0x00, 0x00, 0x00, 0x00, 0x00, 0x0C, 0x0C],
-        ',' => [0x00, 0x00, 0x00, 0x00, 0x0C, 0x04, 0x08],
-        ':' => [0x00, 0x0C, 0x0C, 0x00, 0x0C, 0x0C, 0x00],
-        '(' => [0x02, 0x04, 0x08, 0x08, 0x08, 0x04, 0x02],
-        ')' => [0x08, 0x04, 0x02, 0x02, 0x02, 0x04, 0x08],
-        '/' => [0x01, 0x02, 0x02, 0x04, 0x08, 0x08, 0x10],
-        '+' => [0x00, 0x04, 0x04, 0x1F, 0x04, 0x04, 0x00],
-        '=' => [0x00, 0x00, 0x1F, 0x00, 0x1F, 0x00, 0x00],
-        '%' => [0x18, 0x19, 0x02, 0x04, 0x08, 0x13, 0x03],
-        '_' => [0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x1F],
-        '\'' => [0x04, 0x04, 0x08, 0x00, 0x00, 0x00, 0x00],
-        '#' => [0x0A, 0x0A, 0x1F, 0x0A, 0x1F, 0x0A, 0x0A],
-        '±' => [0x04, 0x04, 0x1F, 0x04, 0x04, 0x00, 0x1F],
-        _ => [0x0E, 0x11, 0x01, 0x02, 0x04, 0x00, 0x04],
-    }
-}
-
-const LETTERS: [[u8; GLYPH_H]; 26] = [
-    [0x0E, 0x11, 0x11, 0x1F, 0x11, 0x11, 0x11], // A
-    [0x1E, 0x11, 0x11, 0x1E, 0x11, 0x11, 0x1E], // B
-    [0x0E, 0x11, 0x10, 0x10, 0x10, 0x11, 0x0E], // C
-    [0x1C, 0x12, 0x11, 0x11, 0x11, 0x12, 0x1C], // D
-    [0x1F, 0x10, 0x10, 0x1E, 0x10, 0x10, 0x1F], // E
-    [0x1F, 0x10, 0x10, 0x1E, 0x10, 0x10, 0x10], // F
-    [0x0E, 0x11, 0x10, 0x17, 0x11, 0x11, 0x0F], // G
-    [0x11, 0x11, 0x11, 0x1F, 0x11, 0x11, 0x11], // H
-    [0x0E, 0x04, 0x04, 0x04, 0x04, 0x04, 0x0E], // I
-    [0x07, 0x02, 0x02, 0x02, 0x02, 0x12, 0x0C], // J
-    [0x11, 0x12, 0x14, 0x18, 0x14, 0x12, 0x11], // K
-    [0x10, 0x10, 0x10, 0x10, 0x10, 0x10, 0x1F], // L
-    [0x11, 0x1B, 0x15, 0x15, 0x11, 0x11, 0x11], // M
-    [0x11, 0x11, 0x19, 0x15, 0x13, 0x11, 0x11], // N
-    [0x0E, 0x11, 0x11, 0x11, 0x11, 0x11, 0x0E], // O
-    [0x1E, 0x11, 0x11, 0x1E, 0x10, 0x10, 0x10], // P
-    [0x0E, 0x11, 0x11, 0x11, 0x15, 0x12, 0x0D], // Q
-    [0x1E, 0x11, 0x11, 0x1E, 0x14, 0x12, 0x11], // R
-    [0x0F, 0x10, 0x10, 0x0E, 0x01, 0x01, 0x1E], // S
-    [0x1F, 0x04, 0x04, 0x04, 0x04, 0x04, 0x04], // T
-    [0x11, 0x11, 0x11, 0x11, 0x11, 0x11, 0x0E], // U
-    [0x11, 0x11, 0x11, 0x11, 0x11, 0x0A, 0x04], // V
-    [0x11, 0x11, 0x11, 0x15, 0x15, 0x15, 0x0A], // W
-    [0x11, 0x11, 0x0A, 0x04, 0x0A, 0x11, 0x11], // X
-    [0x11, 0x11, 0x0A, 0x04, 0x04, 0x04, 0x04], // Y
-    [0x1F, 0x01, 0x02, 0x04, 0x08, 0x10, 0x1F], // Z
-];
 
 #[cfg(test)]
 mod tests {
@@ -604,13 +474,21 @@ mod tests {
         (info, buf)
     }
 
-    fn count(pixels: &[u8], colour: [u8; 3]) -> usize {
-        pixels.chunks(3).filter(|p| *p == colour).count()
+    /// Pixels of `colour`, or within a few levels of it where a line's edge is smoothed.
+    fn count(pixels: &[u8], colour: RGBColor) -> usize {
+        let RGBColor(r, g, b) = colour;
+        pixels
+            .chunks(3)
+            .filter(|p| p.iter().zip([r, g, b]).all(|(a, b)| a.abs_diff(b) <= 12))
+            .count()
     }
 
-    fn pixel(pixels: &[u8], x: i64, y: i64) -> [u8; 3] {
-        let i = (y as usize * WIDTH + x as usize) * 3;
-        [pixels[i], pixels[i + 1], pixels[i + 2]]
+    /// Pixels darker than the grid in the rectangle: text and axis ink.
+    fn ink(pixels: &[u8], x0: u32, x1: u32, y0: u32, y1: u32) -> usize {
+        (y0..y1)
+            .flat_map(|y| (x0..x1).map(move |x| ((y * WIDTH + x) * 3) as usize))
+            .filter(|&i| pixels[i..i + 3].iter().all(|&c| c < 160))
+            .count()
     }
 
     fn sample() -> LearningCurve {
@@ -639,46 +517,62 @@ mod tests {
     #[test]
     fn draws_every_series_and_the_reference() {
         let (info, pixels) = decode(&sample().to_png().unwrap());
-        assert_eq!((info.width, info.height), (WIDTH as u32, HEIGHT as u32));
+        assert_eq!((info.width, info.height), (WIDTH, HEIGHT));
         assert!(count(&pixels, AVERAGE) > 1000);
-        assert!(count(&pixels, RAW) > 1000);
+        assert!(count(&pixels, RAW) > 1000, "{}", count(&pixels, RAW));
         assert!(count(&pixels, EVAL) > 100);
-        // The dashed reference line runs across the plot at 829.
-        let frame = Frame::fit(&sample());
-        let y = frame.y.map(829.0, BOTTOM, TOP);
-        let on_line = (LEFT..=RIGHT)
-            .filter(|x| pixel(&pixels, *x, y) == REFERENCE)
-            .count();
-        // Dashes cover two thirds; the legend may hide part of the rest.
-        assert!(on_line as i64 > (RIGHT - LEFT) / 3, "{on_line}");
+        // The dashed reference line runs across the plot: two thirds of a ~850-pixel line,
+        // 2 pixels thick, less what the legend may hide.
+        assert!(
+            count(&pixels, REFERENCE) > 600,
+            "{}",
+            count(&pixels, REFERENCE)
+        );
     }
 
     #[test]
     fn the_legend_avoids_the_data() {
-        let mut canvas = Canvas::new();
-        canvas.fill(LEFT, TOP, (LEFT + RIGHT) / 2, (TOP + BOTTOM) / 2, AVERAGE);
-        let (x, y) = legend_corner(&canvas, 100, 50);
-        assert!(
-            x > (LEFT + RIGHT) / 2 && y < (TOP + BOTTOM) / 2,
-            "top right"
-        );
+        let mut curve = LearningCurve::new("x", vec![900.0; 50]);
+        curve.returns.extend(vec![0.0; 2]);
+        // Returns high on the left half: the top-left corner is full, the top right empty.
+        curve.returns.extend(vec![f64::NAN; 50]);
+        curve.returns.push(0.0);
+        let frame = Frame::fit(&curve);
+        assert!(matches!(
+            curve.legend_position(&frame),
+            SeriesLabelPosition::UpperRight
+        ));
+        assert!(matches!(
+            sample().legend_position(&Frame::fit(&sample())),
+            SeriesLabelPosition::UpperLeft
+        ));
     }
 
     #[test]
-    fn tick_labels_are_written_beside_the_axes() {
+    fn tick_labels_and_titles_are_written_beside_the_axes() {
         let (_, pixels) = decode(&sample().to_png().unwrap());
-        let text_in = |x0: i64, x1: i64, y0: i64, y1: i64| {
-            (y0..y1)
-                .flat_map(|y| (x0..x1).map(move |x| (x, y)))
-                .filter(|(x, y)| pixel(&pixels, *x, *y) == TEXT)
-                .count()
-        };
-        assert!(text_in(0, LEFT - 6, TOP, BOTTOM) > 200, "y labels");
+        assert!(ink(&pixels, 0, 80, 40, HEIGHT - 60) > 200, "y labels");
         assert!(
-            text_in(LEFT, RIGHT, BOTTOM + 8, HEIGHT as i64) > 200,
+            ink(&pixels, 100, WIDTH, HEIGHT - 52, HEIGHT) > 200,
             "x labels"
         );
-        assert!(text_in(LEFT, RIGHT, 0, TOP - 8) > 100, "title");
+        assert!(ink(&pixels, 100, WIDTH, 0, 40) > 100, "title");
+    }
+
+    #[test]
+    fn the_svg_has_the_same_series_and_text() {
+        let svg = sample().to_svg().unwrap();
+        assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"));
+        for text in [
+            "test run",
+            "episode",
+            "return",
+            "human 829",
+            "moving average (20)",
+        ] {
+            assert!(svg.contains(text), "{text}");
+        }
+        assert!(svg.contains("#1946AA"), "the moving average's colour");
     }
 
     #[test]
@@ -705,10 +599,12 @@ mod tests {
             let mut curve = LearningCurve::new("x", returns);
             curve.window = 0;
             assert!(curve.to_png().is_ok());
+            assert!(curve.to_svg().is_ok());
         }
-        let mut curve = LearningCurve::new("odd text: ~{}é", vec![1.0, 2.0]);
+        let mut curve = LearningCurve::new("odd text: ~{}é <&>", vec![1.0, 2.0]);
         curve.reference = Some((f64::NAN, "nan".into()));
         assert!(curve.to_png().is_ok());
+        assert!(curve.to_svg().unwrap().contains("&lt;&amp;&gt;"));
     }
 
     #[test]
@@ -717,15 +613,5 @@ mod tests {
         let gaps = moving_average(&[f64::NAN, 4.0], 2);
         assert!(gaps[0].is_nan());
         assert_eq!(gaps[1], 4.0);
-    }
-
-    #[test]
-    fn the_font_has_distinct_digits() {
-        let digits: Vec<[u8; GLYPH_H]> = ('0'..='9').map(glyph).collect();
-        for (i, a) in digits.iter().enumerate() {
-            assert!(digits[i + 1..].iter().all(|b| b != a), "digit {i}");
-        }
-        assert_eq!(glyph('a'), glyph('A'));
-        assert_eq!(text_width("ab", 2), 22);
     }
 }

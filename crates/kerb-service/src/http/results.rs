@@ -25,7 +25,8 @@ pub fn routes() -> Vec<Route> {
         Route::new("/v1/jobs/{id}/episodes", &["GET"], get(episodes)),
         Route::new("/v1/jobs/{id}/summary", &["GET"], get(summary)),
         Route::new("/v1/jobs/{id}/checkpoints", &["GET"], get(checkpoints)),
-        Route::new("/v1/jobs/{id}/curve.png", &["GET"], get(curve)),
+        Route::new("/v1/jobs/{id}/curve.png", &["GET"], get(curve_png)),
+        Route::new("/v1/jobs/{id}/curve.svg", &["GET"], get(curve_svg)),
         Route::new("/v1/jobs/{id}/replay.gif", &["GET"], get(replay)),
         Route::new("/v1/checkpoints/{id}", &["GET"], get(download)),
     ]
@@ -190,21 +191,19 @@ async fn download(
         .into_response())
 }
 
-async fn curve(
-    State(state): State<AppState>,
-    Path(id): Path<String>,
-) -> Result<Response, ApiError> {
-    load_job(&state, &id).await?;
+/// A job's learning curve: its returns and its in-training evaluations.
+async fn learning_curve(state: &AppState, id: &str) -> Result<plot::LearningCurve, ApiError> {
+    load_job(state, id).await?;
     let returns: Vec<f64> = state
         .store
-        .episodes(&id)
+        .episodes(id)
         .await?
         .iter()
         .map(|e| e.episodic_return)
         .collect();
     let evaluations: Vec<plot::EvalPoint> = state
         .store
-        .evaluations(&id)
+        .evaluations(id)
         .await?
         .iter()
         .map(|e| plot::EvalPoint {
@@ -213,13 +212,29 @@ async fn curve(
             std: e.std_return,
         })
         .collect();
-    let curve = plot::LearningCurve {
+    Ok(plot::LearningCurve {
         title: format!("job {id}"),
         evaluations,
         ..plot::LearningCurve::new("", returns)
-    };
+    })
+}
+
+async fn curve_png(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let curve = learning_curve(&state, &id).await?;
     let png = curve.to_png().map_err(ApiError::internal)?;
     Ok(([(header::CONTENT_TYPE, "image/png")], png).into_response())
+}
+
+async fn curve_svg(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let curve = learning_curve(&state, &id).await?;
+    let svg = curve.to_svg().map_err(ApiError::internal)?;
+    Ok(([(header::CONTENT_TYPE, "image/svg+xml")], svg).into_response())
 }
 
 async fn replay(
