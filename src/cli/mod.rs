@@ -7,8 +7,9 @@ mod train_cmd;
 
 use clap::builder::{PossibleValuesParser, TypedValueParser};
 use clap::{Args, Parser, Subcommand};
-use kerb_agent::run::Preset;
+use kerb_agent::run::eval::{DEFAULT_EVAL_EPISODES, TEST_TRACK_SEED};
 use kerb_agent::run::presets::MAX_ACTION_REPEAT;
+use kerb_agent::run::{EpisodeRules, Preset};
 use std::path::PathBuf;
 use std::str::FromStr;
 
@@ -108,7 +109,7 @@ pub struct RenderArgs {
 #[derive(Debug, Args)]
 pub struct TrainArgs {
     /// Starting hyperparameter set.
-    #[arg(long, default_value_t = Preset::Seed, value_parser = named::<Preset>())]
+    #[arg(long, default_value_t, value_parser = named::<Preset>())]
     pub preset: Preset,
     /// Training episodes (overrides the preset).
     #[arg(long)]
@@ -137,14 +138,14 @@ pub struct EvalArgs {
     #[arg(long)]
     pub checkpoint: PathBuf,
     /// Episodes to run.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = DEFAULT_EVAL_EPISODES)]
     pub episodes: u64,
-    /// Track seed of the first episode.
-    #[arg(long, default_value_t = 1_000_000)]
+    /// Track seed of the first episode (the test tracks start here).
+    #[arg(long, default_value_t = TEST_TRACK_SEED)]
     pub seed: u64,
-    /// Episode rules.
-    #[arg(long, value_enum, default_value_t = EvalRulesArg::Standard)]
-    pub rules: EvalRulesArg,
+    /// Episode rules (an evaluation's: `seed-test` or `standard`).
+    #[arg(long, default_value_t = EpisodeRules::Standard, value_parser = evaluation_rules())]
+    pub rules: EpisodeRules,
     /// Env frames per decision under `standard` rules (default: the checkpoint's
     /// `eval_action_repeat`, else its training `action_repeat`).
     #[arg(long, value_parser = clap::value_parser!(u8).range(1..=MAX_ACTION_REPEAT as i64))]
@@ -184,15 +185,6 @@ pub struct PlotArgs {
     pub title: Option<String>,
 }
 
-/// Rules selectable for evaluation.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum EvalRulesArg {
-    /// The seed code's test loop.
-    SeedTest,
-    /// The full Gymnasium episode.
-    Standard,
-}
-
 /// Runs the parsed command line.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
@@ -213,6 +205,19 @@ fn named<T>() -> impl TypedValueParser<Value = T>
 where
     T: FromStr + strum::VariantNames + Clone + Send + Sync + 'static,
 {
-    PossibleValuesParser::new(T::VARIANTS)
+    listed(T::VARIANTS.iter().copied())
+}
+
+/// A parser for the rule sets an evaluation may use ([`EpisodeRules::EVALUATION`]).
+fn evaluation_rules() -> impl TypedValueParser<Value = EpisodeRules> {
+    listed(EpisodeRules::EVALUATION.map(EpisodeRules::name))
+}
+
+/// A parser that accepts exactly `names`, each of which parses as a `T`.
+fn listed<T>(names: impl IntoIterator<Item = &'static str>) -> impl TypedValueParser<Value = T>
+where
+    T: FromStr + Clone + Send + Sync + 'static,
+{
+    PossibleValuesParser::new(names)
         .map(|name| T::from_str(&name).unwrap_or_else(|_| unreachable!("{name} is listed")))
 }

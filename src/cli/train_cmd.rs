@@ -1,6 +1,6 @@
 //! `kerb train` and `kerb eval`: the runners with a progress bar and CSV files.
 
-use super::{EvalArgs, EvalRulesArg, TrainArgs};
+use super::{EvalArgs, TrainArgs};
 use anyhow::{Context, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use kerb_agent::run::train::{TrainRequest, latest_checkpoint};
@@ -281,10 +281,7 @@ impl EvaluationCsv {
 
 /// Evaluates from the command line.
 pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
-    let rules = match args.rules {
-        EvalRulesArg::SeedTest => EpisodeRules::SeedTest,
-        EvalRulesArg::Standard => EpisodeRules::Standard,
-    };
+    let rules = args.rules;
     let request = EvalRequest {
         checkpoint: args.checkpoint.clone(),
         episodes: args.episodes,

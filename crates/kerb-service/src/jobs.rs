@@ -1,6 +1,7 @@
 //! The job domain: kinds, states, and parsing a submission into a checked job once, so the
 //! store and scheduler never see unchecked input.
 
+use kerb_agent::run::eval::{DEFAULT_EVAL_EPISODES, TEST_TRACK_SEED};
 use kerb_agent::run::presets::MAX_ACTION_REPEAT;
 use kerb_agent::run::{ConfigError, EpisodeRules, Hyperparameters, Preset};
 use serde::{Deserialize, Serialize};
@@ -215,11 +216,6 @@ const TRAIN_ONLY: [&str; 1] = ["preset"];
 const EVAL_ONLY: [&str; 3] = ["checkpoint", "record", "rules"];
 /// The hyperparameters an evaluation accepts.
 const EVAL_HYPERPARAMETERS: [&str; 2] = ["max_episode_steps", "action_repeat"];
-/// The preset of a train job that names none: the CLI's default, so `kerb train` and a bare
-/// submission train the same thing.
-pub const DEFAULT_PRESET: Preset = Preset::Seed;
-const DEFAULT_EVAL_EPISODES: u64 = 10;
-const DEFAULT_EVAL_SEED: u64 = 1_000_000;
 const MAX_EVAL_EPISODES: u64 = 100_000;
 const PRIORITY_RANGE: std::ops::RangeInclusive<i64> = -1000..=1000;
 
@@ -293,7 +289,7 @@ fn parse_train(
     map: &Map<String, Value>,
     mut overrides: Map<String, Value>,
 ) -> Result<(u64, u64, JobSettings), SubmissionError> {
-    let preset: Preset = field(map, "preset")?.unwrap_or(DEFAULT_PRESET);
+    let preset: Preset = field(map, "preset")?.unwrap_or_default();
     let seed: u64 = field(map, "seed")?.unwrap_or(0);
     // The top-level `episodes` is a shorthand for the hyperparameter of the same name.
     if let Some(episodes) = field::<u64>(map, "episodes")? {
@@ -349,14 +345,14 @@ fn parse_eval(
         ));
     }
     let rules: EpisodeRules = field(map, "rules")?.unwrap_or(EpisodeRules::Standard);
-    if rules == EpisodeRules::SeedTrain {
+    if !rules.evaluates() {
         return Err(invalid("rules", "evaluation uses seed-test or standard"));
     }
     let checkpoint: CheckpointRef =
         field(map, "checkpoint")?.ok_or_else(|| invalid("checkpoint", "required for eval jobs"))?;
     let settings = EvalJobSettings {
         episodes,
-        seed: field(map, "seed")?.unwrap_or(DEFAULT_EVAL_SEED),
+        seed: field(map, "seed")?.unwrap_or(TEST_TRACK_SEED),
         rules,
         max_episode_steps,
         action_repeat,
@@ -449,6 +445,11 @@ mod tests {
                 "gamma",
             ),
             (json!({"kind": "train", "seed": -1}), "seed"),
+            (
+                json!({"kind": "eval", "rules": "kerb-train",
+                    "checkpoint": {"job_id": "j", "which": "latest"}}),
+                "rules",
+            ),
         ];
         for (body, name) in cases {
             assert_eq!(

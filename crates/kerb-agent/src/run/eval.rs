@@ -14,6 +14,15 @@ use kerb_env::{CarRacing, EnvOptions, STATE_H, STATE_W};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+/// Track seed of the first of the test tracks that results are reported on (episode `i` of an
+/// evaluation plays track `seed + i`).
+pub const TEST_TRACK_SEED: u64 = 1_000_000;
+/// Track seed of the first validation track, where checkpoints are selected: disjoint from the
+/// test tracks for any evaluation of up to 1,000,000 episodes.
+pub const VALIDATION_TRACK_SEED: u64 = 2_000_000;
+/// Episodes of an evaluation that names no count.
+pub const DEFAULT_EVAL_EPISODES: u64 = 10;
+
 /// What to evaluate.
 #[derive(Clone, Debug)]
 pub struct EvalRequest {

@@ -2,6 +2,7 @@
 //! paper describes) and `kerb` (our best configuration). Overrides are applied by key, checked
 //! against the known keys, and every value is range-checked with its field named.
 
+use super::eval::{DEFAULT_EVAL_EPISODES, TEST_TRACK_SEED, VALIDATION_TRACK_SEED};
 use super::rules::EpisodeRules;
 use crate::config::{
     AgentConfig, ExplorationSchedule, LossReduction, PreprocessMode, ReplaySampling, TargetInit,
@@ -15,11 +16,13 @@ use thiserror::Error;
 /// The longest hold of one action, in env frames, that training or evaluation accepts.
 pub const MAX_ACTION_REPEAT: usize = 16;
 
-/// A named starting configuration.
+/// A named starting configuration. The default, `seed`, is what `kerb train` and a train job
+/// that names none use.
 #[derive(
     Clone,
     Copy,
     Debug,
+    Default,
     PartialEq,
     Eq,
     strum::EnumString,
@@ -32,6 +35,7 @@ pub const MAX_ACTION_REPEAT: usize = 16;
 #[strum(serialize_all = "kebab-case")]
 pub enum Preset {
     /// The seed code's hyperparameters and quirks, exactly.
+    #[default]
     Seed,
     /// The pipeline the paper describes (road-mask input, standard DQN loss, copied target).
     Paper,
@@ -176,9 +180,9 @@ fn seed() -> Hyperparameters {
             lap_rule: LapRule::Reference,
             checkpoint_interval: 100,
             eval_interval: 0,
-            eval_episodes: 10,
+            eval_episodes: DEFAULT_EVAL_EPISODES,
             eval_rules: EpisodeRules::SeedTest,
-            eval_seed: 1_000_000,
+            eval_seed: TEST_TRACK_SEED,
         },
     }
 }
@@ -242,7 +246,7 @@ fn kerb() -> Hyperparameters {
         eval_interval: 50,
         eval_episodes: 100,
         eval_rules: EpisodeRules::Standard,
-        eval_seed: 2_000_000,
+        eval_seed: VALIDATION_TRACK_SEED,
     };
     h
 }
@@ -343,6 +347,12 @@ impl Hyperparameters {
         check(r.checkpoint_interval, "checkpoint_interval", 1..=1_000_000)?;
         check(r.eval_interval, "eval_interval", 0..=1_000_000)?;
         check(r.eval_episodes, "eval_episodes", 1..=10_000)?;
+        if !r.eval_rules.evaluates() {
+            return Err(invalid(
+                "eval_rules",
+                "evaluation uses seed-test or standard",
+            ));
+        }
         Ok(())
     }
 }
@@ -424,6 +434,12 @@ mod tests {
             .resolve(&map(json!({"batch_size": 20000})))
             .unwrap_err();
         assert_eq!(e.field(), "batch_size");
+        for rules in ["seed-train", "kerb-train", "sideways"] {
+            let e = Preset::Kerb
+                .resolve(&map(json!({ "eval_rules": rules })))
+                .unwrap_err();
+            assert_eq!(e.field(), "eval_rules", "{rules}");
+        }
     }
 
     #[test]

@@ -64,6 +64,15 @@ pub struct RuleParams {
 }
 
 impl EpisodeRules {
+    /// The rule sets an evaluation may run under: the seed code's test loop and the full
+    /// Gymnasium episode (the training rules shape rewards and end episodes early).
+    pub const EVALUATION: [EpisodeRules; 2] = [EpisodeRules::SeedTest, EpisodeRules::Standard];
+
+    /// Whether an evaluation may run under these rules (see [`EpisodeRules::EVALUATION`]).
+    pub fn evaluates(self) -> bool {
+        Self::EVALUATION.contains(&self)
+    }
+
     /// The stable name used in configs, CSV and the API.
     pub fn name(self) -> &'static str {
         self.into()
