@@ -2,21 +2,13 @@
 //! name exists there.
 
 use serde::{Deserialize, Serialize};
+use serde_with::{DeserializeFromStr, SerializeDisplay};
+use strum::{Display, EnumString, IntoStaticStr};
 
 /// What the network sees of a frame (see `preprocess`).
-#[derive(
-    Clone,
-    Copy,
-    Debug,
-    PartialEq,
-    Eq,
-    strum::EnumString,
-    strum::IntoStaticStr,
-    strum::Display,
-    serde_with::SerializeDisplay,
-    serde_with::DeserializeFromStr,
-)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, EnumString, IntoStaticStr, Display)]
 #[strum(serialize_all = "kebab-case")]
+#[derive(SerializeDisplay, DeserializeFromStr)]
 pub enum PreprocessMode {
     /// The seed code's input: the full 96×96 frame through OpenCV's BGR→gray applied to RGB
     /// (0.114·R + 0.587·G + 0.299·B), divided by 255.

@@ -6,22 +6,14 @@ use kerb_agent::run::presets::MAX_ACTION_REPEAT;
 use kerb_agent::run::{ConfigError, EpisodeRules, Hyperparameters, Preset};
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
+use serde_with::{DeserializeFromStr, SerializeDisplay};
+use strum::{Display, EnumString, IntoStaticStr, VariantArray};
 use thiserror::Error;
 
 /// What a job does.
-#[derive(
-    Clone,
-    Copy,
-    Debug,
-    PartialEq,
-    Eq,
-    strum::EnumString,
-    strum::IntoStaticStr,
-    strum::Display,
-    serde_with::SerializeDisplay,
-    serde_with::DeserializeFromStr,
-)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, EnumString, IntoStaticStr, Display)]
 #[strum(serialize_all = "lowercase")]
+#[derive(SerializeDisplay, DeserializeFromStr)]
 pub enum JobKind {
     /// Train an agent.
     Train,
@@ -30,20 +22,9 @@ pub enum JobKind {
 }
 
 /// Where a job is in its life. The only place job states are defined.
-#[derive(
-    Clone,
-    Copy,
-    Debug,
-    PartialEq,
-    Eq,
-    strum::EnumString,
-    strum::IntoStaticStr,
-    strum::Display,
-    strum::VariantArray,
-    serde_with::SerializeDisplay,
-    serde_with::DeserializeFromStr,
-)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, EnumString, IntoStaticStr, Display, VariantArray)]
 #[strum(serialize_all = "lowercase")]
+#[derive(SerializeDisplay, DeserializeFromStr)]
 pub enum JobStatus {
     /// Waiting for a worker.
     Queued,

@@ -3,7 +3,9 @@
 
 use super::rules::EpisodeRules;
 use serde::{Deserialize, Serialize};
+use serde_with::{DeserializeFromStr, SerializeDisplay};
 use std::path::PathBuf;
+use strum::{Display, EnumString, IntoStaticStr};
 
 /// One finished episode.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -39,19 +41,9 @@ pub struct EpisodeRecord {
 }
 
 /// Which checkpoint slot a file fills.
-#[derive(
-    Clone,
-    Copy,
-    Debug,
-    PartialEq,
-    Eq,
-    strum::EnumString,
-    strum::IntoStaticStr,
-    strum::Display,
-    serde_with::SerializeDisplay,
-    serde_with::DeserializeFromStr,
-)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, EnumString, IntoStaticStr, Display)]
 #[strum(serialize_all = "kebab-case")]
+#[derive(SerializeDisplay, DeserializeFromStr)]
 pub enum CheckpointKind {
     /// Overwritten after every episode: where a resumed run continues.
     Latest,

@@ -11,6 +11,8 @@ use crate::config::{
 use kerb_env::LapRule;
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
+use serde_with::{DeserializeFromStr, SerializeDisplay};
+use strum::{Display, EnumString, IntoStaticStr, VariantNames};
 use thiserror::Error;
 
 /// The longest hold of one action, in env frames, that training or evaluation accepts.
@@ -18,21 +20,9 @@ pub const MAX_ACTION_REPEAT: usize = 16;
 
 /// A named starting configuration. The default, `seed`, is what `kerb train` and a train job
 /// that names none use.
-#[derive(
-    Clone,
-    Copy,
-    Debug,
-    Default,
-    PartialEq,
-    Eq,
-    strum::EnumString,
-    strum::IntoStaticStr,
-    strum::Display,
-    strum::VariantNames,
-    serde_with::SerializeDisplay,
-    serde_with::DeserializeFromStr,
-)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, EnumString, IntoStaticStr, Display)]
 #[strum(serialize_all = "kebab-case")]
+#[derive(VariantNames, SerializeDisplay, DeserializeFromStr)]
 pub enum Preset {
     /// The seed code's hyperparameters and quirks, exactly.
     #[default]

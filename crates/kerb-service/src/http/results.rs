@@ -223,18 +223,25 @@ async fn curve_png(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    let curve = learning_curve(&state, &id).await?;
-    let png = curve.to_png().map_err(ApiError::internal)?;
-    Ok(([(header::CONTENT_TYPE, "image/png")], png).into_response())
+    let png = learning_curve(&state, &id).await?.to_png();
+    picture("image/png", png)
 }
 
 async fn curve_svg(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    let curve = learning_curve(&state, &id).await?;
-    let svg = curve.to_svg().map_err(ApiError::internal)?;
-    Ok(([(header::CONTENT_TYPE, "image/svg+xml")], svg).into_response())
+    let svg = learning_curve(&state, &id).await?.to_svg();
+    picture("image/svg+xml", svg.map(String::into_bytes))
+}
+
+/// A drawn picture as a response of `content_type`.
+fn picture(
+    content_type: &'static str,
+    drawn: Result<Vec<u8>, plot::PlotError>,
+) -> Result<Response, ApiError> {
+    let bytes = drawn.map_err(ApiError::internal)?;
+    Ok(([(header::CONTENT_TYPE, content_type)], bytes).into_response())
 }
 
 async fn replay(
