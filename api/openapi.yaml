@@ -201,7 +201,7 @@ components:
               enum: [malformed_json, unsupported_media_type, payload_too_large, invalid_body, unknown_field, invalid_field,
                      unknown_hyperparameter, invalid_hyperparameter, invalid_query, not_found, method_not_allowed,
                      invalid_state, submission_conflict, checkpoint_unavailable, unauthorized, request_timeout,
-                     not_ready, internal, http_error]
+                     not_ready, internal, invalid_path, uri_too_long, http_error]
             message: { type: string }
             field: { type: string, description: The request field at fault. }
     JobStatus: { type: string, enum: [queued, running, succeeded, failed, cancelled] }

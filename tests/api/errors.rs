@@ -120,6 +120,16 @@ async fn bad_fields_are_named() {
             "invalid_hyperparameter",
             "max_episode_steps",
         ),
+        (
+            json!({"kind": "train", "episodes": 1, "hyperparameters": {"episodes": 0}}),
+            "invalid_field",
+            "episodes",
+        ),
+        (
+            json!({"kind": "train", "submission_id": "é".repeat(129)}),
+            "invalid_field",
+            "submission_id",
+        ),
     ];
     for (body, code, field) in cases {
         let error = assert_error(app.post_job(&body).await, 422, code).await;
@@ -182,6 +192,7 @@ async fn bad_queries_are_400() {
         ("kind=walk", "kind"),
         ("cursor=nope", "cursor"),
         ("colour=red", "colour"),
+        ("status=queued&status=running", "status"),
     ] {
         let error = assert_error(
             app.get(&format!("/v1/jobs?{query}")).await,
@@ -191,6 +202,35 @@ async fn bad_queries_are_400() {
         .await;
         assert_eq!(error["error"]["field"], field);
     }
+    // The same rule on every route, before the handler looks for the job.
+    let id = "00000000-0000-0000-0000-000000000000";
+    for path in [
+        format!("/v1/jobs/{id}?verbose=1"),
+        "/v1/jobs.csv?verbose=1".to_string(),
+        format!("/v1/jobs/{id}/checkpoints?verbose=1"),
+        format!("/v1/jobs/{id}/episodes?format=csv&verbose=1"),
+        "/healthz?verbose=1".to_string(),
+    ] {
+        let error = assert_error(app.get(&path).await, 400, "invalid_query").await;
+        assert_eq!(error["error"]["field"], "verbose", "{path}");
+    }
+    let error = assert_error(
+        app.get(&format!("/v1/jobs/{id}/episodes?format=csv&format=json"))
+            .await,
+        400,
+        "invalid_query",
+    )
+    .await;
+    assert_eq!(error["error"]["field"], "format");
+}
+
+#[tokio::test]
+async fn odd_paths_get_json_errors() {
+    let app = spawn_app().await;
+    assert_error(app.get("/v1/jobs/%FF%FE").await, 400, "invalid_path").await;
+    let long = format!("/v1/jobs/{}", "a".repeat(10_000));
+    assert_error(app.get(&long).await, 414, "uri_too_long").await;
+    assert_error(app.get("/v1/jobs/ok").await, 404, "not_found").await;
 }
 
 #[tokio::test]

@@ -60,6 +60,8 @@ pub struct Options {
     pub token: Option<String>,
     /// Reuse this data directory (restart tests).
     pub data_dir: Option<Arc<tempfile::TempDir>>,
+    /// The scheduler's safety-net tick.
+    pub tick_ms: u64,
 }
 
 impl Default for Options {
@@ -69,6 +71,7 @@ impl Default for Options {
             max_jobs: 1,
             token: None,
             data_dir: None,
+            tick_ms: 50,
         }
     }
 }
@@ -98,7 +101,7 @@ pub async fn spawn_app_with(options: Options) -> TestApp {
     config.max_jobs = options.max_jobs;
     config.token = options.token.clone();
     config.lease_secs = 2;
-    config.tick_ms = 50;
+    config.tick_ms = options.tick_ms;
     let app = Application::build_with_runner(config, options.runner)
         .await
         .expect("the app builds");

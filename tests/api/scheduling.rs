@@ -79,6 +79,29 @@ async fn the_concurrency_limit_holds() {
 }
 
 #[tokio::test]
+async fn a_freed_slot_is_filled_at_once_not_at_the_next_tick() {
+    // A tick far longer than the test: only the notifications can start the jobs.
+    let app = spawn_app_with(Options {
+        tick_ms: 600_000,
+        ..Options::default()
+    })
+    .await;
+    let started = std::time::Instant::now();
+    let mut ids = Vec::new();
+    for seed in 0..50 {
+        ids.push(submit_train(&app, 1, seed).await);
+    }
+    for id in &ids {
+        let job = app.wait_for(id, &["succeeded", "failed"], WAIT).await;
+        assert_eq!(job["status"], "succeeded", "{job}");
+    }
+    let elapsed = started.elapsed();
+    println!("50 one-episode jobs in {elapsed:?}");
+    assert!(elapsed < Duration::from_secs(45), "{elapsed:?}");
+    app.stop().await;
+}
+
+#[tokio::test]
 async fn higher_priority_runs_first_then_fifo() {
     let app = spawn_app().await;
     let blocker = submit_train(&app, LONG, 100).await;

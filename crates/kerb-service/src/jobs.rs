@@ -245,7 +245,7 @@ impl NewJob {
         }
         let submission_id: Option<String> = field(map, "submission_id")?;
         if let Some(id) = &submission_id
-            && (id.is_empty() || id.len() > 128)
+            && !(1..=128).contains(&id.chars().count())
         {
             return Err(invalid("submission_id", "must be 1 to 128 characters"));
         }
@@ -272,8 +272,15 @@ fn parse_train(
 ) -> Result<(u64, u64, JobSettings), SubmissionError> {
     let preset: Preset = field(map, "preset")?.unwrap_or_default();
     let seed: u64 = field(map, "seed")?.unwrap_or(0);
-    // The top-level `episodes` is a shorthand for the hyperparameter of the same name.
+    // The top-level `episodes` is a shorthand for the hyperparameter of the same name; both
+    // at once would leave one of them silently unused.
     if let Some(episodes) = field::<u64>(map, "episodes")? {
+        if overrides.contains_key("episodes") {
+            return Err(invalid(
+                "episodes",
+                "given both at the top level and in hyperparameters; give it once",
+            ));
+        }
         overrides.insert("episodes".into(), Value::from(episodes));
     }
     let hyperparameters = preset.resolve(&overrides)?;
@@ -431,6 +438,14 @@ mod tests {
                     "checkpoint": {"job_id": "j", "which": "latest"}}),
                 "rules",
             ),
+            (
+                json!({"kind": "train", "episodes": 1, "hyperparameters": {"episodes": 0}}),
+                "episodes",
+            ),
+            (
+                json!({"kind": "train", "submission_id": "é".repeat(129)}),
+                "submission_id",
+            ),
         ];
         for (body, name) in cases {
             assert_eq!(
@@ -442,6 +457,15 @@ mod tests {
         assert_eq!(
             NewJob::parse(&json!([1])).unwrap_err(),
             SubmissionError::NotAnObject
+        );
+    }
+
+    #[test]
+    fn submission_ids_are_counted_in_characters() {
+        let body = json!({"kind": "train", "submission_id": "é".repeat(128)});
+        assert_eq!(
+            NewJob::parse(&body).unwrap().submission_id.unwrap().len(),
+            256
         );
     }
 

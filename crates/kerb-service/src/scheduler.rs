@@ -452,9 +452,12 @@ impl Scheduler {
         self.publish_status(id, JobStatus::Failed);
     }
 
+    /// Drops a finished run and wakes the loop, so a queued job takes the freed slot now
+    /// rather than at the next tick.
     fn forget(&self, id: &str) -> Option<RunningJob> {
         let job = self.running.lock().ok().and_then(|mut r| r.remove(id));
         self.running_count.send_replace(self.running_jobs().len());
+        self.wake();
         job
     }
 

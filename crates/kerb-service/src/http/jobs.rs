@@ -26,7 +26,7 @@ const MAX_LIMIT: i64 = 100;
 /// The job routes.
 pub fn routes() -> Vec<Route> {
     vec![
-        Route::new("/v1/jobs", &["POST", "GET"], post(submit).get(list)),
+        Route::new("/v1/jobs", &["POST", "GET"], post(submit).get(list)).with_query(LIST_QUERY),
         Route::new("/v1/jobs.csv", &["GET"], get(jobs_csv)),
         Route::new(
             "/v1/jobs/{id}",
@@ -247,18 +247,14 @@ async fn discard_files(state: &AppState, id: &str) {
     }
 }
 
-/// Query parameters, refused when unknown so typos do not silently match everything.
+/// The query parameters of `GET /v1/jobs`.
+const LIST_QUERY: &[&str] = &["status", "kind", "limit", "cursor"];
+
+/// Query parameters by name (the route layer has already refused unknown and repeated ones).
 pub fn query_params(
     query: Result<Query<HashMap<String, String>>, QueryRejection>,
-    allowed: &[&str],
 ) -> Result<HashMap<String, String>, ApiError> {
     let Query(params) = query.map_err(|e| ApiError::bad_query("query", e.body_text()))?;
-    if let Some(unknown) = params.keys().find(|k| !allowed.contains(&k.as_str())) {
-        return Err(ApiError::bad_query(
-            unknown,
-            format!("unknown query parameter `{unknown}`"),
-        ));
-    }
     Ok(params)
 }
 
@@ -281,7 +277,7 @@ async fn list(
     State(state): State<AppState>,
     query: Result<Query<HashMap<String, String>>, QueryRejection>,
 ) -> Result<Json<JobPage>, ApiError> {
-    let params = query_params(query, &["status", "kind", "limit", "cursor"])?;
+    let params = query_params(query)?;
     let status: Option<JobStatus> = parse_query(&params, "status")?;
     let kind: Option<JobKind> = parse_query(&params, "kind")?;
     let limit = match params.get("limit") {

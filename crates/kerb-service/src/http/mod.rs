@@ -18,6 +18,7 @@ use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::MethodRouter;
 use error::{ApiError, InternalCause, error_body};
+use std::collections::HashSet;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -27,6 +28,9 @@ use tower_http::trace::TraceLayer;
 
 /// Largest accepted request body; submissions are small JSON objects.
 pub const MAX_BODY_BYTES: usize = 64 * 1024;
+/// Longest accepted request target (path and query). Beyond 64 KiB hyper itself answers 414
+/// before the app sees the request; below that this limit answers with the app's JSON body.
+pub const MAX_URI_BYTES: usize = 8 * 1024;
 
 /// What every handler shares.
 #[derive(Clone)]
@@ -47,16 +51,19 @@ pub struct AppState {
     pub request_timeout: Duration,
 }
 
-/// One route: its path, the methods it answers, and the handlers. Kept as data so the
-/// route table can be listed (and checked against `api/openapi.yaml`).
+/// One route: its path, the methods it answers, the query parameters it takes, and the
+/// handlers. Kept as data so the route table can be listed (and checked against
+/// `api/openapi.yaml`), and so one rule refuses every other query parameter.
 pub struct Route {
     path: &'static str,
     methods: &'static [&'static str],
+    query: &'static [&'static str],
     handler: MethodRouter<AppState>,
 }
 
 impl Route {
-    /// A route; `methods` must name exactly the methods `handler` serves.
+    /// A route that takes no query parameters; `methods` must name exactly the methods
+    /// `handler` serves.
     pub fn new(
         path: &'static str,
         methods: &'static [&'static str],
@@ -65,15 +72,61 @@ impl Route {
         Route {
             path,
             methods,
+            query: &[],
             handler,
         }
+    }
+
+    /// The route taking these query parameters (each at most once).
+    pub fn with_query(self, query: &'static [&'static str]) -> Self {
+        Route { query, ..self }
     }
 }
 
 fn mount(routes: Vec<Route>) -> Router<AppState> {
-    routes
-        .into_iter()
-        .fold(Router::new(), |r, route| r.route(route.path, route.handler))
+    routes.into_iter().fold(Router::new(), |r, route| {
+        let checked = route
+            .handler
+            .layer(middleware::from_fn_with_state(route.query, check_query));
+        r.route(route.path, checked)
+    })
+}
+
+/// Refuses a query parameter the route does not take, or one given more than once, with
+/// the parameter named: a typo must not silently match everything, nor a repeat silently
+/// lose all but one value.
+async fn check_query(
+    State(allowed): State<&'static [&'static str]>,
+    request: Request,
+    next: Next,
+) -> Response {
+    match query_problem(request.uri().query().unwrap_or(""), allowed) {
+        Some(problem) => problem.into_response(),
+        None => next.run(request).await,
+    }
+}
+
+fn query_problem(query: &str, allowed: &[&str]) -> Option<ApiError> {
+    let pairs: Vec<(String, String)> = match serde_urlencoded::from_str(query) {
+        Ok(pairs) => pairs,
+        Err(e) => return Some(ApiError::bad_query("query", e.to_string())),
+    };
+    let mut seen = HashSet::new();
+    pairs.iter().find_map(|(name, _)| {
+        if !allowed.contains(&name.as_str()) {
+            Some(ApiError::bad_query(
+                name,
+                format!("unknown query parameter `{name}`"),
+            ))
+        } else if !seen.insert(name.as_str()) {
+            Some(ApiError::bad_query(
+                name,
+                format!("query parameter `{name}` given more than once"),
+            ))
+        } else {
+            None
+        }
+    })
 }
 
 fn api_routes() -> Vec<Route> {
@@ -107,6 +160,7 @@ pub fn router(state: AppState) -> Router {
             state.request_timeout,
         ))
         .layer(middleware::from_fn(json_error_bodies))
+        .layer(middleware::from_fn(limit_uri))
         .layer(middleware::from_fn_with_state(state.clone(), observe))
         .layer(TraceLayer::new_for_http())
         .with_state(state)
@@ -176,6 +230,23 @@ async fn observe(State(state): State<AppState>, request: Request, next: Next) ->
     response
 }
 
+/// Refuses request targets over [`MAX_URI_BYTES`] before routing looks at them.
+async fn limit_uri(request: Request, next: Next) -> Response {
+    let target = request
+        .uri()
+        .path_and_query()
+        .map_or(0, |p| p.as_str().len());
+    if target > MAX_URI_BYTES {
+        return ApiError::new(
+            StatusCode::URI_TOO_LONG,
+            "uri_too_long",
+            format!("the request target is {target} bytes; at most {MAX_URI_BYTES} are accepted"),
+        )
+        .into_response();
+    }
+    next.run(request).await
+}
+
 /// Gives error responses made outside the handlers (timeouts, layers) the app's JSON body.
 async fn json_error_bodies(request: Request, next: Next) -> Response {
     let response = next.run(request).await;
@@ -188,6 +259,8 @@ async fn json_error_bodies(request: Request, next: Next) -> Response {
         return response;
     }
     let code = match status {
+        // The only plain-text 400 left is the path extractor's (an id that is not UTF-8).
+        StatusCode::BAD_REQUEST => "invalid_path",
         StatusCode::NOT_FOUND => "not_found",
         StatusCode::METHOD_NOT_ALLOWED => "method_not_allowed",
         StatusCode::REQUEST_TIMEOUT => "request_timeout",
@@ -205,6 +278,19 @@ async fn json_error_bodies(request: Request, next: Next) -> Response {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn one_rule_for_query_parameters() {
+        let field = |q: &str| query_problem(q, &["status", "limit"]).map(|e| e.field);
+        assert_eq!(field(""), None);
+        assert_eq!(field("status=queued&limit=5"), None);
+        assert_eq!(field("colour=red"), Some(Some("colour".into())));
+        assert_eq!(
+            field("status=queued&status=running"),
+            Some(Some("status".into()))
+        );
+        assert_eq!(field("limit=1&x"), Some(Some("x".into())));
+    }
 
     #[test]
     fn token_comparison() {

@@ -22,8 +22,8 @@ use std::collections::HashMap;
 /// The result routes.
 pub fn routes() -> Vec<Route> {
     vec![
-        Route::new("/v1/jobs/{id}/episodes", &["GET"], get(episodes)),
-        Route::new("/v1/jobs/{id}/summary", &["GET"], get(summary)),
+        Route::new("/v1/jobs/{id}/episodes", &["GET"], get(episodes)).with_query(&["format"]),
+        Route::new("/v1/jobs/{id}/summary", &["GET"], get(summary)).with_query(&["format"]),
         Route::new("/v1/jobs/{id}/checkpoints", &["GET"], get(checkpoints)),
         Route::new("/v1/jobs/{id}/curve.png", &["GET"], get(curve_png)),
         Route::new("/v1/jobs/{id}/curve.svg", &["GET"], get(curve_svg)),
@@ -44,7 +44,7 @@ fn format(
     headers: &HeaderMap,
     query: Result<Query<HashMap<String, String>>, QueryRejection>,
 ) -> Result<Format, ApiError> {
-    let params = query_params(query, &["format"])?;
+    let params = query_params(query)?;
     match params.get("format").map(String::as_str) {
         Some("csv") => return Ok(Format::Csv),
         Some("json") => return Ok(Format::Json),
