@@ -62,6 +62,8 @@ pub struct Options {
     pub data_dir: Option<Arc<tempfile::TempDir>>,
     /// The scheduler's safety-net tick.
     pub tick_ms: u64,
+    /// Seconds a connection may take to send headers or idle.
+    pub header_timeout_secs: u64,
 }
 
 impl Default for Options {
@@ -72,6 +74,7 @@ impl Default for Options {
             token: None,
             data_dir: None,
             tick_ms: 50,
+            header_timeout_secs: 10,
         }
     }
 }
@@ -102,6 +105,7 @@ pub async fn spawn_app_with(options: Options) -> TestApp {
     config.token = options.token.clone();
     config.lease_secs = 2;
     config.tick_ms = options.tick_ms;
+    config.header_timeout_secs = options.header_timeout_secs;
     let app = Application::build_with_runner(config, options.runner)
         .await
         .expect("the app builds");

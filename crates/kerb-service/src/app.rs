@@ -6,6 +6,7 @@ use super::config::ServiceConfig;
 use super::http::{AppState, router};
 use super::metrics::ServiceMetrics;
 use super::scheduler::{CoreRunner, JobRunner, Scheduler, SchedulerConfig};
+use super::serve::{ConnectionLimits, serve};
 use super::store::Store;
 use anyhow::Context;
 use std::net::SocketAddr;
@@ -18,6 +19,7 @@ use tokio_util::sync::CancellationToken;
 pub struct Application {
     listener: TcpListener,
     address: SocketAddr,
+    limits: ConnectionLimits,
     state: AppState,
 }
 
@@ -70,9 +72,14 @@ impl Application {
             shutdown: CancellationToken::new(),
             request_timeout: Duration::from_secs(config.request_timeout_secs.max(1)),
         };
+        let limits = ConnectionLimits {
+            header_timeout: config.header_timeout(),
+            max_connections: config.max_connections,
+        };
         Ok(Application {
             listener,
             address,
+            limits,
             state,
         })
     }
@@ -105,16 +112,12 @@ impl Application {
         let store = self.state.store.clone();
         let app = router(self.state);
         tracing::info!(address = %self.address, "kerb service listening");
-        let served = axum::serve(self.listener, app)
-            .with_graceful_shutdown(shutdown.clone().cancelled_owned())
-            .await
-            .context("HTTP server failed");
-        // A server error must still stop the jobs and send them back to the queue.
+        serve(self.listener, app, self.limits, shutdown.clone()).await;
         shutdown.cancel();
         scheduler.await.context("Scheduler task failed")?;
         store.close().await;
         tracing::info!("kerb service stopped");
-        served
+        Ok(())
     }
 }
 

@@ -41,6 +41,15 @@ pub struct ServiceConfig {
     /// Seconds a request may take before it is answered with 408 (SSE streams are exempt).
     #[arg(long, env = "KERB_REQUEST_TIMEOUT_SECS", default_value_t = 30)]
     pub request_timeout_secs: u64,
+
+    /// Seconds a connection may take to send a request's headers, and may sit idle between
+    /// requests, before it is closed.
+    #[arg(long, env = "KERB_HEADER_TIMEOUT_SECS", default_value_t = 10)]
+    pub header_timeout_secs: u64,
+
+    /// Connections open at once; a connection beyond it is closed as soon as it is accepted.
+    #[arg(long, env = "KERB_MAX_CONNECTIONS", default_value_t = 1024)]
+    pub max_connections: usize,
 }
 
 /// Parses only this config's flags, so defaults and env handling stay in one place.
@@ -67,6 +76,11 @@ impl ServiceConfig {
     /// How long a lease lasts.
     pub fn lease(&self) -> Duration {
         Duration::from_secs(self.lease_secs.max(1))
+    }
+
+    /// How long a connection may take to send headers, or idle between requests.
+    pub fn header_timeout(&self) -> Duration {
+        Duration::from_secs(self.header_timeout_secs.max(1))
     }
 
     /// Scheduler tick period.

@@ -20,6 +20,7 @@ pub mod jobs;
 pub mod metrics;
 pub mod plot;
 pub mod scheduler;
+pub mod serve;
 pub mod store;
 
 pub use app::Application;
