@@ -43,19 +43,30 @@ fn parse_seeds(text: &str) -> anyhow::Result<Range<u64>> {
     Ok(range)
 }
 
+/// One row of `kerb env tracks`.
+#[derive(serde::Serialize)]
+struct TrackRow {
+    seed: u64,
+    tiles: usize,
+    curbs: usize,
+    /// Centre-line length, 6 decimals.
+    length: String,
+}
+
 /// Prints the track CSV.
 pub fn tracks(args: &TracksArgs) -> anyhow::Result<()> {
     let seeds = parse_seeds(&args.seeds)?;
-    println!("seed,tiles,curbs,length");
+    let mut out = csv::Writer::from_writer(std::io::stdout().lock());
     for seed in seeds {
         let track = Track::generate(&mut Pcg64::from_seed(seed));
-        println!(
-            "{seed},{},{},{:.6}",
-            track.tile_count(),
-            track.curb_count(),
-            track.length()
-        );
+        out.serialize(TrackRow {
+            seed,
+            tiles: track.tile_count(),
+            curbs: track.curb_count(),
+            length: format!("{:.6}", track.length()),
+        })?;
     }
+    out.flush().context("Failed to write the track CSV")?;
     Ok(())
 }
 
