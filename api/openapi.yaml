@@ -52,7 +52,7 @@ paths:
         - { name: status, in: query, schema: { $ref: "#/components/schemas/JobStatus" } }
         - { name: kind, in: query, schema: { type: string, enum: [train, eval] } }
         - { name: limit, in: query, schema: { type: integer, minimum: 1, maximum: 100, default: 20 } }
-        - { name: cursor, in: query, description: next_cursor of the previous page., schema: { type: string } }
+        - { name: cursor, in: query, description: "next_cursor of the previous page (the id of its last job; one that names no job is a 400).", schema: { type: string, minLength: 1 } }
       responses:
         "200":
           description: A page of jobs.
@@ -65,11 +65,13 @@ paths:
                   jobs: { type: array, items: { $ref: "#/components/schemas/Job" } }
                   next_cursor: { type: [string, "null"] }
         "400": { $ref: "#/components/responses/Error" }
+        "401": { $ref: "#/components/responses/Error" }
   /v1/jobs.csv:
     get:
       summary: One CSV row per job with its hyperparameters and best return.
       responses:
         "200": { description: CSV., content: { text/csv: { schema: { type: string } } } }
+        "401": { $ref: "#/components/responses/Error" }
   /v1/jobs/{id}:
     parameters: [{ $ref: "#/components/parameters/JobId" }]
     get:
@@ -77,12 +79,14 @@ paths:
       responses:
         "200": { description: The job., content: { application/json: { schema: { $ref: "#/components/schemas/Job" } } } }
         "404": { $ref: "#/components/responses/Error" }
+        "401": { $ref: "#/components/responses/Error" }
     delete:
       summary: Delete a finished job and its files.
       responses:
         "204": { description: Deleted. }
         "404": { $ref: "#/components/responses/Error" }
         "409": { $ref: "#/components/responses/Error" }
+        "401": { $ref: "#/components/responses/Error" }
   /v1/jobs/{id}/cancel:
     parameters: [{ $ref: "#/components/parameters/JobId" }]
     post:
@@ -91,6 +95,7 @@ paths:
         "200": { description: The job (still running until its run stops)., content: { application/json: { schema: { $ref: "#/components/schemas/Job" } } } }
         "404": { $ref: "#/components/responses/Error" }
         "409": { $ref: "#/components/responses/Error" }
+        "401": { $ref: "#/components/responses/Error" }
   /v1/jobs/{id}/resume:
     parameters: [{ $ref: "#/components/parameters/JobId" }]
     post:
@@ -99,6 +104,7 @@ paths:
         "200": { description: The queued job., content: { application/json: { schema: { $ref: "#/components/schemas/Job" } } } }
         "404": { $ref: "#/components/responses/Error" }
         "409": { $ref: "#/components/responses/Error" }
+        "401": { $ref: "#/components/responses/Error" }
   /v1/jobs/{id}/episodes:
     parameters: [{ $ref: "#/components/parameters/JobId" }, { $ref: "#/components/parameters/Format" }]
     get:
@@ -113,6 +119,8 @@ paths:
                 properties: { episodes: { type: array, items: { $ref: "#/components/schemas/EpisodeRecord" } } }
             text/csv: { schema: { type: string } }
         "404": { $ref: "#/components/responses/Error" }
+        "400": { $ref: "#/components/responses/Error" }
+        "401": { $ref: "#/components/responses/Error" }
   /v1/jobs/{id}/summary:
     parameters: [{ $ref: "#/components/parameters/JobId" }, { $ref: "#/components/parameters/Format" }]
     get:
@@ -125,13 +133,30 @@ paths:
             text/csv: { schema: { type: string } }
         "404": { $ref: "#/components/responses/Error" }
         "409": { $ref: "#/components/responses/Error" }
+        "400": { $ref: "#/components/responses/Error" }
+        "401": { $ref: "#/components/responses/Error" }
   /v1/jobs/{id}/events:
     parameters: [{ $ref: "#/components/parameters/JobId" }]
     get:
       summary: Server-Sent Events (status, episode, checkpoint, evaluation); ends when the job finishes or the service stops.
       responses:
-        "200": { description: An event stream with keep-alive comments., content: { text/event-stream: { schema: { type: string } } } }
+        "200":
+          description: |
+            An event stream with keep-alive comments. Each event's `data` is the JSON
+            `{"type": <event>, "job_id", ...}`: `status` carries `status`; `episode` a
+            `record` with the episode's statistics; `checkpoint` a `checkpoint_id` and a
+            `record` with `kind`, `episode`, `global_step`, `eval_mean_return` and its
+            `download` path; `evaluation` a `record` with the evaluation's summary.
+          content:
+            text/event-stream:
+              schema:
+                type: object
+                required: [event, data]
+                properties:
+                  event: { type: string, enum: [status, episode, checkpoint, evaluation] }
+                  data: { type: string, contentMediaType: application/json }
         "404": { $ref: "#/components/responses/Error" }
+        "401": { $ref: "#/components/responses/Error" }
   /v1/jobs/{id}/checkpoints:
     parameters: [{ $ref: "#/components/parameters/JobId" }]
     get:
@@ -145,6 +170,7 @@ paths:
                 type: object
                 properties: { checkpoints: { type: array, items: { $ref: "#/components/schemas/Checkpoint" } } }
         "404": { $ref: "#/components/responses/Error" }
+        "401": { $ref: "#/components/responses/Error" }
   /v1/jobs/{id}/curve.png:
     parameters: [{ $ref: "#/components/parameters/JobId" }]
     get:
@@ -152,6 +178,7 @@ paths:
       responses:
         "200": { description: PNG image., content: { image/png: { schema: { type: string, contentEncoding: binary } } } }
         "404": { $ref: "#/components/responses/Error" }
+        "401": { $ref: "#/components/responses/Error" }
   /v1/jobs/{id}/curve.svg:
     parameters: [{ $ref: "#/components/parameters/JobId" }]
     get:
@@ -159,6 +186,7 @@ paths:
       responses:
         "200": { description: SVG image., content: { image/svg+xml: { schema: { type: string } } } }
         "404": { $ref: "#/components/responses/Error" }
+        "401": { $ref: "#/components/responses/Error" }
   /v1/jobs/{id}/replay.gif:
     parameters: [{ $ref: "#/components/parameters/JobId" }]
     get:
@@ -166,6 +194,7 @@ paths:
       responses:
         "200": { description: GIF animation., content: { image/gif: { schema: { type: string, contentEncoding: binary } } } }
         "404": { $ref: "#/components/responses/Error" }
+        "401": { $ref: "#/components/responses/Error" }
   /v1/checkpoints/{id}:
     parameters: [{ name: id, in: path, required: true, schema: { type: string } }]
     get:
@@ -173,6 +202,7 @@ paths:
       responses:
         "200": { description: The file., content: { application/octet-stream: { schema: { type: string, contentEncoding: binary } } } }
         "404": { $ref: "#/components/responses/Error" }
+        "401": { $ref: "#/components/responses/Error" }
 components:
   securitySchemes:
     bearer: { type: http, scheme: bearer }

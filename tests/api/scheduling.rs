@@ -220,6 +220,22 @@ async fn events_stream_until_the_job_finishes() {
         2,
         "{body}"
     );
+    // Checkpoint events say where to download the file, never where the server keeps it.
+    let data_dir = app.dir.path().to_string_lossy().to_string();
+    assert!(
+        !body.contains(&data_dir),
+        "a server path in the stream: {body}"
+    );
+    assert!(!body.contains("\"path\""), "{body}");
+    // The `latest` slot is rewritten every episode, so the newest one is there to download.
+    let newest = body
+        .lines()
+        .filter_map(|l| l.strip_prefix("data: "))
+        .map(|line| serde_json::from_str::<Value>(line).unwrap())
+        .rfind(|event| event["type"] == "checkpoint")
+        .expect("a checkpoint event");
+    let download = newest["record"]["download"].as_str().unwrap();
+    assert_eq!(app.get(download).await.status(), 200, "{download}");
     assert!(body.contains("\"status\":\"queued\""), "{body}");
     assert!(body.contains("\"status\":\"running\""), "{body}");
     assert!(

@@ -95,7 +95,7 @@ pub enum JobEvent {
         /// Id for `GET /v1/checkpoints/{id}`.
         checkpoint_id: String,
         /// The checkpoint.
-        record: run::CheckpointRecord,
+        record: CheckpointNotice,
     },
     /// An evaluation finished.
     Evaluation {
@@ -104,6 +104,34 @@ pub enum JobEvent {
         /// The evaluation.
         record: EvaluationRecord,
     },
+}
+
+/// A written checkpoint as subscribers see it: where to download it, never the server's file
+/// path (meaningless to a client on another machine, and a leak).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct CheckpointNotice {
+    /// Slot.
+    pub kind: run::CheckpointKind,
+    /// Episodes completed when it was written.
+    pub episode: u64,
+    /// Total env frames at that point.
+    pub global_step: u64,
+    /// Mean evaluation return measured with it, if any.
+    pub eval_mean_return: Option<f64>,
+    /// `GET` this to download the file.
+    pub download: String,
+}
+
+impl CheckpointNotice {
+    fn new(checkpoint_id: &str, record: &run::CheckpointRecord) -> Self {
+        CheckpointNotice {
+            kind: record.kind,
+            episode: record.episode,
+            global_step: record.global_step,
+            eval_mean_return: record.eval_mean_return,
+            download: format!("/v1/checkpoints/{checkpoint_id}"),
+        }
+    }
 }
 
 impl JobEvent {
@@ -544,8 +572,8 @@ impl Scheduler {
                 let row = self.store.record_checkpoint(id, &record).await?;
                 JobEvent::Checkpoint {
                     job_id: id.to_string(),
+                    record: CheckpointNotice::new(&row.id, &record),
                     checkpoint_id: row.id,
-                    record,
                 }
             }
             RunEvent::Evaluation(record) => {
