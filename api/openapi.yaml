@@ -139,6 +139,14 @@ paths:
     parameters: [{ $ref: "#/components/parameters/JobId" }]
     get:
       summary: Server-Sent Events (status, episode, checkpoint, evaluation); ends when the job finishes or the service stops.
+      description: |
+        First the stored history after the resume point (episodes, evaluations, checkpoints, in
+        order), then the current status, then live events. Every event has an `id`
+        (`<episodes completed>.<rank>`); reconnecting with `Last-Event-ID`, or `?since=<id>`,
+        sends exactly the events after it. Without either the stream starts at the beginning.
+      parameters:
+        - { name: since, in: query, description: Resume after this event id (wins over Last-Event-ID)., schema: { type: string, pattern: '^[0-9]+\.[0-9]+$' } }
+        - { name: Last-Event-ID, in: header, description: The id of the last event the client saw., schema: { type: string, pattern: '^[0-9]+\.[0-9]+$' } }
       responses:
         "200":
           description: |
@@ -151,10 +159,12 @@ paths:
             text/event-stream:
               schema:
                 type: object
-                required: [event, data]
+                required: [event, data, id]
                 properties:
                   event: { type: string, enum: [status, episode, checkpoint, evaluation] }
+                  id: { type: string, pattern: '^[0-9]+\.[0-9]+$' }
                   data: { type: string, contentMediaType: application/json }
+        "400": { $ref: "#/components/responses/Error" }
         "404": { $ref: "#/components/responses/Error" }
         "401": { $ref: "#/components/responses/Error" }
   /v1/jobs/{id}/checkpoints:

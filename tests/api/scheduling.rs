@@ -245,6 +245,99 @@ async fn events_stream_until_the_job_finishes() {
     app.stop().await;
 }
 
+/// One SSE event: its id, name and JSON data.
+#[derive(Debug, PartialEq)]
+struct Sent {
+    id: String,
+    name: String,
+    data: Value,
+}
+
+/// Reads a whole (finite) event stream, resuming after `last_event_id` when given.
+async fn read_events(app: &TestApp, path: &str, last_event_id: Option<&str>) -> Vec<Sent> {
+    let mut request = app.client.get(app.url(path));
+    if let Some(id) = last_event_id {
+        request = request.header("Last-Event-ID", id);
+    }
+    let response = request.send().await.unwrap();
+    assert_eq!(response.status(), 200);
+    let body = tokio::time::timeout(WAIT, response.text())
+        .await
+        .expect("the stream of a finished job ends")
+        .unwrap();
+    body.split("\n\n")
+        .filter(|block| block.contains("data: "))
+        .map(|block| {
+            let field = |name: &str| {
+                block
+                    .lines()
+                    .find_map(|l| l.strip_prefix(name))
+                    .unwrap_or_else(|| panic!("no {name} in {block}"))
+                    .to_string()
+            };
+            Sent {
+                id: field("id: "),
+                name: field("event: "),
+                data: serde_json::from_str(&field("data: ")).unwrap(),
+            }
+        })
+        .collect()
+}
+
+#[tokio::test]
+async fn late_subscribers_get_the_history_and_streams_resume_after_their_last_id() {
+    let app = spawn_app().await;
+    let id = submit_train(&app, 6, 3).await;
+    app.wait_for(&id, &["succeeded"], WAIT).await;
+    let path = format!("/v1/jobs/{id}/events");
+    let all = read_events(&app, &path, None).await;
+    let episodes = |events: &[Sent]| -> Vec<u64> {
+        events
+            .iter()
+            .filter(|e| e.name == "episode")
+            .map(|e| e.data["record"]["episode"].as_u64().unwrap())
+            .collect()
+    };
+    assert_eq!(
+        episodes(&all),
+        [0, 1, 2, 3, 4, 5],
+        "the stored history first"
+    );
+    let last = all.last().unwrap();
+    assert_eq!(
+        (last.name.as_str(), &last.data["status"]),
+        ("status", &json!("succeeded"))
+    );
+    assert!(all.iter().any(|e| e.name == "checkpoint"), "{all:?}");
+
+    // Reconnecting after episode 2's event gives exactly what came after it.
+    let cut = all
+        .iter()
+        .position(|e| e.name == "episode" && e.data["record"]["episode"] == 2);
+    let (seen, unseen) = all.split_at(cut.unwrap() + 1);
+    let resumed = read_events(&app, &path, Some(&seen.last().unwrap().id)).await;
+    assert_eq!(resumed, unseen, "nothing lost, nothing twice");
+    assert_eq!(episodes(&resumed), [3, 4, 5]);
+    let since = read_events(
+        &app,
+        &format!("{path}?since={}", seen.last().unwrap().id),
+        None,
+    )
+    .await;
+    assert_eq!(since, unseen, "?since= resumes the same way");
+
+    let bad = app
+        .client
+        .get(app.url(&path))
+        .header("Last-Event-ID", "yesterday")
+        .send()
+        .await
+        .unwrap();
+    let error = assert_error(bad, 400, "invalid_query").await;
+    assert_eq!(error["error"]["field"], "Last-Event-ID");
+    app.stop().await;
+}
+
 #[tokio::test]
 async fn sse_streams_end_on_shutdown() {
     let app = spawn_app().await;

@@ -11,7 +11,7 @@
 //! its latest checkpoint.
 
 use super::jobs::{EvalJobSettings, JobSettings, JobStatus};
-use super::store::{JobRow, Store, StoreError};
+use super::store::{CheckpointRow, JobRow, Store, StoreError};
 use kerb_agent::run::events::EvaluationRecord;
 use kerb_agent::run::{
     self, CancelToken, EvalOutcome, EvalRequest, ReturnSummary, RunEvent, RunObserver,
@@ -129,8 +129,54 @@ impl CheckpointNotice {
             episode: record.episode,
             global_step: record.global_step,
             eval_mean_return: record.eval_mean_return,
-            download: format!("/v1/checkpoints/{checkpoint_id}"),
+            download: download_path(checkpoint_id),
         }
+    }
+
+    /// The notice of a stored checkpoint.
+    pub fn of_row(row: &CheckpointRow) -> Self {
+        CheckpointNotice {
+            kind: row.kind,
+            episode: row.episode as u64,
+            global_step: row.global_step as u64,
+            eval_mean_return: row.eval_mean_return,
+            download: download_path(&row.id),
+        }
+    }
+}
+
+fn download_path(checkpoint_id: &str) -> String {
+    format!("/v1/checkpoints/{checkpoint_id}")
+}
+
+/// Where an event stands in its job's history, as its SSE id `position.rank`: the episodes
+/// completed when it happened, then its order among the events of that moment (the episode
+/// that completed them, its evaluation, then the checkpoints by slot). The stored rows give
+/// every event the same cursor again, so a stream can resume after any id.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, PartialOrd, Ord)]
+pub struct EventCursor {
+    /// Episodes completed.
+    pub position: u64,
+    /// Order at that position.
+    pub rank: u8,
+}
+
+impl std::fmt::Display for EventCursor {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}.{}", self.position, self.rank)
+    }
+}
+
+impl std::str::FromStr for EventCursor {
+    type Err = String;
+
+    fn from_str(text: &str) -> Result<Self, Self::Err> {
+        let refused = || format!("`{text}` is not an event id (`<episodes>.<rank>`)");
+        let (position, rank) = text.split_once('.').ok_or_else(refused)?;
+        Ok(EventCursor {
+            position: position.parse().map_err(|_| refused())?,
+            rank: rank.parse().map_err(|_| refused())?,
+        })
     }
 }
 
@@ -152,6 +198,25 @@ impl JobEvent {
             JobEvent::Episode { .. } => "episode",
             JobEvent::Checkpoint { .. } => "checkpoint",
             JobEvent::Evaluation { .. } => "evaluation",
+        }
+    }
+
+    /// Its place in the job's history; `None` for status changes, which are state, not
+    /// history (a stream sends the current status on every connection).
+    pub fn cursor(&self) -> Option<EventCursor> {
+        let at = |position: u64, rank: u8| Some(EventCursor { position, rank });
+        match self {
+            JobEvent::Status { .. } => None,
+            JobEvent::Episode { record, .. } => at(record.episode + 1, 0),
+            JobEvent::Evaluation { record, .. } => at(record.episode, 1),
+            JobEvent::Checkpoint { record, .. } => at(
+                record.episode,
+                match record.kind {
+                    run::CheckpointKind::Latest => 2,
+                    run::CheckpointKind::Periodic => 3,
+                    run::CheckpointKind::Best => 4,
+                },
+            ),
         }
     }
 

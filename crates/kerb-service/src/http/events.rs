@@ -1,64 +1,181 @@
-//! `GET /v1/jobs/{id}/events`: the job's live events as Server-Sent Events. The stream opens
-//! with the current status, then carries status changes, episodes, checkpoints and
-//! evaluations; it ends after a final status, and on shutdown so the server can exit.
+//! `GET /v1/jobs/{id}/events`: the job's history and live events as Server-Sent Events.
+//!
+//! A stream first sends what is stored (episodes, evaluations, checkpoints) after the client's
+//! resume point, then the current status, then live events; it ends right after a final
+//! status, and on shutdown so the server can exit. Every event carries an `id` (its
+//! [`EventCursor`]); a client that reconnects with `Last-Event-ID`, or asks `?since=<id>`,
+//! gets exactly the events after it: nothing lost, nothing twice. A subscriber that falls
+//! behind the live broadcast is refilled from the store.
 
 use super::AppState;
 use super::Route;
 use super::error::ApiError;
-use super::jobs::load_job;
-use crate::scheduler::JobEvent;
-use axum::extract::{Path, State};
+use super::jobs::{load_job, query_params};
+use crate::scheduler::{CheckpointNotice, EventCursor, JobEvent};
+use axum::extract::rejection::QueryRejection;
+use axum::extract::{Path, Query, State};
+use axum::http::HeaderMap;
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::routing::get;
 use futures::stream::{self, Stream, StreamExt};
+use kerb_agent::run::events::EvaluationRecord;
+use std::collections::{HashMap, VecDeque};
 use std::convert::Infallible;
 use std::time::Duration;
 use tokio_stream::wrappers::BroadcastStream;
 
 /// The event route.
 pub fn routes() -> Vec<Route> {
-    vec![Route::new("/v1/jobs/{id}/events", &["GET"], get(events))]
+    vec![Route::new("/v1/jobs/{id}/events", &["GET"], get(events)).with_query(&["since"])]
 }
 
-fn sse_event(event: &JobEvent) -> Event {
+/// Where a stream resumes: `?since=` if given, else the `Last-Event-ID` header, else the
+/// start of the job.
+fn resume_point(
+    headers: &HeaderMap,
+    query: Result<Query<HashMap<String, String>>, QueryRejection>,
+) -> Result<EventCursor, ApiError> {
+    let params = query_params(query)?;
+    if let Some(since) = params.get("since") {
+        return since.parse().map_err(|e| ApiError::bad_query("since", e));
+    }
+    match headers.get("last-event-id") {
+        None => Ok(EventCursor::default()),
+        Some(value) => value
+            .to_str()
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .ok_or_else(|| ApiError::bad_query("Last-Event-ID", "not an event id")),
+    }
+}
+
+/// The job's stored history after `after`, in cursor order.
+async fn stored_after(
+    state: &AppState,
+    job_id: &str,
+    after: EventCursor,
+) -> Result<VecDeque<JobEvent>, ApiError> {
+    let job = || job_id.to_string();
+    let episodes = state
+        .store
+        .episodes(job_id)
+        .await?
+        .into_iter()
+        .map(|record| JobEvent::Episode {
+            job_id: job(),
+            record,
+        });
+    let evaluations = state
+        .store
+        .evaluations(job_id)
+        .await?
+        .into_iter()
+        .map(|row| JobEvent::Evaluation {
+            job_id: job(),
+            record: EvaluationRecord {
+                episode: row.episode as u64,
+                rules: row.rules,
+                summary: row.summary(),
+            },
+        });
+    let checkpoints = state
+        .store
+        .checkpoints(job_id)
+        .await?
+        .into_iter()
+        .map(|row| JobEvent::Checkpoint {
+            job_id: job(),
+            record: CheckpointNotice::of_row(&row),
+            checkpoint_id: row.id,
+        });
+    let mut history: Vec<JobEvent> = episodes
+        .chain(evaluations)
+        .chain(checkpoints)
+        .filter(|e| e.cursor().is_some_and(|c| c > after))
+        .collect();
+    history.sort_by_key(JobEvent::cursor);
+    Ok(history.into())
+}
+
+/// What the stream has sent so far.
+struct StreamState {
+    state: AppState,
+    job_id: String,
+    live: BroadcastStream<JobEvent>,
+    backlog: VecDeque<JobEvent>,
+    /// The newest history event sent (or the resume point).
+    last: EventCursor,
+    ended: bool,
+}
+
+impl StreamState {
+    /// The next event to send: the backlog first, then live events of this job that are
+    /// newer than what was sent. A lag in the broadcast refills the backlog from the store.
+    async fn next(&mut self) -> Option<JobEvent> {
+        loop {
+            if let Some(event) = self.backlog.pop_front() {
+                return Some(event);
+            }
+            match self.live.next().await? {
+                Ok(event) if event.job_id() == self.job_id => {
+                    if event.cursor().is_none_or(|c| c > self.last) {
+                        return Some(event);
+                    }
+                }
+                Ok(_) => {}
+                Err(_lagged) => {
+                    let refill = stored_after(&self.state, &self.job_id, self.last).await;
+                    self.backlog = refill.unwrap_or_default();
+                }
+            }
+        }
+    }
+}
+
+fn sse_event(event: &JobEvent, id: EventCursor) -> Event {
     let data = serde_json::to_string(event).unwrap_or_else(|_| "{}".into());
-    Event::default().event(event.name()).data(data)
+    Event::default()
+        .event(event.name())
+        .id(id.to_string())
+        .data(data)
 }
 
 async fn events(
     State(state): State<AppState>,
     Path(id): Path<String>,
+    headers: HeaderMap,
+    query: Result<Query<HashMap<String, String>>, QueryRejection>,
 ) -> Result<Sse<impl Stream<Item = Result<Event, Infallible>>>, ApiError> {
-    // Subscribe before reading the status, so no change falls between the two.
+    let after = resume_point(&headers, query)?;
+    // Subscribe before reading the store, so nothing falls between the two; what both
+    // deliver is sent once, by cursor.
     let live = BroadcastStream::new(state.scheduler.subscribe());
     let row = load_job(&state, &id).await?;
-    let status = row.status;
-    let first = JobEvent::Status {
+    let mut backlog = stored_after(&state, &id, after).await?;
+    backlog.push_back(JobEvent::Status {
         job_id: id.clone(),
-        status,
+        status: row.status,
+    });
+    let shutdown = state.shutdown.clone();
+    let start = StreamState {
+        state,
+        job_id: id,
+        live,
+        backlog,
+        last: after,
+        ended: false,
     };
-    let wanted = id.clone();
-    // A lagging subscriber skips what it missed; the stored rows stay complete.
-    let live = Box::pin(live.filter_map(move |e| {
-        let keep = e.ok().filter(|e| e.job_id() == wanted);
-        async move { keep }
-    }));
-    // The initial status first, then live events, ending right after a final status.
-    let stream = stream::unfold(
-        (live, Some(first), false),
-        |(mut live, first, ended)| async move {
-            if ended {
-                return None;
-            }
-            let event = match first {
-                Some(event) => event,
-                None => live.next().await?,
-            };
-            let ended = event.is_final();
-            Some((event, (live, None, ended)))
-        },
-    )
-    .map(|event| Ok(sse_event(&event)))
-    .take_until(state.shutdown.clone().cancelled_owned());
+    let stream = stream::unfold(start, |mut s| async move {
+        if s.ended {
+            return None;
+        }
+        let event = s.next().await?;
+        // A status carries the id of the history it follows, so resuming from it loses nothing.
+        s.last = event.cursor().map_or(s.last, |c| c.max(s.last));
+        s.ended = event.is_final();
+        let sent = sse_event(&event, s.last);
+        Some((Ok(sent), s))
+    })
+    .take_until(shutdown.cancelled_owned());
     Ok(Sse::new(stream).keep_alive(KeepAlive::new().interval(Duration::from_secs(15))))
 }
