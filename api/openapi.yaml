@@ -145,8 +145,8 @@ paths:
         (`<episodes completed>.<rank>`); reconnecting with `Last-Event-ID`, or `?since=<id>`,
         sends exactly the events after it. Without either the stream starts at the beginning.
       parameters:
-        - { name: since, in: query, description: Resume after this event id (wins over Last-Event-ID)., schema: { type: string, pattern: '^[0-9]+\.[0-9]+$' } }
-        - { name: Last-Event-ID, in: header, description: The id of the last event the client saw., schema: { type: string, pattern: '^[0-9]+\.[0-9]+$' } }
+        - { name: since, in: query, description: Resume after this event id (wins over Last-Event-ID)., schema: { type: string, pattern: '^[0-9]{1,19}\.[0-4]$' } }
+        - { name: Last-Event-ID, in: header, description: The id of the last event the client saw., schema: { type: string, pattern: '^[0-9]{1,19}\.[0-4]$' } }
       responses:
         "200":
           description: |
@@ -162,7 +162,7 @@ paths:
                 required: [event, data, id]
                 properties:
                   event: { type: string, enum: [status, episode, checkpoint, evaluation] }
-                  id: { type: string, pattern: '^[0-9]+\.[0-9]+$' }
+                  id: { type: string, pattern: '^[0-9]{1,19}\.[0-4]$' }
                   data: { type: string, contentMediaType: application/json }
         "400": { $ref: "#/components/responses/Error" }
         "404": { $ref: "#/components/responses/Error" }
