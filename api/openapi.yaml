@@ -246,38 +246,75 @@ components:
             field: { type: string, description: The request field at fault. }
     JobStatus: { type: string, enum: [queued, running, succeeded, failed, cancelled] }
     Submission:
+      description: A training or an evaluation job, told apart by `kind`.
+      oneOf:
+        - $ref: "#/components/schemas/TrainSubmission"
+        - $ref: "#/components/schemas/EvalSubmission"
+      discriminator:
+        propertyName: kind
+        mapping:
+          train: "#/components/schemas/TrainSubmission"
+          eval: "#/components/schemas/EvalSubmission"
+    TrainSubmission:
       type: object
       additionalProperties: false
       required: [kind]
       properties:
-        kind: { type: string, enum: [train, eval] }
+        kind: { type: string, const: train }
         preset:
           type: string
           enum: [seed, paper, kerb]
           default: seed
           description: >-
-            Train only. The starting hyperparameter set; `seed` (the seed code's settings, as
+            The starting hyperparameter set; `seed` (the seed code's settings, as
             `kerb train` defaults to) when omitted.
-        seed: { type: integer, minimum: 0, description: "Run seed (train, default 0) or first track seed (eval, default 1000000)." }
-        episodes: { type: integer, minimum: 1, description: "Episodes (train: overrides the preset; eval: default 10)." }
+        seed: { type: integer, minimum: 0, maximum: 18446744073709551615, default: 0, description: Run seed. }
+        episodes:
+          type: integer
+          minimum: 1
+          maximum: 1000000
+          description: Training episodes; overrides the preset. Not together with `hyperparameters.episodes`.
         hyperparameters:
           type: object
           description: >-
-            Overrides by key of the preset's hyperparameters (train). Eval accepts only
-            max_episode_steps (1 or more) and action_repeat (env frames per decision, 1–16;
-            default the checkpoint's eval_action_repeat, else its action_repeat).
+            Overrides by key of the preset's hyperparameters (`kerb-agent`'s `run/presets.rs`
+            documents each key and its range); an unknown key or a value out of range is a 422
+            naming it, as are the rules between keys (e.g. `exploration_final_eps` at most
+            `exploration_initial_eps`).
+        submission_id: { $ref: "#/components/schemas/SubmissionId" }
+        priority: { $ref: "#/components/schemas/Priority" }
+    EvalSubmission:
+      type: object
+      additionalProperties: false
+      required: [kind, checkpoint]
+      properties:
+        kind: { type: string, const: eval }
         checkpoint:
           type: object
-          description: Eval only, required.
+          description: The training job's checkpoint to evaluate; it must exist (else 409 checkpoint_unavailable).
           additionalProperties: false
           required: [job_id, which]
           properties:
             job_id: { type: string }
             which: { oneOf: [{ type: string, enum: [latest, best] }, { type: integer, minimum: 0 }] }
-        rules: { type: string, enum: [seed-test, standard], default: standard, description: Eval only. }
-        record: { type: boolean, default: false, description: Eval only; keep the first episode as a GIF. }
-        submission_id: { type: string, minLength: 1, maxLength: 128 }
-        priority: { type: integer, minimum: -1000, maximum: 1000, default: 0 }
+        seed: { type: integer, minimum: 0, maximum: 18446744073709551615, default: 1000000, description: Track seed of the first episode (the test tracks start at 1000000). }
+        episodes: { type: integer, minimum: 1, maximum: 100000, default: 10 }
+        rules: { type: string, enum: [seed-test, standard], default: standard }
+        record: { type: boolean, default: false, description: Keep the first episode as a GIF. }
+        hyperparameters:
+          type: object
+          additionalProperties: false
+          properties:
+            max_episode_steps: { type: integer, minimum: 1, maximum: 4294967295 }
+            action_repeat:
+              type: integer
+              minimum: 1
+              maximum: 16
+              description: Env frames per decision; default the checkpoint's eval_action_repeat, else its action_repeat.
+        submission_id: { $ref: "#/components/schemas/SubmissionId" }
+        priority: { $ref: "#/components/schemas/Priority" }
+    SubmissionId: { type: string, minLength: 1, maxLength: 128, description: Idempotency key (characters, not bytes). }
+    Priority: { type: integer, minimum: -1000, maximum: 1000, default: 0, description: Higher runs first. }
     Job:
       type: object
       properties:

@@ -208,22 +208,57 @@ fn invalid(field: &str, message: impl Into<String>) -> SubmissionError {
 }
 
 /// Reads an optional field as `T`, naming the field when it does not fit.
+/// A top-level field: absent is `None`; `null` is refused, as the schema allows no null and
+/// leaving the field out already asks for its default.
 fn field<T: serde::de::DeserializeOwned>(
     body: &Map<String, Value>,
     name: &str,
 ) -> Result<Option<T>, SubmissionError> {
     match body.get(name) {
-        None | Some(Value::Null) => Ok(None),
+        None => Ok(None),
+        Some(Value::Null) => Err(invalid(
+            name,
+            "must not be null; leave it out for the default",
+        )),
         Some(v) => serde_json::from_value(v.clone())
             .map(Some)
             .map_err(|e| invalid(name, e.to_string())),
     }
 }
 
+/// `value` with every number that has no fractional part written as an integer: JSON Schema
+/// counts `3.0` as an integer, and serde's integer fields refuse it. Float fields take
+/// integers, so nothing else changes.
+fn integral_numbers(value: &Value) -> Value {
+    match value {
+        Value::Number(n) => n
+            .as_f64()
+            .filter(|f| n.is_f64() && f.fract() == 0.0)
+            .and_then(|f| {
+                if (0.0..=u64::MAX as f64).contains(&f) && f < u64::MAX as f64 {
+                    Some(Value::from(f as u64))
+                } else if (i64::MIN as f64..0.0).contains(&f) {
+                    Some(Value::from(f as i64))
+                } else {
+                    None
+                }
+            })
+            .unwrap_or_else(|| value.clone()),
+        Value::Array(items) => Value::Array(items.iter().map(integral_numbers).collect()),
+        Value::Object(map) => Value::Object(
+            map.iter()
+                .map(|(k, v)| (k.clone(), integral_numbers(v)))
+                .collect(),
+        ),
+        Value::Null | Value::Bool(_) | Value::String(_) => value.clone(),
+    }
+}
+
 impl NewJob {
     /// Checks a submission body and resolves its settings.
     pub fn parse(body: &Value) -> Result<NewJob, SubmissionError> {
-        let map = body.as_object().ok_or(SubmissionError::NotAnObject)?;
+        let normalized = integral_numbers(body);
+        let map = normalized.as_object().ok_or(SubmissionError::NotAnObject)?;
         if let Some(unknown) = map
             .keys()
             .find(|k| !SUBMISSION_FIELDS.contains(&k.as_str()))
@@ -458,6 +493,25 @@ mod tests {
             NewJob::parse(&json!([1])).unwrap_err(),
             SubmissionError::NotAnObject
         );
+    }
+
+    #[test]
+    fn integral_floats_count_as_integers_and_null_is_refused() {
+        let body = json!({"kind": "eval", "episodes": 3.0, "seed": 5.0,
+            "checkpoint": {"job_id": "j", "which": 17477667252.0}});
+        let job = NewJob::parse(&body).unwrap();
+        assert_eq!((job.seed, job.total_episodes), (5, 3));
+        assert_eq!(job.request, body, "the request is kept as sent");
+        let JobSettings::Eval(e) = job.settings else {
+            panic!("eval settings")
+        };
+        assert_eq!(e.checkpoint.which, CheckpointWhich::Episode(17477667252));
+        let e = NewJob::parse(&json!({"kind": "train", "seed": 1.5})).unwrap_err();
+        assert_eq!(e.field(), Some("seed"));
+        let e = NewJob::parse(&json!({"kind": "train", "priority": null})).unwrap_err();
+        assert_eq!(e.field(), Some("priority"));
+        let h = NewJob::parse(&json!({"kind": "train", "hyperparameters": {"gamma": 1.0}}));
+        assert!(h.is_ok(), "a float field still takes 1.0");
     }
 
     #[test]

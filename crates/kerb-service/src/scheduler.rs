@@ -161,6 +161,11 @@ pub struct EventCursor {
     pub rank: u8,
 }
 
+impl EventCursor {
+    /// The highest rank: the `best` checkpoint's.
+    pub const MAX_RANK: u8 = 4;
+}
+
 impl std::fmt::Display for EventCursor {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(f, "{}.{}", self.position, self.rank)
@@ -170,12 +175,23 @@ impl std::fmt::Display for EventCursor {
 impl std::str::FromStr for EventCursor {
     type Err = String;
 
+    /// Exactly what the ids look like: 1 to 19 digits, a dot, a rank 0 to 4.
     fn from_str(text: &str) -> Result<Self, Self::Err> {
         let refused = || format!("`{text}` is not an event id (`<episodes>.<rank>`)");
         let (position, rank) = text.split_once('.').ok_or_else(refused)?;
+        let digits = |s: &str, most: usize| {
+            (1..=most).contains(&s.len()) && s.bytes().all(|b| b.is_ascii_digit())
+        };
+        if !digits(position, 19) || !digits(rank, 1) {
+            return Err(refused());
+        }
+        let rank: u8 = rank.parse().map_err(|_| refused())?;
+        if rank > EventCursor::MAX_RANK {
+            return Err(refused());
+        }
         Ok(EventCursor {
             position: position.parse().map_err(|_| refused())?,
-            rank: rank.parse().map_err(|_| refused())?,
+            rank,
         })
     }
 }
@@ -214,7 +230,7 @@ impl JobEvent {
                 match record.kind {
                     run::CheckpointKind::Latest => 2,
                     run::CheckpointKind::Periodic => 3,
-                    run::CheckpointKind::Best => 4,
+                    run::CheckpointKind::Best => EventCursor::MAX_RANK,
                 },
             ),
         }
@@ -733,6 +749,29 @@ fn panic_message(panic: &Box<dyn std::any::Any + Send>) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn event_ids_round_trip_and_order_by_history() {
+        let id = |position, rank| EventCursor { position, rank };
+        for cursor in [id(0, 0), id(12, 3), id(u64::MAX / 2, 4)] {
+            assert_eq!(cursor.to_string().parse::<EventCursor>(), Ok(cursor));
+        }
+        for bad in [
+            "",
+            "1",
+            "1.",
+            ".1",
+            "1.5",
+            "1.10",
+            "-1.0",
+            "1.0.0",
+            "x.0",
+            "12345678901234567890.0",
+        ] {
+            assert!(bad.parse::<EventCursor>().is_err(), "{bad}");
+        }
+        assert!(id(3, 4) < id(4, 0) && id(4, 0) < id(4, 1));
+    }
 
     fn ended(cancelled: bool) -> Result<RunEnd, String> {
         Ok(RunEnd {
