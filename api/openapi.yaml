@@ -52,7 +52,7 @@ paths:
         - { name: status, in: query, schema: { $ref: "#/components/schemas/JobStatus" } }
         - { name: kind, in: query, schema: { type: string, enum: [train, eval] } }
         - { name: limit, in: query, schema: { type: integer, minimum: 1, maximum: 100, default: 20 } }
-        - { name: cursor, in: query, description: "next_cursor of the previous page (the id of its last job; one that names no job is a 400).", schema: { type: string, minLength: 1 } }
+        - { name: cursor, in: query, description: "next_cursor of the previous page (the id of its last job; one that names no job is a 404).", schema: { type: string, minLength: 1 } }
       responses:
         "200":
           description: A page of jobs.
@@ -66,6 +66,7 @@ paths:
                   next_cursor: { type: [string, "null"] }
         "400": { $ref: "#/components/responses/Error" }
         "401": { $ref: "#/components/responses/Error" }
+        "404": { $ref: "#/components/responses/Error" }
   /v1/jobs.csv:
     get:
       summary: One CSV row per job with its hyperparameters and best return.
@@ -204,6 +205,7 @@ paths:
       responses:
         "200": { description: GIF animation., content: { image/gif: { schema: { type: string, contentEncoding: binary } } } }
         "404": { $ref: "#/components/responses/Error" }
+        "409": { description: "The job has no replay (only finished eval jobs submitted with `record: true` have one).", content: { application/json: { schema: { $ref: "#/components/schemas/Error" } } } }
         "401": { $ref: "#/components/responses/Error" }
   /v1/checkpoints/{id}:
     parameters: [{ name: id, in: path, required: true, schema: { type: string } }]

@@ -190,7 +190,6 @@ async fn bad_queries_are_400() {
         ("limit=abc", "limit"),
         ("status=sleeping", "status"),
         ("kind=walk", "kind"),
-        ("cursor=nope", "cursor"),
         ("colour=red", "colour"),
         ("status=queued&status=running", "status"),
     ] {
@@ -202,6 +201,9 @@ async fn bad_queries_are_400() {
         .await;
         assert_eq!(error["error"]["field"], field);
     }
+    // A well-formed cursor naming no job (deleted, or never there) is a 404, like a path.
+    let error = assert_error(app.get("/v1/jobs?cursor=nope").await, 404, "not_found").await;
+    assert_eq!(error["error"]["field"], "cursor");
     // The same rule on every route, before the handler looks for the job.
     let id = "00000000-0000-0000-0000-000000000000";
     for path in [

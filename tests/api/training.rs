@@ -1,6 +1,6 @@
 //! End to end with kerb's real training and evaluation runners on tiny jobs.
 
-use crate::helpers::{spawn_app, tiny_train};
+use crate::helpers::{assert_error, spawn_app, tiny_train};
 use serde_json::{Value, json};
 use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
@@ -114,6 +114,9 @@ async fn train_then_evaluate_its_checkpoint() {
     let gif = app.get(&format!("/v1/jobs/{eval_id}/replay.gif")).await;
     assert_eq!(gif.status(), 200);
     assert_eq!(&gif.bytes().await.unwrap()[..3], b"GIF");
+    // The training job exists but records no replay: a state, not a missing resource.
+    let none = app.get(&format!("/v1/jobs/{id}/replay.gif")).await;
+    assert_error(none, 409, "invalid_state").await;
     app.stop().await;
 }
 

@@ -295,7 +295,16 @@ async fn list(
         .store
         .list_jobs(status, kind, limit + 1, cursor)
         .await?
-        .ok_or_else(|| ApiError::bad_query("cursor", "cursor names no job"))?;
+        .ok_or_else(|| {
+            // As a path naming no job is a 404 (and Stripe answers an unknown
+            // `starting_after` so): the query is well formed, its job is not there.
+            ApiError::new(
+                StatusCode::NOT_FOUND,
+                "not_found",
+                "the cursor names no job",
+            )
+            .with_field("cursor")
+        })?;
     let has_more = rows.len() as i64 > limit;
     let page = &rows[..rows.len().min(limit as usize)];
     let mut jobs = Vec::with_capacity(page.len());

@@ -12,7 +12,7 @@ use crate::store::CheckpointRow;
 use axum::Json;
 use axum::extract::rejection::QueryRejection;
 use axum::extract::{Path, Query, State};
-use axum::http::{HeaderMap, StatusCode, header};
+use axum::http::{HeaderMap, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use kerb_agent::run::{CheckpointKind, EpisodeRecord, ReturnSummary};
@@ -250,10 +250,9 @@ async fn replay(
 ) -> Result<Response, ApiError> {
     load_job(&state, &id).await?;
     let path = replay_path(&state.data_dir, &id);
+    // The job exists; what it lacks is a replay, as a job without episodes lacks a summary.
     let bytes = tokio::fs::read(&path).await.map_err(|_| {
-        ApiError::new(
-            StatusCode::NOT_FOUND,
-            "not_found",
+        ApiError::invalid_state(
             "no replay: only finished eval jobs submitted with `record: true` have one",
         )
     })?;
