@@ -54,9 +54,10 @@ run() {
     --max-examples "$examples" --seed 20261216 --no-color "$@"
 }
 
+failed=0
 token=schemathesis-token
 with_token=$(start_server with-token KERB_TOKEN="$token")
-run api/openapi.yaml "$with_token" -H "Authorization: Bearer $token"
+run api/openapi.yaml "$with_token" -H "Authorization: Bearer $token" || failed=1
 
 "$venv/bin/python" - api/openapi.yaml "$work/openapi-open.yaml" <<'PY'
 import sys, yaml
@@ -70,5 +71,8 @@ for path in spec["paths"].values():
 yaml.safe_dump(spec, open(sys.argv[2], "w"), sort_keys=False)
 PY
 without_token=$(start_server without-token)
-run "$work/openapi-open.yaml" "$without_token"
-echo "schemathesis: no failures, with and without a token"
+run "$work/openapi-open.yaml" "$without_token" || failed=1
+if [ "$failed" = 0 ]; then
+  echo "schemathesis: no failures, with and without a token"
+fi
+exit "$failed"
