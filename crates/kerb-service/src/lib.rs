@@ -15,6 +15,7 @@
 
 pub mod app;
 pub mod config;
+pub mod events;
 pub mod http;
 pub mod jobs;
 pub mod metrics;
@@ -24,8 +25,9 @@ pub mod serve;
 pub mod store;
 
 pub use app::Application;
+pub use events::JobEvent;
 pub use http::{AppState, router};
-pub use scheduler::{CoreRunner, JobEvent, JobRunner, Scheduler};
+pub use scheduler::{CoreRunner, JobRunner, Scheduler};
 
 use anyhow::Context;
 

@@ -11,7 +11,7 @@ use super::AppState;
 use super::Route;
 use super::error::ApiError;
 use super::jobs::{load_job, query_params};
-use crate::scheduler::{CheckpointNotice, EventCursor, JobEvent};
+use crate::events::{CheckpointNotice, EventCursor, JobEvent};
 use axum::extract::rejection::QueryRejection;
 use axum::extract::{Path, Query, State};
 use axum::http::HeaderMap;
