@@ -235,7 +235,8 @@ fn integral_numbers(value: &Value) -> Value {
             .as_f64()
             .filter(|f| n.is_f64() && f.fract() == 0.0)
             .and_then(|f| {
-                if (0.0..=u64::MAX as f64).contains(&f) && f < u64::MAX as f64 {
+                // `u64::MAX as f64` is 2^64, one past the largest u64.
+                if (0.0..u64::MAX as f64).contains(&f) {
                     Some(Value::from(f as u64))
                 } else if (i64::MIN as f64..0.0).contains(&f) {
                     Some(Value::from(f as i64))

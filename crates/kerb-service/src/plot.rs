@@ -148,7 +148,7 @@ impl LearningCurve {
             .axis_style(AXIS)
             .draw()
             .map_err(drawing)?;
-        self.draw_grid(&mut chart, &frame)?;
+        draw_grid(&mut chart, &frame)?;
         self.draw_series(&mut chart)?;
         chart
             .configure_series_labels()
@@ -158,32 +158,6 @@ impl LearningCurve {
             .border_style(AXIS)
             .margin(12)
             .draw()
-            .map_err(drawing)?;
-        Ok(())
-    }
-
-    /// Grid lines at our own nice ticks (plotters' mesh would pick its own).
-    fn draw_grid<DB: DrawingBackend>(
-        &self,
-        chart: &mut Chart<'_, DB>,
-        frame: &Frame,
-    ) -> Result<(), PlotError> {
-        let vertical = frame
-            .x
-            .ticks()
-            .into_iter()
-            .map(|x| vec![(x, frame.y.min), (x, frame.y.max)]);
-        let horizontal = frame
-            .y
-            .ticks()
-            .into_iter()
-            .map(|y| vec![(frame.x.min, y), (frame.x.max, y)]);
-        chart
-            .draw_series(
-                vertical
-                    .chain(horizontal)
-                    .map(|line| PathElement::new(line, GRID)),
-            )
             .map_err(drawing)?;
         Ok(())
     }
@@ -291,6 +265,31 @@ type Chart<'a, DB> = ChartContext<
     DB,
     Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
 >;
+
+/// Grid lines at our own nice ticks (plotters' mesh would pick its own).
+fn draw_grid<DB: DrawingBackend>(
+    chart: &mut Chart<'_, DB>,
+    frame: &Frame,
+) -> Result<(), PlotError> {
+    let vertical = frame
+        .x
+        .ticks()
+        .into_iter()
+        .map(|x| vec![(x, frame.y.min), (x, frame.y.max)]);
+    let horizontal = frame
+        .y
+        .ticks()
+        .into_iter()
+        .map(|y| vec![(frame.x.min, y), (frame.x.max, y)]);
+    chart
+        .draw_series(
+            vertical
+                .chain(horizontal)
+                .map(|line| PathElement::new(line, GRID)),
+        )
+        .map_err(drawing)?;
+    Ok(())
+}
 
 /// The legend's sample of a series: a short thick stroke in its colour.
 fn legend_mark(x: i32, y: i32, colour: RGBColor) -> PathElement<(i32, i32)> {
