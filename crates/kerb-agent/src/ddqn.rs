@@ -13,7 +13,10 @@ use super::config::{
 use super::network::{Geometry, N_ACTIONS, NetworkError, QNetwork};
 use super::optim::{Adam, clip_grad_norm};
 use super::preprocess::Preprocessor;
-use super::replay::{Batch, ReplayBuffer, ReplayConfig, ReplayError, ReplayFileError};
+use super::replay::{
+    Batch, ReplayBuffer, ReplayConfig, ReplayError, ReplayFileError, ReplayLog, ReplayLogError,
+    ReplayMark,
+};
 use kerb_env::rng::Pcg64;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -50,6 +53,9 @@ pub enum AgentError {
         /// What is wrong with it.
         source: ReplayFileError,
     },
+    /// The replay log could not be written or does not rebuild the buffer.
+    #[error(transparent)]
+    ReplayLog(#[from] ReplayLogError),
 }
 
 /// One ε-greedy decision.
@@ -378,6 +384,24 @@ impl DdqnAgent {
                 path: path.to_path_buf(),
                 source,
             })
+    }
+
+    /// Rebuilds the replay buffer as it was after `episodes` episodes from the log in `dir`
+    /// (see [`ReplayLog::resume`]) and returns the log, ready for the next segment. On error
+    /// the buffer is unchanged.
+    pub fn resume_replay_log(
+        &mut self,
+        dir: &Path,
+        episodes: u64,
+        mark: ReplayMark,
+    ) -> Result<ReplayLog, AgentError> {
+        Ok(ReplayLog::resume(
+            dir,
+            episodes,
+            mark,
+            &mut self.replay,
+            N_ACTIONS,
+        )?)
     }
 
     fn check_state(&self, state: &[u8]) -> Result<(), AgentError> {

@@ -16,7 +16,9 @@ use std::collections::VecDeque;
 use thiserror::Error;
 
 mod file;
+mod log;
 pub use file::ReplayFileError;
+pub use log::{ReplayLog, ReplayLogError, ReplayMark};
 
 /// Most stacked frames a state may have (the presets' validation bound).
 pub const MAX_STACK: usize = 8;
@@ -108,6 +110,8 @@ pub struct ReplayBuffer {
     frames: Vec<u8>,
     next_frame: u64,
     transitions: VecDeque<StoredTransition>,
+    /// Transitions ever stored, evicted ones included: the log numbers transitions by it.
+    stored_total: u64,
     previous_next: Option<[u64; MAX_STACK]>,
     pending: VecDeque<Pending>,
     pending_next: [u64; MAX_STACK],
@@ -136,6 +140,7 @@ impl ReplayBuffer {
             frames: Vec::new(),
             next_frame: 0,
             transitions: VecDeque::with_capacity(config.capacity.min(1 << 20)),
+            stored_total: 0,
             previous_next: None,
             pending: VecDeque::new(),
             pending_next: [0; MAX_STACK],
@@ -167,6 +172,7 @@ impl ReplayBuffer {
         self.frames.clear();
         self.next_frame = 0;
         self.transitions.clear();
+        self.stored_total = 0;
         self.previous_next = None;
         self.pending.clear();
     }
@@ -244,6 +250,7 @@ impl ReplayBuffer {
             ret: ret as f32,
             discount: if terminal { 0.0 } else { discount as f32 },
         });
+        self.stored_total += 1;
         if self.transitions.len() > self.config.capacity {
             self.transitions.pop_front();
         }

@@ -15,7 +15,7 @@ use thiserror::Error;
 
 const MAGIC: &[u8; 8] = b"KERBRPLY";
 const VERSION: u32 = 1;
-const HEADER_LEN: usize = 8 + 4 + 8 + 8;
+pub(super) const HEADER_LEN: usize = 8 + 4 + 8 + 8;
 
 /// Why a replay file could not be read.
 #[derive(Debug, Error, PartialEq, Eq)]
@@ -24,8 +24,13 @@ pub enum ReplayFileError {
     #[error("not a kerb replay file")]
     Magic,
     /// The file is a replay file of another format version.
-    #[error("replay file version {0} is not supported (expected {VERSION})")]
-    Version(u32),
+    #[error("replay file version {found} is not supported (expected {expected})")]
+    Version {
+        /// The version the file has.
+        found: u32,
+        /// The version this build reads.
+        expected: u32,
+    },
     /// The file is shorter or longer than its header says.
     #[error("replay file has {got} body bytes, its header says {expected}")]
     Length {
@@ -53,7 +58,7 @@ pub enum ReplayFileError {
     Corrupt(String),
 }
 
-fn corrupt(message: impl Into<String>) -> ReplayFileError {
+pub(super) fn corrupt(message: impl Into<String>) -> ReplayFileError {
     ReplayFileError::Corrupt(message.into())
 }
 
@@ -80,28 +85,28 @@ fn sampling_code(s: ReplaySampling) -> u8 {
 }
 
 /// Appends little-endian fields to a byte vector.
-struct Writer {
-    out: Vec<u8>,
+pub(super) struct Writer {
+    pub(super) out: Vec<u8>,
 }
 
 impl Writer {
-    fn u8(&mut self, v: u8) {
+    pub(super) fn u8(&mut self, v: u8) {
         self.out.push(v);
     }
 
-    fn u64(&mut self, v: u64) {
+    pub(super) fn u64(&mut self, v: u64) {
         self.out.extend_from_slice(&v.to_le_bytes());
     }
 
-    fn f32(&mut self, v: f32) {
+    pub(super) fn f32(&mut self, v: f32) {
         self.out.extend_from_slice(&v.to_le_bytes());
     }
 
-    fn f64(&mut self, v: f64) {
+    pub(super) fn f64(&mut self, v: f64) {
         self.out.extend_from_slice(&v.to_le_bytes());
     }
 
-    fn ids(&mut self, ids: &[u64; MAX_STACK], planes: usize) {
+    pub(super) fn ids(&mut self, ids: &[u64; MAX_STACK], planes: usize) {
         for &id in &ids[..planes] {
             self.u64(id);
         }
@@ -109,12 +114,12 @@ impl Writer {
 }
 
 /// Reads little-endian fields from a byte slice; running out is [`ReplayFileError::Truncated`].
-struct Reader<'a> {
-    rest: &'a [u8],
+pub(super) struct Reader<'a> {
+    pub(super) rest: &'a [u8],
 }
 
 impl<'a> Reader<'a> {
-    fn take(&mut self, n: usize) -> Result<&'a [u8], ReplayFileError> {
+    pub(super) fn take(&mut self, n: usize) -> Result<&'a [u8], ReplayFileError> {
         if n > self.rest.len() {
             return Err(ReplayFileError::Truncated);
         }
@@ -129,25 +134,25 @@ impl<'a> Reader<'a> {
         Ok(a)
     }
 
-    fn u8(&mut self) -> Result<u8, ReplayFileError> {
+    pub(super) fn u8(&mut self) -> Result<u8, ReplayFileError> {
         Ok(self.array::<1>()?[0])
     }
 
-    fn u64(&mut self) -> Result<u64, ReplayFileError> {
+    pub(super) fn u64(&mut self) -> Result<u64, ReplayFileError> {
         Ok(u64::from_le_bytes(self.array()?))
     }
 
-    fn f32(&mut self) -> Result<f32, ReplayFileError> {
+    pub(super) fn f32(&mut self) -> Result<f32, ReplayFileError> {
         Ok(f32::from_le_bytes(self.array()?))
     }
 
-    fn f64(&mut self) -> Result<f64, ReplayFileError> {
+    pub(super) fn f64(&mut self) -> Result<f64, ReplayFileError> {
         Ok(f64::from_le_bytes(self.array()?))
     }
 
     /// A count of items of `item_len` bytes each, refused if the rest cannot hold them (so a
     /// damaged count cannot make the reader allocate wildly).
-    fn count(&mut self, item_len: usize, max: usize) -> Result<usize, ReplayFileError> {
+    pub(super) fn count(&mut self, item_len: usize, max: usize) -> Result<usize, ReplayFileError> {
         let n = self.u64()?;
         if n > max as u64 {
             return Err(corrupt(format!("count {n} exceeds {max}")));
@@ -159,7 +164,7 @@ impl<'a> Reader<'a> {
         Ok(n)
     }
 
-    fn ids(&mut self, planes: usize) -> Result<[u64; MAX_STACK], ReplayFileError> {
+    pub(super) fn ids(&mut self, planes: usize) -> Result<[u64; MAX_STACK], ReplayFileError> {
         let mut ids = [0u64; MAX_STACK];
         for id in &mut ids[..planes] {
             *id = self.u64()?;
@@ -203,17 +208,10 @@ impl ReplayBuffer {
         }
         w.ids(&self.pending_next, k);
 
-        let body = w.out;
-        let mut file = Vec::with_capacity(HEADER_LEN + body.len());
-        file.extend_from_slice(MAGIC);
-        file.extend_from_slice(&VERSION.to_le_bytes());
-        file.extend_from_slice(&(body.len() as u64).to_le_bytes());
-        file.extend_from_slice(&checksum(&body).to_le_bytes());
-        file.extend_from_slice(&body);
-        file
+        seal(MAGIC, VERSION, &w.out)
     }
 
-    fn write_layout(&self, w: &mut Writer) {
+    pub(super) fn write_layout(&self, w: &mut Writer) {
         let c = &self.config;
         w.u64(c.capacity as u64);
         w.u64(c.planes as u64);
@@ -231,10 +229,12 @@ impl ReplayBuffer {
         bytes: &[u8],
         action_count: usize,
     ) -> Result<(), ReplayFileError> {
-        let body = open_body(bytes)?;
+        let body = open_body(bytes, MAGIC, VERSION)?;
         let mut fresh = ReplayBuffer::new(self.config)
             .map_err(|e| corrupt(format!("the agent's own layout is invalid: {e}")))?;
         fresh.read_body(&mut Reader { rest: body }, action_count)?;
+        // A snapshot does not say how many transitions came before it; numbering restarts.
+        fresh.stored_total = fresh.transitions.len() as u64;
         *self = fresh;
         Ok(())
     }
@@ -291,7 +291,7 @@ impl ReplayBuffer {
         Ok(())
     }
 
-    fn check_layout(&self, r: &mut Reader) -> Result<(), ReplayFileError> {
+    pub(super) fn check_layout(&self, r: &mut Reader) -> Result<(), ReplayFileError> {
         let file = (
             r.u64()?,
             r.u64()?,
@@ -325,7 +325,10 @@ impl ReplayBuffer {
     }
 
     /// The ids unchanged if each names a frame still in the ring.
-    fn live_ids(&self, ids: [u64; MAX_STACK]) -> Result<[u64; MAX_STACK], ReplayFileError> {
+    pub(super) fn live_ids(
+        &self,
+        ids: [u64; MAX_STACK],
+    ) -> Result<[u64; MAX_STACK], ReplayFileError> {
         match ids[..self.config.planes]
             .iter()
             .find(|&&id| self.frame(id).is_none())
@@ -336,7 +339,7 @@ impl ReplayBuffer {
     }
 }
 
-fn checked_action(action: u8, action_count: usize) -> Result<u8, ReplayFileError> {
+pub(super) fn checked_action(action: u8, action_count: usize) -> Result<u8, ReplayFileError> {
     if usize::from(action) < action_count {
         Ok(action)
     } else {
@@ -344,31 +347,69 @@ fn checked_action(action: u8, action_count: usize) -> Result<u8, ReplayFileError
     }
 }
 
-/// The body of a replay file after the header's magic, version, length and checksum agree.
-fn open_body(bytes: &[u8]) -> Result<&[u8], ReplayFileError> {
-    let mut r = Reader { rest: bytes };
-    let header = r.take(HEADER_LEN).map_err(|_| ReplayFileError::Magic)?;
-    let mut h = Reader { rest: header };
-    if h.array::<8>()? != *MAGIC {
-        return Err(ReplayFileError::Magic);
-    }
-    let version = u32::from_le_bytes(h.array()?);
-    if version != VERSION {
-        return Err(ReplayFileError::Version(version));
-    }
-    let expected = h.u64()?;
-    let sum = h.u64()?;
-    let body = r.rest;
-    if body.len() as u64 != expected {
+/// A file of `magic` and `version` around `body`: the header (magic, version, the body's
+/// length and checksum), then the body.
+pub(super) fn seal(magic: &[u8; 8], version: u32, body: &[u8]) -> Vec<u8> {
+    let mut file = Vec::with_capacity(HEADER_LEN + body.len());
+    file.extend_from_slice(magic);
+    file.extend_from_slice(&version.to_le_bytes());
+    file.extend_from_slice(&(body.len() as u64).to_le_bytes());
+    file.extend_from_slice(&checksum(body).to_le_bytes());
+    file.extend_from_slice(body);
+    file
+}
+
+/// The body of a file written by [`seal`] after the header's magic, version, length and
+/// checksum agree.
+pub(super) fn open_body<'a>(
+    bytes: &'a [u8],
+    magic: &[u8; 8],
+    version: u32,
+) -> Result<&'a [u8], ReplayFileError> {
+    let (header, body) = split_header(bytes, magic, version)?;
+    if body.len() as u64 != header.body_len {
         return Err(ReplayFileError::Length {
-            expected,
+            expected: header.body_len,
             got: body.len() as u64,
         });
     }
-    if checksum(body) != sum {
+    if checksum(body) != header.checksum {
         return Err(ReplayFileError::Checksum);
     }
     Ok(body)
+}
+
+/// What a file's header announces about its body.
+pub(super) struct Header {
+    body_len: u64,
+    checksum: u64,
+}
+
+/// The header, once its magic and version are the expected ones, and the bytes after it
+/// (the whole body, or only its start when only the start was read).
+pub(super) fn split_header<'a>(
+    bytes: &'a [u8],
+    magic: &[u8; 8],
+    version: u32,
+) -> Result<(Header, &'a [u8]), ReplayFileError> {
+    let mut r = Reader { rest: bytes };
+    let header = r.take(HEADER_LEN).map_err(|_| ReplayFileError::Magic)?;
+    let mut h = Reader { rest: header };
+    if h.array::<8>()? != *magic {
+        return Err(ReplayFileError::Magic);
+    }
+    let found = u32::from_le_bytes(h.array()?);
+    if found != version {
+        return Err(ReplayFileError::Version {
+            found,
+            expected: version,
+        });
+    }
+    let header = Header {
+        body_len: h.u64()?,
+        checksum: h.u64()?,
+    };
+    Ok((header, r.rest))
 }
 
 #[cfg(test)]

@@ -1,6 +1,13 @@
 //! The training runner: episodes under the training rules, one learner, checkpoints after every
 //! episode (the `latest` slot, where a resumed run continues), periodic checkpoints, and
 //! periodic greedy evaluations that keep the `best` checkpoint.
+//!
+//! State is saved only at episode boundaries, and a boundary counts only once its `latest`
+//! checkpoint is written: first the episode's replay segment (see [`crate::replay::ReplayLog`]),
+//! then the checkpoint naming how far the log reaches. A run stopped any other way (cancel,
+//! signal, kill -9, lost lease) keeps nothing of the episode it was in, learning updates
+//! included, and a resumed run plays that episode again from the last boundary, as the
+//! uninterrupted run did.
 
 use super::eval::{EvalSettings, evaluate_agent};
 use super::events::{CheckpointKind, CheckpointRecord, EpisodeRecord, EvaluationRecord};
@@ -8,6 +15,7 @@ use super::rules::{Controller, Transition, play_episode};
 use super::{CancelToken, Hyperparameters, ReturnSummary, RunEvent, RunObserver};
 use crate::ddqn::{DdqnAgent, Decision};
 use crate::preprocess::Preprocessor;
+use crate::replay::{ReplayLog, ReplayMark};
 use anyhow::Context;
 use kerb_env::{CarRacing, EnvOptions};
 use std::collections::BTreeMap;
@@ -26,7 +34,12 @@ pub mod meta {
     pub const RUN_SEED: &str = "run.seed";
     /// Best mean evaluation return so far.
     pub const BEST_EVAL: &str = "run.best_eval_mean_return";
-    /// File name of the replay buffer saved together with this checkpoint, if one was.
+    /// How far the replay log (`checkpoints/replay/`) reached when the checkpoint was written (JSON [`ReplayMark`]).
+    ///
+    /// [`ReplayMark`]: crate::replay::ReplayMark
+    pub const REPLAY_MARK: &str = "run.replay_mark";
+    /// File name of a whole-buffer replay snapshot, which kerb wrote beside the `latest`
+    /// checkpoint of a stopped run before the replay log; still read on resume.
     pub const REPLAY: &str = "run.replay";
 }
 
@@ -50,7 +63,8 @@ pub struct TrainOutcome {
     pub episodes_done: u64,
     /// Env frames in total.
     pub global_step: u64,
-    /// True when it stopped because of the cancel token (a latest checkpoint was written).
+    /// True when it stopped because of the cancel token (the `latest` checkpoint is the last
+    /// episode boundary it completed).
     pub cancelled: bool,
 }
 
@@ -69,10 +83,11 @@ pub fn latest_checkpoint(out_dir: &Path) -> PathBuf {
     checkpoint_dir(out_dir).join("latest.safetensors")
 }
 
-/// The replay buffer file saved next to the `latest` checkpoint when a run stops.
-const REPLAY_FILE: &str = "replay.bin";
+/// The replay log's directory inside the checkpoint directory.
+const REPLAY_LOG_DIR: &str = "replay";
 
 /// Where training stands: what a checkpoint restores.
+#[derive(Clone)]
 struct RunProgress {
     next_episode: u64,
     global_step: u64,
@@ -93,7 +108,7 @@ pub fn train(
             checkpoint_dir(&request.out_dir).display()
         )
     })?;
-    let (mut agent, mut progress) = start_or_resume(request)?;
+    let (mut agent, mut progress, mut log) = start_or_resume(request)?;
     let mut env = CarRacing::new(env_options(h));
     let mut preprocessor = Preprocessor::new(&h.agent);
     let rules = h
@@ -116,51 +131,29 @@ pub fn train(
         )?;
         let (loss_sum, loss_count) = (controller.loss_sum, controller.loss_count);
         let Some(outcome) = played else {
-            save_for_resume(&agent, request, &progress, observer, None)?;
             return Ok(stopped(&progress, true));
         };
         agent.end_episode(episode);
-        progress.global_step += outcome.frames;
-        progress.next_episode += 1;
+        let mut next = progress.clone();
+        next.global_step += outcome.frames;
+        next.next_episode += 1;
         let record = EpisodeRecord {
             exploration_rate: agent.epsilon(),
             td_loss: (loss_count > 0).then(|| loss_sum / loss_count as f64),
             ..outcome.record(
                 episode,
                 seed,
-                progress.global_step,
+                next.global_step,
                 started.elapsed().as_secs_f64(),
             )
         };
         observer.on_event(&RunEvent::Episode(record))?;
-        after_episode(&agent, request, &mut progress, observer, cancel)?;
+        if !end_boundary(&agent, request, &mut next, &mut log, observer, cancel)? {
+            return Ok(stopped(&progress, true));
+        }
+        progress = next;
     }
     Ok(stopped(&progress, false))
-}
-
-/// When a run stops (cancelled or done), the latest checkpoint is written together with the
-/// replay buffer, so `--resume` trains on exactly what an uninterrupted run would have. After a
-/// crash only the per-episode checkpoint exists and the buffer refills.
-fn save_for_resume(
-    agent: &DdqnAgent,
-    request: &TrainRequest,
-    progress: &RunProgress,
-    observer: &mut dyn RunObserver,
-    eval_mean_return: Option<f64>,
-) -> anyhow::Result<()> {
-    let replay = checkpoint_dir(&request.out_dir).join(REPLAY_FILE);
-    agent
-        .save_replay(&replay)
-        .with_context(|| format!("Failed to write {}", replay.display()))?;
-    save(
-        agent,
-        request,
-        progress,
-        CheckpointKind::Latest,
-        observer,
-        eval_mean_return,
-        true,
-    )
 }
 
 /// An evaluation cut short by a cancel covers fewer tracks than the others: it is not
@@ -169,39 +162,43 @@ fn complete(summary: Option<ReturnSummary>, episodes: u64) -> Option<ReturnSumma
     summary.filter(|s| s.count == episodes)
 }
 
-/// Checkpoints and evaluations due after an episode.
-fn after_episode(
+/// Evaluations and checkpoints due after an episode, the boundary's replay segment, then its
+/// `latest` checkpoint. False when a cancel cut the evaluation short: the boundary is not
+/// complete, and a resumed run plays the episode again.
+fn end_boundary(
     agent: &DdqnAgent,
     request: &TrainRequest,
     progress: &mut RunProgress,
+    log: &mut ReplayLog,
     observer: &mut dyn RunObserver,
     cancel: &CancelToken,
-) -> anyhow::Result<()> {
+) -> anyhow::Result<bool> {
     let run = &request.hyperparameters.run;
     let done = progress.next_episode;
     let mut measured = None;
     if run.eval_interval > 0 && done.is_multiple_of(run.eval_interval) {
         let settings = EvalSettings::for_training(&request.hyperparameters);
         let summary = evaluate_agent(agent, &settings, &mut |_| Ok(()), cancel)?;
-        if let Some(summary) = complete(summary, run.eval_episodes) {
-            observer.on_event(&RunEvent::Evaluation(EvaluationRecord {
-                episode: done,
-                rules: run.eval_rules,
-                summary,
-            }))?;
-            measured = Some(summary.mean);
-            if progress.best_eval.is_none_or(|best| summary.mean > best) {
-                progress.best_eval = Some(summary.mean);
-                save(
-                    agent,
-                    request,
-                    progress,
-                    CheckpointKind::Best,
-                    observer,
-                    measured,
-                    false,
-                )?;
-            }
+        let Some(summary) = complete(summary, run.eval_episodes) else {
+            return Ok(false);
+        };
+        observer.on_event(&RunEvent::Evaluation(EvaluationRecord {
+            episode: done,
+            rules: run.eval_rules,
+            summary,
+        }))?;
+        measured = Some(summary.mean);
+        if progress.best_eval.is_none_or(|best| summary.mean > best) {
+            progress.best_eval = Some(summary.mean);
+            save(
+                agent,
+                request,
+                progress,
+                CheckpointKind::Best,
+                observer,
+                measured,
+                None,
+            )?;
         }
     }
     if done.is_multiple_of(run.checkpoint_interval) {
@@ -212,13 +209,17 @@ fn after_episode(
             CheckpointKind::Periodic,
             observer,
             measured,
-            false,
+            None,
         )?;
     }
-    if done == run.episodes {
-        // The run is complete: its last checkpoint carries the buffer, so it can be extended.
-        return save_for_resume(agent, request, progress, observer, measured);
-    }
+    let written = log
+        .append(done - 1, agent.replay())
+        .context("Failed to write the replay log")?;
+    tracing::debug!(
+        episode = done - 1,
+        bytes = written,
+        "replay segment written"
+    );
     save(
         agent,
         request,
@@ -226,8 +227,12 @@ fn after_episode(
         CheckpointKind::Latest,
         observer,
         measured,
-        false,
-    )
+        Some(log.mark()),
+    )?;
+    // Only now does no checkpoint need the segments the buffer has dropped.
+    log.prune(agent.replay())
+        .context("Failed to prune the replay log")?;
+    Ok(true)
 }
 
 fn stopped(progress: &RunProgress, cancelled: bool) -> TrainOutcome {
@@ -247,40 +252,65 @@ pub fn env_options(h: &Hyperparameters) -> EnvOptions {
     }
 }
 
-/// A fresh agent, or the one in `out_dir`'s latest checkpoint when resuming.
-fn start_or_resume(request: &TrainRequest) -> anyhow::Result<(DdqnAgent, RunProgress)> {
+/// A fresh agent and replay log, or the agent in `out_dir`'s latest checkpoint and the log
+/// rebuilt to its boundary when resuming.
+fn start_or_resume(request: &TrainRequest) -> anyhow::Result<(DdqnAgent, RunProgress, ReplayLog)> {
     let latest = latest_checkpoint(&request.out_dir);
+    let log_dir = checkpoint_dir(&request.out_dir).join(REPLAY_LOG_DIR);
     if request.resume && latest.exists() {
         let (mut agent, metadata) = DdqnAgent::load(&latest)
             .with_context(|| format!("Failed to load {}", latest.display()))?;
-        if let Some(name) = metadata.get(meta::REPLAY) {
-            let replay = checkpoint_dir(&request.out_dir).join(name);
-            agent
-                .load_replay(&replay)
-                .with_context(|| format!("Failed to load {}", replay.display()))?;
-        }
         let progress = RunProgress {
             next_episode: parse_meta(&metadata, meta::EPISODE)?,
             global_step: parse_meta(&metadata, meta::GLOBAL_STEP)?,
             best_eval: metadata.get(meta::BEST_EVAL).and_then(|v| v.parse().ok()),
         };
+        let log = resume_replay(&mut agent, &metadata, progress.next_episode, &log_dir)?;
         tracing::info!(
             episode = progress.next_episode,
             "resuming from {}",
             latest.display()
         );
-        return Ok((agent, progress));
+        return Ok((agent, progress, log));
     }
     let agent = DdqnAgent::new(&request.hyperparameters.agent, request.seed)
         .context("Failed to build the agent")?;
-    Ok((
-        agent,
-        RunProgress {
-            next_episode: 0,
-            global_step: 0,
-            best_eval: None,
-        },
-    ))
+    let log = ReplayLog::create(&log_dir).context("Failed to start the replay log")?;
+    let progress = RunProgress {
+        next_episode: 0,
+        global_step: 0,
+        best_eval: None,
+    };
+    Ok((agent, progress, log))
+}
+
+/// The replay buffer a checkpoint names, rebuilt into `agent`: from the log, or from a
+/// whole-buffer snapshot of an older kerb (whose log then starts with that snapshot).
+fn resume_replay(
+    agent: &mut DdqnAgent,
+    metadata: &BTreeMap<String, String>,
+    episodes: u64,
+    log_dir: &Path,
+) -> anyhow::Result<ReplayLog> {
+    if let Some(mark) = metadata.get(meta::REPLAY_MARK) {
+        let mark: ReplayMark = serde_json::from_str(mark)
+            .with_context(|| format!("checkpoint metadata `{}` is invalid", meta::REPLAY_MARK))?;
+        return agent
+            .resume_replay_log(log_dir, episodes, mark)
+            .with_context(|| {
+                format!(
+                    "Failed to rebuild the replay buffer from {}",
+                    log_dir.display()
+                )
+            });
+    }
+    if let Some(name) = metadata.get(meta::REPLAY) {
+        let snapshot = log_dir.with_file_name(name);
+        agent
+            .load_replay(&snapshot)
+            .with_context(|| format!("Failed to load {}", snapshot.display()))?;
+    }
+    ReplayLog::create(log_dir).context("Failed to start the replay log")
 }
 
 fn parse_meta(metadata: &BTreeMap<String, String>, key: &str) -> anyhow::Result<u64> {
@@ -291,8 +321,8 @@ fn parse_meta(metadata: &BTreeMap<String, String>, key: &str) -> anyhow::Result<
         .with_context(|| format!("checkpoint metadata `{key}` is not a number"))
 }
 
-/// Writes one checkpoint slot and reports it; `with_replay` records that the replay file beside
-/// it belongs to this checkpoint.
+/// Writes one checkpoint slot and reports it; `replay` records how far the replay log reaches
+/// (the `latest` slot, which a resumed run continues).
 fn save(
     agent: &DdqnAgent,
     request: &TrainRequest,
@@ -300,7 +330,7 @@ fn save(
     kind: CheckpointKind,
     observer: &mut dyn RunObserver,
     eval_mean_return: Option<f64>,
-    with_replay: bool,
+    replay: Option<ReplayMark>,
 ) -> anyhow::Result<()> {
     let dir = checkpoint_dir(&request.out_dir);
     let path = match kind {
@@ -324,8 +354,8 @@ fn save(
     if let Some(best) = progress.best_eval {
         extra.insert(meta::BEST_EVAL.to_string(), best.to_string());
     }
-    if with_replay {
-        extra.insert(meta::REPLAY.to_string(), REPLAY_FILE.to_string());
+    if let Some(mark) = replay {
+        extra.insert(meta::REPLAY_MARK.to_string(), serde_json::to_string(&mark)?);
     }
     agent
         .save(&path, &extra)
