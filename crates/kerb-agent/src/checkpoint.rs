@@ -232,6 +232,41 @@ pub fn load(path: &Path) -> Result<(DdqnAgent, BTreeMap<String, String>), AgentE
     Ok((agent, extra))
 }
 
+/// Everything a checkpoint file holds, in a form that compares: every tensor's raw bytes and
+/// every metadata entry (the agent's and the caller's), each by name. Two files with equal
+/// contents are the same checkpoint even when their bytes differ (safetensors writes the
+/// metadata in hash order).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct CheckpointContents {
+    /// Tensor name → dtype, shape and little-endian data.
+    pub tensors: BTreeMap<String, (String, Vec<usize>, Vec<u8>)>,
+    /// Metadata key → value.
+    pub metadata: BTreeMap<String, String>,
+}
+
+/// Reads a checkpoint's [`CheckpointContents`].
+pub fn contents(path: &Path) -> Result<CheckpointContents, CheckpointError> {
+    let bytes = std::fs::read(path).map_err(io("read", path))?;
+    let (_, header) = SafeTensors::read_metadata(&bytes)?;
+    let metadata = header.metadata().clone().unwrap_or_default();
+    let tensors = SafeTensors::deserialize(&bytes)?
+        .tensors()
+        .into_iter()
+        .map(|(name, view)| {
+            let entry = (
+                format!("{:?}", view.dtype()),
+                view.shape().to_vec(),
+                view.data().to_vec(),
+            );
+            (name, entry)
+        })
+        .collect();
+    Ok(CheckpointContents {
+        tensors,
+        metadata: metadata.into_iter().collect(),
+    })
+}
+
 fn parse<T: std::str::FromStr>(text: &str, key: &str) -> Result<T, CheckpointError> {
     text.parse()
         .map_err(|_| invalid(format!("metadata `{key}` = `{text}` does not parse")))

@@ -1,13 +1,23 @@
-//! A cancelled training run, resumed, equals one that was never interrupted (weights, optimiser,
-//! ε, RNG and replay buffer all restored).
+//! A cancelled training run, resumed, equals one that was never interrupted: the same episodes
+//! row for row and the same final checkpoint (weights, optimiser, ε, RNG), whether the cancel
+//! lands at an episode boundary, inside an episode, or inside an evaluation.
 
+use kerb_agent::checkpoint::contents;
 use kerb_agent::run::train::{TrainRequest, latest_checkpoint};
 use kerb_agent::run::{CancelToken, EpisodeRecord, Preset, RunEvent, train};
 use serde_json::json;
 use std::path::Path;
+use std::time::Duration;
+
+const EPISODES: u64 = 6;
 
 fn request(dir: &Path, resume: bool) -> TrainRequest {
-    let overrides = json!({"episodes": 5, "batch_size": 4, "learning_starts": 8});
+    // A buffer smaller than the run, so the rebuilt buffer has evicted and wrapped; an
+    // evaluation every other episode, so some cancels land inside one.
+    let overrides = json!({
+        "episodes": EPISODES, "batch_size": 4, "learning_starts": 8, "buffer_size": 150,
+        "eval_interval": 2, "eval_episodes": 1, "eval_rules": "seed-test"
+    });
     TrainRequest {
         hyperparameters: Preset::Seed
             .resolve(overrides.as_object().unwrap())
@@ -29,15 +39,35 @@ fn comparable(records: Vec<EpisodeRecord>) -> Vec<EpisodeRecord> {
         .collect()
 }
 
-/// Runs training, cancelling once `cancel_after` episodes have been reported.
-fn run(dir: &Path, resume: bool, cancel_after: Option<u64>) -> (Vec<EpisodeRecord>, bool) {
+/// When to cancel a run.
+#[derive(Clone, Copy, Debug)]
+enum Stop {
+    Never,
+    /// Right as episode `n` (0-based) is reported, before its boundary is saved.
+    AtEpisode(u64),
+    /// `fraction` of episode `n`'s own wall time after it is reported: somewhere inside the
+    /// next episode (or the evaluation after `n`).
+    After(u64, f64),
+}
+
+/// Runs training with `stop`; the episodes reported and whether it was cancelled.
+fn run(dir: &Path, resume: bool, stop: Stop) -> (Vec<EpisodeRecord>, bool) {
     let cancel = CancelToken::new();
     let mut episodes = Vec::new();
     let mut observer = |event: &RunEvent| -> anyhow::Result<()> {
         if let RunEvent::Episode(e) = event {
             episodes.push(e.clone());
-            if cancel_after == Some(e.episode + 1) {
-                cancel.cancel();
+            match stop {
+                Stop::AtEpisode(n) if n == e.episode => cancel.cancel(),
+                Stop::After(n, fraction) if n == e.episode => {
+                    let delay = Duration::from_secs_f64(e.wall_time_s * fraction);
+                    let cancel = cancel.clone();
+                    std::thread::spawn(move || {
+                        std::thread::sleep(delay);
+                        cancel.cancel();
+                    });
+                }
+                _ => {}
             }
         }
         Ok(())
@@ -46,17 +76,70 @@ fn run(dir: &Path, resume: bool, cancel_after: Option<u64>) -> (Vec<EpisodeRecor
     (comparable(episodes), outcome.cancelled)
 }
 
-#[test]
-fn a_cancelled_run_resumes_exactly() {
-    let tmp = tempfile::tempdir().unwrap();
-    let (first, cancelled) = run(&tmp.path().join("stitched"), false, Some(2));
-    assert!(cancelled);
-    assert_eq!(first.len(), 2);
-    assert!(latest_checkpoint(&tmp.path().join("stitched")).exists());
-    let (rest, cancelled) = run(&tmp.path().join("stitched"), true, None);
+/// Stops a run once by `stop`, resumes it to the end, and compares it with `straight`.
+fn stop_and_resume(dir: &Path, stop: Stop, straight: &[EpisodeRecord], straight_dir: &Path) {
+    let (first, cancelled) = run(dir, false, stop);
+    assert!(cancelled, "{stop:?}");
+    let (rest, cancelled) = run(dir, true, Stop::Never);
     assert!(!cancelled);
-    let stitched: Vec<EpisodeRecord> = first.into_iter().chain(rest).collect();
-    let (straight, _) = run(&tmp.path().join("straight"), false, None);
-    assert_eq!(stitched.len(), 5);
-    assert_eq!(stitched, straight);
+    // Episodes reported after the last saved boundary are played again; the replay wins.
+    let resumed_from = rest.first().map_or(EPISODES, |r| r.episode);
+    let mut stitched: Vec<EpisodeRecord> = first
+        .into_iter()
+        .filter(|r| r.episode < resumed_from)
+        .collect();
+    stitched.extend(rest);
+    assert_eq!(stitched, straight, "{stop:?}");
+    assert_eq!(
+        contents(&latest_checkpoint(dir)).unwrap(),
+        contents(&latest_checkpoint(straight_dir)).unwrap(),
+        "{stop:?}: the final checkpoints differ"
+    );
+}
+
+#[test]
+fn a_run_cancelled_anywhere_resumes_exactly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let straight_dir = tmp.path().join("straight");
+    let (straight, _) = run(&straight_dir, false, Stop::Never);
+    assert_eq!(straight.len() as u64, EPISODES);
+    let stops = [
+        Stop::AtEpisode(1),
+        Stop::After(0, 0.1),
+        Stop::After(1, 0.5),
+        Stop::After(2, 0.3),
+        Stop::After(3, 0.9),
+    ];
+    for (i, stop) in stops.into_iter().enumerate() {
+        stop_and_resume(
+            &tmp.path().join(format!("stop{i}")),
+            stop,
+            &straight,
+            &straight_dir,
+        );
+    }
+}
+
+#[test]
+fn a_finished_run_can_be_extended_exactly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("extended");
+    let mut short = request(&dir, false);
+    short.hyperparameters.run.episodes = 4;
+    let mut reported = Vec::new();
+    let mut observer = |event: &RunEvent| -> anyhow::Result<()> {
+        if let RunEvent::Episode(e) = event {
+            reported.push(e.clone());
+        }
+        Ok(())
+    };
+    train(&short, &mut observer, &CancelToken::new()).unwrap();
+    train(&request(&dir, true), &mut observer, &CancelToken::new()).unwrap();
+    let straight_dir = tmp.path().join("straight");
+    let (straight, _) = run(&straight_dir, false, Stop::Never);
+    assert_eq!(comparable(reported), straight);
+    assert_eq!(
+        contents(&latest_checkpoint(&dir)).unwrap(),
+        contents(&latest_checkpoint(&straight_dir)).unwrap()
+    );
 }

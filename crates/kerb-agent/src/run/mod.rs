@@ -18,8 +18,9 @@ pub use train::{TrainOutcome, TrainRequest, train};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-/// A flag a run polls between steps; setting it stops the run at the next step boundary after
-/// a final checkpoint.
+/// A flag a run polls between steps; setting it stops the run at the next step. A training
+/// run keeps what its last completed episode boundary saved and nothing of the episode it
+/// was in (see [`train`](mod@train)).
 #[derive(Clone, Debug, Default)]
 pub struct CancelToken(Arc<AtomicBool>);
 
