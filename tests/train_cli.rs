@@ -1,7 +1,9 @@
 //! The `kerb train` and `kerb eval` commands end to end: real env, real agent, real files.
 
+use kerb_agent::checkpoint::contents;
 use std::path::Path;
 use std::process::Command;
+use std::time::{Duration, Instant};
 
 fn kerb(args: &[&str]) -> String {
     let out = Command::new(env!("CARGO_BIN_EXE_kerb"))
@@ -90,6 +92,71 @@ fn resume_continues_without_losing_or_repeating_episodes() {
     let straight = tmp.path().join("straight");
     train(&straight, "5");
     assert_eq!(resumed, rows(&straight));
+}
+
+/// Starts `kerb train` into `dir`, waits until `after` episodes are in its CSV, then sends
+/// `signal` half an episode's wall time later (inside the next episode, most likely).
+fn train_and_signal(dir: &Path, episodes: &str, after: usize, signal: libc::c_int) {
+    let mut args = vec![
+        "train",
+        "--episodes",
+        episodes,
+        "--out",
+        dir.to_str().unwrap(),
+    ];
+    args.extend_from_slice(SMALL);
+    let mut child = Command::new(env!("CARGO_BIN_EXE_kerb"))
+        .args(&args)
+        .env("RAYON_NUM_THREADS", "1")
+        .spawn()
+        .expect("kerb runs");
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let last_wall_time = loop {
+        let csv = dir.join("episodes.csv");
+        let walls: Vec<f64> = csv::Reader::from_path(&csv)
+            .map(|mut r| {
+                r.deserialize::<kerb_agent::run::EpisodeRecord>()
+                    .map_while(Result::ok)
+                    .map(|e| e.wall_time_s)
+                    .collect()
+            })
+            .unwrap_or_default();
+        if walls.len() >= after {
+            break walls[after - 1];
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the run never reached {after} episodes"
+        );
+        assert!(child.try_wait().unwrap().is_none(), "the run ended early");
+        std::thread::sleep(Duration::from_millis(5));
+    };
+    std::thread::sleep(Duration::from_secs_f64(last_wall_time / 2.0));
+    // SAFETY: kill(2) on our own child's pid, which it keeps until we wait for it.
+    assert_eq!(unsafe { libc::kill(child.id() as libc::pid_t, signal) }, 0);
+    let status = child.wait().unwrap();
+    assert!(
+        status.success() || signal == libc::SIGKILL,
+        "{signal}: {status}"
+    );
+}
+
+#[test]
+fn a_run_stopped_mid_episode_by_a_signal_resumes_exactly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let straight = tmp.path().join("straight");
+    train(&straight, "6");
+    for (signal, after) in [(libc::SIGINT, 2), (libc::SIGTERM, 3), (libc::SIGKILL, 2)] {
+        let dir = tmp.path().join(format!("signal{signal}"));
+        train_and_signal(&dir, "6", after, signal);
+        kerb(&["train", "--resume", dir.to_str().unwrap(), "--quiet"]);
+        assert_eq!(rows(&dir), rows(&straight), "signal {signal}");
+        assert_eq!(
+            contents(&dir.join("checkpoints/latest.safetensors")).unwrap(),
+            contents(&straight.join("checkpoints/latest.safetensors")).unwrap(),
+            "signal {signal}: the final checkpoints differ"
+        );
+    }
 }
 
 #[test]

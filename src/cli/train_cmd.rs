@@ -3,15 +3,17 @@
 use super::{EvalArgs, TrainArgs};
 use anyhow::{Context, bail};
 use indicatif::{ProgressBar, ProgressStyle};
-use kerb_agent::run::train::{TrainRequest, latest_checkpoint};
+use kerb_agent::run::events::EvaluationRecord;
+use kerb_agent::run::train::{TrainRequest, completed_episodes, latest_checkpoint};
 use kerb_agent::run::{
     CancelToken, EpisodeRecord, EpisodeRules, EvalRequest, Hyperparameters, Preset, ReturnSummary,
     RunEvent,
 };
+use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 use std::fs::{File, OpenOptions};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Instant;
 
 /// What `kerb train` records about a run so `--resume` can continue it.
@@ -53,8 +55,16 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         resume,
     };
     let episodes = run.hyperparameters.run.episodes;
-    let mut csv = EpisodeCsv::open(&dir.join(EPISODES_CSV), resume)?;
-    let mut evaluations = EvaluationCsv::open(&dir.join(EVALUATIONS_CSV))?;
+    // Episode rows are numbered from 0, evaluation rows by the episodes done before them.
+    let covered = completed_episodes(&dir)?;
+    let mut csv = CsvLog::open(&dir.join(EPISODES_CSV), resume, |r: &EpisodeRecord| {
+        r.episode < covered
+    })?;
+    let mut evaluations = CsvLog::open(
+        &dir.join(EVALUATIONS_CSV),
+        resume,
+        |r: &EvaluationCsvRow| r.episode <= covered,
+    )?;
     let bar = progress_bar(episodes, args.quiet);
     let started = Instant::now();
     let mut observer = |event: &RunEvent| -> anyhow::Result<()> {
@@ -70,7 +80,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
                 ));
             }
             RunEvent::Evaluation(ev) => {
-                evaluations.write(ev)?;
+                evaluations.write(&EvaluationCsvRow::from(ev))?;
                 let line = format!(
                     "evaluation after {} episodes ({}): mean {:.1} ± {:.1} over {}",
                     ev.episode, ev.rules, ev.summary.mean, ev.summary.std, ev.summary.count
@@ -160,7 +170,8 @@ fn progress_bar(len: u64, quiet: bool) -> ProgressBar {
     bar
 }
 
-/// Ctrl-C sets the token, so the run stops at a step boundary with a checkpoint.
+/// Ctrl-C or SIGTERM sets the token: the run stops at its next step and keeps its last
+/// episode boundary (more signals change nothing; a SIGKILL would lose nothing more either).
 fn cancel_on_ctrl_c() -> anyhow::Result<CancelToken> {
     let cancel = CancelToken::new();
     let handle = cancel.clone();
@@ -171,17 +182,24 @@ fn cancel_on_ctrl_c() -> anyhow::Result<CancelToken> {
     }
 }
 
-/// `episodes.csv`: one row per episode, the header being the record's field names. On resume,
-/// rows from episodes the checkpoint does not cover are dropped when their re-run arrives.
-struct EpisodeCsv {
-    path: PathBuf,
+/// A CSV file with one row per run event, appended as they come. On resume it first drops the
+/// rows the checkpoint does not cover: written after the boundary the run continues from (a
+/// kill can also leave the last of them torn), so about to be written again.
+struct CsvLog {
     writer: csv::Writer<File>,
-    resumed: bool,
 }
 
-impl EpisodeCsv {
-    fn open(path: &Path, resume: bool) -> anyhow::Result<Self> {
+impl CsvLog {
+    /// Starts `path` afresh, or on resume keeps the rows that `covered` accepts.
+    fn open<T: Serialize + DeserializeOwned>(
+        path: &Path,
+        resume: bool,
+        covered: impl Fn(&T) -> bool,
+    ) -> anyhow::Result<Self> {
         let exists = resume && path.exists();
+        if exists {
+            keep_rows(path, covered)?;
+        }
         let file = OpenOptions::new()
             .create(true)
             .append(exists)
@@ -189,55 +207,46 @@ impl EpisodeCsv {
             .truncate(!exists)
             .open(path)
             .with_context(|| format!("Failed to open {}", path.display()))?;
-        Ok(EpisodeCsv {
-            path: path.to_path_buf(),
+        Ok(CsvLog {
             writer: csv::WriterBuilder::new()
                 .has_headers(!exists)
                 .from_writer(file),
-            resumed: exists,
         })
     }
 
-    fn write(&mut self, record: &EpisodeRecord) -> anyhow::Result<()> {
-        if std::mem::take(&mut self.resumed) {
-            self.drop_rows_from(record.episode)?;
-        }
-        self.writer.serialize(record)?;
+    fn write(&mut self, row: &impl Serialize) -> anyhow::Result<()> {
+        self.writer.serialize(row)?;
         self.writer.flush()?;
         Ok(())
     }
-
-    /// Rewrites the file without rows for `first` and later episodes (written after the
-    /// checkpoint the run resumed from, so they are being played again).
-    fn drop_rows_from(&mut self, first: u64) -> anyhow::Result<()> {
-        let mut reader = csv::Reader::from_path(&self.path)?;
-        let kept: Vec<EpisodeRecord> = reader
-            .deserialize()
-            .collect::<Result<Vec<EpisodeRecord>, _>>()
-            .with_context(|| format!("{} is not a kerb episodes file", self.path.display()))?
-            .into_iter()
-            .filter(|r| r.episode < first)
-            .collect();
-        let mut writer = csv::Writer::from_path(&self.path)?;
-        for row in &kept {
-            writer.serialize(row)?;
-        }
-        writer.flush()?;
-        let file = OpenOptions::new().append(true).open(&self.path)?;
-        self.writer = csv::WriterBuilder::new()
-            .has_headers(false)
-            .from_writer(file);
-        Ok(())
-    }
 }
 
-/// `training_evaluations.csv`: one row per periodic evaluation (appended across resumes).
-struct EvaluationCsv {
-    writer: csv::Writer<File>,
+/// Rewrites `path` (through a temporary file and a rename, so a kill now loses nothing) with
+/// the rows before the first unreadable one that `covered` accepts.
+fn keep_rows<T: Serialize + DeserializeOwned>(
+    path: &Path,
+    covered: impl Fn(&T) -> bool,
+) -> anyhow::Result<()> {
+    let mut reader = csv::Reader::from_path(path)
+        .with_context(|| format!("Failed to read {}", path.display()))?;
+    let kept: Vec<T> = reader
+        .deserialize()
+        .map_while(Result::ok)
+        .filter(|row| covered(row))
+        .collect();
+    let tmp = path.with_extension("csv.tmp");
+    let mut writer = csv::Writer::from_path(&tmp)
+        .with_context(|| format!("Failed to create {}", tmp.display()))?;
+    for row in &kept {
+        writer.serialize(row)?;
+    }
+    writer.flush()?;
+    drop(writer);
+    std::fs::rename(&tmp, path).with_context(|| format!("Failed to replace {}", path.display()))
 }
 
 /// One row of `training_evaluations.csv`.
-#[derive(Serialize)]
+#[derive(Serialize, Deserialize)]
 struct EvaluationCsvRow {
     episode: u64,
     rules: EpisodeRules,
@@ -248,24 +257,10 @@ struct EvaluationCsvRow {
     max: f64,
 }
 
-impl EvaluationCsv {
-    fn open(path: &Path) -> anyhow::Result<Self> {
-        let exists = path.exists();
-        let file = OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(path)
-            .with_context(|| format!("Failed to open {}", path.display()))?;
-        Ok(EvaluationCsv {
-            writer: csv::WriterBuilder::new()
-                .has_headers(!exists)
-                .from_writer(file),
-        })
-    }
-
-    fn write(&mut self, ev: &kerb_agent::run::events::EvaluationRecord) -> anyhow::Result<()> {
+impl From<&EvaluationRecord> for EvaluationCsvRow {
+    fn from(ev: &EvaluationRecord) -> Self {
         let s = &ev.summary;
-        self.writer.serialize(EvaluationCsvRow {
+        EvaluationCsvRow {
             episode: ev.episode,
             rules: ev.rules,
             count: s.count,
@@ -273,9 +268,7 @@ impl EvaluationCsv {
             std: s.std,
             min: s.min,
             max: s.max,
-        })?;
-        self.writer.flush()?;
-        Ok(())
+        }
     }
 }
 

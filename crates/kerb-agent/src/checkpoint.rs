@@ -244,11 +244,27 @@ pub struct CheckpointContents {
     pub metadata: BTreeMap<String, String>,
 }
 
+/// Reads a checkpoint's metadata, the agent's keys and the caller's, without building the
+/// agent.
+pub fn read_metadata(path: &Path) -> Result<BTreeMap<String, String>, CheckpointError> {
+    let bytes = std::fs::read(path).map_err(io("read", path))?;
+    metadata_of(&bytes)
+}
+
+fn metadata_of(bytes: &[u8]) -> Result<BTreeMap<String, String>, CheckpointError> {
+    let (_, header) = SafeTensors::read_metadata(bytes)?;
+    Ok(header
+        .metadata()
+        .clone()
+        .unwrap_or_default()
+        .into_iter()
+        .collect())
+}
+
 /// Reads a checkpoint's [`CheckpointContents`].
 pub fn contents(path: &Path) -> Result<CheckpointContents, CheckpointError> {
     let bytes = std::fs::read(path).map_err(io("read", path))?;
-    let (_, header) = SafeTensors::read_metadata(&bytes)?;
-    let metadata = header.metadata().clone().unwrap_or_default();
+    let metadata = metadata_of(&bytes)?;
     let tensors = SafeTensors::deserialize(&bytes)?
         .tensors()
         .into_iter()
@@ -261,10 +277,7 @@ pub fn contents(path: &Path) -> Result<CheckpointContents, CheckpointError> {
             (name, entry)
         })
         .collect();
-    Ok(CheckpointContents {
-        tensors,
-        metadata: metadata.into_iter().collect(),
-    })
+    Ok(CheckpointContents { tensors, metadata })
 }
 
 fn parse<T: std::str::FromStr>(text: &str, key: &str) -> Result<T, CheckpointError> {

@@ -83,6 +83,19 @@ pub fn latest_checkpoint(out_dir: &Path) -> PathBuf {
     checkpoint_dir(out_dir).join("latest.safetensors")
 }
 
+/// Episodes a run directory's `latest` checkpoint covers: where `--resume` continues (0 when
+/// there is none). Anything recorded about later episodes was written after that boundary and
+/// is about to be played again.
+pub fn completed_episodes(out_dir: &Path) -> anyhow::Result<u64> {
+    let latest = latest_checkpoint(out_dir);
+    if !latest.exists() {
+        return Ok(0);
+    }
+    let metadata = crate::checkpoint::read_metadata(&latest)
+        .with_context(|| format!("Failed to read {}", latest.display()))?;
+    parse_meta(&metadata, meta::EPISODE)
+}
+
 /// The replay log's directory inside the checkpoint directory.
 const REPLAY_LOG_DIR: &str = "replay";
 
