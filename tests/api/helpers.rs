@@ -3,6 +3,9 @@
 use kerb_service::config::ServiceConfig;
 use kerb_service::{Application, JobRunner};
 use serde_json::{Value, json};
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Once};
 use std::time::{Duration, Instant};
 use tokio::task::JoinHandle;
@@ -297,4 +300,75 @@ pub async fn assert_error(response: reqwest::Response, status: u16, code: &str) 
     assert_eq!(body["error"]["code"], code, "{body}");
     assert!(body["error"]["message"].is_string(), "{body}");
     body
+}
+
+/// The `kerb` binary serving `data_dir` as a child process, so a test can signal or kill it.
+pub struct Server {
+    /// The process.
+    pub child: Child,
+    /// Its base URL.
+    pub address: String,
+}
+
+impl Server {
+    /// Starts `kerb serve` on a free loopback port with a 2 s lease and a 100 ms tick.
+    pub fn start(data_dir: &Path) -> Server {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_kerb"))
+            .args([
+                "serve",
+                "--bind",
+                "127.0.0.1:0",
+                "--lease-secs",
+                "2",
+                "--tick-ms",
+                "100",
+            ])
+            .arg("--data-dir")
+            .arg(data_dir)
+            .env_remove("KERB_TOKEN")
+            .env("RAYON_NUM_THREADS", "1")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("kerb starts");
+        let stdout = child.stdout.take().unwrap();
+        let mut line = String::new();
+        BufReader::new(stdout).read_line(&mut line).unwrap();
+        let address = line.trim().rsplit(' ').next().unwrap().to_string();
+        Server { child, address }
+    }
+
+    /// A job as the server shows it.
+    pub async fn job(&self, client: &reqwest::Client, id: &str) -> Value {
+        self.get_json(client, &format!("/v1/jobs/{id}")).await
+    }
+
+    /// GET `path` as JSON.
+    pub async fn get_json(&self, client: &reqwest::Client, path: &str) -> Value {
+        client
+            .get(format!("{}{path}", self.address))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap()
+    }
+
+    /// Sends `signal` and waits for the process to end.
+    pub fn signal_and_wait(&mut self, signal: libc::c_int) -> std::process::ExitStatus {
+        // SAFETY: kill(2) on our own child's pid, which it keeps until we wait for it.
+        assert_eq!(
+            unsafe { libc::kill(self.child.id() as libc::pid_t, signal) },
+            0
+        );
+        self.child.wait().unwrap()
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
 }

@@ -6,5 +6,6 @@ mod crash;
 mod errors;
 mod helpers;
 mod openapi;
+mod resume;
 mod scheduling;
 mod training;

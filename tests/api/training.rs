@@ -2,9 +2,7 @@
 
 use crate::helpers::{assert_error, spawn_app, tiny_train};
 use serde_json::{Value, json};
-use std::io::{BufRead, BufReader};
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 const WAIT: Duration = Duration::from_secs(120);
 
@@ -140,109 +138,4 @@ async fn cancel_and_resume_a_real_run() {
         (0..40).collect::<Vec<i64>>()
     );
     app.stop().await;
-}
-
-/// The `kerb` binary as a child process, so it can be killed with SIGKILL.
-struct Server {
-    child: Child,
-    address: String,
-}
-
-fn start_server(data_dir: &std::path::Path) -> Server {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_kerb"))
-        .args([
-            "serve",
-            "--bind",
-            "127.0.0.1:0",
-            "--lease-secs",
-            "2",
-            "--tick-ms",
-            "100",
-        ])
-        .arg("--data-dir")
-        .arg(data_dir)
-        .env_remove("KERB_TOKEN")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("kerb starts");
-    let stdout = child.stdout.take().unwrap();
-    let mut line = String::new();
-    BufReader::new(stdout).read_line(&mut line).unwrap();
-    let address = line.trim().rsplit(' ').next().unwrap().to_string();
-    Server { child, address }
-}
-
-async fn job_of(client: &reqwest::Client, server: &Server, id: &str) -> Value {
-    client
-        .get(format!("{}/v1/jobs/{id}", server.address))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap()
-}
-
-#[tokio::test]
-async fn a_killed_server_resumes_every_episode_exactly_once() {
-    let dir = tempfile::tempdir().unwrap();
-    let client = reqwest::Client::new();
-    let mut first = start_server(dir.path());
-    let mut body = tiny_train();
-    body["hyperparameters"]["episodes"] = json!(12);
-    let job: Value = client
-        .post(format!("{}/v1/jobs", first.address))
-        .json(&body)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
-    let id = job["id"].as_str().unwrap().to_string();
-    let deadline = Instant::now() + WAIT;
-    loop {
-        let job = job_of(&client, &first, &id).await;
-        if job["progress"]["episodes_done"].as_i64().unwrap() >= 2 {
-            break;
-        }
-        if job["status"] == "failed" || Instant::now() > deadline {
-            let _ = first.child.kill();
-            panic!("the first run never got going: {job}");
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    first.child.kill().unwrap(); // SIGKILL: no checkpoint, no lease release
-    first.child.wait().unwrap();
-
-    let mut second = start_server(dir.path());
-    let deadline = Instant::now() + WAIT;
-    let done = loop {
-        let job = job_of(&client, &second, &id).await;
-        if matches!(job["status"].as_str(), Some("succeeded" | "failed")) {
-            break job;
-        }
-        assert!(Instant::now() < deadline, "{job}");
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    };
-    assert_eq!(done["status"], "succeeded", "{done}");
-    assert!(done["attempts"].as_i64().unwrap() >= 2);
-    let episodes: Value = client
-        .get(format!("{}/v1/jobs/{id}/episodes", second.address))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
-    let numbers: Vec<u64> = episodes["episodes"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|e| e["episode"].as_u64().unwrap())
-        .collect();
-    assert_eq!(numbers, (0..12).collect::<Vec<u64>>());
-    second.child.kill().unwrap();
-    second.child.wait().unwrap();
 }

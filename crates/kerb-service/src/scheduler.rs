@@ -258,8 +258,11 @@ impl Scheduler {
             else {
                 break;
             };
-            started.push(row.id.clone());
-            self.start(row).await;
+            let id = row.id.clone();
+            if !self.start(row).await {
+                break;
+            }
+            started.push(id);
         }
         Ok(started)
     }
@@ -339,13 +342,25 @@ impl Scheduler {
         }
     }
 
-    async fn start(self: &Arc<Self>, row: JobRow) {
+    /// Starts a claimed job on its own thread. False when an earlier run of the same job is
+    /// still stopping here (its lease was lost and the job came back): the job goes back to
+    /// the queue, for a later round, rather than two runs sharing one directory.
+    async fn start(self: &Arc<Self>, row: JobRow) -> bool {
         let id = row.id.clone();
+        if self.running_jobs().contains(&id) {
+            tracing::warn!(job = %id, "an earlier run of the job is still stopping; re-queued");
+            let released = self
+                .store
+                .release(&id, &self.owner, JobStatus::Queued, None)
+                .await;
+            self.log_errors("re-queueing a job", released);
+            return false;
+        }
         let plan = match self.plan(&row) {
             Ok(plan) => plan,
             Err(message) => {
                 self.fail_unstarted(&id, &message).await;
-                return;
+                return true;
             }
         };
         let eval_settings = match &plan {
@@ -374,9 +389,10 @@ impl Scheduler {
             self.forget(&id);
             self.fail_unstarted(&id, &format!("could not start a job thread: {e}"))
                 .await;
-            return;
+            return true;
         }
         tokio::spawn(Arc::clone(self).write_events(id, rx, eval_settings));
+        true
     }
 
     async fn fail_unstarted(&self, id: &str, message: &str) {

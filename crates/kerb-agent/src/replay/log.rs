@@ -503,7 +503,7 @@ mod tests {
                 action,
                 f64::from(t),
                 &state(t + 1),
-                end && e % 3 == 0,
+                end && e.is_multiple_of(3),
                 end,
             )
             .unwrap();
