@@ -226,6 +226,305 @@ components:
       description: An error.
       content: { application/json: { schema: { $ref: "#/components/schemas/Error" } } }
   schemas:
+    # Generated from kerb-agent's `run::presets::hyperparameter_schema` (the ranges the server
+    # checks against); the `openapi` test fails, printing the new block, when they drift.
+    Hyperparameters:
+      {
+        "additionalProperties": false,
+        "properties": {
+          "action_repeat": {
+            "description": "Env frames per decision (the action is repeated; rewards are summed).",
+            "maximum": 16,
+            "minimum": 1,
+            "type": "integer"
+          },
+          "adam_epsilon": {
+            "description": "Adam ε (Keras 1e-7, PyTorch 1e-8).",
+            "maximum": 1.0,
+            "minimum": 1e-12,
+            "type": "number"
+          },
+          "batch_size": {
+            "description": "Transitions per gradient step (`batch_size`).",
+            "maximum": 4096,
+            "minimum": 1,
+            "type": "integer"
+          },
+          "buffer_size": {
+            "description": "Replay capacity in transitions (`buffer_size`).",
+            "maximum": 2000000,
+            "minimum": 1,
+            "type": "integer"
+          },
+          "checkpoint_interval": {
+            "description": "Keep a periodic checkpoint every this many episodes (the latest is kept after each).",
+            "maximum": 1000000,
+            "minimum": 1,
+            "type": "integer"
+          },
+          "episodes": {
+            "description": "Training episodes.",
+            "maximum": 1000000,
+            "minimum": 1,
+            "type": "integer"
+          },
+          "eval_action_repeat": {
+            "default": null,
+            "description": "Env frames per decision in `standard` evaluation episodes (`None`: `action_repeat`).\nThe learnt values carry over to a shorter hold: the `kerb` preset trains at 2 frames\nand scores higher deciding every frame (docs/RESULTS.md).",
+            "maximum": 16,
+            "minimum": 1,
+            "type": [
+              "integer",
+              "null"
+            ]
+          },
+          "eval_episodes": {
+            "description": "Episodes per evaluation.",
+            "maximum": 10000,
+            "minimum": 1,
+            "type": "integer"
+          },
+          "eval_interval": {
+            "description": "Evaluate every this many training episodes (0: never).",
+            "maximum": 1000000,
+            "minimum": 0,
+            "type": "integer"
+          },
+          "eval_rules": {
+            "description": "Rules of evaluation episodes.",
+            "enum": [
+              "seed-test",
+              "standard"
+            ],
+            "type": "string"
+          },
+          "eval_seed": {
+            "description": "Track seed of the first evaluation episode; episode i uses `eval_seed + i`.",
+            "maximum": 18446744073709551615,
+            "minimum": 0,
+            "type": "integer"
+          },
+          "exploration_decay": {
+            "description": "Per-training-step factor of the multiplicative schedule.",
+            "maximum": 1.0,
+            "minimum": 0.0,
+            "type": "number"
+          },
+          "exploration_final_eps": {
+            "description": "Final ε (`exploration_final_eps`).",
+            "maximum": 1.0,
+            "minimum": 0.0,
+            "type": "number"
+          },
+          "exploration_initial_eps": {
+            "description": "Starting ε (`exploration_initial_eps`).",
+            "maximum": 1.0,
+            "minimum": 0.0,
+            "type": "number"
+          },
+          "exploration_schedule": {
+            "description": "ε schedule shape.",
+            "oneOf": [
+              {
+                "const": "multiplicative",
+                "description": "ε ← ε·`exploration_decay` after every training step while above the final value (seed).",
+                "type": "string"
+              },
+              {
+                "const": "linear",
+                "description": "Linear from the initial to the final value over `exploration_steps` decisions.",
+                "type": "string"
+              }
+            ]
+          },
+          "exploration_steps": {
+            "description": "Decisions over which the linear schedule reaches its final value.",
+            "maximum": 1000000000,
+            "minimum": 1,
+            "type": "integer"
+          },
+          "frame_stack": {
+            "description": "Frames stacked as channels (1 = no stacking).",
+            "maximum": 8,
+            "minimum": 1,
+            "type": "integer"
+          },
+          "gamma": {
+            "description": "Discount factor (`gamma`).",
+            "maximum": 1.0,
+            "minimum": 0.0,
+            "type": "number"
+          },
+          "gray_crop": {
+            "description": "For `gray`: crop to the top 84 rows.",
+            "type": "boolean"
+          },
+          "ignore_env_termination": {
+            "description": "Ignore the env's own termination in training, as the seed code's `done` bug did.",
+            "type": "boolean"
+          },
+          "lap_rule": {
+            "description": "Lap completion rule of the env.",
+            "oneOf": [
+              {
+                "const": "reference",
+                "description": "The reference behaviour (spec §5.6): the lap check never fires, so an episode ends\nonly when every tile is visited.",
+                "type": "string"
+              },
+              {
+                "const": "fixed",
+                "description": "The fixed rule (Gymnasium PR #1670): touching tile 0 with more than\n`lap_complete_percent` of the tiles visited finishes the lap.",
+                "type": "string"
+              }
+            ]
+          },
+          "learning_rate": {
+            "description": "Adam learning rate (`learning_rate`); the starting rate when it decays.",
+            "maximum": 1.0,
+            "minimum": 1e-8,
+            "type": "number"
+          },
+          "learning_rate_decay_steps": {
+            "default": 0,
+            "description": "Gradient steps over which the rate decays to `learning_rate_final`.",
+            "maximum": 1000000000,
+            "minimum": 0,
+            "type": "integer"
+          },
+          "learning_rate_final": {
+            "default": null,
+            "description": "Rate reached by a linear decay over `learning_rate_decay_steps` gradient steps and kept\nafter (SB3's `learning_rate` schedule, linear); none for a constant rate.",
+            "maximum": 1.0,
+            "minimum": 1e-10,
+            "type": [
+              "number",
+              "null"
+            ]
+          },
+          "learning_starts": {
+            "description": "Updates begin once the buffer holds more than this many transitions (`learning_starts`).",
+            "maximum": 2000000,
+            "minimum": 0,
+            "type": "integer"
+          },
+          "loss_reduction": {
+            "description": "Huber loss reduction.",
+            "oneOf": [
+              {
+                "const": "taken-action",
+                "description": "Standard DQN: the loss of the taken action only, averaged over the batch.",
+                "type": "string"
+              },
+              {
+                "const": "all-outputs",
+                "description": "The seed code's Keras `fit` on a full target vector: averaged over all 12 outputs, of\nwhich 11 have zero error (the taken action's gradient is scaled by 1/12).",
+                "type": "string"
+              }
+            ]
+          },
+          "max_episode_steps": {
+            "description": "Env step limit (`None`: none, as the seed code's unwrapped env).",
+            "maximum": 1000000,
+            "minimum": 1,
+            "type": [
+              "integer",
+              "null"
+            ]
+          },
+          "max_grad_norm": {
+            "description": "Global gradient-norm clip (`max_grad_norm`); none if absent.",
+            "maximum": 1000000.0,
+            "minimum": 1e-6,
+            "type": [
+              "number",
+              "null"
+            ]
+          },
+          "n_step": {
+            "description": "Multi-step return length (1 = one-step TD).",
+            "maximum": 20,
+            "minimum": 1,
+            "type": "integer"
+          },
+          "preprocess": {
+            "description": "Frame preprocessing mode.",
+            "enum": [
+              "seed",
+              "paper",
+              "gray"
+            ],
+            "type": "string"
+          },
+          "replay_sampling": {
+            "description": "Replay sampling scheme.",
+            "oneOf": [
+              {
+                "const": "uniform",
+                "description": "Uniform with replacement.",
+                "type": "string"
+              },
+              {
+                "const": "recency-weighted",
+                "description": "The seed code's: without replacement, probability proportional to recency rank.",
+                "type": "string"
+              }
+            ]
+          },
+          "target_init": {
+            "description": "Target network initialisation.",
+            "oneOf": [
+              {
+                "const": "copy",
+                "description": "A copy of the online network.",
+                "type": "string"
+              },
+              {
+                "const": "random",
+                "description": "Its own random weights until the first sync (the seed code's `clone_model`).",
+                "type": "string"
+              }
+            ]
+          },
+          "target_update_interval": {
+            "description": "Target sync period (`target_update_interval`), in `target_update_unit`s.",
+            "maximum": 10000000,
+            "minimum": 1,
+            "type": "integer"
+          },
+          "target_update_unit": {
+            "description": "Unit of the target sync period.",
+            "oneOf": [
+              {
+                "const": "episodes",
+                "description": "Sync at the end of every episode whose index is a multiple of the interval (seed).",
+                "type": "string"
+              },
+              {
+                "const": "steps",
+                "description": "Sync every `target_update_interval` gradient steps.",
+                "type": "string"
+              }
+            ]
+          },
+          "train_frequency": {
+            "description": "Decisions between gradient steps (`train_frequency`).",
+            "maximum": 10000,
+            "minimum": 1,
+            "type": "integer"
+          },
+          "train_rules": {
+            "description": "Rules of training episodes.",
+            "enum": [
+              "seed-train",
+              "seed-test",
+              "standard",
+              "kerb-train"
+            ],
+            "type": "string"
+          }
+        },
+        "type": "object"
+      }
     Status:
       type: object
       properties: { status: { type: string } }
@@ -277,12 +576,13 @@ components:
           maximum: 1000000
           description: Training episodes; overrides the preset. Not together with `hyperparameters.episodes`.
         hyperparameters:
-          type: object
+          $ref: "#/components/schemas/Hyperparameters"
           description: >-
-            Overrides by key of the preset's hyperparameters (`kerb-agent`'s `run/presets.rs`
-            documents each key and its range); an unknown key or a value out of range is a 422
-            naming it, as are the rules between keys (e.g. `exploration_final_eps` at most
-            `exploration_initial_eps`).
+            Overrides by key of the preset's hyperparameters; an unknown key or a value out of
+            range is a 422 naming it, as are the three rules between keys that no schema can
+            state: `batch_size` at most `buffer_size`, `exploration_final_eps` at most
+            `exploration_initial_eps`, and `learning_rate_decay_steps` at least 1 when
+            `learning_rate_final` is set (each after the preset's values are applied).
         submission_id: { $ref: "#/components/schemas/SubmissionId" }
         priority: { $ref: "#/components/schemas/Priority" }
     EvalSubmission:

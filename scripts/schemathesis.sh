@@ -6,7 +6,9 @@
 #
 #   scripts/schemathesis.sh [KERB_BINARY]      (default target/release/kerb)
 #
-# Schemathesis comes from PyPI into target/schemathesis-venv, pinned, on first use.
+# Schemathesis comes from PyPI into target/schemathesis-venv, pinned, on first use. The hooks in
+# scripts/schemathesis_hooks.py keep generated train jobs within the documented rules between
+# hyperparameters, which no schema can state.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 kerb=${1:-target/release/kerb}
@@ -50,7 +52,8 @@ start_server() {
 run() {
   local spec=$1 url=$2
   shift 2
-  timeout 600 "$venv/bin/schemathesis" run "$spec" --url "$url" --checks all \
+  SCHEMATHESIS_HOOKS=schemathesis_hooks PYTHONPATH=scripts \
+    timeout 600 "$venv/bin/schemathesis" run "$spec" --url "$url" --checks all \
     --max-examples "$examples" --seed 20261216 --no-color "$@"
 }
 

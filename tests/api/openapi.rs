@@ -70,3 +70,35 @@ async fn every_documented_operation_is_served() {
         }
     }
 }
+
+/// The `Hyperparameters` schema block of `api/openapi.yaml`: the JSON written below its key
+/// (JSON is YAML's flow style, so the file stays one YAML document).
+fn documented_hyperparameters(text: &str) -> serde_json::Value {
+    const KEY: &str = "    Hyperparameters:";
+    let start = text
+        .find(&format!("\n{KEY}\n"))
+        .expect("a Hyperparameters schema")
+        + KEY.len()
+        + 2;
+    let block: String = text[start..]
+        .lines()
+        .take_while(|line| line.starts_with("      "))
+        .collect::<Vec<_>>()
+        .join("\n");
+    serde_json::from_str(&block).expect("the Hyperparameters schema is JSON")
+}
+
+#[test]
+fn the_hyperparameters_schema_is_the_one_the_code_checks_against() {
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/api/openapi.yaml"))
+        .expect("api/openapi.yaml");
+    let generated = kerb_agent::run::presets::hyperparameter_schema();
+    let pretty = serde_json::to_string_pretty(generated).unwrap();
+    let indented: Vec<String> = pretty.lines().map(|l| format!("      {l}")).collect();
+    assert_eq!(
+        &documented_hyperparameters(&text),
+        generated,
+        "api/openapi.yaml's Hyperparameters schema is stale; put this under `    Hyperparameters:`\n{}",
+        indented.join("\n")
+    );
+}

@@ -1,14 +1,15 @@
 //! The agent's hyperparameters, one documented field each, named as in CleanRL/SB3 where a
 //! name exists there.
 
+use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use serde_with::{DeserializeFromStr, SerializeDisplay};
-use strum::{Display, EnumString, IntoStaticStr};
+use strum::{Display, EnumString, IntoStaticStr, VariantNames};
 
 /// What the network sees of a frame (see `preprocess`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, EnumString, IntoStaticStr, Display)]
 #[strum(serialize_all = "kebab-case")]
-#[derive(SerializeDisplay, DeserializeFromStr)]
+#[derive(VariantNames, SerializeDisplay, DeserializeFromStr)]
 pub enum PreprocessMode {
     /// The seed code's input: the full 96×96 frame through OpenCV's BGR→gray applied to RGB
     /// (0.114·R + 0.587·G + 0.299·B), divided by 255.
@@ -21,7 +22,7 @@ pub enum PreprocessMode {
 }
 
 /// Which outputs the Huber loss averages over.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum LossReduction {
     /// Standard DQN: the loss of the taken action only, averaged over the batch.
@@ -32,7 +33,7 @@ pub enum LossReduction {
 }
 
 /// How a batch is drawn from the replay buffer.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum ReplaySampling {
     /// Uniform with replacement.
@@ -42,7 +43,7 @@ pub enum ReplaySampling {
 }
 
 /// How ε falls over training steps.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum ExplorationSchedule {
     /// ε ← ε·`exploration_decay` after every training step while above the final value (seed).
@@ -52,7 +53,7 @@ pub enum ExplorationSchedule {
 }
 
 /// The unit of `target_update_interval`.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum TargetUpdateUnit {
     /// Sync at the end of every episode whose index is a multiple of the interval (seed).
@@ -62,7 +63,7 @@ pub enum TargetUpdateUnit {
 }
 
 /// How the target network starts.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum TargetInit {
     /// A copy of the online network.
@@ -74,38 +75,50 @@ pub enum TargetInit {
 /// Everything the learner needs to know.
 /// Unknown keys are caught by `run::presets`, which flattens this struct into the full
 /// hyperparameter set.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct AgentConfig {
     /// Frame preprocessing mode.
     pub preprocess: PreprocessMode,
     /// For `gray`: crop to the top 84 rows.
     pub gray_crop: bool,
     /// Frames stacked as channels (1 = no stacking).
+    #[schemars(range(min = 1, max = 8))]
     pub frame_stack: usize,
     /// Adam learning rate (`learning_rate`); the starting rate when it decays.
+    #[schemars(range(min = 1e-8, max = 1.0))]
     pub learning_rate: f64,
     /// Rate reached by a linear decay over `learning_rate_decay_steps` gradient steps and kept
     /// after (SB3's `learning_rate` schedule, linear); none for a constant rate.
     #[serde(default)]
+    #[schemars(range(min = 1e-10, max = 1.0))]
     pub learning_rate_final: Option<f64>,
     /// Gradient steps over which the rate decays to `learning_rate_final`.
     #[serde(default)]
+    #[schemars(range(min = 0, max = 1_000_000_000))]
     pub learning_rate_decay_steps: u64,
     /// Adam ε (Keras 1e-7, PyTorch 1e-8).
+    #[schemars(range(min = 1e-12, max = 1.0))]
     pub adam_epsilon: f64,
     /// Discount factor (`gamma`).
+    #[schemars(range(min = 0.0, max = 1.0))]
     pub gamma: f64,
     /// Transitions per gradient step (`batch_size`).
+    #[schemars(range(min = 1, max = 4096))]
     pub batch_size: usize,
     /// Replay capacity in transitions (`buffer_size`).
+    #[schemars(range(min = 1, max = 2_000_000))]
     pub buffer_size: usize,
     /// Updates begin once the buffer holds more than this many transitions (`learning_starts`).
+    #[schemars(range(min = 0, max = 2_000_000))]
     pub learning_starts: usize,
     /// Decisions between gradient steps (`train_frequency`).
+    #[schemars(range(min = 1, max = 10_000))]
     pub train_frequency: usize,
     /// Multi-step return length (1 = one-step TD).
+    #[schemars(range(min = 1, max = 20))]
     pub n_step: usize,
     /// Target sync period (`target_update_interval`), in `target_update_unit`s.
+    #[schemars(range(min = 1, max = 10_000_000))]
     pub target_update_interval: u64,
     /// Unit of the target sync period.
     pub target_update_unit: TargetUpdateUnit,
@@ -116,15 +129,20 @@ pub struct AgentConfig {
     /// Replay sampling scheme.
     pub replay_sampling: ReplaySampling,
     /// Global gradient-norm clip (`max_grad_norm`); none if absent.
+    #[schemars(range(min = 1e-6, max = 1e6))]
     pub max_grad_norm: Option<f64>,
     /// ε schedule shape.
     pub exploration_schedule: ExplorationSchedule,
     /// Starting ε (`exploration_initial_eps`).
+    #[schemars(range(min = 0.0, max = 1.0))]
     pub exploration_initial_eps: f64,
     /// Final ε (`exploration_final_eps`).
+    #[schemars(range(min = 0.0, max = 1.0))]
     pub exploration_final_eps: f64,
     /// Per-training-step factor of the multiplicative schedule.
+    #[schemars(range(min = 0.0, max = 1.0))]
     pub exploration_decay: f64,
     /// Decisions over which the linear schedule reaches its final value.
+    #[schemars(range(min = 1, max = 1_000_000_000))]
     pub exploration_steps: u64,
 }

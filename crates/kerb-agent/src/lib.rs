@@ -31,4 +31,25 @@ macro_rules! try_from_name {
 }
 
 try_from_name!(run::EpisodeRules, run::CheckpointKind);
+
+/// A JSON Schema string enum of a strum-named enum's names (`VariantNames`), for enums that
+/// serde reads through `FromStr`, so schemars cannot see their variants.
+macro_rules! schema_from_names {
+    ($($name:ty),* $(,)?) => {$(
+        impl schemars::JsonSchema for $name {
+            fn schema_name() -> std::borrow::Cow<'static, str> {
+                stringify!($name).into()
+            }
+
+            fn json_schema(_: &mut schemars::SchemaGenerator) -> schemars::Schema {
+                schemars::json_schema!({
+                    "type": "string",
+                    "enum": <$name as strum::VariantNames>::VARIANTS,
+                })
+            }
+        }
+    )*};
+}
+
+schema_from_names!(run::EpisodeRules, config::PreprocessMode);
 pub use ddqn::{AgentError, DdqnAgent, Decision};

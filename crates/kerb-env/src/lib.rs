@@ -37,6 +37,7 @@ use track::Track;
 
 /// When an episode counts as a finished lap.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 #[serde(rename_all = "kebab-case")]
 pub enum LapRule {
     /// The reference behaviour (spec §5.6): the lap check never fires, so an episode ends

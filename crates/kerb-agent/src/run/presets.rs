@@ -9,9 +9,11 @@ use crate::config::{
     TargetUpdateUnit,
 };
 use kerb_env::LapRule;
+use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 use serde_with::{DeserializeFromStr, SerializeDisplay};
+use std::sync::OnceLock;
 use strum::{Display, EnumString, IntoStaticStr, VariantNames};
 use thiserror::Error;
 
@@ -34,39 +36,50 @@ pub enum Preset {
 }
 
 /// The run-level settings: episodes, rules, env options, checkpoints and evaluation.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct RunConfig {
     /// Training episodes.
+    #[schemars(range(min = 1, max = 1_000_000))]
     pub episodes: u64,
     /// Rules of training episodes.
     pub train_rules: EpisodeRules,
     /// Env frames per decision (the action is repeated; rewards are summed).
+    #[schemars(range(min = 1, max = MAX_ACTION_REPEAT))]
     pub action_repeat: usize,
     /// Env frames per decision in `standard` evaluation episodes (`None`: `action_repeat`).
     /// The learnt values carry over to a shorter hold: the `kerb` preset trains at 2 frames
     /// and scores higher deciding every frame (docs/RESULTS.md).
     #[serde(default)]
+    #[schemars(range(min = 1, max = MAX_ACTION_REPEAT))]
     pub eval_action_repeat: Option<usize>,
     /// Ignore the env's own termination in training, as the seed code's `done` bug did.
     pub ignore_env_termination: bool,
     /// Env step limit (`None`: none, as the seed code's unwrapped env).
+    #[schemars(range(min = 1, max = 1_000_000))]
     pub max_episode_steps: Option<u32>,
     /// Lap completion rule of the env.
     pub lap_rule: LapRule,
     /// Keep a periodic checkpoint every this many episodes (the latest is kept after each).
+    #[schemars(range(min = 1, max = 1_000_000))]
     pub checkpoint_interval: u64,
     /// Evaluate every this many training episodes (0: never).
+    #[schemars(range(min = 0, max = 1_000_000))]
     pub eval_interval: u64,
     /// Episodes per evaluation.
+    #[schemars(range(min = 1, max = 10_000))]
     pub eval_episodes: u64,
     /// Rules of evaluation episodes.
+    #[schemars(schema_with = "evaluation_rules_schema")]
     pub eval_rules: EpisodeRules,
     /// Track seed of the first evaluation episode; episode i uses `eval_seed + i`.
+    #[schemars(range(min = 0, max = u64::MAX))]
     pub eval_seed: u64,
 }
 
 /// The complete, resolved hyperparameter set of a run (flat: every key at the top level).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+/// Each key's range is written once, as its `#[schemars(range)]`: [`hyperparameter_schema`]
+/// describes it to API clients and [`Hyperparameters::validate`] enforces it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct Hyperparameters {
     /// Learner settings.
     #[serde(flatten)]
@@ -279,95 +292,112 @@ impl Hyperparameters {
         Ok(resolved)
     }
 
-    /// Range checks, each naming its field.
+    /// Range checks, each naming its field: every key against its schema (see
+    /// [`hyperparameter_schema`]), then the rules between keys, which no schema states.
     pub fn validate(&self) -> Result<(), ConfigError> {
+        for (key, value) in self.to_map() {
+            check_against_schema(&key, &value)?;
+        }
         let a = &self.agent;
-        let r = &self.run;
-        check(a.frame_stack, "frame_stack", 1..=8)?;
-        check_f(a.learning_rate, "learning_rate", 1e-8, 1.0)?;
-        check_f(a.adam_epsilon, "adam_epsilon", 1e-12, 1.0)?;
-        check_f(a.gamma, "gamma", 0.0, 1.0)?;
-        check(a.batch_size, "batch_size", 1..=4096)?;
-        check(a.buffer_size, "buffer_size", 1..=2_000_000)?;
         if a.batch_size > a.buffer_size {
             return Err(invalid("batch_size", "must not exceed buffer_size"));
         }
-        check(a.learning_starts, "learning_starts", 0..=2_000_000)?;
-        check(a.train_frequency, "train_frequency", 1..=10_000)?;
-        check(a.n_step, "n_step", 1..=20)?;
-        check(
-            a.target_update_interval,
-            "target_update_interval",
-            1..=10_000_000,
-        )?;
-        if let Some(rate) = a.learning_rate_final {
-            check_f(rate, "learning_rate_final", 1e-10, 1.0)?;
-            check(
-                a.learning_rate_decay_steps,
+        if a.learning_rate_final.is_some() && a.learning_rate_decay_steps == 0 {
+            return Err(invalid(
                 "learning_rate_decay_steps",
-                1..=1_000_000_000,
-            )?;
+                "must be at least 1 when learning_rate_final is set",
+            ));
         }
-        if let Some(norm) = a.max_grad_norm {
-            check_f(norm, "max_grad_norm", 1e-6, 1e6)?;
-        }
-        check_f(
-            a.exploration_initial_eps,
-            "exploration_initial_eps",
-            0.0,
-            1.0,
-        )?;
-        check_f(a.exploration_final_eps, "exploration_final_eps", 0.0, 1.0)?;
         if a.exploration_final_eps > a.exploration_initial_eps {
             return Err(invalid(
                 "exploration_final_eps",
                 "must not exceed exploration_initial_eps",
             ));
         }
-        check_f(a.exploration_decay, "exploration_decay", 0.0, 1.0)?;
-        check(a.exploration_steps, "exploration_steps", 1..=1_000_000_000)?;
-        check(r.episodes, "episodes", 1..=1_000_000)?;
-        check(r.action_repeat, "action_repeat", 1..=MAX_ACTION_REPEAT)?;
-        if let Some(repeat) = r.eval_action_repeat {
-            check(repeat, "eval_action_repeat", 1..=MAX_ACTION_REPEAT)?;
-        }
-        if let Some(steps) = r.max_episode_steps {
-            check(steps, "max_episode_steps", 1..=1_000_000)?;
-        }
-        check(r.checkpoint_interval, "checkpoint_interval", 1..=1_000_000)?;
-        check(r.eval_interval, "eval_interval", 0..=1_000_000)?;
-        check(r.eval_episodes, "eval_episodes", 1..=10_000)?;
-        if !r.eval_rules.evaluates() {
-            return Err(invalid(
-                "eval_rules",
-                "evaluation uses seed-test or standard",
-            ));
-        }
         Ok(())
     }
 }
 
-fn check<T: PartialOrd + std::fmt::Display + Copy>(
-    value: T,
-    field: &str,
-    range: std::ops::RangeInclusive<T>,
-) -> Result<(), ConfigError> {
-    if range.contains(&value) {
-        Ok(())
-    } else {
-        Err(invalid(
-            field,
-            format!("{value} is outside {}..={}", range.start(), range.end()),
-        ))
+/// The JSON Schema of a hyperparameter override object (what a train job's `hyperparameters`
+/// and `kerb train --set` accept): every key with its type, range or names and its doc
+/// comment, no other key, none required. `api/openapi.yaml` embeds it, and a test keeps the
+/// two equal.
+pub fn hyperparameter_schema() -> &'static Value {
+    static SCHEMA: OnceLock<Value> = OnceLock::new();
+    SCHEMA.get_or_init(|| {
+        let generator = schemars::generate::SchemaSettings::draft2020_12()
+            .with(|s| s.inline_subschemas = true)
+            .into_generator();
+        let mut schema = generator
+            .into_root_schema_for::<Hyperparameters>()
+            .to_value();
+        if let Some(object) = schema.as_object_mut() {
+            for key in ["$schema", "title", "description", "required"] {
+                object.remove(key);
+            }
+            object.insert("additionalProperties".into(), Value::Bool(false));
+        }
+        drop_formats(&mut schema);
+        schema
+    })
+}
+
+/// Removes schemars' `format` annotations (`uint`, `double`, …): no JSON Schema format, so
+/// clients ignore them, and the ranges already say what they mean.
+fn drop_formats(schema: &mut Value) {
+    match schema {
+        Value::Object(object) => {
+            object.remove("format");
+            object.values_mut().for_each(drop_formats);
+        }
+        Value::Array(items) => items.iter_mut().for_each(drop_formats),
+        _ => {}
     }
 }
 
-fn check_f(value: f64, field: &str, low: f64, high: f64) -> Result<(), ConfigError> {
-    if value.is_finite() && (low..=high).contains(&value) {
-        Ok(())
-    } else {
-        Err(invalid(field, format!("{value} is outside {low}..={high}")))
+/// `evaluation` rules only: the schema of `eval_rules`.
+fn evaluation_rules_schema(_: &mut schemars::SchemaGenerator) -> schemars::Schema {
+    let names: Vec<&str> = EpisodeRules::EVALUATION.iter().map(|r| r.name()).collect();
+    schemars::json_schema!({ "type": "string", "enum": names })
+}
+
+/// One value against its key's `minimum`, `maximum` and `enum` (serde has checked its type).
+fn check_against_schema(key: &str, value: &Value) -> Result<(), ConfigError> {
+    let Some(schema) = hyperparameter_schema()["properties"].get(key) else {
+        return Err(ConfigError::UnknownField {
+            field: key.to_string(),
+        });
+    };
+    if value.is_null() {
+        return Ok(());
     }
+    if let Some(names) = schema.get("enum").and_then(Value::as_array)
+        && !names.contains(value)
+    {
+        let names: Vec<String> = names.iter().map(Value::to_string).collect();
+        return Err(invalid(
+            key,
+            format!("{value} is not one of {}", names.join(", ")),
+        ));
+    }
+    let (low, high) = (schema.get("minimum"), schema.get("maximum"));
+    let number = value.as_f64();
+    let below = low
+        .and_then(Value::as_f64)
+        .zip(number)
+        .is_some_and(|(l, v)| v < l);
+    let above = high
+        .and_then(Value::as_f64)
+        .zip(number)
+        .is_some_and(|(h, v)| v > h);
+    if below || above {
+        let bound = |b: Option<&Value>| b.map_or(String::new(), Value::to_string);
+        return Err(invalid(
+            key,
+            format!("{value} is outside {}..={}", bound(low), bound(high)),
+        ));
+    }
+    Ok(())
 }
 
 /// serde names the struct and position; the field is reported separately, so keep the reason.
@@ -395,6 +425,20 @@ mod tests {
             h.validate().unwrap();
             let back: Hyperparameters = serde_json::from_value(Value::Object(h.to_map())).unwrap();
             assert_eq!(back, h);
+        }
+    }
+
+    #[test]
+    fn presets_keep_the_schemathesis_hook_conservative() {
+        // scripts/schemathesis_hooks.py leaves keys to the preset only where these hold.
+        let largest_batch = hyperparameter_schema()["properties"]["batch_size"]["maximum"]
+            .as_u64()
+            .unwrap();
+        for p in [Preset::Seed, Preset::Paper, Preset::Kerb] {
+            let a = p.hyperparameters().agent;
+            assert!(a.buffer_size as u64 >= largest_batch, "{p}");
+            assert_eq!(a.exploration_initial_eps, 1.0, "{p}");
+            assert!(a.exploration_final_eps <= 0.05, "{p}");
         }
     }
 

@@ -8,12 +8,12 @@ use crate::ddqn::Decision;
 use crate::preprocess::{Preprocessor, road_visible};
 use kerb_env::{Action, CarRacing};
 use serde_with::{DeserializeFromStr, SerializeDisplay};
-use strum::{Display, EnumString, IntoStaticStr};
+use strum::{Display, EnumString, IntoStaticStr, VariantNames};
 
 /// A named set of episode rules.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, EnumString, IntoStaticStr, Display)]
 #[strum(serialize_all = "kebab-case")]
-#[derive(SerializeDisplay, DeserializeFromStr)]
+#[derive(VariantNames, SerializeDisplay, DeserializeFromStr)]
 pub enum EpisodeRules {
     /// The seed code's training loop: action held `action_repeat` (3) frames with rewards summed;
     /// 100 negative decisions in a row end it (that decision is not stored); decision rewards

@@ -29,28 +29,25 @@ pub fn routes() -> Vec<Route> {
     vec![Route::new("/v1/jobs/{id}/events", &["GET"], get(events)).with_query(&["since"])]
 }
 
-/// Where a stream resumes: `?since=` if given, else the `Last-Event-ID` header, else the
-/// start of the job. Both are checked when both are given.
+/// Where a stream resumes: `?since=` if given (the header is then not read: an explicit cursor
+/// wins over whatever a reconnecting client sends), else the `Last-Event-ID` header, else the
+/// start of the job.
 fn resume_point(
     headers: &HeaderMap,
     query: Result<Query<HashMap<String, String>>, QueryRejection>,
 ) -> Result<EventCursor, ApiError> {
     let params = query_params(query)?;
-    let header = headers
-        .get("last-event-id")
-        .map(|value| {
-            value
-                .to_str()
-                .ok()
-                .and_then(|v| v.parse().ok())
-                .ok_or_else(|| ApiError::bad_query("Last-Event-ID", "not an event id"))
-        })
-        .transpose()?;
-    let since = params
-        .get("since")
-        .map(|since| since.parse().map_err(|e| ApiError::bad_query("since", e)))
-        .transpose()?;
-    Ok(since.or(header).unwrap_or_default())
+    if let Some(since) = params.get("since") {
+        return since.parse().map_err(|e| ApiError::bad_query("since", e));
+    }
+    let header = headers.get("last-event-id").map(|value| {
+        value
+            .to_str()
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .ok_or_else(|| ApiError::bad_query("Last-Event-ID", "not an event id"))
+    });
+    Ok(header.transpose()?.unwrap_or_default())
 }
 
 /// The job's stored history after `after`, in cursor order.
