@@ -560,6 +560,11 @@ components:
       type: object
       additionalProperties: false
       required: [kind]
+      # The episode budget once: at the top level or in `hyperparameters`, not both.
+      not:
+        required: [episodes, hyperparameters]
+        properties:
+          hyperparameters: { required: [episodes] }
       properties:
         kind: { type: string, const: train }
         preset:
