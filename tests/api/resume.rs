@@ -58,13 +58,19 @@ async fn finish_in_process(app: &TestApp, id: &str) -> Finish {
     Finish::of(app.dir.path(), id, &page)
 }
 
-/// The same job never interrupted.
-async fn uninterrupted() -> Finish {
+/// A fresh server and the job submitted to it.
+async fn app_with_job() -> (TestApp, String) {
     let app = spawn_app().await;
     let id = app.submit(&body()).await["id"]
         .as_str()
         .unwrap()
         .to_string();
+    (app, id)
+}
+
+/// The same job never interrupted.
+async fn uninterrupted() -> Finish {
+    let (app, id) = app_with_job().await;
     let finish = finish_in_process(&app, &id).await;
     assert_eq!(finish.episodes.len() as u64, EPISODES);
     app.stop().await;
@@ -73,11 +79,7 @@ async fn uninterrupted() -> Finish {
 
 #[tokio::test]
 async fn a_cancelled_job_resumed_equals_an_uninterrupted_one() {
-    let app = spawn_app().await;
-    let id = app.submit(&body()).await["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let (app, id) = app_with_job().await;
     app.wait_for_episodes(&id, 2, WAIT).await;
     let cancelled = app.cancel(&id).await;
     assert!(cancelled["progress"]["episodes_done"].as_u64().unwrap() < EPISODES);
@@ -92,11 +94,7 @@ async fn a_cancelled_job_resumed_equals_an_uninterrupted_one() {
 
 #[tokio::test]
 async fn a_job_whose_lease_was_lost_resumes_exactly() {
-    let app = spawn_app().await;
-    let id = app.submit(&body()).await["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let (app, id) = app_with_job().await;
     app.wait_for_episodes(&id, 2, WAIT).await;
     // Another worker takes the lease. This one's next heartbeat finds it gone and stops its
     // run; the thief never heartbeats, so the lease expires and the job comes back here.
