@@ -147,7 +147,7 @@ paths:
         sends exactly the events after it. Without either the stream starts at the beginning.
       parameters:
         - { name: since, in: query, description: Resume after this event id (wins over Last-Event-ID)., schema: { type: string, pattern: '^[0-9]{1,19}\.[0-4]$' } }
-        - { name: Last-Event-ID, in: header, description: The id of the last event the client saw., schema: { type: string, pattern: '^[0-9]{1,19}\.[0-4]$' } }
+        - { name: Last-Event-ID, in: header, description: "The id of the last event the client saw. One that is not an event id of this server's cannot be followed, and the stream starts at the beginning.", schema: { type: string } }
       responses:
         "200":
           description: |
@@ -245,15 +245,15 @@ components:
             "type": "number"
           },
           "batch_size": {
-            "description": "Transitions per gradient step (`batch_size`).",
-            "maximum": 4096,
+            "description": "Transitions per gradient step (`batch_size`), at most [`MAX_BATCH`].",
+            "maximum": 512,
             "minimum": 1,
             "type": "integer"
           },
           "buffer_size": {
-            "description": "Replay capacity in transitions (`buffer_size`).",
+            "description": "Replay capacity in transitions (`buffer_size`), at least [`MAX_BATCH`], so every batch\nfits every buffer.",
             "maximum": 2000000,
-            "minimum": 1,
+            "minimum": 512,
             "type": "integer"
           },
           "checkpoint_interval": {
@@ -311,7 +311,7 @@ components:
             "type": "number"
           },
           "exploration_final_eps": {
-            "description": "Final ε (`exploration_final_eps`).",
+            "description": "Final ε (`exploration_final_eps`). Above the initial value the linear schedule raises\nε to it; the multiplicative one only lowers ε, so ε then stays at the initial value.",
             "maximum": 1.0,
             "minimum": 0.0,
             "type": "number"
@@ -386,7 +386,7 @@ components:
           },
           "learning_rate_decay_steps": {
             "default": 0,
-            "description": "Gradient steps over which the rate decays to `learning_rate_final`.",
+            "description": "Gradient steps over which the rate decays to `learning_rate_final` (0: the final rate\nfrom the first step).",
             "maximum": 1000000000,
             "minimum": 0,
             "type": "integer"
@@ -584,10 +584,8 @@ components:
           $ref: "#/components/schemas/Hyperparameters"
           description: >-
             Overrides by key of the preset's hyperparameters; an unknown key or a value out of
-            range is a 422 naming it, as are the three rules between keys that no schema can
-            state: `batch_size` at most `buffer_size`, `exploration_final_eps` at most
-            `exploration_initial_eps`, and `learning_rate_decay_steps` at least 1 when
-            `learning_rate_final` is set (each after the preset's values are applied).
+            range is a 422 naming it. Every combination of values in range is a valid run (the
+            largest batch fits the smallest buffer), so there are no rules between keys.
         submission_id: { $ref: "#/components/schemas/SubmissionId" }
         priority: { $ref: "#/components/schemas/Priority" }
     EvalSubmission:

@@ -6,9 +6,7 @@
 #
 #   scripts/schemathesis.sh [KERB_BINARY]      (default target/release/kerb)
 #
-# Schemathesis comes from PyPI into target/schemathesis-venv, pinned, on first use. The hooks in
-# scripts/schemathesis_hooks.py keep generated train jobs within the documented rules between
-# hyperparameters, which no schema can state.
+# Schemathesis comes from PyPI into target/schemathesis-venv, pinned, on first use.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 kerb=${1:-target/release/kerb}
@@ -29,7 +27,8 @@ cleanup() {
 }
 trap cleanup EXIT
 
-# Starts a server on a free port with the given extra environment; prints its address.
+# Starts a server on a free port with the given extra environment and sets `address` to its
+# URL (not in a subshell, so that `pids` keeps its pid for the cleanup).
 start_server() {
   local name=$1
   shift
@@ -39,7 +38,6 @@ start_server() {
   pids+=($!)
   for _ in $(seq 100); do
     if address=$(grep -o 'http://[0-9.:]*' "$work/$name/stdout" 2>/dev/null); then
-      echo "$address"
       return
     fi
     sleep 0.1
@@ -52,15 +50,14 @@ start_server() {
 run() {
   local spec=$1 url=$2
   shift 2
-  SCHEMATHESIS_HOOKS=schemathesis_hooks PYTHONPATH=scripts \
-    timeout 600 "$venv/bin/schemathesis" run "$spec" --url "$url" --checks all \
+  timeout 600 "$venv/bin/schemathesis" run "$spec" --url "$url" --checks all \
     --max-examples "$examples" --seed 20261216 --no-color "$@"
 }
 
 failed=0
 token=schemathesis-token
-with_token=$(start_server with-token KERB_TOKEN="$token")
-run api/openapi.yaml "$with_token" -H "Authorization: Bearer $token" || failed=1
+start_server with-token KERB_TOKEN="$token"
+run api/openapi.yaml "$address" -H "Authorization: Bearer $token" || failed=1
 
 "$venv/bin/python" - api/openapi.yaml "$work/openapi-open.yaml" <<'PY'
 import sys, yaml
@@ -73,8 +70,8 @@ for path in spec["paths"].values():
             operation.get("responses", {}).pop("401", None)
 yaml.safe_dump(spec, open(sys.argv[2], "w"), sort_keys=False)
 PY
-without_token=$(start_server without-token)
-run "$work/openapi-open.yaml" "$without_token" || failed=1
+start_server without-token
+run "$work/openapi-open.yaml" "$address" || failed=1
 if [ "$failed" = 0 ]; then
   echo "schemathesis: no failures, with and without a token"
 fi

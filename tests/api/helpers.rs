@@ -18,7 +18,7 @@ pub fn tiny_train() -> Value {
         "preset": "seed",
         "seed": 1,
         "hyperparameters": {
-            "episodes": 3, "max_episode_steps": 60, "batch_size": 4, "buffer_size": 200,
+            "episodes": 3, "max_episode_steps": 60, "batch_size": 4, "buffer_size": 512,
             "learning_starts": 8, "checkpoint_interval": 1, "eval_interval": 2, "eval_episodes": 1
         }
     })
@@ -48,7 +48,7 @@ pub fn short_train(episodes: u64, seed: u64) -> Value {
         "seed": seed,
         "episodes": episodes,
         "hyperparameters": {
-            "max_episode_steps": 30, "batch_size": 4, "buffer_size": 200, "learning_starts": 8
+            "max_episode_steps": 30, "batch_size": 4, "buffer_size": 512, "learning_starts": 8
         }
     })
 }

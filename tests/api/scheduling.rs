@@ -326,15 +326,17 @@ async fn late_subscribers_get_the_history_and_streams_resume_after_their_last_id
     .await;
     assert_eq!(since, unseen, "?since= resumes the same way");
 
-    let bad = app
-        .client
-        .get(app.url(&path))
-        .header("Last-Event-ID", "yesterday")
-        .send()
-        .await
-        .unwrap();
+    // An id this server never issued (another server's, a stale client's) is only a hint
+    // that cannot be followed: the stream starts at the beginning, losing nothing. An explicit
+    // `?since=` that is not an id is refused.
+    let unknown = read_events(&app, &path, Some("yesterday")).await;
+    assert_eq!(
+        unknown, all,
+        "an unknown Last-Event-ID replays from the start"
+    );
+    let bad = app.get(&format!("{path}?since=yesterday")).await;
     let error = assert_error(bad, 400, "invalid_query").await;
-    assert_eq!(error["error"]["field"], "Last-Event-ID");
+    assert_eq!(error["error"]["field"], "since");
     app.stop().await;
 }
 

@@ -6,6 +6,10 @@ use serde::{Deserialize, Serialize};
 use serde_with::{DeserializeFromStr, SerializeDisplay};
 use strum::{Display, EnumString, IntoStaticStr, VariantNames};
 
+/// The largest `batch_size` and the smallest `buffer_size`: a batch drawn without
+/// replacement always fits the buffer, so no pair of values in range is refused.
+pub const MAX_BATCH: usize = 512;
+
 /// What the network sees of a frame (see `preprocess`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, EnumString, IntoStaticStr, Display)]
 #[strum(serialize_all = "kebab-case")]
@@ -92,7 +96,8 @@ pub struct AgentConfig {
     #[serde(default)]
     #[schemars(range(min = 1e-10, max = 1.0))]
     pub learning_rate_final: Option<f64>,
-    /// Gradient steps over which the rate decays to `learning_rate_final`.
+    /// Gradient steps over which the rate decays to `learning_rate_final` (0: the final rate
+    /// from the first step).
     #[serde(default)]
     #[schemars(range(min = 0, max = 1_000_000_000))]
     pub learning_rate_decay_steps: u64,
@@ -102,11 +107,12 @@ pub struct AgentConfig {
     /// Discount factor (`gamma`).
     #[schemars(range(min = 0.0, max = 1.0))]
     pub gamma: f64,
-    /// Transitions per gradient step (`batch_size`).
-    #[schemars(range(min = 1, max = 4096))]
+    /// Transitions per gradient step (`batch_size`), at most [`MAX_BATCH`].
+    #[schemars(range(min = 1, max = MAX_BATCH))]
     pub batch_size: usize,
-    /// Replay capacity in transitions (`buffer_size`).
-    #[schemars(range(min = 1, max = 2_000_000))]
+    /// Replay capacity in transitions (`buffer_size`), at least [`MAX_BATCH`], so every batch
+    /// fits every buffer.
+    #[schemars(range(min = MAX_BATCH, max = 2_000_000))]
     pub buffer_size: usize,
     /// Updates begin once the buffer holds more than this many transitions (`learning_starts`).
     #[schemars(range(min = 0, max = 2_000_000))]
@@ -136,7 +142,8 @@ pub struct AgentConfig {
     /// Starting ε (`exploration_initial_eps`).
     #[schemars(range(min = 0.0, max = 1.0))]
     pub exploration_initial_eps: f64,
-    /// Final ε (`exploration_final_eps`).
+    /// Final ε (`exploration_final_eps`). Above the initial value the linear schedule raises
+    /// ε to it; the multiplicative one only lowers ε, so ε then stays at the initial value.
     #[schemars(range(min = 0.0, max = 1.0))]
     pub exploration_final_eps: f64,
     /// Per-training-step factor of the multiplicative schedule.

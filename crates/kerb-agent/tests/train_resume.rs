@@ -12,16 +12,19 @@ use std::time::Duration;
 const EPISODES: u64 = 6;
 
 fn request(dir: &Path, resume: bool) -> TrainRequest {
-    // A buffer smaller than the run, so the rebuilt buffer has evicted and wrapped; an
-    // evaluation every other episode, so some cancels land inside one.
+    // An evaluation every other episode, so some cancels land inside one.
     let overrides = json!({
-        "episodes": EPISODES, "batch_size": 4, "learning_starts": 8, "buffer_size": 150,
+        "episodes": EPISODES, "batch_size": 4, "learning_starts": 8,
         "eval_interval": 2, "eval_episodes": 1, "eval_rules": "seed-test"
     });
+    let mut hyperparameters = Preset::Seed
+        .resolve(overrides.as_object().unwrap())
+        .unwrap();
+    // A buffer smaller than the run (below what a submission may ask for, which only code
+    // can set), so the rebuilt buffer has evicted and wrapped.
+    hyperparameters.agent.buffer_size = 150;
     TrainRequest {
-        hyperparameters: Preset::Seed
-            .resolve(overrides.as_object().unwrap())
-            .unwrap(),
+        hyperparameters,
         seed: 11,
         out_dir: dir.to_path_buf(),
         resume,

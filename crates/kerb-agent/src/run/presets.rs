@@ -293,26 +293,15 @@ impl Hyperparameters {
     }
 
     /// Range checks, each naming its field: every key against its schema (see
-    /// [`hyperparameter_schema`]), then the rules between keys, which no schema states.
+    /// [`hyperparameter_schema`]). The ranges are chosen so that every combination in range
+    /// is a run (the largest batch fits the smallest buffer); a set built in code is checked
+    /// for that too.
     pub fn validate(&self) -> Result<(), ConfigError> {
         for (key, value) in self.to_map() {
             check_against_schema(&key, &value)?;
         }
-        let a = &self.agent;
-        if a.batch_size > a.buffer_size {
+        if self.agent.batch_size > self.agent.buffer_size {
             return Err(invalid("batch_size", "must not exceed buffer_size"));
-        }
-        if a.learning_rate_final.is_some() && a.learning_rate_decay_steps == 0 {
-            return Err(invalid(
-                "learning_rate_decay_steps",
-                "must be at least 1 when learning_rate_final is set",
-            ));
-        }
-        if a.exploration_final_eps > a.exploration_initial_eps {
-            return Err(invalid(
-                "exploration_final_eps",
-                "must not exceed exploration_initial_eps",
-            ));
         }
         Ok(())
     }
@@ -320,7 +309,7 @@ impl Hyperparameters {
 
 /// The JSON Schema of a hyperparameter override object (what a train job's `hyperparameters`
 /// and `kerb train --set` accept): every key with its type, range or names and its doc
-/// comment, no other key, none required. `api/openapi.yaml` embeds it, and a test keeps the
+/// comment, no other key, none required. Any object it accepts is a valid override. `api/openapi.yaml` embeds it, and a test keeps the
 /// two equal.
 pub fn hyperparameter_schema() -> &'static Value {
     static SCHEMA: OnceLock<Value> = OnceLock::new();
@@ -429,20 +418,6 @@ mod tests {
     }
 
     #[test]
-    fn presets_keep_the_schemathesis_hook_conservative() {
-        // scripts/schemathesis_hooks.py leaves keys to the preset only where these hold.
-        let largest_batch = hyperparameter_schema()["properties"]["batch_size"]["maximum"]
-            .as_u64()
-            .unwrap();
-        for p in [Preset::Seed, Preset::Paper, Preset::Kerb] {
-            let a = p.hyperparameters().agent;
-            assert!(a.buffer_size as u64 >= largest_batch, "{p}");
-            assert_eq!(a.exploration_initial_eps, 1.0, "{p}");
-            assert!(a.exploration_final_eps <= 0.05, "{p}");
-        }
-    }
-
-    #[test]
     fn overrides_apply_by_key() {
         let h = Preset::Seed
             .resolve(&map(json!({"learning_rate": 1e-3, "preprocess": "gray"})))
@@ -477,7 +452,7 @@ mod tests {
     }
 
     #[test]
-    fn a_decaying_rate_needs_a_valid_end_and_a_length() {
+    fn a_decaying_rate_needs_a_valid_end() {
         let h = Preset::Kerb
             .resolve(&map(
                 json!({"learning_rate_final": 2.5e-5, "learning_rate_decay_steps": 400000}),
@@ -490,10 +465,11 @@ mod tests {
             ))
             .unwrap_err();
         assert_eq!(e.field(), "learning_rate_final");
-        let e = Preset::Seed
+        // No decay length (the seed preset's 0): the final rate from the first step.
+        let h = Preset::Seed
             .resolve(&map(json!({"learning_rate_final": 1e-5})))
-            .unwrap_err();
-        assert_eq!(e.field(), "learning_rate_decay_steps");
+            .unwrap();
+        assert_eq!(crate::ddqn::scheduled_learning_rate(&h.agent, 0), 1e-5);
         // Checkpoints written before the schedule existed lack both keys: a constant rate.
         let mut old = Preset::Kerb.hyperparameters().to_map();
         old.remove("learning_rate_final");

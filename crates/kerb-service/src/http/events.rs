@@ -29,9 +29,11 @@ pub fn routes() -> Vec<Route> {
     vec![Route::new("/v1/jobs/{id}/events", &["GET"], get(events)).with_query(&["since"])]
 }
 
-/// Where a stream resumes: `?since=` if given (the header is then not read: an explicit cursor
-/// wins over whatever a reconnecting client sends), else the `Last-Event-ID` header, else the
-/// start of the job.
+/// Where a stream resumes: `?since=` if given (refused unless it is an event id), else the
+/// `Last-Event-ID` header, else the start of the job. The header is a reconnecting client's
+/// hint, sent back as it was received: one that is not an id of this server's (another
+/// server's, a damaged one) cannot be followed, so the stream starts at the beginning, which
+/// loses nothing.
 fn resume_point(
     headers: &HeaderMap,
     query: Result<Query<HashMap<String, String>>, QueryRejection>,
@@ -40,14 +42,11 @@ fn resume_point(
     if let Some(since) = params.get("since") {
         return since.parse().map_err(|e| ApiError::bad_query("since", e));
     }
-    let header = headers.get("last-event-id").map(|value| {
-        value
-            .to_str()
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .ok_or_else(|| ApiError::bad_query("Last-Event-ID", "not an event id"))
-    });
-    Ok(header.transpose()?.unwrap_or_default())
+    let hinted = headers
+        .get("last-event-id")
+        .and_then(|value| value.to_str().ok())
+        .and_then(|value| value.parse().ok());
+    Ok(hinted.unwrap_or_default())
 }
 
 /// The job's stored history after `after`, in cursor order.
