@@ -601,7 +601,7 @@ components:
           required: [job_id, which]
           properties:
             job_id: { type: string }
-            which: { oneOf: [{ type: string, enum: [latest, best] }, { type: integer, minimum: 0 }] }
+            which: { oneOf: [{ type: string, enum: [latest, best] }, { type: integer, minimum: 0, maximum: 18446744073709551615 }] }
         seed: { type: integer, minimum: 0, maximum: 18446744073709551615, default: 1000000, description: Track seed of the first episode (the test tracks start at 1000000). }
         episodes: { type: integer, minimum: 1, maximum: 100000, default: 10 }
         rules: { type: string, enum: [seed-test, standard], default: standard }
