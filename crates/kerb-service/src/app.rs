@@ -1,6 +1,6 @@
 //! The application: binds, wires store, scheduler and router together, and shuts down
-//! gracefully (stop accepting, end SSE streams, send running jobs back to the queue after
-//! their final checkpoint).
+//! gracefully (stop accepting, end SSE streams, stop running jobs and send them back to the
+//! queue, to resume from their last episode boundary).
 
 use super::config::ServiceConfig;
 use super::http::{AppState, router};

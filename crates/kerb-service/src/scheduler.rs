@@ -223,8 +223,8 @@ impl Scheduler {
         }
     }
 
-    /// Runs until `shutdown`, then stops every local run (they go back to the queue) and
-    /// waits for them to write their final checkpoint.
+    /// Runs until `shutdown`, then stops every local run (they go back to the queue, to resume
+    /// from their last episode boundary) and waits for their threads to end.
     pub async fn run(self: Arc<Self>, shutdown: CancellationToken) {
         self.log_errors("reclaiming expired leases", self.reclaim().await);
         let mut ticks = tokio::time::interval(self.config.tick);
