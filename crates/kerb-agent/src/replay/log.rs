@@ -355,15 +355,6 @@ impl ReplayLog {
         Ok(())
     }
 
-    /// Bytes of the segments on disk that a rebuild may need.
-    pub fn disk_bytes(&self) -> u64 {
-        self.spans
-            .keys()
-            .filter_map(|&e| std::fs::metadata(self.path(e)).ok())
-            .map(|m| m.len())
-            .sum()
-    }
-
     fn path(&self, episode: u64) -> PathBuf {
         self.dir.join(format!("episode_{episode:08}.{EXTENSION}"))
     }
