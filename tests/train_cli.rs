@@ -49,11 +49,21 @@ const SMALL: &[&str] = &[
     "learning_starts=8",
 ];
 
-fn train(dir: &Path, episodes: &str) {
-    let dir = dir.to_str().unwrap();
-    let mut args = vec!["train", "--episodes", episodes, "--out", dir];
+/// `kerb train` of the small run into `dir`.
+fn train_args<'a>(dir: &'a Path, episodes: &'a str) -> Vec<&'a str> {
+    let mut args = vec![
+        "train",
+        "--episodes",
+        episodes,
+        "--out",
+        dir.to_str().unwrap(),
+    ];
     args.extend_from_slice(SMALL);
-    kerb(&args);
+    args
+}
+
+fn train(dir: &Path, episodes: &str) {
+    kerb(&train_args(dir, episodes));
 }
 
 #[test]
@@ -97,16 +107,8 @@ fn resume_continues_without_losing_or_repeating_episodes() {
 /// Starts `kerb train` into `dir`, waits until `after` episodes are in its CSV, then sends
 /// `signal` half an episode's wall time later (inside the next episode, most likely).
 fn train_and_signal(dir: &Path, episodes: &str, after: usize, signal: libc::c_int) {
-    let mut args = vec![
-        "train",
-        "--episodes",
-        episodes,
-        "--out",
-        dir.to_str().unwrap(),
-    ];
-    args.extend_from_slice(SMALL);
     let mut child = Command::new(env!("CARGO_BIN_EXE_kerb"))
-        .args(&args)
+        .args(train_args(dir, episodes))
         .env("RAYON_NUM_THREADS", "1")
         .spawn()
         .expect("kerb runs");

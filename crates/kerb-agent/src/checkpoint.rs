@@ -188,8 +188,7 @@ pub(crate) fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), Checkpoi
 /// metadata.
 pub fn load(path: &Path) -> Result<(DdqnAgent, BTreeMap<String, String>), AgentError> {
     let bytes = std::fs::read(path).map_err(io("read", path))?;
-    let (_, header) = SafeTensors::read_metadata(&bytes).map_err(CheckpointError::from)?;
-    let meta = header.metadata().clone().unwrap_or_default();
+    let meta = metadata_of(&bytes)?;
     let tensors = SafeTensors::deserialize(&bytes).map_err(CheckpointError::from)?;
     let get = |key: &str| {
         meta.get(key)

@@ -147,6 +147,22 @@ impl ReplayBuffer {
         })
     }
 
+    /// An empty buffer of the same layout (checked when this one was built, so it cannot fail
+    /// as [`ReplayBuffer::new`] could).
+    fn empty_like(&self) -> ReplayBuffer {
+        ReplayBuffer {
+            config: self.config,
+            frame_capacity: self.frame_capacity,
+            frames: Vec::new(),
+            next_frame: 0,
+            transitions: VecDeque::new(),
+            stored_total: 0,
+            previous_next: None,
+            pending: VecDeque::new(),
+            pending_next: [0; MAX_STACK],
+        }
+    }
+
     /// Its layout.
     pub fn config(&self) -> &ReplayConfig {
         &self.config

@@ -230,8 +230,7 @@ impl ReplayBuffer {
         action_count: usize,
     ) -> Result<(), ReplayFileError> {
         let body = open_body(bytes, MAGIC, VERSION)?;
-        let mut fresh = ReplayBuffer::new(self.config)
-            .map_err(|e| corrupt(format!("the agent's own layout is invalid: {e}")))?;
+        let mut fresh = self.empty_like();
         fresh.read_body(&mut Reader { rest: body }, action_count)?;
         // A snapshot does not say how many transitions came before it; numbering restarts.
         fresh.stored_total = fresh.transitions.len() as u64;

@@ -182,14 +182,14 @@ struct Rebuild {
 }
 
 impl Rebuild {
-    fn new(mut buffer: ReplayBuffer, newest: Span, action_count: usize) -> Rebuild {
-        buffer.clear();
+    /// Starts an empty buffer of `like`'s layout that reaches as far as `newest` does.
+    fn new(like: &ReplayBuffer, newest: Span, action_count: usize) -> Rebuild {
+        let mut buffer = like.empty_like();
         buffer.next_frame = newest.frames.1;
         buffer.stored_total = newest.transitions.1;
-        let from = live_from(&buffer);
         let from = ReplayMark {
+            frames: live_from(&buffer).frames,
             transitions: newest.transitions.1 - newest.alive,
-            ..from
         };
         buffer.frames = vec![0; (newest.frames.1 - from.frames) as usize * buffer.config.plane_len];
         Rebuild {
@@ -304,7 +304,7 @@ impl ReplayLog {
             spans: BTreeMap::new(),
         };
         if episodes > 0 {
-            let rebuilt = log.rebuild(episodes - 1, buffer.clone(), action_count)?;
+            let rebuilt = log.rebuild(episodes - 1, buffer, action_count)?;
             if rebuilt.mark() != mark {
                 return Err(ReplayLogError::Mismatch(format!(
                     "the segments reach {:?}, the checkpoint says {mark:?}",
@@ -359,15 +359,16 @@ impl ReplayLog {
         self.dir.join(format!("episode_{episode:08}.{EXTENSION}"))
     }
 
-    /// `buffer` rebuilt from the segments up to episode `newest`'s; records their spans.
+    /// A buffer of `like`'s layout rebuilt from the segments up to episode `newest`'s; records
+    /// their spans.
     fn rebuild(
         &mut self,
         newest: u64,
-        buffer: ReplayBuffer,
+        like: &ReplayBuffer,
         action_count: usize,
     ) -> Result<ReplayBuffer, ReplayLogError> {
         let last = self.read_span(newest)?;
-        let mut rebuild = Rebuild::new(buffer, last, action_count);
+        let mut rebuild = Rebuild::new(like, last, action_count);
         let from = rebuild.from;
         let mut episode = newest;
         let mut spans = BTreeMap::from([(newest, last)]);
