@@ -1,4 +1,5 @@
-//! The training service: HTTP API (axum), job scheduler with leases, SQLite store (sqlx), and
+//! The training service: HTTP API (axum), job scheduler with leases, SQLite or PostgreSQL
+//! store (sqlx), and
 //! the learning-curve plots it serves.
 //!
 //! Run it with `cargo run --release` (or `kerb serve --help` for the settings), then:
@@ -23,6 +24,8 @@ pub mod plot;
 pub mod scheduler;
 pub mod serve;
 pub mod store;
+#[cfg(any(test, feature = "testing"))]
+pub mod testing;
 
 pub use app::Application;
 pub use events::JobEvent;

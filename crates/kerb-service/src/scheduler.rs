@@ -12,7 +12,7 @@
 
 use super::events::{CheckpointNotice, JobEvent};
 use super::jobs::{EvalJobSettings, JobSettings, JobStatus};
-use super::store::{JobRow, Store, StoreError};
+use super::store::{JobRow, Lease, Store, StoreError};
 use kerb_agent::run::events::EvaluationRecord;
 use kerb_agent::run::{
     self, CancelToken, EvalOutcome, EvalRequest, ReturnSummary, RunEvent, RunObserver,
@@ -97,6 +97,7 @@ enum StopReason {
 }
 
 struct RunningJob {
+    lease: Lease,
     cancel: CancelToken,
     reason: Arc<Mutex<Option<StopReason>>>,
 }
@@ -201,6 +202,18 @@ impl Scheduler {
             .unwrap_or_default()
     }
 
+    /// The jobs running here with the leases they run under.
+    fn running_leases(&self) -> Vec<(String, Lease)> {
+        self.running
+            .lock()
+            .map(|r| {
+                r.iter()
+                    .map(|(id, j)| (id.clone(), j.lease.clone()))
+                    .collect()
+            })
+            .unwrap_or_default()
+    }
+
     /// Asks the loop to look at the queue now rather than at the next tick.
     pub fn wake(&self) {
         self.wake.notify_one();
@@ -273,13 +286,27 @@ impl Scheduler {
         let _ = rx.wait_for(|n| *n == 0).await;
     }
 
+    /// Stops every local run and waits for them, heartbeating meanwhile: a run may take a
+    /// while to reach a step boundary, and its lease must outlast it so that it can hand the
+    /// job back to the queue itself.
     async fn stop_all(&self) {
         if let Ok(running) = self.running.lock() {
             for job in running.values() {
                 job.stop(StopReason::Shutdown);
             }
         }
-        self.wait_idle().await;
+        let idle = self.wait_idle();
+        tokio::pin!(idle);
+        let mut ticks = tokio::time::interval(self.config.tick);
+        loop {
+            tokio::select! {
+                _ = &mut idle => break,
+                _ = ticks.tick() => {
+                    let beat = self.heartbeat().await;
+                    self.log_errors("heartbeat while stopping", beat);
+                }
+            }
+        }
     }
 
     async fn reclaim(&self) -> Result<(), StoreError> {
@@ -291,18 +318,10 @@ impl Scheduler {
     }
 
     async fn heartbeat(&self) -> Result<(), StoreError> {
-        for id in self.running_jobs() {
-            if !self
-                .store
-                .heartbeat(&id, &self.owner, self.config.lease)
-                .await?
-            {
+        for (id, lease) in self.running_leases() {
+            if !self.store.heartbeat(&id, &lease, self.config.lease).await? {
                 tracing::warn!(job = %id, "lease lost; stopping the local run");
-                if let Ok(running) = self.running.lock()
-                    && let Some(job) = running.get(&id)
-                {
-                    job.stop(StopReason::LostLease);
-                }
+                self.stop_local(&id, StopReason::LostLease);
             }
         }
         Ok(())
@@ -347,11 +366,15 @@ impl Scheduler {
     /// the queue, for a later round, rather than two runs sharing one directory.
     async fn start(self: &Arc<Self>, row: JobRow) -> bool {
         let id = row.id.clone();
+        let lease = Lease {
+            owner: self.owner.clone(),
+            epoch: row.lease_epoch,
+        };
         if self.running_jobs().contains(&id) {
             tracing::warn!(job = %id, "an earlier run of the job is still stopping; re-queued");
             let released = self
                 .store
-                .release(&id, &self.owner, JobStatus::Queued, None)
+                .release(&id, &lease, JobStatus::Queued, None)
                 .await;
             self.log_errors("re-queueing a job", released);
             return false;
@@ -359,7 +382,7 @@ impl Scheduler {
         let plan = match self.plan(&row) {
             Ok(plan) => plan,
             Err(message) => {
-                self.fail_unstarted(&id, &message).await;
+                self.fail_unstarted(&id, &lease, &message).await;
                 return true;
             }
         };
@@ -368,6 +391,7 @@ impl Scheduler {
             Plan::Train(_) => None,
         };
         let job = RunningJob {
+            lease: lease.clone(),
             cancel: CancelToken::new(),
             reason: Arc::new(Mutex::new(None)),
         };
@@ -387,19 +411,19 @@ impl Scheduler {
             .spawn(move || execute(runner.as_ref(), plan, &cancel, tx));
         if let Err(e) = spawned {
             self.forget(&id);
-            self.fail_unstarted(&id, &format!("could not start a job thread: {e}"))
-                .await;
+            let message = format!("could not start a job thread: {e}");
+            self.fail_unstarted(&id, &lease, &message).await;
             return true;
         }
-        tokio::spawn(Arc::clone(self).write_events(id, rx, eval_settings));
+        tokio::spawn(Arc::clone(self).write_events(id, lease, rx, eval_settings));
         true
     }
 
-    async fn fail_unstarted(&self, id: &str, message: &str) {
+    async fn fail_unstarted(&self, id: &str, lease: &Lease, message: &str) {
         tracing::error!(job = %id, error = %message, "job could not start");
         let released = self
             .store
-            .release(id, &self.owner, JobStatus::Failed, Some(message))
+            .release(id, lease, JobStatus::Failed, Some(message))
             .await;
         self.log_errors("failing a job", released);
         self.publish_status(id, JobStatus::Failed);
@@ -418,6 +442,7 @@ impl Scheduler {
     async fn write_events(
         self: Arc<Self>,
         id: String,
+        lease: Lease,
         mut rx: mpsc::UnboundedReceiver<WorkerMsg>,
         eval: Option<EvalJobSettings>,
     ) {
@@ -425,9 +450,14 @@ impl Scheduler {
         while let Some(msg) = rx.recv().await {
             match msg {
                 WorkerMsg::Event(event, ack) => {
-                    let stored = self.store_event(&id, event).await.map_err(|e| {
-                        tracing::error!(job = %id, error = %e, "storing a run event failed");
-                        self.stop_local(&id, StopReason::Store(e.to_string()));
+                    let stored = self.store_event(&id, &lease, event).await.map_err(|e| {
+                        if let StoreError::LeaseLost { .. } = e {
+                            tracing::warn!(job = %id, "the store refused a write: lease lost");
+                            self.stop_local(&id, StopReason::LostLease);
+                        } else {
+                            tracing::error!(job = %id, error = %e, "storing a run event failed");
+                            self.stop_local(&id, StopReason::Store(e.to_string()));
+                        }
                         e.to_string()
                     });
                     // The run may already have given up waiting; nothing is lost then.
@@ -458,13 +488,15 @@ impl Scheduler {
                 rules: settings.rules,
                 summary: *summary,
             };
-            let stored = self.store_event(&id, RunEvent::Evaluation(record)).await;
+            let stored = self
+                .store_event(&id, &lease, RunEvent::Evaluation(record))
+                .await;
             self.log_errors("storing an evaluation summary", stored);
         }
         if let Some((status, error)) = status {
             match self
                 .store
-                .release(&id, &self.owner, status, error.as_deref())
+                .release(&id, &lease, status, error.as_deref())
                 .await
             {
                 Ok(true) => self.publish_status(&id, status),
@@ -484,17 +516,22 @@ impl Scheduler {
         }
     }
 
-    async fn store_event(&self, id: &str, event: RunEvent) -> Result<(), StoreError> {
+    async fn store_event(
+        &self,
+        id: &str,
+        lease: &Lease,
+        event: RunEvent,
+    ) -> Result<(), StoreError> {
         let live = match event {
             RunEvent::Episode(record) => {
-                self.store.upsert_episode(id, &record).await?;
+                self.store.upsert_episode(id, lease, &record).await?;
                 JobEvent::Episode {
                     job_id: id.to_string(),
                     record,
                 }
             }
             RunEvent::Checkpoint(record) => {
-                let row = self.store.record_checkpoint(id, &record).await?;
+                let row = self.store.record_checkpoint(id, lease, &record).await?;
                 JobEvent::Checkpoint {
                     job_id: id.to_string(),
                     record: CheckpointNotice::new(&row.id, &record),
@@ -502,7 +539,7 @@ impl Scheduler {
                 }
             }
             RunEvent::Evaluation(record) => {
-                self.store.upsert_evaluation(id, &record).await?;
+                self.store.upsert_evaluation(id, lease, &record).await?;
                 JobEvent::Evaluation {
                     job_id: id.to_string(),
                     record,
@@ -667,6 +704,10 @@ mod tests {
     #[test]
     fn the_first_stop_reason_wins() {
         let job = RunningJob {
+            lease: Lease {
+                owner: "w".into(),
+                epoch: 1,
+            },
             cancel: CancelToken::new(),
             reason: Arc::new(Mutex::new(None)),
         };

@@ -1,0 +1,337 @@
+//! The store's tests, each run on every backend available: SQLite always, PostgreSQL when a
+//! server answers (see [`crate::testing`]).
+
+use super::*;
+use crate::jobs::{CheckpointSlot, CheckpointWhich};
+use crate::testing::{Scratch, stores};
+use kerb_agent::run::{CheckpointKind, CheckpointRecord, EpisodeRecord};
+use serde_json::json;
+
+const LEASE: Duration = Duration::from_secs(30);
+
+fn train_job(priority: i64) -> NewJob {
+    let mut job = NewJob::parse(&json!({"kind": "train", "episodes": 2})).unwrap();
+    job.priority = priority;
+    job
+}
+
+fn episode(n: u64, ret: f64) -> EpisodeRecord {
+    EpisodeRecord {
+        episode: n,
+        seed: n,
+        steps: 10,
+        decisions: 5,
+        episodic_return: ret,
+        clipped_return: None,
+        tiles_visited: 1,
+        total_tiles: 300,
+        exploration_rate: 0.5,
+        td_loss: Some(0.1),
+        q_values: None,
+        global_step: 10 * (n + 1),
+        wall_time_s: 0.5,
+        end_reason: "truncated".into(),
+    }
+}
+
+/// Inserts job `id` and claims it for `owner`.
+async fn claimed(store: &Store, id: &str, owner: &str, lease: Duration) -> Lease {
+    store.insert_job(id, &train_job(0)).await.unwrap();
+    let row = store.claim_next(owner, lease).await.unwrap().unwrap();
+    assert_eq!(row.id, id);
+    Lease::of(&row).unwrap()
+}
+
+#[tokio::test]
+async fn claims_follow_priority_then_fifo_and_are_exclusive() {
+    for (_db, store) in stores("claims_follow_priority_then_fifo_and_are_exclusive").await {
+        for (id, p) in [("a", 0), ("b", 5), ("c", 0)] {
+            store.insert_job(id, &train_job(p)).await.unwrap();
+        }
+        let rows: Vec<JobRow> = [
+            store.claim_next("w1", LEASE).await.unwrap(),
+            store.claim_next("w2", LEASE).await.unwrap(),
+            store.claim_next("w1", LEASE).await.unwrap(),
+        ]
+        .into_iter()
+        .map(Option::unwrap)
+        .collect();
+        let order: Vec<&str> = rows.iter().map(|r| r.id.as_str()).collect();
+        assert_eq!(order, ["b", "a", "c"], "{:?}", store.backend());
+        assert!(store.claim_next("w1", LEASE).await.unwrap().is_none());
+        let a = Lease::of(&rows[1]).unwrap();
+        assert_eq!(
+            a,
+            Lease {
+                owner: "w2".into(),
+                epoch: 1
+            }
+        );
+        let impostor = Lease {
+            owner: "w1".into(),
+            ..a.clone()
+        };
+        assert!(!store.heartbeat("a", &impostor, LEASE).await.unwrap());
+        assert!(store.heartbeat("a", &a, LEASE).await.unwrap());
+    }
+}
+
+#[tokio::test]
+async fn concurrent_claims_never_share_a_job() {
+    for (_db, store) in stores("concurrent_claims_never_share_a_job").await {
+        for i in 0..24 {
+            store
+                .insert_job(&format!("j{i:02}"), &train_job(0))
+                .await
+                .unwrap();
+        }
+        let claimers = (0..6).map(|w| {
+            let store = store.clone();
+            tokio::spawn(async move {
+                let mut got = Vec::new();
+                while let Some(row) = store.claim_next(&format!("w{w}"), LEASE).await.unwrap() {
+                    got.push(row.id);
+                }
+                got
+            })
+        });
+        let mut all: Vec<String> = Vec::new();
+        for claimer in claimers {
+            all.extend(claimer.await.unwrap());
+        }
+        all.sort();
+        let expected: Vec<String> = (0..24).map(|i| format!("j{i:02}")).collect();
+        assert_eq!(
+            all,
+            expected,
+            "{:?}: each job claimed once",
+            store.backend()
+        );
+    }
+}
+
+#[tokio::test]
+async fn expired_leases_are_reclaimed_fenced_and_recorded() {
+    for (_db, store) in stores("expired_leases_are_reclaimed_fenced_and_recorded").await {
+        let dead = claimed(&store, "a", "dead", Duration::from_millis(1)).await;
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        // Expired but not yet reclaimed: already refused, and not revived by a heartbeat.
+        assert!(!store.heartbeat("a", &dead, LEASE).await.unwrap());
+        let refused = store.upsert_episode("a", &dead, &episode(0, 1.0)).await;
+        assert!(
+            matches!(refused, Err(StoreError::LeaseLost { epoch: 1, .. })),
+            "{refused:?}"
+        );
+        assert_eq!(store.reclaim_expired().await.unwrap(), ["a"]);
+        let row = store.claim_next("w2", LEASE).await.unwrap().unwrap();
+        assert_eq!(
+            (row.attempts, row.lease_epoch, row.lease_owner.as_deref()),
+            (2, 2, Some("w2"))
+        );
+        let live = Lease::of(&row).unwrap();
+        // The dead worker can write nothing any more: no episode, checkpoint, evaluation or
+        // status, even under its own name.
+        assert!(matches!(
+            store.upsert_episode("a", &dead, &episode(0, 1.0)).await,
+            Err(StoreError::LeaseLost { .. })
+        ));
+        let record = CheckpointRecord {
+            kind: CheckpointKind::Latest,
+            episode: 1,
+            global_step: 10,
+            path: "nowhere".into(),
+            eval_mean_return: None,
+        };
+        assert!(matches!(
+            store.record_checkpoint("a", &dead, &record).await,
+            Err(StoreError::LeaseLost { .. })
+        ));
+        let evaluation = kerb_agent::run::events::EvaluationRecord {
+            episode: 1,
+            rules: kerb_agent::run::EpisodeRules::Standard,
+            summary: kerb_agent::run::ReturnSummary::of(&[1.0]).unwrap(),
+        };
+        assert!(matches!(
+            store.upsert_evaluation("a", &dead, &evaluation).await,
+            Err(StoreError::LeaseLost { .. })
+        ));
+        assert!(
+            !store
+                .release("a", &dead, JobStatus::Succeeded, None)
+                .await
+                .unwrap()
+        );
+        assert!(store.episodes("a").await.unwrap().is_empty());
+        assert!(store.checkpoints("a").await.unwrap().is_empty());
+        // The live one can.
+        store
+            .upsert_episode("a", &live, &episode(0, 2.0))
+            .await
+            .unwrap();
+        assert!(
+            store
+                .release("a", &live, JobStatus::Succeeded, None)
+                .await
+                .unwrap()
+        );
+        let claims = store.claims("a").await.unwrap();
+        let summary: Vec<(i64, &str, Option<&str>)> = claims
+            .iter()
+            .map(|c| (c.epoch, c.owner.as_str(), c.outcome.as_deref()))
+            .collect();
+        assert_eq!(
+            summary,
+            [(1, "dead", Some("expired")), (2, "w2", Some("succeeded"))]
+        );
+        assert!(claims[0].ended_at.as_deref() <= Some(claims[1].claimed_at.as_str()));
+    }
+}
+
+#[tokio::test]
+async fn episodes_are_stored_once_and_progress_follows() {
+    for (_db, store) in stores("episodes_are_stored_once_and_progress_follows").await {
+        let lease = claimed(&store, "a", "w", LEASE).await;
+        store
+            .upsert_episode("a", &lease, &episode(0, 1.0))
+            .await
+            .unwrap();
+        store
+            .upsert_episode("a", &lease, &episode(1, 5.0))
+            .await
+            .unwrap();
+        store
+            .upsert_episode("a", &lease, &episode(1, 3.0))
+            .await
+            .unwrap();
+        let eps = store.episodes("a").await.unwrap();
+        assert_eq!(eps, [episode(0, 1.0), episode(1, 3.0)]);
+        assert_eq!(
+            store.episodes_from("a", 1).await.unwrap(),
+            [episode(1, 3.0)]
+        );
+        let row = store.job("a").await.unwrap().unwrap();
+        assert_eq!((row.episodes_done, row.best_return), (2, Some(3.0)));
+        let pace = store.recent_pace("a", 10).await.unwrap();
+        assert_eq!((pace.steps, pace.seconds, pace.episodes), (20.0, 1.0, 2.0));
+        let totals = store.totals().await.unwrap();
+        assert_eq!((totals.episodes, totals.env_steps), (2, 20));
+    }
+}
+
+#[tokio::test]
+async fn submission_ids_are_idempotent() {
+    for (_db, store) in stores("submission_ids_are_idempotent").await {
+        let mut job = train_job(0);
+        job.submission_id = Some("s".into());
+        assert!(matches!(
+            store.insert_job("a", &job).await.unwrap(),
+            Inserted::Created(_)
+        ));
+        assert!(
+            matches!(store.insert_job("b", &job).await.unwrap(), Inserted::Existing(r) if r.id == "a")
+        );
+        job.request = json!({"kind": "train", "episodes": 9});
+        assert!(matches!(
+            store.insert_job("c", &job).await.unwrap(),
+            Inserted::Conflict(_)
+        ));
+    }
+}
+
+#[tokio::test]
+async fn listing_pages_newest_first_with_filters() {
+    for (_db, store) in stores("listing_pages_newest_first_with_filters").await {
+        for id in ["a", "b", "c"] {
+            store.insert_job(id, &train_job(0)).await.unwrap();
+        }
+        store.request_cancel("b").await.unwrap();
+        let ids = |rows: Option<Vec<JobRow>>| -> Vec<String> {
+            rows.unwrap().into_iter().map(|r| r.id).collect()
+        };
+        let all = store.list_jobs(None, None, 10, None).await.unwrap();
+        assert_eq!(ids(all), ["c", "b", "a"]);
+        let page = store.list_jobs(None, None, 10, Some("c")).await.unwrap();
+        assert_eq!(ids(page), ["b", "a"]);
+        let queued = store.list_jobs(Some(JobStatus::Queued), Some(JobKind::Train), 10, None);
+        assert_eq!(ids(queued.await.unwrap()), ["c", "a"]);
+        assert!(
+            store
+                .list_jobs(None, None, 10, Some("zz"))
+                .await
+                .unwrap()
+                .is_none()
+        );
+    }
+}
+
+#[tokio::test]
+async fn cancel_resume_and_delete_respect_state() {
+    for (_db, store) in stores("cancel_resume_and_delete_respect_state").await {
+        store.insert_job("a", &train_job(0)).await.unwrap();
+        let row = store.request_cancel("a").await.unwrap().unwrap();
+        assert_eq!(row.status, JobStatus::Cancelled);
+        assert!(store.request_cancel("a").await.unwrap().is_none());
+        assert_eq!(
+            store.resume("a").await.unwrap().unwrap().status,
+            JobStatus::Queued
+        );
+        assert!(!store.delete_finished("a").await.unwrap());
+        store.request_cancel("a").await.unwrap();
+        assert!(store.delete_finished("a").await.unwrap());
+        assert!(store.job("a").await.unwrap().is_none());
+    }
+}
+
+#[tokio::test]
+async fn latest_checkpoint_rows_are_replaced() {
+    for (_db, store) in stores("latest_checkpoint_rows_are_replaced").await {
+        let lease = claimed(&store, "a", "w", LEASE).await;
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("latest.safetensors");
+        std::fs::write(&path, b"12345").unwrap();
+        for episode in [1, 2] {
+            let record = CheckpointRecord {
+                kind: CheckpointKind::Latest,
+                episode,
+                global_step: 10,
+                path: path.clone(),
+                eval_mean_return: None,
+            };
+            store.record_checkpoint("a", &lease, &record).await.unwrap();
+        }
+        let rows = store.checkpoints("a").await.unwrap();
+        assert_eq!(rows.len(), 1);
+        assert_eq!((rows[0].episode, rows[0].size_bytes), (2, 5));
+        let found = store
+            .find_checkpoint("a", &CheckpointWhich::Slot(CheckpointSlot::Latest))
+            .await
+            .unwrap();
+        assert_eq!(found.map(|r| r.id), Some(rows[0].id.clone()));
+        assert!(store.ready().await.unwrap());
+    }
+}
+
+#[tokio::test]
+async fn bad_urls_fail_at_once_with_the_cause() {
+    let unsupported = Store::connect("mysql://root@127.0.0.1/test")
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(unsupported, StoreError::UnsupportedUrl(_)),
+        "{unsupported}"
+    );
+    // Nothing listens on port 1: refused at once, not after a hang.
+    let started = std::time::Instant::now();
+    let refused = Store::connect("postgres://kerb:secret@127.0.0.1:1/kerb")
+        .await
+        .unwrap_err();
+    assert!(
+        started.elapsed() < CONNECT_TIMEOUT + Duration::from_secs(2),
+        "{refused}"
+    );
+    let (_db, url) = Scratch::sqlite();
+    assert!(
+        Store::connect(&url).await.is_ok(),
+        "a missing SQLite file is created"
+    );
+}

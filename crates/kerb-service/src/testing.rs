@@ -1,0 +1,148 @@
+//! Scratch databases for tests (feature `testing`, and this crate's own unit tests): a fresh
+//! SQLite file, or a fresh database on a real PostgreSQL server, dropped afterwards.
+//!
+//! The PostgreSQL server is `KERB_TEST_POSTGRES_URL`, else `postgres://postgres@127.0.0.1:5432/test`
+//! (any database of it the test user may connect to; scratch databases are created beside it).
+//! When none answers, tests that need one are skipped with a line on stderr saying so, unless
+//! `KERB_REQUIRE_SERVICES` is set (as `.ci/run` sets it): then they fail, with the cause.
+
+use crate::store::{Store, redacted};
+use sqlx::Connection;
+use std::io::Write;
+use std::time::Duration;
+
+/// The server tried when `KERB_TEST_POSTGRES_URL` is not set.
+pub const DEFAULT_POSTGRES_URL: &str = "postgres://postgres@127.0.0.1:5432/test";
+
+/// Whether missing servers fail tests instead of skipping them.
+pub fn services_required() -> bool {
+    std::env::var_os("KERB_REQUIRE_SERVICES").is_some_and(|v| !v.is_empty() && v != "0")
+}
+
+/// Says, on the real stderr (past the test harness's capture), that a test was skipped.
+pub fn report_skip(test: &str, why: &str) {
+    let _ = writeln!(
+        std::io::stderr(),
+        "SKIPPED {test}: {why} (set KERB_REQUIRE_SERVICES=1 to fail instead)"
+    );
+}
+
+/// The PostgreSQL server for tests, if one answers. Panics when none does and services are
+/// required.
+pub async fn postgres_server(test: &str) -> Option<String> {
+    sqlx::any::install_default_drivers();
+    let url =
+        std::env::var("KERB_TEST_POSTGRES_URL").unwrap_or_else(|_| DEFAULT_POSTGRES_URL.into());
+    let attempt =
+        tokio::time::timeout(Duration::from_secs(5), sqlx::AnyConnection::connect(&url)).await;
+    let cause = match attempt {
+        Ok(Ok(connection)) => {
+            let _ = connection.close().await;
+            return Some(url);
+        }
+        Ok(Err(e)) => e.to_string(),
+        Err(_) => "no answer within 5 s".to_string(),
+    };
+    let why = format!("no PostgreSQL at {} ({cause})", redacted(&url));
+    if services_required() {
+        panic!("{test}: {why}, and KERB_REQUIRE_SERVICES is set");
+    }
+    report_skip(test, &why);
+    None
+}
+
+/// A database of its own on the test server, dropped (with any connections left) on drop.
+pub struct ScratchPostgres {
+    server: String,
+    name: String,
+    /// URL of the scratch database.
+    pub url: String,
+}
+
+impl ScratchPostgres {
+    /// Creates a fresh, empty database on `server`.
+    pub async fn create(server: &str) -> ScratchPostgres {
+        let name = format!("kerb_test_{}", uuid::Uuid::new_v4().simple());
+        let mut admin = sqlx::AnyConnection::connect(server)
+            .await
+            .expect("connect to the test PostgreSQL");
+        sqlx::query(sqlx::AssertSqlSafe(format!("CREATE DATABASE {name}")))
+            .execute(&mut admin)
+            .await
+            .expect("create a scratch database");
+        let _ = admin.close().await;
+        let mut url = url::Url::parse(server).expect("a PostgreSQL URL");
+        url.set_path(&name);
+        ScratchPostgres {
+            server: server.to_string(),
+            url: url.to_string(),
+            name,
+        }
+    }
+}
+
+impl Drop for ScratchPostgres {
+    fn drop(&mut self) {
+        let (server, name) = (self.server.clone(), self.name.clone());
+        // Drop may run inside a runtime, which cannot block on another; a thread of its own can.
+        let dropped = std::thread::spawn(move || {
+            let runtime = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+                .ok()?;
+            runtime.block_on(async {
+                let mut admin = sqlx::AnyConnection::connect(&server).await.ok()?;
+                let statement = format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)");
+                let done = sqlx::query(sqlx::AssertSqlSafe(statement))
+                    .execute(&mut admin)
+                    .await;
+                let _ = admin.close().await;
+                done.ok()
+            })
+        });
+        let _ = dropped.join();
+    }
+}
+
+/// Where a scratch store lives; keeps it alive while held.
+pub enum Scratch {
+    /// A SQLite file in a temporary directory.
+    Sqlite(tempfile::TempDir),
+    /// A PostgreSQL database.
+    Postgres(ScratchPostgres),
+}
+
+impl Scratch {
+    /// A fresh SQLite database's URL and its directory.
+    pub fn sqlite() -> (Scratch, String) {
+        let dir = tempfile::tempdir().expect("a temporary directory");
+        let url = format!("sqlite://{}", dir.path().join("kerb.db").display());
+        (Scratch::Sqlite(dir), url)
+    }
+
+    /// A fresh PostgreSQL database's URL, when a server answers (see the module doc).
+    pub async fn postgres(test: &str) -> Option<(Scratch, String)> {
+        let server = postgres_server(test).await?;
+        let db = ScratchPostgres::create(&server).await;
+        let url = db.url.clone();
+        Some((Scratch::Postgres(db), url))
+    }
+
+    /// A fresh database on every backend available: SQLite always, PostgreSQL when a
+    /// server answers.
+    pub async fn every_backend(test: &str) -> Vec<(Scratch, String)> {
+        let mut all = vec![Scratch::sqlite()];
+        all.extend(Scratch::postgres(test).await);
+        all
+    }
+}
+
+/// Opens a store on each backend available (see [`Scratch::every_backend`]).
+pub async fn stores(test: &str) -> Vec<(Scratch, Store)> {
+    let mut opened = Vec::new();
+    for (scratch, url) in Scratch::every_backend(test).await {
+        let store = Store::connect(&url).await.expect("open a scratch store");
+        opened.push((scratch, store));
+    }
+    opened
+}

@@ -1,0 +1,17 @@
+-- Fencing: every claim gives the job a new lease epoch, and every write a worker makes on a
+-- job's behalf names the epoch it holds; the database refuses a write whose epoch is no longer
+-- the job's (see `Store::fence`). Claims are recorded, so who held a job when can be checked.
+ALTER TABLE jobs ADD COLUMN lease_epoch BIGINT NOT NULL DEFAULT 0;
+
+CREATE TABLE claims (
+    job_id      TEXT NOT NULL REFERENCES jobs (id) ON DELETE CASCADE,
+    -- The job's lease epoch this claim gave it.
+    epoch       BIGINT NOT NULL,
+    owner       TEXT NOT NULL,
+    claimed_at  TEXT NOT NULL,
+    -- When the lease ended: released by its owner, or the moment it expired.
+    ended_at    TEXT,
+    -- The status a release left, or 'expired'.
+    outcome     TEXT,
+    PRIMARY KEY (job_id, epoch)
+);
