@@ -1,4 +1,4 @@
-//! The command line: `kerb [serve]`, `kerb env …`, `kerb train`, `kerb eval`, `kerb plot`.
+//! The command line: `kerb [serve]`, `kerb worker`, `kerb env …`, `kerb train`, `kerb eval`, `kerb plot`.
 
 mod env_cmd;
 mod env_render;
@@ -27,6 +27,8 @@ pub struct Cli {
 pub enum Command {
     /// Run the HTTP training service (the default).
     Serve(kerb_service::config::ServiceConfig),
+    /// Run jobs from a shared database, without the API (a health endpoint only).
+    Worker(kerb_service::config::WorkerConfig),
     /// Work with the environment on its own.
     #[command(subcommand)]
     Env(EnvCommand),
@@ -190,6 +192,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         None => kerb_service::serve(kerb_service::config::ServiceConfig::from_env_and_defaults()),
         Some(Command::Serve(config)) => kerb_service::serve(config),
+        Some(Command::Worker(config)) => kerb_service::work(config),
         Some(Command::Env(EnvCommand::Tracks(args))) => env_cmd::tracks(&args),
         Some(Command::Env(EnvCommand::Bench(args))) => env_cmd::bench(&args),
         Some(Command::Env(EnvCommand::Render(args))) => env_render::render(&args),

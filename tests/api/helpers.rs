@@ -58,7 +58,7 @@ pub struct Options {
     /// The job runner: the real RL core, or a probe wrapped around it.
     pub runner: Arc<dyn JobRunner>,
     /// Concurrency limit.
-    pub max_jobs: usize,
+    pub workers: usize,
     /// Bearer token.
     pub token: Option<String>,
     /// Reuse this data directory (restart tests).
@@ -73,7 +73,7 @@ impl Default for Options {
     fn default() -> Self {
         Options {
             runner: Arc::new(kerb_service::CoreRunner),
-            max_jobs: 1,
+            workers: 1,
             token: None,
             data_dir: None,
             tick_ms: 50,
@@ -104,10 +104,10 @@ pub async fn spawn_app_with(options: Options) -> TestApp {
         .data_dir
         .unwrap_or_else(|| Arc::new(tempfile::tempdir().expect("temp dir")));
     let mut config = ServiceConfig::for_data_dir(dir.path());
-    config.max_jobs = options.max_jobs;
+    config.runner.workers = options.workers;
     config.token = options.token.clone();
-    config.lease_secs = 2;
-    config.tick_ms = options.tick_ms;
+    config.runner.lease_secs = 2;
+    config.runner.tick_ms = options.tick_ms;
     config.header_timeout_secs = options.header_timeout_secs;
     let app = Application::build_with_runner(config, options.runner)
         .await

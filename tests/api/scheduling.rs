@@ -54,7 +54,7 @@ fn peak_overlap_counts_open_spans() {
 #[tokio::test]
 async fn the_concurrency_limit_holds() {
     let app = spawn_app_with(Options {
-        max_jobs: 2,
+        workers: 2,
         ..Options::default()
     })
     .await;

@@ -2,12 +2,12 @@
 //! gracefully (stop accepting, end SSE streams, stop running jobs and send them back to the
 //! queue, to resume from their last episode boundary).
 
-use super::config::ServiceConfig;
-use super::http::{AppState, router};
+use super::config::{ServiceConfig, WorkerConfig};
+use super::http::{AppState, ops_router, router};
 use super::metrics::ServiceMetrics;
 use super::scheduler::{CoreRunner, JobRunner, Scheduler, SchedulerConfig};
 use super::serve::{ConnectionLimits, serve};
-use super::store::Store;
+use super::store::{Store, redacted};
 use anyhow::Context;
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -15,12 +15,22 @@ use std::time::Duration;
 use tokio::net::TcpListener;
 use tokio_util::sync::CancellationToken;
 
+/// What a process serves besides running jobs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Role {
+    /// The HTTP API (`kerb serve`), with local workers unless it has none.
+    Api,
+    /// A worker (`kerb worker`): jobs, and the probes and metrics alone.
+    Worker,
+}
+
 /// A bound, ready-to-run service.
 pub struct Application {
     listener: TcpListener,
     address: SocketAddr,
     limits: ConnectionLimits,
     state: AppState,
+    role: Role,
 }
 
 impl Application {
@@ -29,28 +39,44 @@ impl Application {
         Self::build_with_runner(config, Arc::new(CoreRunner)).await
     }
 
+    /// A worker: opens the store and binds its health endpoint, running jobs with kerb's RL
+    /// core.
+    pub async fn build_worker(config: WorkerConfig) -> anyhow::Result<Application> {
+        let service = ServiceConfig::for_worker(config);
+        Self::build_as(Role::Worker, service, Arc::new(CoreRunner)).await
+    }
+
     /// As [`Application::build`], with another job runner.
     pub async fn build_with_runner(
         config: ServiceConfig,
         runner: Arc<dyn JobRunner>,
     ) -> anyhow::Result<Application> {
-        std::fs::create_dir_all(&config.data_dir).with_context(|| {
-            format!(
-                "Failed to create the data directory {}",
-                config.data_dir.display()
-            )
+        Self::build_as(Role::Api, config, runner).await
+    }
+
+    /// A process of either role.
+    pub async fn build_as(
+        role: Role,
+        config: ServiceConfig,
+        runner: Arc<dyn JobRunner>,
+    ) -> anyhow::Result<Application> {
+        let runner_config = &config.runner;
+        let data_dir = &runner_config.data_dir;
+        std::fs::create_dir_all(data_dir).with_context(|| {
+            format!("Failed to create the data directory {}", data_dir.display())
         })?;
-        let store = Store::connect(&config.database_url())
+        let url = runner_config.database_url();
+        let store = Store::connect(&url)
             .await
-            .context("Failed to open the database")?;
+            .with_context(|| format!("Failed to open the database {}", redacted(&url)))?;
         let scheduler = Scheduler::new(
             store.clone(),
             runner,
             SchedulerConfig {
-                max_jobs: config.max_jobs.max(1),
-                lease: config.lease(),
-                tick: config.tick(),
-                data_dir: config.data_dir.clone(),
+                max_jobs: runner_config.workers,
+                lease: runner_config.lease(),
+                tick: runner_config.tick(),
+                data_dir: data_dir.clone(),
             },
         );
         let listener = TcpListener::bind(&config.bind)
@@ -62,7 +88,7 @@ impl Application {
         let state = AppState {
             store,
             scheduler,
-            data_dir: Arc::new(config.data_dir.clone()),
+            data_dir: Arc::new(config.runner.data_dir.clone()),
             token: config
                 .token
                 .as_deref()
@@ -81,6 +107,7 @@ impl Application {
             address,
             limits,
             state,
+            role,
         })
     }
 
@@ -110,8 +137,11 @@ impl Application {
         tokio::spawn(cancel_on_signal(shutdown.clone()));
         let scheduler = tokio::spawn(Arc::clone(&self.state.scheduler).run(shutdown.clone()));
         let store = self.state.store.clone();
-        let app = router(self.state);
-        tracing::info!(address = %self.address, "kerb service listening");
+        let app = match self.role {
+            Role::Api => router(self.state),
+            Role::Worker => ops_router(self.state),
+        };
+        tracing::info!(address = %self.address, role = ?self.role, "kerb listening");
         serve(self.listener, app, self.limits, shutdown.clone()).await;
         shutdown.cancel();
         scheduler.await.context("Scheduler task failed")?;

@@ -5,30 +5,26 @@ use clap::Parser;
 use std::path::PathBuf;
 use std::time::Duration;
 
-/// How the service runs.
+/// Where the state lives and how jobs run: what `kerb serve` and `kerb worker` share.
 #[derive(Debug, Clone, clap::Args)]
-pub struct ServiceConfig {
-    /// Address to listen on (port 0 picks a free port).
-    #[arg(long, env = "KERB_BIND", default_value = "127.0.0.1:8080")]
-    pub bind: String,
-
-    /// Directory for the database (by default) and each job's files (`jobs/<id>/`).
+pub struct RunnerConfig {
+    /// Directory for the database (by default) and each job's files (`jobs/<id>/`). Every
+    /// process of one deployment must see the same directory.
     #[arg(long, env = "KERB_DATA_DIR", default_value = "./kerb-data")]
     pub data_dir: PathBuf,
 
-    /// Database URL; default `sqlite://<data-dir>/kerb.db`.
-    #[arg(long, env = "KERB_DATABASE_URL")]
+    /// Database URL: `sqlite://<path>` (default `sqlite://<data-dir>/kerb.db`) or
+    /// `postgres://<user>[:<password>]@<host>[:<port>]/<database>`, which several API and
+    /// worker processes can share.
+    #[arg(long, env = "KERB_DATABASE_URL", hide_env_values = true)]
     pub database_url: Option<String>,
 
-    /// Jobs run at once. A training job keeps one core busy (acting and learning take turns on
-    /// its thread, and `kerb` holds candle to one thread unless `RAYON_NUM_THREADS` says
-    /// otherwise); each job also holds its own replay buffer in memory.
-    #[arg(long, env = "KERB_MAX_JOBS", default_value_t = 1)]
-    pub max_jobs: usize,
-
-    /// Bearer token required on `/v1/*` when set.
-    #[arg(long, env = "KERB_TOKEN", hide_env_values = true)]
-    pub token: Option<String>,
+    /// Jobs this process runs at once; 0 runs none (an API-only `kerb serve`). A training job
+    /// keeps one core busy (acting and learning take turns on its thread, and `kerb` holds
+    /// candle to one thread unless `RAYON_NUM_THREADS` says otherwise); each job also holds
+    /// its own replay buffer in memory.
+    #[arg(long, env = "KERB_WORKERS", alias = "max-jobs", default_value_t = 1)]
+    pub workers: usize,
 
     /// Seconds a job's lease lasts without a heartbeat before another worker may take it over.
     #[arg(long, env = "KERB_LEASE_SECS", default_value_t = 30)]
@@ -37,6 +33,22 @@ pub struct ServiceConfig {
     /// Milliseconds between scheduler ticks (claim, heartbeat, reclaim, cancel polling).
     #[arg(long, env = "KERB_TICK_MS", default_value_t = 1000)]
     pub tick_ms: u64,
+}
+
+/// How the service (`kerb serve`) runs.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ServiceConfig {
+    /// Address to listen on (port 0 picks a free port).
+    #[arg(long, env = "KERB_BIND", default_value = "127.0.0.1:8080")]
+    pub bind: String,
+
+    /// The store and the local workers.
+    #[command(flatten)]
+    pub runner: RunnerConfig,
+
+    /// Bearer token required on `/v1/*` when set.
+    #[arg(long, env = "KERB_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
 
     /// Seconds a request may take before it is answered with 408 (SSE streams are exempt).
     #[arg(long, env = "KERB_REQUEST_TIMEOUT_SECS", default_value_t = 30)]
@@ -52,6 +64,18 @@ pub struct ServiceConfig {
     pub max_connections: usize,
 }
 
+/// How a worker (`kerb worker`) runs: no public API, only the probes and metrics.
+#[derive(Debug, Clone, clap::Args)]
+pub struct WorkerConfig {
+    /// Address of the health endpoint (`/healthz`, `/readyz`, `/metrics`; port 0 picks one).
+    #[arg(long, env = "KERB_HEALTH_BIND", default_value = "127.0.0.1:8081")]
+    pub bind: String,
+
+    /// The store and the jobs this worker runs.
+    #[command(flatten)]
+    pub runner: RunnerConfig,
+}
+
 /// Parses only this config's flags, so defaults and env handling stay in one place.
 #[derive(Parser)]
 struct Standalone {
@@ -59,12 +83,7 @@ struct Standalone {
     config: ServiceConfig,
 }
 
-impl ServiceConfig {
-    /// The configuration when no subcommand was given: environment variables, else defaults.
-    pub fn from_env_and_defaults() -> Self {
-        Standalone::parse_from(["kerb"]).config
-    }
-
+impl RunnerConfig {
     /// The database URL, defaulting to a file in the data directory.
     pub fn database_url(&self) -> String {
         match &self.database_url {
@@ -78,22 +97,39 @@ impl ServiceConfig {
         Duration::from_secs(self.lease_secs.max(1))
     }
 
+    /// Scheduler tick period.
+    pub fn tick(&self) -> Duration {
+        Duration::from_millis(self.tick_ms.max(10))
+    }
+}
+
+impl ServiceConfig {
+    /// The configuration when no subcommand was given: environment variables, else defaults.
+    pub fn from_env_and_defaults() -> Self {
+        Standalone::parse_from(["kerb"]).config
+    }
+
     /// How long a connection may take to send headers, or idle between requests.
     pub fn header_timeout(&self) -> Duration {
         Duration::from_secs(self.header_timeout_secs.max(1))
     }
 
-    /// Scheduler tick period.
-    pub fn tick(&self) -> Duration {
-        Duration::from_millis(self.tick_ms.max(10))
+    /// The settings a worker runs with: its health endpoint served as an API with no `/v1`
+    /// routes, no token (nothing there needs one), default connection limits.
+    pub fn for_worker(worker: WorkerConfig) -> Self {
+        let mut config = Self::from_env_and_defaults();
+        config.bind = worker.bind;
+        config.runner = worker.runner;
+        config.token = None;
+        config
     }
 
     /// A config for `data_dir` with every other setting at its default and a free port.
     pub fn for_data_dir(data_dir: impl Into<PathBuf>) -> Self {
         let mut config = Self::from_env_and_defaults();
         config.bind = "127.0.0.1:0".into();
-        config.data_dir = data_dir.into();
-        config.database_url = None;
+        config.runner.data_dir = data_dir.into();
+        config.runner.database_url = None;
         config
     }
 }
@@ -105,7 +141,7 @@ mod tests {
     #[test]
     fn default_database_lives_in_the_data_dir() {
         let config = ServiceConfig::for_data_dir("/tmp/x");
-        assert_eq!(config.database_url(), "sqlite:///tmp/x/kerb.db");
+        assert_eq!(config.runner.database_url(), "sqlite:///tmp/x/kerb.db");
         assert_eq!(config.bind, "127.0.0.1:0");
     }
 }

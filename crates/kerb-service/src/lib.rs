@@ -27,7 +27,7 @@ pub mod store;
 #[cfg(any(test, feature = "testing"))]
 pub mod testing;
 
-pub use app::Application;
+pub use app::{Application, Role};
 pub use events::JobEvent;
 pub use http::{AppState, router};
 pub use scheduler::{CoreRunner, JobRunner, Scheduler};
@@ -36,12 +36,23 @@ use anyhow::Context;
 
 /// Starts the service and blocks until it shuts down.
 pub fn serve(config: config::ServiceConfig) -> anyhow::Result<()> {
+    run_application(Application::build(config))
+}
+
+/// Starts a worker (jobs, and a health endpoint) and blocks until it shuts down.
+pub fn work(config: config::WorkerConfig) -> anyhow::Result<()> {
+    run_application(Application::build_worker(config))
+}
+
+fn run_application(
+    build: impl std::future::Future<Output = anyhow::Result<Application>>,
+) -> anyhow::Result<()> {
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
         .context("Failed to start the async runtime")?;
     runtime.block_on(async {
-        let app = Application::build(config).await?;
+        let app = build.await?;
         // One stable line on stdout, so scripts (and tests) can find a port-0 server.
         println!("kerb listening on http://{}", app.address());
         app.run_until_stopped().await

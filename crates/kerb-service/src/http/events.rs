@@ -6,12 +6,18 @@
 //! [`EventCursor`]); a client that reconnects with `Last-Event-ID`, or asks `?since=<id>`,
 //! gets exactly the events after it: nothing lost, nothing twice. A subscriber that falls
 //! behind the live broadcast is refilled from the store.
+//!
+//! Live events come from this process's scheduler; a job that another process runs (a
+//! `kerb worker`, another API replica's workers) reaches the stream through the store: every
+//! [`POLL_INTERVAL`] the stream reads the rows after its cursor and the job's status, so
+//! clients see the same events, by the same ids, whichever machine runs the job.
 
 use super::AppState;
 use super::Route;
 use super::error::ApiError;
 use super::jobs::{load_job, query_params};
 use crate::events::{CheckpointNotice, EventCursor, JobEvent};
+use crate::jobs::JobStatus;
 use axum::extract::rejection::QueryRejection;
 use axum::extract::{Path, Query, State};
 use axum::http::HeaderMap;
@@ -56,9 +62,10 @@ async fn stored_after(
     after: EventCursor,
 ) -> Result<VecDeque<JobEvent>, ApiError> {
     let job = || job_id.to_string();
+    // An episode's cursor is (episode + 1).0, so those after `after` start at this number.
     let episodes = state
         .store
-        .episodes(job_id)
+        .episodes_from(job_id, after.position)
         .await?
         .into_iter()
         .map(|record| JobEvent::Episode {
@@ -97,38 +104,70 @@ async fn stored_after(
     Ok(history.into())
 }
 
+/// How often a stream reads the store for what other processes wrote.
+pub const POLL_INTERVAL: Duration = Duration::from_millis(500);
+
 /// What the stream has sent so far.
 struct StreamState {
     state: AppState,
     job_id: String,
     live: BroadcastStream<JobEvent>,
+    poll: tokio::time::Interval,
     backlog: VecDeque<JobEvent>,
     /// The newest history event sent (or the resume point).
     last: EventCursor,
+    /// The status sent last.
+    status: Option<JobStatus>,
     ended: bool,
 }
 
 impl StreamState {
     /// The next event to send: the backlog first, then live events of this job that are
-    /// newer than what was sent. A lag in the broadcast refills the backlog from the store.
+    /// newer than what was sent, or what the store holds that is. A lag in the broadcast
+    /// refills the backlog from the store too.
     async fn next(&mut self) -> Option<JobEvent> {
         loop {
             if let Some(event) = self.backlog.pop_front() {
-                return Some(event);
+                if self.is_news(&event) {
+                    return Some(event);
+                }
+                continue;
             }
-            match self.live.next().await? {
-                Ok(event) if event.job_id() == self.job_id => {
-                    if event.cursor().is_none_or(|c| c > self.last) {
-                        return Some(event);
+            tokio::select! {
+                live = self.live.next() => match live? {
+                    Ok(event) if event.job_id() == self.job_id => {
+                        self.backlog.push_back(event);
                     }
-                }
-                Ok(_) => {}
-                Err(_lagged) => {
-                    let refill = stored_after(&self.state, &self.job_id, self.last).await;
-                    self.backlog = refill.unwrap_or_default();
-                }
+                    Ok(_) => {}
+                    Err(_lagged) => self.refill().await?,
+                },
+                _ = self.poll.tick() => self.refill().await?,
             }
         }
+    }
+
+    /// Whether `event` is something this stream has not sent: history after its cursor, or
+    /// a status other than the last one sent.
+    fn is_news(&self, event: &JobEvent) -> bool {
+        match (event, event.cursor()) {
+            (JobEvent::Status { status, .. }, _) => self.status != Some(*status),
+            (_, cursor) => cursor.is_some_and(|c| c > self.last),
+        }
+    }
+
+    /// Queues what the store holds after the cursor, then the job's status. `None` when the
+    /// job is gone (deleted): the stream ends. The status is read first: a run stores all
+    /// its history before its job is settled, so a final status read before the history
+    /// means the history read after it is complete.
+    async fn refill(&mut self) -> Option<()> {
+        let row = self.state.store.job(&self.job_id).await.ok()??;
+        let history = stored_after(&self.state, &self.job_id, self.last).await.ok()?;
+        self.backlog.extend(history);
+        self.backlog.push_back(JobEvent::Status {
+            job_id: self.job_id.clone(),
+            status: row.status,
+        });
+        Some(())
     }
 }
 
@@ -157,12 +196,17 @@ async fn events(
         status: row.status,
     });
     let shutdown = state.shutdown.clone();
+    let mut poll = tokio::time::interval(POLL_INTERVAL);
+    poll.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    poll.reset();
     let start = StreamState {
         state,
         job_id: id,
         live,
+        poll,
         backlog,
         last: after,
+        status: None,
         ended: false,
     };
     let stream = stream::unfold(start, |mut s| async move {
@@ -172,6 +216,9 @@ async fn events(
         let event = s.next().await?;
         // A status carries the id of the history it follows, so resuming from it loses nothing.
         s.last = event.cursor().map_or(s.last, |c| c.max(s.last));
+        if let JobEvent::Status { status, .. } = &event {
+            s.status = Some(*status);
+        }
         s.ended = event.is_final();
         let sent = sse_event(&event, s.last);
         Some((Ok(sent), s))

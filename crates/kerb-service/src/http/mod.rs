@@ -149,9 +149,17 @@ pub fn route_table() -> Vec<(&'static str, &'static [&'static str])> {
 pub fn router(state: AppState) -> Router {
     let v1 = mount(api_routes())
         .route_layer(middleware::from_fn_with_state(state.clone(), require_token));
-    Router::new()
-        .merge(mount(ops::routes()))
-        .merge(v1)
+    with_layers(mount(ops::routes()).merge(v1), state)
+}
+
+/// A worker's endpoint: the ops routes alone (probes and metrics), everything else 404.
+pub fn ops_router(state: AppState) -> Router {
+    with_layers(mount(ops::routes()), state)
+}
+
+/// The JSON errors, limits, timeout, metrics and tracing every endpoint shares.
+fn with_layers(routes: Router<AppState>, state: AppState) -> Router {
+    routes
         .fallback(no_route)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(DefaultBodyLimit::max(MAX_BODY_BYTES))
