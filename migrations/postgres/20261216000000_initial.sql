@@ -55,6 +55,8 @@ CREATE TABLE episodes (
     global_step       BIGINT NOT NULL,
     wall_time_s       DOUBLE PRECISION NOT NULL,
     end_reason        TEXT NOT NULL,
+    -- The lease epoch the row was last written under.
+    lease_epoch       BIGINT,
     created_at        TEXT NOT NULL,
     updated_at        TEXT NOT NULL,
     -- A resumed run re-reports the episodes after its last checkpoint: stored once.
@@ -70,6 +72,8 @@ CREATE TABLE checkpoints (
     path              TEXT NOT NULL,
     size_bytes        BIGINT NOT NULL,
     eval_mean_return  DOUBLE PRECISION,
+    -- The lease epoch the row was last written under.
+    lease_epoch       BIGINT,
     created_at        TEXT NOT NULL,
     updated_at        TEXT NOT NULL,
     UNIQUE (job_id, kind, episode)
@@ -85,6 +89,8 @@ CREATE TABLE evaluations (
     mean_return       DOUBLE PRECISION NOT NULL,
     std_return        DOUBLE PRECISION NOT NULL,
     variance_return   DOUBLE PRECISION NOT NULL,
+    -- The lease epoch the row was last written under.
+    lease_epoch       BIGINT,
     created_at        TEXT NOT NULL,
     updated_at        TEXT NOT NULL,
     UNIQUE (job_id, episode, rules)

@@ -161,7 +161,9 @@ impl StreamState {
     /// means the history read after it is complete.
     async fn refill(&mut self) -> Option<()> {
         let row = self.state.store.job(&self.job_id).await.ok()??;
-        let history = stored_after(&self.state, &self.job_id, self.last).await.ok()?;
+        let history = stored_after(&self.state, &self.job_id, self.last)
+            .await
+            .ok()?;
         self.backlog.extend(history);
         self.backlog.push_back(JobEvent::Status {
             job_id: self.job_id.clone(),

@@ -29,8 +29,9 @@ impl Store {
         sqlx::query(
             "INSERT INTO episodes (job_id, episode, seed, steps, decisions, episodic_return, \
                clipped_return, tiles_visited, total_tiles, exploration_rate, td_loss, q_values, \
-               global_step, wall_time_s, end_reason, created_at, updated_at) \
-             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $16) \
+               global_step, wall_time_s, end_reason, created_at, updated_at, lease_epoch) \
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $16, \
+                     $17) \
              ON CONFLICT (job_id, episode) DO UPDATE SET seed = excluded.seed, \
                steps = excluded.steps, decisions = excluded.decisions, \
                episodic_return = excluded.episodic_return, \
@@ -38,7 +39,8 @@ impl Store {
                total_tiles = excluded.total_tiles, exploration_rate = excluded.exploration_rate, \
                td_loss = excluded.td_loss, q_values = excluded.q_values, \
                global_step = excluded.global_step, wall_time_s = excluded.wall_time_s, \
-               end_reason = excluded.end_reason, updated_at = excluded.updated_at",
+               end_reason = excluded.end_reason, updated_at = excluded.updated_at, \
+               lease_epoch = excluded.lease_epoch",
         )
         .bind(job_id)
         .bind(e.episode as i64)
@@ -56,6 +58,7 @@ impl Store {
         .bind(e.wall_time_s)
         .bind(&e.end_reason)
         .bind(&now)
+        .bind(lease.epoch)
         .execute(&mut *tx)
         .await?;
         sqlx::query(
@@ -101,11 +104,12 @@ impl Store {
         }
         let q = sql(format!(
             "INSERT INTO checkpoints (id, job_id, kind, episode, global_step, path, size_bytes, \
-               eval_mean_return, created_at, updated_at) \
-             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $9) \
+               eval_mean_return, created_at, updated_at, lease_epoch) \
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $9, $10) \
              ON CONFLICT (job_id, kind, episode) DO UPDATE SET global_step = excluded.global_step, \
                path = excluded.path, size_bytes = excluded.size_bytes, \
-               eval_mean_return = excluded.eval_mean_return, updated_at = excluded.updated_at \
+               eval_mean_return = excluded.eval_mean_return, updated_at = excluded.updated_at, \
+               lease_epoch = excluded.lease_epoch \
              RETURNING {CHECKPOINT_COLUMNS}"
         ));
         let row = sqlx::query_as(q)
@@ -118,6 +122,7 @@ impl Store {
             .bind(size)
             .bind(c.eval_mean_return)
             .bind(&now)
+            .bind(lease.epoch)
             .fetch_one(&mut *tx)
             .await?;
         tx.commit().await?;
@@ -137,12 +142,13 @@ impl Store {
         Self::require_lease(&mut tx, job_id, lease, &now).await?;
         sqlx::query(
             "INSERT INTO evaluations (job_id, episode, rules, count, max_return, min_return, \
-               mean_return, std_return, variance_return, created_at, updated_at) \
-             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $10) \
+               mean_return, std_return, variance_return, created_at, updated_at, lease_epoch) \
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $10, $11) \
              ON CONFLICT (job_id, episode, rules) DO UPDATE SET count = excluded.count, \
                max_return = excluded.max_return, min_return = excluded.min_return, \
                mean_return = excluded.mean_return, std_return = excluded.std_return, \
-               variance_return = excluded.variance_return, updated_at = excluded.updated_at",
+               variance_return = excluded.variance_return, updated_at = excluded.updated_at, \
+               lease_epoch = excluded.lease_epoch",
         )
         .bind(job_id)
         .bind(e.episode as i64)
@@ -154,6 +160,7 @@ impl Store {
         .bind(s.std)
         .bind(s.variance)
         .bind(&now)
+        .bind(lease.epoch)
         .execute(&mut *tx)
         .await?;
         tx.commit().await?;

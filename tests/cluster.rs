@@ -1,0 +1,333 @@
+//! The fleet, for real: an API-only `kerb serve --workers 0` and three `kerb worker`
+//! processes on one PostgreSQL database and one data directory, six training jobs, one worker
+//! killed with SIGKILL mid-job and another frozen with SIGSTOP past its lease, then woken
+//! with SIGCONT. Every job must succeed with every episode stored once; the jobs run twice
+//! each (same seed and settings) must agree row for row, interrupted or not; the store's claim
+//! history must show no job held by two workers at once; and no row may have been written
+//! under a lease after that lease ended (each row records the epoch it was written under).
+//!
+//! Needs PostgreSQL (see `kerb_service::testing`): skipped, and said so, without one.
+
+use kerb_service::jobs::JobStatus;
+use kerb_service::store::{ClaimRow, Store};
+use kerb_service::testing::Scratch;
+use serde_json::{Value, json};
+use sqlx::Row;
+use std::collections::HashMap;
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+const EPISODES: u64 = 60;
+
+/// A training job of a few seconds: the seed preset on episodes of up to 150 frames.
+fn job(seed: u64) -> Value {
+    json!({
+        "kind": "train",
+        "preset": "seed",
+        "seed": seed,
+        "episodes": EPISODES,
+        "hyperparameters": {
+            "max_episode_steps": 150, "batch_size": 4, "buffer_size": 512, "learning_starts": 8
+        }
+    })
+}
+
+/// A `kerb` process of the fleet.
+struct Process {
+    child: Child,
+    address: String,
+}
+
+impl Process {
+    /// Starts `kerb <role> …` on a free port and waits for its listening line.
+    fn start(role: &str, database_url: &str, data_dir: &Path, extra: &[&str]) -> Process {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_kerb"))
+            .arg(role)
+            .args([
+                "--bind",
+                "127.0.0.1:0",
+                "--lease-secs",
+                "2",
+                "--tick-ms",
+                "100",
+            ])
+            .args(["--database-url", database_url])
+            .arg("--data-dir")
+            .arg(data_dir)
+            .args(extra)
+            .env_remove("KERB_TOKEN")
+            .env("RAYON_NUM_THREADS", "1")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("kerb starts");
+        let mut line = String::new();
+        BufReader::new(child.stdout.take().unwrap())
+            .read_line(&mut line)
+            .unwrap();
+        assert!(line.starts_with("kerb listening on "), "{role}: {line:?}");
+        let address = line.trim().rsplit(' ').next().unwrap().to_string();
+        Process { child, address }
+    }
+
+    fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    fn signal(&self, signal: libc::c_int) {
+        // SAFETY: kill(2) on our own child, which keeps its pid until we wait for it.
+        assert_eq!(unsafe { libc::kill(self.pid() as libc::pid_t, signal) }, 0);
+    }
+}
+
+impl Drop for Process {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// The worker process a lease owner name belongs to (`worker-<pid>-<id>`).
+fn owner_pid(owner: &str) -> u32 {
+    owner
+        .split('-')
+        .nth(1)
+        .and_then(|p| p.parse().ok())
+        .expect("worker-<pid>-<id>")
+}
+
+/// Polls until `check` gives a value, or panics with `what` after `limit`.
+async fn wait_until<T, F, Fut>(what: &str, limit: Duration, mut check: F) -> T
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = Option<T>>,
+{
+    let start = Instant::now();
+    loop {
+        if let Some(value) = check().await {
+            return value;
+        }
+        assert!(start.elapsed() < limit, "timed out waiting for {what}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+/// Collects one job's SSE stream until its final status: (event name, id) pairs.
+async fn collect_events(client: reqwest::Client, url: String) -> Vec<(String, String)> {
+    let mut response = client.get(url).send().await.expect("the stream opens");
+    let mut seen = Vec::new();
+    let mut buffer = String::new();
+    let (mut event, mut id) = (String::new(), String::new());
+    while let Some(chunk) = response.chunk().await.expect("the stream reads") {
+        buffer.push_str(&String::from_utf8_lossy(&chunk));
+        while let Some(end) = buffer.find('\n') {
+            let line: String = buffer.drain(..=end).collect();
+            let line = line.trim_end();
+            if let Some(name) = line.strip_prefix("event:") {
+                event = name.trim().to_string();
+            } else if let Some(value) = line.strip_prefix("id:") {
+                id = value.trim().to_string();
+            } else if line.is_empty() && !event.is_empty() {
+                seen.push((std::mem::take(&mut event), std::mem::take(&mut id)));
+            }
+        }
+    }
+    seen
+}
+
+/// The (episode, epoch, written at) of each stored episode of a job.
+async fn episode_writes(pool: &sqlx::AnyPool, job: &str) -> Vec<(i64, i64, String)> {
+    sqlx::query(
+        "SELECT episode, lease_epoch, updated_at FROM episodes WHERE job_id = $1 \
+         UNION ALL SELECT episode, lease_epoch, updated_at FROM checkpoints WHERE job_id = $1 \
+         UNION ALL SELECT episode, lease_epoch, updated_at FROM evaluations WHERE job_id = $1",
+    )
+    .bind(job)
+    .fetch_all(pool)
+    .await
+    .unwrap()
+    .into_iter()
+    .map(|r| (r.get(0), r.get(1), r.get(2)))
+    .collect()
+}
+
+/// Claims never overlap: each ended, and the next began at or after the end of the last.
+fn assert_held_by_one_at_a_time(job: &str, claims: &[ClaimRow]) {
+    for pair in claims.windows(2) {
+        let ended = pair[0].ended_at.as_deref().expect("an earlier claim ended");
+        assert!(
+            ended <= pair[1].claimed_at.as_str(),
+            "job {job}: claim {:?} overlaps {:?}",
+            pair[0],
+            pair[1]
+        );
+    }
+    assert!(
+        claims.iter().all(|c| c.ended_at.is_some()),
+        "{job}: {claims:?}"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_fleet_survives_a_killed_and_a_frozen_worker() {
+    let Some((_database, url)) =
+        Scratch::postgres("a_fleet_survives_a_killed_and_a_frozen_worker").await
+    else {
+        return;
+    };
+    let data = tempfile::tempdir().unwrap();
+    let api = Process::start("serve", &url, data.path(), &["--workers", "0"]);
+    let workers: Vec<Process> = (0..3)
+        .map(|_| Process::start("worker", &url, data.path(), &[]))
+        .collect();
+    let store = Store::connect(&url).await.unwrap();
+    let client = reqwest::Client::new();
+    let health = client
+        .get(format!("{}/readyz", workers[0].address))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(health.status(), 200);
+    let absent = client
+        .get(format!("{}/v1/jobs", workers[0].address))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(absent.status(), 404, "a worker serves no API");
+
+    let mut ids = Vec::new();
+    for seed in [0, 1, 2, 0, 1, 2] {
+        let response = client
+            .post(format!("{}/v1/jobs", api.address))
+            .json(&job(seed))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(response.status(), 201);
+        ids.push(
+            response.json::<Value>().await.unwrap()["id"]
+                .as_str()
+                .unwrap()
+                .to_string(),
+        );
+    }
+    let stream = tokio::spawn(collect_events(
+        client.clone(),
+        format!("{}/v1/jobs/{}/events", api.address, ids[0]),
+    ));
+
+    // Once each worker is a few episodes into a job: kill one, freeze another.
+    let running = wait_until(
+        "three jobs a few episodes in",
+        Duration::from_secs(60),
+        || async {
+            let mut held = HashMap::new();
+            for id in &ids {
+                let row = store.job(id).await.unwrap()?;
+                if let (Some(owner), true) = (row.lease_owner.clone(), row.episodes_done >= 3) {
+                    held.insert(owner_pid(&owner), (id.clone(), row.lease_epoch));
+                }
+            }
+            (held.len() == 3).then_some(held)
+        },
+    )
+    .await;
+    let (killed, frozen) = (&workers[0], &workers[1]);
+    let (killed_job, _) = running[&killed.pid()].clone();
+    let (frozen_job, frozen_epoch) = running[&frozen.pid()].clone();
+    killed.signal(libc::SIGKILL);
+    frozen.signal(libc::SIGSTOP);
+    // The frozen worker's lease expires and another worker takes its job over.
+    wait_until(
+        "the frozen worker's job to be taken over",
+        Duration::from_secs(120),
+        || async {
+            let row = store.job(&frozen_job).await.unwrap()?;
+            (row.lease_epoch > frozen_epoch && row.lease_owner.is_some()).then_some(())
+        },
+    )
+    .await;
+    frozen.signal(libc::SIGCONT);
+
+    wait_until("every job to succeed", Duration::from_secs(300), || async {
+        let mut done = 0;
+        for id in &ids {
+            let row = store.job(id).await.unwrap()?;
+            assert_ne!(row.status, JobStatus::Failed, "{row:?}");
+            done += usize::from(row.status == JobStatus::Succeeded);
+        }
+        (done == ids.len()).then_some(())
+    })
+    .await;
+
+    let pool = sqlx::AnyPool::connect(&url).await.unwrap();
+    let mut by_seed: HashMap<u64, Vec<Vec<String>>> = HashMap::new();
+    for (index, id) in ids.iter().enumerate() {
+        let episodes = store.episodes(id).await.unwrap();
+        let numbers: Vec<u64> = episodes.iter().map(|e| e.episode).collect();
+        assert_eq!(
+            numbers,
+            (0..EPISODES).collect::<Vec<_>>(),
+            "job {id}: each episode once"
+        );
+        // Every column but the wall time, which no two runs share.
+        let rows = episodes
+            .iter()
+            .map(|e| {
+                format!(
+                    "{:?}",
+                    kerb_agent::run::EpisodeRecord {
+                        wall_time_s: 0.0,
+                        ..e.clone()
+                    }
+                )
+            })
+            .collect();
+        by_seed.entry([0, 1, 2][index % 3]).or_default().push(rows);
+
+        let claims = store.claims(id).await.unwrap();
+        assert_held_by_one_at_a_time(id, &claims);
+        let window: HashMap<i64, (String, String)> = claims
+            .iter()
+            .map(|c| (c.epoch, (c.claimed_at.clone(), c.ended_at.clone().unwrap())))
+            .collect();
+        for (episode, epoch, written) in episode_writes(&pool, id).await {
+            let (from, until) = &window[&epoch];
+            assert!(
+                from <= &written && &written <= until,
+                "job {id}: row of episode {episode} written at {written} under epoch {epoch}, \
+                 held {from}..{until}"
+            );
+        }
+    }
+    for (seed, runs) in &by_seed {
+        assert_eq!(runs[0], runs[1], "seed {seed}: the two runs differ");
+    }
+    for (job, pid) in [(&killed_job, killed.pid()), (&frozen_job, frozen.pid())] {
+        let claims = store.claims(job).await.unwrap();
+        let lost = claims.iter().find(|c| owner_pid(&c.owner) == pid).unwrap();
+        assert_eq!(lost.outcome.as_deref(), Some("expired"), "{claims:?}");
+        assert!(claims.len() >= 2, "{claims:?}");
+    }
+    // The woken worker is alive and well, and kept working.
+    let health = client
+        .get(format!("{}/healthz", frozen.address))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(health.status(), 200);
+
+    // The API ran nothing itself, yet its stream carried every episode of a job, once each.
+    let events = stream.await.unwrap();
+    let episode_ids: Vec<&str> = events
+        .iter()
+        .filter(|(name, _)| name == "episode")
+        .map(|(_, id)| id.as_str())
+        .collect();
+    let expected: Vec<String> = (1..=EPISODES).map(|n| format!("{n}.0")).collect();
+    assert_eq!(episode_ids, expected);
+    assert_eq!(events.last().map(|(name, _)| name.as_str()), Some("status"));
+    drop(api);
+}
