@@ -41,6 +41,7 @@ paths:
         "200": { description: The same submission_id and body were seen before; the earlier job., content: { application/json: { schema: { $ref: "#/components/schemas/Job" } } } }
         "400": { $ref: "#/components/responses/Error" }
         "401": { $ref: "#/components/responses/Error" }
+        "503": { $ref: "#/components/responses/Error" }
         "404": { $ref: "#/components/responses/Error" }
         "409": { $ref: "#/components/responses/Error" }
         "413": { $ref: "#/components/responses/Error" }
@@ -66,6 +67,7 @@ paths:
                   next_cursor: { type: [string, "null"] }
         "400": { $ref: "#/components/responses/Error" }
         "401": { $ref: "#/components/responses/Error" }
+        "503": { $ref: "#/components/responses/Error" }
         "404": { $ref: "#/components/responses/Error" }
   /v1/jobs.csv:
     get:
@@ -73,6 +75,7 @@ paths:
       responses:
         "200": { description: CSV., content: { text/csv: { schema: { type: string } } } }
         "401": { $ref: "#/components/responses/Error" }
+        "503": { $ref: "#/components/responses/Error" }
   /v1/jobs/{id}:
     parameters: [{ $ref: "#/components/parameters/JobId" }]
     get:
@@ -81,6 +84,7 @@ paths:
         "200": { description: The job., content: { application/json: { schema: { $ref: "#/components/schemas/Job" } } } }
         "404": { $ref: "#/components/responses/Error" }
         "401": { $ref: "#/components/responses/Error" }
+        "503": { $ref: "#/components/responses/Error" }
     delete:
       summary: Delete a finished job and its files.
       responses:
@@ -88,6 +92,7 @@ paths:
         "404": { $ref: "#/components/responses/Error" }
         "409": { $ref: "#/components/responses/Error" }
         "401": { $ref: "#/components/responses/Error" }
+        "503": { $ref: "#/components/responses/Error" }
   /v1/jobs/{id}/cancel:
     parameters: [{ $ref: "#/components/parameters/JobId" }]
     post:
@@ -97,6 +102,7 @@ paths:
         "404": { $ref: "#/components/responses/Error" }
         "409": { $ref: "#/components/responses/Error" }
         "401": { $ref: "#/components/responses/Error" }
+        "503": { $ref: "#/components/responses/Error" }
   /v1/jobs/{id}/resume:
     parameters: [{ $ref: "#/components/parameters/JobId" }]
     post:
@@ -106,6 +112,7 @@ paths:
         "404": { $ref: "#/components/responses/Error" }
         "409": { $ref: "#/components/responses/Error" }
         "401": { $ref: "#/components/responses/Error" }
+        "503": { $ref: "#/components/responses/Error" }
   /v1/jobs/{id}/episodes:
     parameters: [{ $ref: "#/components/parameters/JobId" }, { $ref: "#/components/parameters/Format" }]
     get:
@@ -122,6 +129,7 @@ paths:
         "404": { $ref: "#/components/responses/Error" }
         "400": { $ref: "#/components/responses/Error" }
         "401": { $ref: "#/components/responses/Error" }
+        "503": { $ref: "#/components/responses/Error" }
   /v1/jobs/{id}/summary:
     parameters: [{ $ref: "#/components/parameters/JobId" }, { $ref: "#/components/parameters/Format" }]
     get:
@@ -136,6 +144,7 @@ paths:
         "409": { $ref: "#/components/responses/Error" }
         "400": { $ref: "#/components/responses/Error" }
         "401": { $ref: "#/components/responses/Error" }
+        "503": { $ref: "#/components/responses/Error" }
   /v1/jobs/{id}/events:
     parameters: [{ $ref: "#/components/parameters/JobId" }]
     get:
@@ -168,6 +177,7 @@ paths:
         "400": { $ref: "#/components/responses/Error" }
         "404": { $ref: "#/components/responses/Error" }
         "401": { $ref: "#/components/responses/Error" }
+        "503": { $ref: "#/components/responses/Error" }
   /v1/jobs/{id}/checkpoints:
     parameters: [{ $ref: "#/components/parameters/JobId" }]
     get:
@@ -182,6 +192,7 @@ paths:
                 properties: { checkpoints: { type: array, items: { $ref: "#/components/schemas/Checkpoint" } } }
         "404": { $ref: "#/components/responses/Error" }
         "401": { $ref: "#/components/responses/Error" }
+        "503": { $ref: "#/components/responses/Error" }
   /v1/jobs/{id}/curve.png:
     parameters: [{ $ref: "#/components/parameters/JobId" }]
     get:
@@ -190,6 +201,7 @@ paths:
         "200": { description: PNG image., content: { image/png: { schema: { type: string, contentEncoding: binary } } } }
         "404": { $ref: "#/components/responses/Error" }
         "401": { $ref: "#/components/responses/Error" }
+        "503": { $ref: "#/components/responses/Error" }
   /v1/jobs/{id}/curve.svg:
     parameters: [{ $ref: "#/components/parameters/JobId" }]
     get:
@@ -198,6 +210,7 @@ paths:
         "200": { description: SVG image., content: { image/svg+xml: { schema: { type: string } } } }
         "404": { $ref: "#/components/responses/Error" }
         "401": { $ref: "#/components/responses/Error" }
+        "503": { $ref: "#/components/responses/Error" }
   /v1/jobs/{id}/replay.gif:
     parameters: [{ $ref: "#/components/parameters/JobId" }]
     get:
@@ -207,6 +220,7 @@ paths:
         "404": { $ref: "#/components/responses/Error" }
         "409": { description: "The job has no replay (only finished eval jobs submitted with `record: true` have one).", content: { application/json: { schema: { $ref: "#/components/schemas/Error" } } } }
         "401": { $ref: "#/components/responses/Error" }
+        "503": { $ref: "#/components/responses/Error" }
   /v1/checkpoints/{id}:
     parameters: [{ name: id, in: path, required: true, schema: { type: string } }]
     get:
@@ -215,6 +229,7 @@ paths:
         "200": { description: The file., content: { application/octet-stream: { schema: { type: string, contentEncoding: binary } } } }
         "404": { $ref: "#/components/responses/Error" }
         "401": { $ref: "#/components/responses/Error" }
+        "503": { $ref: "#/components/responses/Error" }
 components:
   securitySchemes:
     bearer: { type: http, scheme: bearer }

@@ -6,11 +6,16 @@
 //! history must show no job held by two workers at once; and no row may have been written
 //! under a lease after that lease ended (each row records the epoch it was written under).
 //!
+//! Then a database outage: the PostgreSQL server goes away for 20 s under a running job (a
+//! server of the test's own, never the machine's); the API answers 503 `not_ready`
+//! meanwhile, the worker waits with its run's state in hand, and the job finishes with
+//! every episode once.
+//!
 //! Needs PostgreSQL (see `kerb_service::testing`): skipped, and said so, without one.
 
 use kerb_service::jobs::JobStatus;
 use kerb_service::store::{ClaimRow, Store};
-use kerb_service::testing::Scratch;
+use kerb_service::testing::{Scratch, ThrowawayPostgres};
 use serde_json::{Value, json};
 use sqlx::Row;
 use std::collections::HashMap;
@@ -41,18 +46,24 @@ struct Process {
 }
 
 impl Process {
-    /// Starts `kerb <role> …` on a free port and waits for its listening line.
+    /// Starts `kerb <role> …` on a free port, with a 2 s lease, and waits for its listening
+    /// line.
     fn start(role: &str, database_url: &str, data_dir: &Path, extra: &[&str]) -> Process {
+        Self::start_with_lease(role, database_url, data_dir, 2, extra)
+    }
+
+    /// As [`Process::start`], with a lease of `lease_secs`.
+    fn start_with_lease(
+        role: &str,
+        database_url: &str,
+        data_dir: &Path,
+        lease_secs: u64,
+        extra: &[&str],
+    ) -> Process {
         let mut child = Command::new(env!("CARGO_BIN_EXE_kerb"))
             .arg(role)
-            .args([
-                "--bind",
-                "127.0.0.1:0",
-                "--lease-secs",
-                "2",
-                "--tick-ms",
-                "100",
-            ])
+            .args(["--bind", "127.0.0.1:0", "--tick-ms", "100"])
+            .args(["--lease-secs", &lease_secs.to_string()])
             .args(["--database-url", database_url])
             .arg("--data-dir")
             .arg(data_dir)
@@ -330,4 +341,74 @@ async fn a_fleet_survives_a_killed_and_a_frozen_worker() {
     assert_eq!(episode_ids, expected);
     assert_eq!(events.last().map(|(name, _)| name.as_str()), Some("status"));
     drop(api);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_database_outage_of_20_s_loses_nothing() {
+    let Some(database) = ThrowawayPostgres::start("a_database_outage_of_20_s_loses_nothing") else {
+        return;
+    };
+    let data = tempfile::tempdir().unwrap();
+    // A lease longer than the outage: the worker keeps its job through it.
+    let server = Process::start_with_lease("serve", &database.url, data.path(), 30, &[]);
+    let client = reqwest::Client::new();
+    let get = |path: String| {
+        let client = client.clone();
+        let url = format!("{}{path}", server.address);
+        async move { client.get(url).send().await.unwrap() }
+    };
+    let submitted = client
+        .post(format!("{}/v1/jobs", server.address))
+        .json(&job(3))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(submitted.status(), 201);
+    let id = submitted.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    wait_until("a few episodes", Duration::from_secs(60), || async {
+        let job: Value = get(format!("/v1/jobs/{id}")).await.json().await.unwrap();
+        (job["progress"]["episodes_done"].as_i64().unwrap_or(0) >= 5).then_some(())
+    })
+    .await;
+
+    database.stop().unwrap();
+    let down = Instant::now();
+    for path in ["/readyz".to_string(), format!("/v1/jobs/{id}")] {
+        let response = get(path.clone()).await;
+        assert_eq!(response.status(), 503, "{path}");
+        let body: Value = response.json().await.unwrap();
+        assert_eq!(body["error"]["code"], "not_ready", "{path}: {body}");
+    }
+    tokio::time::sleep(Duration::from_secs(20).saturating_sub(down.elapsed())).await;
+    database.start_again().unwrap();
+
+    let job: Value = wait_until("the job to finish", Duration::from_secs(180), || async {
+        let response = get(format!("/v1/jobs/{id}")).await;
+        if response.status() != 200 {
+            return None;
+        }
+        let job: Value = response.json().await.unwrap();
+        let status = job["status"].as_str().unwrap_or("").to_string();
+        assert_ne!(status, "failed", "{job}");
+        (status == "succeeded").then_some(job)
+    })
+    .await;
+    assert_eq!(job["progress"]["episodes_done"], EPISODES, "{job}");
+    assert_eq!(
+        job["attempts"], 1,
+        "the worker kept its job through the outage: {job}"
+    );
+    let store = Store::connect(&database.url).await.unwrap();
+    let numbers: Vec<u64> = store
+        .episodes(&id)
+        .await
+        .unwrap()
+        .iter()
+        .map(|e| e.episode)
+        .collect();
+    assert_eq!(numbers, (0..EPISODES).collect::<Vec<_>>());
+    assert_eq!(get("/readyz".into()).await.status(), 200);
 }

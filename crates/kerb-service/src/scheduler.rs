@@ -450,7 +450,7 @@ impl Scheduler {
         while let Some(msg) = rx.recv().await {
             match msg {
                 WorkerMsg::Event(event, ack) => {
-                    let stored = self.store_event(&id, &lease, event).await.map_err(|e| {
+                    let stored = self.store_patiently(&id, &lease, event).await.map_err(|e| {
                         if let StoreError::LeaseLost { .. } = e {
                             tracing::warn!(job = %id, "the store refused a write: lease lost");
                             self.stop_local(&id, StopReason::LostLease);
@@ -489,16 +489,15 @@ impl Scheduler {
                 summary: *summary,
             };
             let stored = self
-                .store_event(&id, &lease, RunEvent::Evaluation(record))
+                .store_patiently(&id, &lease, RunEvent::Evaluation(record))
                 .await;
             self.log_errors("storing an evaluation summary", stored);
         }
         if let Some((status, error)) = status {
-            match self
-                .store
-                .release(&id, &lease, status, error.as_deref())
-                .await
-            {
+            let released = self.patiently(&id, || {
+                self.store.release(&id, &lease, status, error.as_deref())
+            });
+            match released.await {
                 Ok(true) => self.publish_status(&id, status),
                 Ok(false) => tracing::warn!(job = %id, "lease lost before the job settled"),
                 Err(e) => tracing::error!(job = %id, error = %e, "settling a job failed"),
@@ -514,6 +513,48 @@ impl Scheduler {
         {
             job.stop(reason);
         }
+    }
+
+    /// Stores a run event, waiting out a database that is out of reach (see
+    /// [`Scheduler::patiently`]). The run waits meanwhile, holding its state, so nothing is
+    /// lost; if the outage outlasts the lease, the store refuses the late write and the job
+    /// resumes elsewhere from its last episode boundary.
+    async fn store_patiently(
+        &self,
+        id: &str,
+        lease: &Lease,
+        event: RunEvent,
+    ) -> Result<(), StoreError> {
+        self.patiently(id, || self.store_event(id, lease, event.clone()))
+            .await
+    }
+
+    /// Runs a store operation for job `id`, retrying it with backoff (0.1 s doubling to
+    /// 5 s) while it fails because the database is out of reach and the job's run is not
+    /// being stopped.
+    async fn patiently<T, F, Fut>(&self, id: &str, mut operation: F) -> Result<T, StoreError>
+    where
+        F: FnMut() -> Fut,
+        Fut: std::future::Future<Output = Result<T, StoreError>>,
+    {
+        let mut backoff = Duration::from_millis(100);
+        loop {
+            match operation().await {
+                Err(e) if e.is_transient() && !self.is_stopping(id) => {
+                    tracing::warn!(job = %id, error = %e, retry_in = ?backoff, "database out of reach");
+                    tokio::time::sleep(backoff).await;
+                    backoff = (backoff * 2).min(Duration::from_secs(5));
+                }
+                result => return result,
+            }
+        }
+    }
+
+    fn is_stopping(&self, id: &str) -> bool {
+        self.running
+            .lock()
+            .map(|r| r.get(id).is_none_or(|j| j.reason().is_some()))
+            .unwrap_or(true)
     }
 
     async fn store_event(

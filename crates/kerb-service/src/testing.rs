@@ -9,6 +9,7 @@
 use crate::store::{Store, redacted};
 use sqlx::Connection;
 use std::io::Write;
+use std::process::Command;
 use std::time::Duration;
 
 /// The server tried when `KERB_TEST_POSTGRES_URL` is not set.
@@ -145,4 +146,139 @@ pub async fn stores(test: &str) -> Vec<(Scratch, Store)> {
         opened.push((scratch, store));
     }
     opened
+}
+
+/// A PostgreSQL server of a test's own (`initdb` and `pg_ctl` from the installed server, on a
+/// free port, trust auth, its files in a temporary directory), which the test may stop and
+/// start again: a database outage without touching the machine's server. Stopped on drop.
+pub struct ThrowawayPostgres {
+    bin: std::path::PathBuf,
+    dir: tempfile::TempDir,
+    port: u16,
+    /// URL of its `postgres` database.
+    pub url: String,
+}
+
+impl ThrowawayPostgres {
+    /// Initialises and starts one; `None` (said on stderr) when the server's programs are
+    /// not installed, or they cannot run here. Panics instead when services are required.
+    pub fn start(test: &str) -> Option<ThrowawayPostgres> {
+        match Self::try_start() {
+            Ok(server) => Some(server),
+            Err(why) if services_required() => {
+                panic!("{test}: {why}, and KERB_REQUIRE_SERVICES is set")
+            }
+            Err(why) => {
+                report_skip(test, &why);
+                None
+            }
+        }
+    }
+
+    fn try_start() -> Result<ThrowawayPostgres, String> {
+        let bin = std::fs::read_dir("/usr/lib/postgresql")
+            .map_err(|_| "PostgreSQL's programs are not installed (/usr/lib/postgresql)")?
+            .filter_map(|e| e.ok().map(|e| e.path().join("bin")))
+            .filter(|bin| bin.join("initdb").exists())
+            .max()
+            .ok_or("no initdb under /usr/lib/postgresql")?;
+        let dir = tempfile::tempdir().map_err(|e| e.to_string())?;
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .and_then(|l| l.local_addr())
+            .map_err(|e| e.to_string())?
+            .port();
+        let server = ThrowawayPostgres {
+            url: format!("postgres://postgres@127.0.0.1:{port}/postgres"),
+            bin,
+            dir,
+            port,
+        };
+        // PostgreSQL refuses to run as root: then it runs as the `postgres` user.
+        if is_root() {
+            let owned = Command::new("chown")
+                .args(["-R", "postgres"])
+                .arg(server.dir.path())
+                .status()
+                .map_err(|e| e.to_string())?;
+            if !owned.success() {
+                return Err("cannot hand the data directory to the postgres user".into());
+            }
+        }
+        let data = server.data_dir();
+        server.run(
+            "initdb",
+            &["-D", &data, "-A", "trust", "-U", "postgres", "--no-sync"],
+        )?;
+        server.start_again()?;
+        Ok(server)
+    }
+
+    fn data_dir(&self) -> String {
+        self.dir.path().join("data").display().to_string()
+    }
+
+    fn run(&self, program: &str, args: &[&str]) -> Result<(), String> {
+        let path = self.bin.join(program);
+        let mut command = if is_root() {
+            let mut c = Command::new("runuser");
+            c.args(["-u", "postgres", "--"]).arg(&path);
+            c
+        } else {
+            Command::new(&path)
+        };
+        let output = command
+            .args(args)
+            .output()
+            .map_err(|e| format!("{program}: {e}"))?;
+        if output.status.success() {
+            Ok(())
+        } else {
+            Err(format!(
+                "{program} failed: {}",
+                String::from_utf8_lossy(&output.stderr).trim()
+            ))
+        }
+    }
+
+    /// Starts the server (again), waiting until it accepts connections.
+    pub fn start_again(&self) -> Result<(), String> {
+        let options = format!(
+            "-p {} -k {} -c listen_addresses=127.0.0.1 -c fsync=off",
+            self.port,
+            self.dir.path().display()
+        );
+        let log = self.dir.path().join("server.log").display().to_string();
+        self.run(
+            "pg_ctl",
+            &[
+                "-D",
+                &self.data_dir(),
+                "-o",
+                &options,
+                "-l",
+                &log,
+                "-w",
+                "start",
+            ],
+        )
+    }
+
+    /// Stops the server at once (connections are cut), as a crash or a restart would.
+    pub fn stop(&self) -> Result<(), String> {
+        self.run(
+            "pg_ctl",
+            &["-D", &self.data_dir(), "-m", "immediate", "-w", "stop"],
+        )
+    }
+}
+
+impl Drop for ThrowawayPostgres {
+    fn drop(&mut self) {
+        let _ = self.stop();
+    }
+}
+
+fn is_root() -> bool {
+    // SAFETY: geteuid(2) cannot fail and touches no memory.
+    unsafe { libc::geteuid() == 0 }
 }

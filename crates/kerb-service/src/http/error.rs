@@ -123,8 +123,18 @@ impl IntoResponse for ApiError {
 }
 
 impl From<StoreError> for ApiError {
+    /// A database out of reach is the service not being ready (503, as `/readyz` says
+    /// too), which a client may retry; anything else is an internal error.
     fn from(e: StoreError) -> Self {
-        ApiError::internal(e)
+        if e.is_transient() {
+            ApiError::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "not_ready",
+                format!("the database is unreachable: {e}"),
+            )
+        } else {
+            ApiError::internal(e)
+        }
     }
 }
 

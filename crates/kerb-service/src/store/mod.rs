@@ -55,6 +55,29 @@ pub enum StoreError {
     Corrupt(String),
 }
 
+impl StoreError {
+    /// Whether the failure is the database being out of reach (down, restarting, the
+    /// network gone), which retrying later can cure, rather than a statement it refused.
+    pub fn is_transient(&self) -> bool {
+        let StoreError::Database(e) = self else {
+            return false;
+        };
+        match e {
+            sqlx::Error::Io(_)
+            | sqlx::Error::Tls(_)
+            | sqlx::Error::Protocol(_)
+            | sqlx::Error::PoolTimedOut
+            | sqlx::Error::WorkerCrashed => true,
+            // PostgreSQL's connection exceptions (class 08) and shutdown or start-up
+            // refusals (57P01 to 57P03).
+            sqlx::Error::Database(db) => db.code().is_some_and(|code| {
+                code.starts_with("08") || matches!(code.as_ref(), "57P01" | "57P02" | "57P03")
+            }),
+            _ => false,
+        }
+    }
+}
+
 /// The current time in the stored timestamp format.
 pub fn now() -> String {
     timestamp(Utc::now())
@@ -71,7 +94,7 @@ fn later(by: Duration) -> String {
 
 /// How long opening a connection may take before the store reports the database
 /// unreachable, rather than hanging a start or a request.
-const CONNECT_TIMEOUT: Duration = Duration::from_secs(10);
+const CONNECT_TIMEOUT: Duration = Duration::from_secs(5);
 
 /// Handle to the database; cheap to clone.
 #[derive(Clone, Debug)]
