@@ -2,6 +2,7 @@
 //! gracefully (stop accepting, end SSE streams, stop running jobs and send them back to the
 //! queue, to resume from their last episode boundary).
 
+use super::artifacts::Artifacts;
 use super::config::{ServiceConfig, WorkerConfig};
 use super::http::{AppState, ops_router, router};
 use super::metrics::ServiceMetrics;
@@ -69,6 +70,13 @@ impl Application {
         let store = Store::connect(&url)
             .await
             .with_context(|| format!("Failed to open the database {}", redacted(&url)))?;
+        let artifacts_url = runner_config.artifacts_url();
+        let artifacts = Artifacts::open(&artifacts_url)
+            .with_context(|| format!("Failed to open the artifact store {artifacts_url}"))?;
+        artifacts
+            .check()
+            .await
+            .with_context(|| format!("The artifact store {artifacts_url} does not answer"))?;
         let scheduler = Scheduler::new(
             store.clone(),
             runner,
@@ -77,6 +85,7 @@ impl Application {
                 lease: runner_config.lease(),
                 tick: runner_config.tick(),
                 data_dir: data_dir.clone(),
+                artifacts: artifacts.clone(),
             },
         );
         let listener = TcpListener::bind(&config.bind)
@@ -89,6 +98,7 @@ impl Application {
             store,
             scheduler,
             data_dir: Arc::new(config.runner.data_dir.clone()),
+            artifacts,
             token: config
                 .token
                 .as_deref()

@@ -19,6 +19,14 @@ pub struct RunnerConfig {
     #[arg(long, env = "KERB_DATABASE_URL", hide_env_values = true)]
     pub database_url: Option<String>,
 
+    /// Where jobs' files (checkpoints, replay logs, GIFs) are kept: a directory (default
+    /// `<data-dir>/artifacts`) or `s3://<bucket>[/<prefix>]`, whose endpoint and credentials
+    /// come from the usual AWS variables (`AWS_ACCESS_KEY_ID`, `AWS_SECRET_ACCESS_KEY`,
+    /// `AWS_REGION`, `AWS_ENDPOINT_URL` for an S3-compatible server, `AWS_ALLOW_HTTP=true`
+    /// for a plain-HTTP one). Every process of one deployment must name the same store.
+    #[arg(long, env = "KERB_ARTIFACTS")]
+    pub artifacts: Option<String>,
+
     /// Jobs this process runs at once; 0 runs none (an API-only `kerb serve`). A training job
     /// keeps one core busy (acting and learning take turns on its thread, and `kerb` holds
     /// candle to one thread unless `RAYON_NUM_THREADS` says otherwise); each job also holds
@@ -92,6 +100,14 @@ impl RunnerConfig {
         }
     }
 
+    /// The artifact store's URL, defaulting to a directory in the data directory.
+    pub fn artifacts_url(&self) -> String {
+        match &self.artifacts {
+            Some(url) => url.clone(),
+            None => self.data_dir.join("artifacts").display().to_string(),
+        }
+    }
+
     /// How long a lease lasts.
     pub fn lease(&self) -> Duration {
         Duration::from_secs(self.lease_secs.max(1))
@@ -130,6 +146,7 @@ impl ServiceConfig {
         config.bind = "127.0.0.1:0".into();
         config.runner.data_dir = data_dir.into();
         config.runner.database_url = None;
+        config.runner.artifacts = None;
         config
     }
 }

@@ -15,12 +15,14 @@
 //! only through [`kerb_agent::run`].
 
 pub mod app;
+pub mod artifacts;
 pub mod config;
 pub mod events;
 pub mod http;
 pub mod jobs;
 pub mod metrics;
 pub mod plot;
+pub mod run_files;
 pub mod scheduler;
 pub mod serve;
 pub mod store;

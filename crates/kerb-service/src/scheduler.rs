@@ -10,8 +10,11 @@
 //! the `jobs` row, so a job whose worker died is found by its expired lease and resumed from
 //! its latest checkpoint.
 
+use super::artifacts::{ArtifactError, Artifacts};
 use super::events::{CheckpointNotice, JobEvent};
-use super::jobs::{EvalJobSettings, JobSettings, JobStatus};
+use super::jobs::CheckpointSlot;
+use super::jobs::{CheckpointWhich, EvalJobSettings, JobSettings, JobStatus};
+use super::run_files::RunFiles;
 use super::store::{JobRow, Lease, Store, StoreError};
 use kerb_agent::run::events::EvaluationRecord;
 use kerb_agent::run::{
@@ -79,8 +82,37 @@ pub struct SchedulerConfig {
     pub lease: Duration,
     /// Tick period.
     pub tick: Duration,
-    /// Root of the per-job directories.
+    /// Root of the per-job working directories.
     pub data_dir: PathBuf,
+    /// Where every job's files are kept for good.
+    pub artifacts: Artifacts,
+}
+
+/// Why a run event could not be stored.
+#[derive(Debug, thiserror::Error)]
+enum EventError {
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    #[error(transparent)]
+    Artifacts(#[from] ArtifactError),
+}
+
+/// A failure that may pass if the operation is tried again later.
+trait Transient {
+    /// Whether it is the database out of reach.
+    fn is_transient(&self) -> bool;
+}
+
+impl Transient for StoreError {
+    fn is_transient(&self) -> bool {
+        StoreError::is_transient(self)
+    }
+}
+
+impl Transient for EventError {
+    fn is_transient(&self) -> bool {
+        matches!(self, EventError::Store(e) if e.is_transient())
+    }
 }
 
 /// Why a local run was asked to stop; decides the state it is left in.
@@ -386,6 +418,16 @@ impl Scheduler {
                 return true;
             }
         };
+        let files = Arc::new(RunFiles::new(
+            self.config.artifacts.clone(),
+            &self.config.data_dir,
+            &id,
+            row.lease_epoch,
+        ));
+        if let Err(message) = self.restore_files(&id, &plan, &files).await {
+            self.fail_unstarted(&id, &lease, &message).await;
+            return true;
+        }
         let eval_settings = match &plan {
             Plan::Eval(_, settings) => Some(settings.clone()),
             Plan::Train(_) => None,
@@ -415,8 +457,25 @@ impl Scheduler {
             self.fail_unstarted(&id, &lease, &message).await;
             return true;
         }
-        tokio::spawn(Arc::clone(self).write_events(id, lease, rx, eval_settings));
+        tokio::spawn(Arc::clone(self).write_events(id, lease, files, rx, eval_settings));
         true
+    }
+
+    /// Fetches what a run starts from into its working directory.
+    async fn restore_files(&self, id: &str, plan: &Plan, files: &RunFiles) -> Result<(), String> {
+        let restored = match plan {
+            Plan::Train(_) => {
+                let latest = CheckpointWhich::Slot(CheckpointSlot::Latest);
+                let row = self
+                    .store
+                    .find_checkpoint(id, &latest)
+                    .await
+                    .map_err(|e| e.to_string())?;
+                files.restore_training(row.as_ref()).await
+            }
+            Plan::Eval(..) => files.restore_evaluation(&self.config.data_dir).await,
+        };
+        restored.map_err(|e| format!("could not fetch the job's files: {e}"))
     }
 
     async fn fail_unstarted(&self, id: &str, lease: &Lease, message: &str) {
@@ -443,6 +502,7 @@ impl Scheduler {
         self: Arc<Self>,
         id: String,
         lease: Lease,
+        files: Arc<RunFiles>,
         mut rx: mpsc::UnboundedReceiver<WorkerMsg>,
         eval: Option<EvalJobSettings>,
     ) {
@@ -450,8 +510,9 @@ impl Scheduler {
         while let Some(msg) = rx.recv().await {
             match msg {
                 WorkerMsg::Event(event, ack) => {
-                    let stored = self.store_patiently(&id, &lease, event).await.map_err(|e| {
-                        if let StoreError::LeaseLost { .. } = e {
+                    let stored = self.store_patiently(&id, &lease, &files, event).await;
+                    let stored = stored.map_err(|e| {
+                        if let EventError::Store(StoreError::LeaseLost { .. }) = e {
                             tracing::warn!(job = %id, "the store refused a write: lease lost");
                             self.stop_local(&id, StopReason::LostLease);
                         } else {
@@ -489,9 +550,19 @@ impl Scheduler {
                 summary: *summary,
             };
             let stored = self
-                .store_patiently(&id, &lease, RunEvent::Evaluation(record))
+                .store_patiently(&id, &lease, &files, RunEvent::Evaluation(record))
                 .await;
-            self.log_errors("storing an evaluation summary", stored);
+            if let Err(e) = stored {
+                tracing::error!(job = %id, error = %e, "storing an evaluation summary failed");
+            }
+        }
+        if let (Some(settings), Ok(_)) = (&eval, &end)
+            && settings.record
+        {
+            let gif = replay_path(&self.config.data_dir, &id);
+            if let Err(e) = files.publish_gif(&gif).await {
+                tracing::error!(job = %id, error = %e, "uploading the replay GIF failed");
+            }
         }
         if let Some((status, error)) = status {
             let released = self.patiently(&id, || {
@@ -523,19 +594,21 @@ impl Scheduler {
         &self,
         id: &str,
         lease: &Lease,
+        files: &RunFiles,
         event: RunEvent,
-    ) -> Result<(), StoreError> {
-        self.patiently(id, || self.store_event(id, lease, event.clone()))
+    ) -> Result<(), EventError> {
+        self.patiently(id, || self.store_event(id, lease, files, event.clone()))
             .await
     }
 
     /// Runs a store operation for job `id`, retrying it with backoff (0.1 s doubling to
     /// 5 s) while it fails because the database is out of reach and the job's run is not
     /// being stopped.
-    async fn patiently<T, F, Fut>(&self, id: &str, mut operation: F) -> Result<T, StoreError>
+    async fn patiently<T, E, F, Fut>(&self, id: &str, mut operation: F) -> Result<T, E>
     where
+        E: Transient + std::fmt::Display,
         F: FnMut() -> Fut,
-        Fut: std::future::Future<Output = Result<T, StoreError>>,
+        Fut: std::future::Future<Output = Result<T, E>>,
     {
         let mut backoff = Duration::from_millis(100);
         loop {
@@ -561,8 +634,9 @@ impl Scheduler {
         &self,
         id: &str,
         lease: &Lease,
+        files: &RunFiles,
         event: RunEvent,
-    ) -> Result<(), StoreError> {
+    ) -> Result<(), EventError> {
         let live = match event {
             RunEvent::Episode(record) => {
                 self.store.upsert_episode(id, lease, &record).await?;
@@ -572,7 +646,13 @@ impl Scheduler {
                 }
             }
             RunEvent::Checkpoint(record) => {
-                let row = self.store.record_checkpoint(id, lease, &record).await?;
+                // The object first, then the row that points at it.
+                let stored = files.publish_checkpoint(&record).await?;
+                let (row, replaced) = self
+                    .store
+                    .record_checkpoint(id, lease, &record, &stored)
+                    .await?;
+                files.discard(&replaced, &stored.key).await?;
                 JobEvent::Checkpoint {
                     job_id: id.to_string(),
                     record: CheckpointNotice::new(&row.id, &record),

@@ -99,6 +99,11 @@ pub fn completed_episodes(out_dir: &Path) -> anyhow::Result<u64> {
 /// The replay log's directory inside the checkpoint directory.
 const REPLAY_LOG_DIR: &str = "replay";
 
+/// The replay log's directory of a run directory: one segment file per episode.
+pub fn replay_log_dir(out_dir: &Path) -> PathBuf {
+    checkpoint_dir(out_dir).join(REPLAY_LOG_DIR)
+}
+
 /// Where training stands: what a checkpoint restores.
 #[derive(Clone)]
 struct RunProgress {
@@ -269,7 +274,7 @@ pub fn env_options(h: &Hyperparameters) -> EnvOptions {
 /// rebuilt to its boundary when resuming.
 fn start_or_resume(request: &TrainRequest) -> anyhow::Result<(DdqnAgent, RunProgress, ReplayLog)> {
     let latest = latest_checkpoint(&request.out_dir);
-    let log_dir = checkpoint_dir(&request.out_dir).join(REPLAY_LOG_DIR);
+    let log_dir = replay_log_dir(&request.out_dir);
     if request.resume && latest.exists() {
         let (mut agent, metadata) = DdqnAgent::load(&latest)
             .with_context(|| format!("Failed to load {}", latest.display()))?;

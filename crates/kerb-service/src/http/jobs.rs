@@ -4,8 +4,9 @@ use super::AppState;
 use super::Route;
 use super::csv;
 use super::error::{ApiError, ApiJson};
+use crate::artifacts::{eval_checkpoint_key, job_prefix};
 use crate::jobs::{CheckpointRef, JobKind, JobSettings, JobStatus, NewJob};
-use crate::scheduler::{eval_checkpoint_path, job_dir};
+use crate::scheduler::job_dir;
 use crate::store::{Inserted, JobRow, RecentPace};
 use axum::Json;
 use axum::extract::rejection::QueryRejection;
@@ -219,14 +220,14 @@ async fn stage_checkpoint(
             )
             .with_field("checkpoint.which")
         })?;
-    let target = eval_checkpoint_path(&state.data_dir, eval_id);
-    let copied = async {
-        if let Some(parent) = target.parent() {
-            tokio::fs::create_dir_all(parent).await?;
-        }
-        tokio::fs::copy(&checkpoint.path, &target).await
+    let target = eval_checkpoint_key(eval_id);
+    let copied = if std::path::Path::new(&checkpoint.path).is_absolute() {
+        let local = std::path::Path::new(&checkpoint.path);
+        state.artifacts.upload(local, &target).await.map(|_| ())
+    } else {
+        state.artifacts.copy(&checkpoint.path, &target).await
     };
-    if let Err(e) = copied.await {
+    if let Err(e) = copied {
         discard_files(state, eval_id).await;
         return Err(ApiError::new(
             StatusCode::CONFLICT,
@@ -238,7 +239,12 @@ async fn stage_checkpoint(
     Ok(())
 }
 
+/// Deletes a job's artifacts and this machine's working directory of it. Other machines'
+/// working directories are theirs to clean: each is replaced whenever a job is claimed there.
 async fn discard_files(state: &AppState, id: &str) {
+    if let Err(e) = state.artifacts.delete_prefix(&job_prefix(id)).await {
+        tracing::warn!(job = %id, error = %e, "could not remove the job's artifacts");
+    }
     let dir = job_dir(&state.data_dir, id);
     match tokio::fs::remove_dir_all(&dir).await {
         Ok(()) => {}

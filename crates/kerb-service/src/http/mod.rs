@@ -8,6 +8,7 @@ pub mod jobs;
 pub mod ops;
 pub mod results;
 
+use super::artifacts::Artifacts;
 use super::metrics::ServiceMetrics;
 use super::scheduler::Scheduler;
 use super::store::Store;
@@ -39,8 +40,10 @@ pub struct AppState {
     pub store: Store,
     /// This process's scheduler.
     pub scheduler: Arc<Scheduler>,
-    /// Root of the job files.
+    /// Root of the job working directories.
     pub data_dir: Arc<PathBuf>,
+    /// Where jobs' files are kept.
+    pub artifacts: Artifacts,
     /// Bearer token required on `/v1`, if any.
     pub token: Option<Arc<str>>,
     /// Request metrics.

@@ -6,10 +6,11 @@ use super::Route;
 use super::csv;
 use super::error::ApiError;
 use super::jobs::{load_job, query_params};
+use crate::artifacts::replay_gif_key;
 use crate::plot;
-use crate::scheduler::replay_path;
 use crate::store::CheckpointRow;
 use axum::Json;
+use axum::body::Body;
 use axum::extract::rejection::QueryRejection;
 use axum::extract::{Path, Query, State};
 use axum::http::{HeaderMap, header};
@@ -174,9 +175,9 @@ async fn download(
         .checkpoint(&id)
         .await?
         .ok_or_else(|| ApiError::not_found("checkpoint", &id))?;
-    let bytes = tokio::fs::read(&row.path)
+    let body = artifact_body(&state, &row.path)
         .await
-        .map_err(|_| ApiError::not_found("checkpoint file", &id))?;
+        .ok_or_else(|| ApiError::not_found("checkpoint file", &id))?;
     let disposition = format!(
         "attachment; filename=\"{}-{}-{}.safetensors\"",
         row.job_id, row.kind, row.episode
@@ -186,9 +187,20 @@ async fn download(
             (header::CONTENT_TYPE, "application/octet-stream".to_string()),
             (header::CONTENT_DISPOSITION, disposition),
         ],
-        bytes,
+        body,
     )
         .into_response())
+}
+
+/// A stored file as a streamed response body: an artifact key, or (for rows written before
+/// artifacts) a local path. `None` when it cannot be read.
+async fn artifact_body(state: &AppState, location: &str) -> Option<Body> {
+    if std::path::Path::new(location).is_absolute() {
+        let file = tokio::fs::File::open(location).await.ok()?;
+        return Some(Body::from_stream(tokio_util::io::ReaderStream::new(file)));
+    }
+    let stream = state.artifacts.read(location).await.ok()?;
+    Some(Body::from_stream(stream))
 }
 
 /// A job's learning curve: its returns and its in-training evaluations.
@@ -249,12 +261,13 @@ async fn replay(
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
     load_job(&state, &id).await?;
-    let path = replay_path(&state.data_dir, &id);
     // The job exists; what it lacks is a replay, as a job without episodes lacks a summary.
-    let bytes = tokio::fs::read(&path).await.map_err(|_| {
-        ApiError::invalid_state(
-            "no replay: only finished eval jobs submitted with `record: true` have one",
-        )
-    })?;
-    Ok(([(header::CONTENT_TYPE, "image/gif")], bytes).into_response())
+    let body = artifact_body(&state, &replay_gif_key(&id))
+        .await
+        .ok_or_else(|| {
+            ApiError::invalid_state(
+                "no replay: only finished eval jobs submitted with `record: true` have one",
+            )
+        })?;
+    Ok(([(header::CONTENT_TYPE, "image/gif")], body).into_response())
 }

@@ -4,6 +4,7 @@
 use super::rows::EpisodeRow;
 use super::{CheckpointRow, EvaluationRow, Lease, RecentPace, Store, StoreError, Totals};
 use super::{now, sql};
+use crate::artifacts::Stored;
 use crate::jobs::{CheckpointSlot, CheckpointWhich, JobStatus};
 use kerb_agent::run::events::EvaluationRecord;
 use kerb_agent::run::{CheckpointKind, CheckpointRecord, EpisodeRecord};
@@ -79,28 +80,30 @@ impl Store {
         Ok(())
     }
 
-    /// Records a written checkpoint. The `latest` and `best` files are overwritten in place,
-    /// so their older rows go; periodic ones accumulate.
+    /// Records a checkpoint stored at `stored` (an artifact key). A job has one `latest` and
+    /// one `best` checkpoint, so their older rows go; periodic ones accumulate. Returns the
+    /// row and where the rows it replaced pointed, whose objects nothing names any more.
     pub async fn record_checkpoint(
         &self,
         job_id: &str,
         lease: &Lease,
         c: &CheckpointRecord,
-    ) -> Result<CheckpointRow, StoreError> {
+        stored: &Stored,
+    ) -> Result<(CheckpointRow, Vec<String>), StoreError> {
         let now = now();
         let kind = <&str>::from(c.kind);
-        let size = std::fs::metadata(&c.path)
-            .map(|m| m.len() as i64)
-            .unwrap_or(0);
         let id = uuid::Uuid::new_v4().to_string();
         let mut tx = self.begin_write().await?;
         Self::require_lease(&mut tx, job_id, lease, &now).await?;
+        let mut replaced = Vec::new();
         if c.kind != CheckpointKind::Periodic {
-            sqlx::query("DELETE FROM checkpoints WHERE job_id = $1 AND kind = $2")
-                .bind(job_id)
-                .bind(kind)
-                .execute(&mut *tx)
-                .await?;
+            replaced = sqlx::query_scalar(
+                "DELETE FROM checkpoints WHERE job_id = $1 AND kind = $2 RETURNING path",
+            )
+            .bind(job_id)
+            .bind(kind)
+            .fetch_all(&mut *tx)
+            .await?;
         }
         let q = sql(format!(
             "INSERT INTO checkpoints (id, job_id, kind, episode, global_step, path, size_bytes, \
@@ -118,15 +121,15 @@ impl Store {
             .bind(kind)
             .bind(c.episode as i64)
             .bind(c.global_step as i64)
-            .bind(c.path.to_string_lossy().into_owned())
-            .bind(size)
+            .bind(&stored.key)
+            .bind(stored.size as i64)
             .bind(c.eval_mean_return)
             .bind(&now)
             .bind(lease.epoch)
             .fetch_one(&mut *tx)
             .await?;
         tx.commit().await?;
-        Ok(row)
+        Ok((row, replaced))
     }
 
     /// Stores an evaluation summary once per (job, episode, rules).

@@ -142,8 +142,12 @@ async fn expired_leases_are_reclaimed_fenced_and_recorded() {
             path: "nowhere".into(),
             eval_mean_return: None,
         };
+        let stored = crate::artifacts::Stored {
+            key: "k".into(),
+            size: 5,
+        };
         assert!(matches!(
-            store.record_checkpoint("a", &dead, &record).await,
+            store.record_checkpoint("a", &dead, &record, &stored).await,
             Err(StoreError::LeaseLost { .. })
         ));
         let evaluation = kerb_agent::run::events::EvaluationRecord {
@@ -286,22 +290,32 @@ async fn cancel_resume_and_delete_respect_state() {
 async fn latest_checkpoint_rows_are_replaced() {
     for (_db, store) in stores("latest_checkpoint_rows_are_replaced").await {
         let lease = claimed(&store, "a", "w", LEASE).await;
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("latest.safetensors");
-        std::fs::write(&path, b"12345").unwrap();
+        let mut replaced = Vec::new();
         for episode in [1, 2] {
             let record = CheckpointRecord {
                 kind: CheckpointKind::Latest,
                 episode,
                 global_step: 10,
-                path: path.clone(),
+                path: "latest.safetensors".into(),
                 eval_mean_return: None,
             };
-            store.record_checkpoint("a", &lease, &record).await.unwrap();
+            let stored = crate::artifacts::Stored {
+                key: format!("latest-{episode}"),
+                size: 5,
+            };
+            replaced = store
+                .record_checkpoint("a", &lease, &record, &stored)
+                .await
+                .unwrap()
+                .1;
         }
+        assert_eq!(replaced, ["latest-1"]);
         let rows = store.checkpoints("a").await.unwrap();
         assert_eq!(rows.len(), 1);
-        assert_eq!((rows[0].episode, rows[0].size_bytes), (2, 5));
+        assert_eq!(
+            (rows[0].episode, rows[0].size_bytes, rows[0].path.as_str()),
+            (2, 5, "latest-2")
+        );
         let found = store
             .find_checkpoint("a", &CheckpointWhich::Slot(CheckpointSlot::Latest))
             .await

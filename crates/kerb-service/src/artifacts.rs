@@ -1,0 +1,424 @@
+//! Artifacts: the files a job leaves (checkpoints, replay-log segments, an evaluation's
+//! checkpoint and GIF), kept in an object store (the `object_store` crate) so that any
+//! machine of a fleet can resume or serve them: a local directory by default, or
+//! `s3://bucket/prefix` on S3 or a compatible server.
+//!
+//! A run still works in a local directory; at each episode boundary the scheduler uploads what
+//! the boundary wrote, then records the rows that point at it, so a row never names an object
+//! that is not complete. Keys carry the lease epoch of the run that wrote them
+//! (`jobs/<id>/e<epoch>/…`): a run that lost its lease and goes on writing only touches its
+//! own epoch's keys, which no row points at once its lease is gone, and a run that resumes a
+//! job reads only the epoch that wrote the job's latest checkpoint (copying what it still
+//! needs into its own epoch as it goes). Uploads and downloads stream in parts, so a file is
+//! never held in memory whole.
+
+use bytes::Bytes;
+use futures::stream::{BoxStream, StreamExt, TryStreamExt};
+use object_store::aws::AmazonS3Builder;
+use object_store::local::LocalFileSystem;
+use object_store::path::Path as Key;
+use object_store::{
+    ClientOptions, ObjectStore, ObjectStoreExt, PutPayload, RetryConfig, WriteMultipart,
+};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Duration;
+use thiserror::Error;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+
+/// Files up to this size go up in one request; larger ones in parts of this size.
+const PART_BYTES: usize = 8 * 1024 * 1024;
+/// Parts in flight at once per upload.
+const PARTS_IN_FLIGHT: usize = 2;
+
+/// An artifact failure.
+#[derive(Debug, Error)]
+pub enum ArtifactError {
+    /// The URL names no store kerb can use.
+    #[error(
+        "`{0}` is not an artifact store kerb knows: use a directory, file:///dir or s3://bucket[/prefix]"
+    )]
+    UnsupportedUrl(String),
+    /// The store refused or failed an operation.
+    #[error("artifact store {store}: {source}")]
+    Store {
+        /// Which store.
+        store: String,
+        /// Why.
+        #[source]
+        source: object_store::Error,
+    },
+    /// A local file could not be read or written.
+    #[error("{path}: {source}")]
+    Local {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// Where a job's artifacts live, and the store they live in; cheap to clone.
+#[derive(Clone, Debug)]
+pub struct Artifacts {
+    store: Arc<dyn ObjectStore>,
+    root: Key,
+    description: String,
+}
+
+/// An object's key and size.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Stored {
+    /// Key, relative to the store's root.
+    pub key: String,
+    /// Bytes.
+    pub size: u64,
+}
+
+impl Artifacts {
+    /// Opens the store a URL names: a path or `file://` URL (a local directory, created if
+    /// missing), or `s3://bucket[/prefix]`, whose endpoint, region and credentials come from
+    /// the usual AWS variables (`AWS_ACCESS_KEY_ID`, `AWS_SECRET_ACCESS_KEY`,
+    /// `AWS_SESSION_TOKEN`, `AWS_REGION`, `AWS_ENDPOINT_URL` for an S3-compatible server,
+    /// `AWS_ALLOW_HTTP=true` for a plain-HTTP one).
+    pub fn open(url: &str) -> Result<Artifacts, ArtifactError> {
+        if let Some(rest) = url.strip_prefix("s3://") {
+            let (bucket, prefix) = rest.split_once('/').unwrap_or((rest, ""));
+            if bucket.is_empty() {
+                return Err(ArtifactError::UnsupportedUrl(url.to_string()));
+            }
+            let store = AmazonS3Builder::from_env()
+                .with_bucket_name(bucket)
+                .with_retry(RetryConfig {
+                    max_retries: 3,
+                    retry_timeout: Duration::from_secs(20),
+                    ..RetryConfig::default()
+                })
+                .with_client_options(
+                    ClientOptions::new()
+                        .with_connect_timeout(Duration::from_secs(5))
+                        .with_timeout(Duration::from_secs(300)),
+                )
+                .build()
+                .map_err(|source| ArtifactError::Store {
+                    store: url.to_string(),
+                    source,
+                })?;
+            return Ok(Artifacts {
+                store: Arc::new(store),
+                root: Key::from(prefix),
+                description: url.to_string(),
+            });
+        }
+        if url.contains("://") && !url.starts_with("file://") {
+            return Err(ArtifactError::UnsupportedUrl(url.to_string()));
+        }
+        let dir = PathBuf::from(url.trim_start_matches("file://"));
+        std::fs::create_dir_all(&dir).map_err(|source| ArtifactError::Local {
+            path: dir.clone(),
+            source,
+        })?;
+        let store =
+            LocalFileSystem::new_with_prefix(&dir).map_err(|source| ArtifactError::Store {
+                store: dir.display().to_string(),
+                source,
+            })?;
+        Ok(Artifacts {
+            store: Arc::new(store),
+            root: Key::default(),
+            description: dir.display().to_string(),
+        })
+    }
+
+    /// Proves the store answers (and, for S3, that the bucket exists and the credentials
+    /// are accepted) by writing, reading and deleting a small object: at start, a clear
+    /// error rather than a job failing later.
+    pub async fn check(&self) -> Result<(), ArtifactError> {
+        let probe = self.key("probe");
+        let body = Bytes::from_static(b"kerb");
+        self.store
+            .put(&probe, PutPayload::from(body.clone()))
+            .await
+            .map_err(|e| self.error(e))?;
+        let read = self.store.get(&probe).await.map_err(|e| self.error(e))?;
+        read.bytes().await.map_err(|e| self.error(e))?;
+        self.store.delete(&probe).await.map_err(|e| self.error(e))
+    }
+
+    /// The store, as given.
+    pub fn describe(&self) -> &str {
+        &self.description
+    }
+
+    fn error(&self, source: object_store::Error) -> ArtifactError {
+        ArtifactError::Store {
+            store: self.description.clone(),
+            source,
+        }
+    }
+
+    fn key(&self, relative: &str) -> Key {
+        let mut key = self.root.clone();
+        for part in relative.split('/').filter(|p| !p.is_empty()) {
+            key = key.clone().join(part);
+        }
+        key
+    }
+
+    fn relative(&self, key: &Key) -> String {
+        key.prefix_match(&self.root)
+            .map(|parts| {
+                parts
+                    .map(|p| p.as_ref().to_string())
+                    .collect::<Vec<_>>()
+                    .join("/")
+            })
+            .unwrap_or_else(|| key.to_string())
+    }
+
+    /// Uploads a local file under `relative`, streaming it in parts when it is large.
+    /// The object appears whole or not at all.
+    pub async fn upload(&self, local: &Path, relative: &str) -> Result<Stored, ArtifactError> {
+        let key = self.key(relative);
+        let local_error = |source| ArtifactError::Local {
+            path: local.to_path_buf(),
+            source,
+        };
+        let mut file = tokio::fs::File::open(local).await.map_err(local_error)?;
+        let size = file.metadata().await.map_err(local_error)?.len();
+        if size as usize <= PART_BYTES {
+            let mut body = Vec::with_capacity(size as usize);
+            file.read_to_end(&mut body).await.map_err(local_error)?;
+            self.store
+                .put(&key, PutPayload::from(body))
+                .await
+                .map_err(|e| self.error(e))?;
+        } else {
+            let upload = self
+                .store
+                .put_multipart(&key)
+                .await
+                .map_err(|e| self.error(e))?;
+            let mut parts = WriteMultipart::new_with_chunk_size(upload, PART_BYTES);
+            let mut buffer = vec![0u8; PART_BYTES];
+            loop {
+                let read = file.read(&mut buffer).await.map_err(local_error)?;
+                if read == 0 {
+                    break;
+                }
+                parts
+                    .wait_for_capacity(PARTS_IN_FLIGHT)
+                    .await
+                    .map_err(|e| self.error(e))?;
+                parts.write(&buffer[..read]);
+            }
+            parts.finish().await.map_err(|e| self.error(e))?;
+        }
+        Ok(Stored {
+            key: relative.to_string(),
+            size,
+        })
+    }
+
+    /// Downloads `relative` into a local file (through a temporary file beside it, renamed
+    /// into place once complete), streaming.
+    pub async fn download(&self, relative: &str, local: &Path) -> Result<u64, ArtifactError> {
+        let local_error = |source| ArtifactError::Local {
+            path: local.to_path_buf(),
+            source,
+        };
+        if let Some(parent) = local.parent() {
+            tokio::fs::create_dir_all(parent)
+                .await
+                .map_err(local_error)?;
+        }
+        let partial = local.with_extension("partial");
+        let mut file = tokio::fs::File::create(&partial)
+            .await
+            .map_err(local_error)?;
+        let mut body = self.read(relative).await?;
+        let mut size = 0;
+        while let Some(chunk) = body.next().await {
+            let chunk = chunk?;
+            size += chunk.len() as u64;
+            file.write_all(&chunk).await.map_err(local_error)?;
+        }
+        file.sync_all().await.map_err(local_error)?;
+        tokio::fs::rename(&partial, local)
+            .await
+            .map_err(local_error)?;
+        Ok(size)
+    }
+
+    /// An object's bytes as a stream (for an HTTP response).
+    pub async fn read(
+        &self,
+        relative: &str,
+    ) -> Result<BoxStream<'static, Result<Bytes, ArtifactError>>, ArtifactError> {
+        let found = self
+            .store
+            .get(&self.key(relative))
+            .await
+            .map_err(|e| self.error(e))?;
+        let description = self.description.clone();
+        Ok(found
+            .into_stream()
+            .map_err(move |source| ArtifactError::Store {
+                store: description.clone(),
+                source,
+            })
+            .boxed())
+    }
+
+    /// Whether an object exists.
+    pub async fn exists(&self, relative: &str) -> Result<bool, ArtifactError> {
+        match self.store.head(&self.key(relative)).await {
+            Ok(_) => Ok(true),
+            Err(object_store::Error::NotFound { .. }) => Ok(false),
+            Err(e) => Err(self.error(e)),
+        }
+    }
+
+    /// Copies an object within the store (server-side where the store can).
+    pub async fn copy(&self, from: &str, to: &str) -> Result<(), ArtifactError> {
+        self.store
+            .copy(&self.key(from), &self.key(to))
+            .await
+            .map_err(|e| self.error(e))
+    }
+
+    /// Deletes an object; one already gone is no error.
+    pub async fn delete(&self, relative: &str) -> Result<(), ArtifactError> {
+        match self.store.delete(&self.key(relative)).await {
+            Ok(()) | Err(object_store::Error::NotFound { .. }) => Ok(()),
+            Err(e) => Err(self.error(e)),
+        }
+    }
+
+    /// The objects under a prefix (a "directory" of keys), with their sizes.
+    pub async fn list(&self, prefix: &str) -> Result<Vec<Stored>, ArtifactError> {
+        let prefix = self.key(prefix);
+        let found: Vec<_> = self
+            .store
+            .list(Some(&prefix))
+            .try_collect()
+            .await
+            .map_err(|e| self.error(e))?;
+        Ok(found
+            .into_iter()
+            .map(|meta| Stored {
+                key: self.relative(&meta.location),
+                size: meta.size,
+            })
+            .collect())
+    }
+
+    /// Deletes every object under a prefix.
+    pub async fn delete_prefix(&self, prefix: &str) -> Result<(), ArtifactError> {
+        for object in self.list(prefix).await? {
+            self.delete(&object.key).await?;
+        }
+        Ok(())
+    }
+}
+
+/// Where a job's artifacts go: under `jobs/<id>/`.
+pub fn job_prefix(job_id: &str) -> String {
+    format!("jobs/{job_id}")
+}
+
+/// The prefix of what a run of epoch `epoch` writes.
+pub fn epoch_prefix(job_id: &str, epoch: i64) -> String {
+    format!("jobs/{job_id}/e{epoch}")
+}
+
+/// The key of a training checkpoint written by epoch `epoch`: named by slot and episode, so
+/// no key is ever written twice by one run.
+pub fn checkpoint_key(job_id: &str, epoch: i64, slot: &str, episode: u64) -> String {
+    format!(
+        "{}/checkpoints/{slot}-{episode}.safetensors",
+        epoch_prefix(job_id, epoch)
+    )
+}
+
+/// The key of a replay-log segment written by epoch `epoch`.
+pub fn segment_key(job_id: &str, epoch: i64, file_name: &str) -> String {
+    format!("{}/replay/{file_name}", epoch_prefix(job_id, epoch))
+}
+
+/// The epoch prefix a key lies under, if it is one of [`epoch_prefix`]'s.
+pub fn epoch_of_key(key: &str) -> Option<(String, i64)> {
+    let mut parts = key.split('/');
+    let (jobs, job, epoch) = (parts.next()?, parts.next()?, parts.next()?);
+    let epoch = epoch.strip_prefix('e')?.parse().ok()?;
+    (jobs == "jobs").then(|| (job.to_string(), epoch))
+}
+
+/// The key of an evaluation job's own copy of the checkpoint it evaluates.
+pub fn eval_checkpoint_key(job_id: &str) -> String {
+    format!("jobs/{job_id}/checkpoint.safetensors")
+}
+
+/// The key of a recorded evaluation's GIF.
+pub fn replay_gif_key(job_id: &str) -> String {
+    format!("jobs/{job_id}/replay.gif")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn files_round_trip_whole_or_in_parts() {
+        let dir = tempfile::tempdir().unwrap();
+        let artifacts = Artifacts::open(dir.path().join("store").to_str().unwrap()).unwrap();
+        artifacts.check().await.unwrap();
+        for size in [0usize, 5, PART_BYTES + PART_BYTES / 2 + 3] {
+            let body: Vec<u8> = (0..size).map(|i| (i * 7 % 251) as u8).collect();
+            let local = dir.path().join("in.bin");
+            std::fs::write(&local, &body).unwrap();
+            let key = checkpoint_key("j", 3, "latest", size as u64);
+            let stored = artifacts.upload(&local, &key).await.unwrap();
+            assert_eq!(
+                stored,
+                Stored {
+                    key: key.clone(),
+                    size: size as u64
+                }
+            );
+            let back = dir.path().join("out/back.bin");
+            assert_eq!(artifacts.download(&key, &back).await.unwrap(), size as u64);
+            assert_eq!(std::fs::read(&back).unwrap(), body, "{size} bytes");
+            assert!(!back.with_extension("partial").exists());
+        }
+        let listed = artifacts.list("jobs/j/e3/checkpoints").await.unwrap();
+        assert_eq!(listed.len(), 3);
+        artifacts.copy(&listed[0].key, "jobs/k/copy").await.unwrap();
+        assert!(artifacts.exists("jobs/k/copy").await.unwrap());
+        artifacts.delete_prefix("jobs/j").await.unwrap();
+        assert!(artifacts.list("jobs/j").await.unwrap().is_empty());
+        assert!(artifacts.exists("jobs/k/copy").await.unwrap());
+        artifacts.delete("jobs/k/copy").await.unwrap();
+        artifacts.delete("jobs/k/copy").await.unwrap();
+    }
+
+    #[test]
+    fn keys_name_their_epoch() {
+        let key = checkpoint_key("abc", 7, "best", 40);
+        assert_eq!(key, "jobs/abc/e7/checkpoints/best-40.safetensors");
+        assert_eq!(epoch_of_key(&key), Some(("abc".to_string(), 7)));
+        assert_eq!(epoch_of_key("jobs/abc/checkpoint.safetensors"), None);
+        assert_eq!(epoch_of_key("/data/jobs/abc/e7/x"), None);
+    }
+
+    #[test]
+    fn unknown_schemes_are_refused() {
+        for url in ["gs://bucket", "s3://", "http://host/x"] {
+            assert!(
+                matches!(Artifacts::open(url), Err(ArtifactError::UnsupportedUrl(_))),
+                "{url}"
+            );
+        }
+    }
+}
