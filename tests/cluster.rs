@@ -1,5 +1,6 @@
 //! The fleet, for real: an API-only `kerb serve --workers 0` and three `kerb worker`
-//! processes on one PostgreSQL database and one data directory, six training jobs, one worker
+//! processes on one PostgreSQL database and one S3 store (moto's server), each process with a
+//! data directory of its own as if on machines of their own, six training jobs, one worker
 //! killed with SIGKILL mid-job and another frozen with SIGSTOP past its lease, then woken
 //! with SIGCONT. Every job must succeed with every episode stored once; the jobs run twice
 //! each (same seed and settings) must agree row for row, interrupted or not; the store's claim
@@ -11,11 +12,12 @@
 //! meanwhile, the worker waits with its run's state in hand, and the job finishes with
 //! every episode once.
 //!
-//! Needs PostgreSQL (see `kerb_service::testing`): skipped, and said so, without one.
+//! Needs PostgreSQL and moto (see `kerb_service::testing`): skipped, and said so, without.
+//! Also: a fleet refuses to start on a store it cannot use, with the cause.
 
 use kerb_service::jobs::JobStatus;
 use kerb_service::store::{ClaimRow, Store};
-use kerb_service::testing::{Scratch, ThrowawayPostgres};
+use kerb_service::testing::{S3Server, Scratch, TEST_BUCKET, ThrowawayPostgres};
 use serde_json::{Value, json};
 use sqlx::Row;
 use std::collections::HashMap;
@@ -43,22 +45,32 @@ fn job(seed: u64) -> Value {
 struct Process {
     child: Child,
     address: String,
+    /// Its own data directory, when it has one.
+    data: Option<tempfile::TempDir>,
 }
 
 impl Process {
-    /// Starts `kerb <role> …` on a free port, with a 2 s lease, and waits for its listening
-    /// line.
-    fn start(role: &str, database_url: &str, data_dir: &Path, extra: &[&str]) -> Process {
-        Self::start_with_lease(role, database_url, data_dir, 2, extra)
+    /// A process of the fleet: its own data directory, the shared database and S3 store.
+    fn start_in_fleet(role: &str, database_url: &str, s3: &S3Server, extra: &[&str]) -> Process {
+        let data = tempfile::tempdir().unwrap();
+        let mut args = vec!["--artifacts".to_string(), s3.url("fleet")];
+        args.extend(extra.iter().map(|a| a.to_string()));
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let mut process =
+            Self::start_with_lease(role, database_url, data.path(), 2, &args, &s3.env());
+        process.data = Some(data);
+        process
     }
 
-    /// As [`Process::start`], with a lease of `lease_secs`.
+    /// Starts `kerb <role> …` on a free port with a lease of `lease_secs` (and `env`), and
+    /// waits for its listening line.
     fn start_with_lease(
         role: &str,
         database_url: &str,
         data_dir: &Path,
         lease_secs: u64,
         extra: &[&str],
+        env: &[(&str, String)],
     ) -> Process {
         let mut child = Command::new(env!("CARGO_BIN_EXE_kerb"))
             .arg(role)
@@ -68,6 +80,7 @@ impl Process {
             .arg("--data-dir")
             .arg(data_dir)
             .args(extra)
+            .envs(env.iter().map(|(k, v)| (*k, v.as_str())))
             .env_remove("KERB_TOKEN")
             .env("RAYON_NUM_THREADS", "1")
             .stdout(Stdio::piped())
@@ -80,7 +93,11 @@ impl Process {
             .unwrap();
         assert!(line.starts_with("kerb listening on "), "{role}: {line:?}");
         let address = line.trim().rsplit(' ').next().unwrap().to_string();
-        Process { child, address }
+        Process {
+            child,
+            address,
+            data: None,
+        }
     }
 
     fn pid(&self) -> u32 {
@@ -183,15 +200,16 @@ fn assert_held_by_one_at_a_time(job: &str, claims: &[ClaimRow]) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_fleet_survives_a_killed_and_a_frozen_worker() {
-    let Some((_database, url)) =
-        Scratch::postgres("a_fleet_survives_a_killed_and_a_frozen_worker").await
-    else {
+    let test = "a_fleet_survives_a_killed_and_a_frozen_worker";
+    let Some((_database, url)) = Scratch::postgres(test).await else {
         return;
     };
-    let data = tempfile::tempdir().unwrap();
-    let api = Process::start("serve", &url, data.path(), &["--workers", "0"]);
+    let Some(s3) = S3Server::start(test) else {
+        return;
+    };
+    let api = Process::start_in_fleet("serve", &url, &s3, &["--workers", "0"]);
     let workers: Vec<Process> = (0..3)
-        .map(|_| Process::start("worker", &url, data.path(), &[]))
+        .map(|_| Process::start_in_fleet("worker", &url, &s3, &[]))
         .collect();
     let store = Store::connect(&url).await.unwrap();
     let client = reqwest::Client::new();
@@ -340,6 +358,82 @@ async fn a_fleet_survives_a_killed_and_a_frozen_worker() {
     let expected: Vec<String> = (1..=EPISODES).map(|n| format!("{n}.0")).collect();
     assert_eq!(episode_ids, expected);
     assert_eq!(events.last().map(|(name, _)| name.as_str()), Some("status"));
+
+    // Artifacts through S3: the API (no job files of its own) serves a checkpoint a worker
+    // wrote; an evaluation of it runs on some worker and its GIF comes back the same way.
+    let listed: Value = client
+        .get(format!("{}/v1/jobs/{}/checkpoints", api.address, ids[0]))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let latest = listed["checkpoints"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["kind"] == "latest")
+        .expect("a latest checkpoint")
+        .clone();
+    let file = client
+        .get(format!(
+            "{}{}",
+            api.address,
+            latest["download"].as_str().unwrap()
+        ))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(file.status(), 200);
+    let bytes = file.bytes().await.unwrap();
+    assert_eq!(bytes.len() as i64, latest["size_bytes"].as_i64().unwrap());
+    let eval = json!({"kind": "eval", "episodes": 1, "record": true,
+                      "hyperparameters": {"max_episode_steps": 40},
+                      "checkpoint": {"job_id": ids[0], "which": "latest"}});
+    let eval: Value = client
+        .post(format!("{}/v1/jobs", api.address))
+        .json(&eval)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let eval_id = eval["id"].as_str().unwrap().to_string();
+    wait_until("the evaluation", Duration::from_secs(120), || async {
+        let row = store.job(&eval_id).await.unwrap()?;
+        assert_ne!(row.status, JobStatus::Failed, "{row:?}");
+        (row.status == JobStatus::Succeeded).then_some(())
+    })
+    .await;
+    let gif = client
+        .get(format!("{}/v1/jobs/{eval_id}/replay.gif", api.address))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(gif.status(), 200);
+    assert_eq!(&gif.bytes().await.unwrap()[..3], b"GIF");
+    // Deleting a job deletes its objects: its checkpoint is gone for every machine.
+    let deleted = client
+        .delete(format!("{}/v1/jobs/{}", api.address, ids[0]))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(deleted.status(), 204);
+    let objects = |job: String| {
+        let url = format!(
+            "{}/{TEST_BUCKET}?list-type=2&prefix=fleet/jobs/{job}/",
+            s3.endpoint
+        );
+        let client = client.clone();
+        async move {
+            let listing = client.get(url).send().await.unwrap().text().await.unwrap();
+            listing.matches("<Key>").count()
+        }
+    };
+    assert_eq!(objects(ids[0].clone()).await, 0);
+    assert!(objects(ids[1].clone()).await > 0);
     drop(api);
 }
 
@@ -350,7 +444,7 @@ async fn a_database_outage_of_20_s_loses_nothing() {
     };
     let data = tempfile::tempdir().unwrap();
     // A lease longer than the outage: the worker keeps its job through it.
-    let server = Process::start_with_lease("serve", &database.url, data.path(), 30, &[]);
+    let server = Process::start_with_lease("serve", &database.url, data.path(), 30, &[], &[]);
     let client = reqwest::Client::new();
     let get = |path: String| {
         let client = client.clone();
@@ -411,4 +505,61 @@ async fn a_database_outage_of_20_s_loses_nothing() {
         .collect();
     assert_eq!(numbers, (0..EPISODES).collect::<Vec<_>>());
     assert_eq!(get("/readyz".into()).await.status(), 200);
+}
+
+/// `kerb serve` with `args` (and `env`): it must exit non-zero within `limit`, saying `cause`.
+fn assert_refuses(args: &[&str], env: &[(&str, String)], cause: &str) {
+    let data = tempfile::tempdir().unwrap();
+    let started = Instant::now();
+    let output = Command::new(env!("CARGO_BIN_EXE_kerb"))
+        .args(["serve", "--bind", "127.0.0.1:0"])
+        .arg("--data-dir")
+        .arg(data.path())
+        .args(args)
+        .envs(env.iter().map(|(k, v)| (*k, v.as_str())))
+        .env("RUST_BACKTRACE", "0")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success(), "{args:?} started");
+    assert!(stderr.contains(cause), "{args:?}: {stderr}");
+    assert!(
+        started.elapsed() < Duration::from_secs(30),
+        "{args:?} took {:?}",
+        started.elapsed()
+    );
+}
+
+#[test]
+fn stores_it_cannot_use_stop_a_start_with_the_cause() {
+    assert_refuses(
+        &["--database-url", "mysql://root@127.0.0.1/test"],
+        &[],
+        "not a database URL",
+    );
+    assert_refuses(
+        &["--database-url", "postgres://kerb:secret@127.0.0.1:1/kerb"],
+        &[],
+        "Failed to open the database postgres://kerb:***@127.0.0.1:1/kerb",
+    );
+    assert_refuses(
+        &["--artifacts", "gs://bucket"],
+        &[],
+        "not an artifact store kerb knows",
+    );
+    let nowhere = [
+        ("AWS_ACCESS_KEY_ID", "x".to_string()),
+        ("AWS_SECRET_ACCESS_KEY", "y".to_string()),
+        ("AWS_REGION", "us-east-1".to_string()),
+        ("AWS_ENDPOINT_URL", "http://127.0.0.1:1".to_string()),
+        ("AWS_ALLOW_HTTP", "true".to_string()),
+    ];
+    assert_refuses(&["--artifacts", "s3://kerb/x"], &nowhere, "does not answer");
+    if let Some(s3) = S3Server::start("stores_it_cannot_use_stop_a_start_with_the_cause") {
+        assert_refuses(
+            &["--artifacts", "s3://no-such-bucket/x"],
+            &s3.env(),
+            "does not answer",
+        );
+    }
 }

@@ -14,11 +14,11 @@
 
 use bytes::Bytes;
 use futures::stream::{BoxStream, StreamExt, TryStreamExt};
-use object_store::aws::AmazonS3Builder;
+use object_store::aws::{AmazonS3Builder, AmazonS3ConfigKey};
 use object_store::local::LocalFileSystem;
 use object_store::path::Path as Key;
 use object_store::{
-    ClientOptions, ObjectStore, ObjectStoreExt, PutPayload, RetryConfig, WriteMultipart,
+    ClientConfigKey, ObjectStore, ObjectStoreExt, PutPayload, RetryConfig, WriteMultipart,
 };
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -95,10 +95,15 @@ impl Artifacts {
                     retry_timeout: Duration::from_secs(20),
                     ..RetryConfig::default()
                 })
-                .with_client_options(
-                    ClientOptions::new()
-                        .with_connect_timeout(Duration::from_secs(5))
-                        .with_timeout(Duration::from_secs(300)),
+                // As config keys, not fresh client options, which would drop those read
+                // from the environment (`AWS_ALLOW_HTTP` among them).
+                .with_config(
+                    AmazonS3ConfigKey::Client(ClientConfigKey::ConnectTimeout),
+                    "5 seconds",
+                )
+                .with_config(
+                    AmazonS3ConfigKey::Client(ClientConfigKey::Timeout),
+                    "300 seconds",
                 )
                 .build()
                 .map_err(|source| ArtifactError::Store {

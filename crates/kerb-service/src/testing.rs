@@ -282,3 +282,102 @@ fn is_root() -> bool {
     // SAFETY: geteuid(2) cannot fail and touches no memory.
     unsafe { libc::geteuid() == 0 }
 }
+
+/// A real S3-compatible server on loopback for a test: moto's `moto_server` (PyPI
+/// `moto[server]`), from `KERB_TEST_MOTO_SERVER` (its path; `.ci/run` installs it into
+/// `target/moto-venv`) or `PATH`, on a free port, with a bucket `kerb` made. Killed on drop.
+pub struct S3Server {
+    child: std::process::Child,
+    /// `http://127.0.0.1:<port>`.
+    pub endpoint: String,
+}
+
+/// The bucket every test server has.
+pub const TEST_BUCKET: &str = "kerb";
+
+impl S3Server {
+    /// Starts one; `None` (said on stderr) when moto is not installed, unless services are
+    /// required.
+    pub fn start(test: &str) -> Option<S3Server> {
+        match Self::try_start() {
+            Ok(server) => Some(server),
+            Err(why) if services_required() => {
+                panic!("{test}: {why}, and KERB_REQUIRE_SERVICES is set")
+            }
+            Err(why) => {
+                report_skip(test, &why);
+                None
+            }
+        }
+    }
+
+    fn try_start() -> Result<S3Server, String> {
+        let program =
+            std::env::var("KERB_TEST_MOTO_SERVER").unwrap_or_else(|_| "moto_server".into());
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .and_then(|l| l.local_addr())
+            .map_err(|e| e.to_string())?
+            .port();
+        let child = Command::new(&program)
+            .args(["-H", "127.0.0.1", "-p", &port.to_string()])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .map_err(|e| format!("no S3 test server (`{program}`, from PyPI moto[server]): {e}"))?;
+        let server = S3Server {
+            child,
+            endpoint: format!("http://127.0.0.1:{port}"),
+        };
+        let address = format!("127.0.0.1:{port}");
+        let deadline = std::time::Instant::now() + Duration::from_secs(30);
+        loop {
+            match http_status(&address, "PUT", &format!("/{TEST_BUCKET}")) {
+                Ok(200) => return Ok(server),
+                Ok(status) => return Err(format!("{program} refused a bucket: HTTP {status}")),
+                Err(_) if std::time::Instant::now() < deadline => {
+                    std::thread::sleep(Duration::from_millis(100));
+                }
+                Err(e) => return Err(format!("{program} did not answer: {e}")),
+            }
+        }
+    }
+
+    /// The environment a `kerb` process needs to use this server (the usual AWS variables).
+    pub fn env(&self) -> Vec<(&'static str, String)> {
+        vec![
+            ("AWS_ACCESS_KEY_ID", "kerb-test".into()),
+            ("AWS_SECRET_ACCESS_KEY", "kerb-test-secret".into()),
+            ("AWS_REGION", "us-east-1".into()),
+            ("AWS_ENDPOINT_URL", self.endpoint.clone()),
+            ("AWS_ALLOW_HTTP", "true".into()),
+        ]
+    }
+
+    /// An artifact-store URL under a prefix of its own.
+    pub fn url(&self, prefix: &str) -> String {
+        format!("s3://{TEST_BUCKET}/{prefix}")
+    }
+}
+
+impl Drop for S3Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// One bodiless HTTP/1.1 request's status code, over a plain socket.
+fn http_status(address: &str, method: &str, path: &str) -> std::io::Result<u16> {
+    use std::io::Read;
+    let mut socket = std::net::TcpStream::connect(address)?;
+    socket.set_read_timeout(Some(Duration::from_secs(5)))?;
+    write!(
+        socket,
+        "{method} {path} HTTP/1.1\r\nHost: {address}\r\nContent-Length: 0\r\nConnection: close\r\n\r\n"
+    )?;
+    let mut head = [0u8; 12];
+    socket.read_exact(&mut head)?;
+    String::from_utf8_lossy(&head[9..12])
+        .parse()
+        .map_err(|_| std::io::Error::other("not an HTTP answer"))
+}
