@@ -7,8 +7,10 @@
 #
 # Usage: cargo build --release && bench/service_load.sh
 # Settings (environment): KERB (binary), DURATION (wrk seconds per endpoint, default 10),
-# TRAIN_EPISODES (per throughput run, default 60), REPS (default 3), CONNECTIONS (default 16).
-# Needs wrk (apt-get install -y wrk), curl and python3.
+# TRAIN_EPISODES (per throughput run, default 60), REPS (default 3), CONNECTIONS (default 16),
+# POSTGRES (a server URL without database, e.g. postgres://postgres@127.0.0.1:5432: each
+# server then gets a fresh database there instead of SQLite).
+# Needs wrk (apt-get install -y wrk), curl and python3 (and psql with POSTGRES).
 set -euo pipefail
 
 KERB=${KERB:-target/release/kerb}
@@ -27,11 +29,22 @@ trap cleanup EXIT
 
 json() { python3 -c "import json,sys; d=json.load(sys.stdin); print($1)"; }
 
-# start_server DATA_DIR MAX_JOBS: sets SERVER_PID and ADDR.
+# database_args: --database-url of a fresh PostgreSQL database when POSTGRES is set.
+database_args() {
+    if [[ -n "${POSTGRES:-}" ]]; then
+        local name="kerb_bench_$(date +%s%N)"
+        psql "$POSTGRES/postgres" -qc "CREATE DATABASE $name" >&2
+        echo "--database-url $POSTGRES/$name"
+    fi
+}
+
+# start_server DATA_DIR WORKERS: sets SERVER_PID and ADDR.
 start_server() {
     local log="$1/server.out"
     mkdir -p "$1"
-    "$KERB" serve --bind 127.0.0.1:0 --data-dir "$1" --max-jobs "$2" >"$log" 2>"$1/server.err" &
+    # shellcheck disable=SC2046 # database_args is empty or two words
+    "$KERB" serve --bind 127.0.0.1:0 --data-dir "$1" --workers "$2" $(database_args) \
+        >"$log" 2>"$1/server.err" &
     SERVER_PID=$!
     for _ in $(seq 100); do
         if grep -q "listening on" "$log" 2>/dev/null; then break; fi
@@ -124,7 +137,7 @@ cpu_seconds() {
 
 median() { python3 -c "import statistics,sys; print(f'{statistics.median(float(x) for x in sys.argv[1:]):.1f}')" "$@"; }
 
-echo "# machine: $(nproc) cores, load average $(cut -d' ' -f1-3 /proc/loadavg)"
+echo "# machine: $(nproc) cores, load average $(cut -d' ' -f1-3 /proc/loadavg); store: ${POSTGRES:-SQLite}"
 echo "# 1. training throughput: seed preset, seed 0, $TRAIN_EPISODES episodes, $REPS runs each"
 declare -a CLI_ALL CLI_LAST CLI_WALL CLI_CPU SVC_ALL SVC_LAST SVC_WALL SVC_PROGRESS SVC_CPU
 for rep in $(seq "$REPS"); do
@@ -140,7 +153,7 @@ echo "median service: episodes $(median "${SVC_ALL[@]}"), last 10 (progress) $(m
 ratio() { python3 -c "print(f'{$(median "${@:2}") / $1:.3f}')"; }
 echo "ratio service/cli: episodes $(ratio "$(median "${CLI_ALL[@]}")" "${SVC_ALL[@]}"), progress vs cli last 10 $(ratio "$(median "${CLI_LAST[@]}")" "${SVC_PROGRESS[@]}"), end to end $(ratio "$(median "${CLI_WALL[@]}")" "${SVC_WALL[@]}"), per CPU second $(ratio "$(median "${CLI_CPU[@]}")" "${SVC_CPU[@]}")"
 
-echo "# 2. read load while two training jobs run (--max-jobs 2)"
+echo "# 2. read load while two training jobs run (--workers 2)"
 start_server "$WORK/load" 2
 # 1,500 short episodes (no learning, 30 frames each) make the export's data quickly.
 big=$(submit '{"kind":"train","preset":"seed","seed":3,"episodes":1500,
