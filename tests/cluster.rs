@@ -17,11 +17,10 @@
 
 use kerb_service::jobs::JobStatus;
 use kerb_service::store::{ClaimRow, Store};
-use kerb_service::testing::{S3Server, Scratch, TEST_BUCKET, ThrowawayPostgres};
+use kerb_service::testing::{S3Server, Scratch, TEST_BUCKET, ThrowawayPostgres, listening_address};
 use serde_json::{Value, json};
 use sqlx::Row;
 use std::collections::HashMap;
-use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -87,12 +86,7 @@ impl Process {
             .stderr(Stdio::null())
             .spawn()
             .expect("kerb starts");
-        let mut line = String::new();
-        BufReader::new(child.stdout.take().unwrap())
-            .read_line(&mut line)
-            .unwrap();
-        assert!(line.starts_with("kerb listening on "), "{role}: {line:?}");
-        let address = line.trim().rsplit(' ').next().unwrap().to_string();
+        let address = listening_address(&mut child);
         Process {
             child,
             address,
@@ -124,6 +118,19 @@ fn owner_pid(owner: &str) -> u32 {
         .nth(1)
         .and_then(|p| p.parse().ok())
         .expect("worker-<pid>-<id>")
+}
+
+/// Submits a job to the API at `base`; its id.
+async fn submit(client: &reqwest::Client, base: &str, body: &Value) -> String {
+    let response = client
+        .post(format!("{base}/v1/jobs"))
+        .json(body)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), 201);
+    let job: Value = response.json().await.unwrap();
+    job["id"].as_str().unwrap().to_string()
 }
 
 /// Polls until `check` gives a value, or panics with `what` after `limit`.
@@ -228,19 +235,7 @@ async fn a_fleet_survives_a_killed_and_a_frozen_worker() {
 
     let mut ids = Vec::new();
     for seed in [0, 1, 2, 0, 1, 2] {
-        let response = client
-            .post(format!("{}/v1/jobs", api.address))
-            .json(&job(seed))
-            .send()
-            .await
-            .unwrap();
-        assert_eq!(response.status(), 201);
-        ids.push(
-            response.json::<Value>().await.unwrap()["id"]
-                .as_str()
-                .unwrap()
-                .to_string(),
-        );
+        ids.push(submit(&client, &api.address, &job(seed)).await);
     }
     let stream = tokio::spawn(collect_events(
         client.clone(),
@@ -391,16 +386,7 @@ async fn a_fleet_survives_a_killed_and_a_frozen_worker() {
     let eval = json!({"kind": "eval", "episodes": 1, "record": true,
                       "hyperparameters": {"max_episode_steps": 40},
                       "checkpoint": {"job_id": ids[0], "which": "latest"}});
-    let eval: Value = client
-        .post(format!("{}/v1/jobs", api.address))
-        .json(&eval)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
-    let eval_id = eval["id"].as_str().unwrap().to_string();
+    let eval_id = submit(&client, &api.address, &eval).await;
     wait_until("the evaluation", Duration::from_secs(120), || async {
         let row = store.job(&eval_id).await.unwrap()?;
         assert_ne!(row.status, JobStatus::Failed, "{row:?}");
@@ -451,17 +437,7 @@ async fn a_database_outage_of_20_s_loses_nothing() {
         let url = format!("{}{path}", server.address);
         async move { client.get(url).send().await.unwrap() }
     };
-    let submitted = client
-        .post(format!("{}/v1/jobs", server.address))
-        .json(&job(3))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(submitted.status(), 201);
-    let id = submitted.json::<Value>().await.unwrap()["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let id = submit(&client, &server.address, &job(3)).await;
     wait_until("a few episodes", Duration::from_secs(60), || async {
         let job: Value = get(format!("/v1/jobs/{id}")).await.json().await.unwrap();
         (job["progress"]["episodes_done"].as_i64().unwrap_or(0) >= 5).then_some(())

@@ -3,7 +3,6 @@
 use kerb_service::config::ServiceConfig;
 use kerb_service::{Application, JobRunner};
 use serde_json::{Value, json};
-use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Once};
@@ -331,10 +330,7 @@ impl Server {
             .stderr(Stdio::null())
             .spawn()
             .expect("kerb starts");
-        let stdout = child.stdout.take().unwrap();
-        let mut line = String::new();
-        BufReader::new(stdout).read_line(&mut line).unwrap();
-        let address = line.trim().rsplit(' ').next().unwrap().to_string();
+        let address = kerb_service::testing::listening_address(&mut child);
         Server { child, address }
     }
 

@@ -22,7 +22,10 @@ async fn measure(url: &str) -> (Vec<Duration>, Duration) {
     let store = Store::connect(url).await.expect("store");
     let job = NewJob::parse(&serde_json::json!({"kind": "train", "episodes": 1})).unwrap();
     for i in 0..JOBS {
-        store.insert_job(&format!("job-{i:04}"), &job).await.unwrap();
+        store
+            .insert_job(&format!("job-{i:04}"), &job)
+            .await
+            .unwrap();
     }
     let started = Instant::now();
     let mut workers = Vec::new();
@@ -33,11 +36,19 @@ async fn measure(url: &str) -> (Vec<Duration>, Duration) {
             let mut latencies = Vec::new();
             loop {
                 let t = Instant::now();
-                let claimed = store.claim_next(&owner, Duration::from_secs(30)).await.unwrap();
+                let claimed = store
+                    .claim_next(&owner, Duration::from_secs(30))
+                    .await
+                    .unwrap();
                 latencies.push(t.elapsed());
                 let Some(row) = claimed else { break };
                 let lease = Lease::of(&row).unwrap();
-                assert!(store.release(&row.id, &lease, JobStatus::Succeeded, None).await.unwrap());
+                assert!(
+                    store
+                        .release(&row.id, &lease, JobStatus::Succeeded, None)
+                        .await
+                        .unwrap()
+                );
             }
             latencies
         }));

@@ -28,6 +28,38 @@ pub fn report_skip(test: &str, why: &str) {
     );
 }
 
+/// What a test needs, if it is there: `None` (said on stderr) when it is missing, a panic
+/// with the reason when services are required.
+pub fn needed<T>(test: &str, found: Result<T, String>) -> Option<T> {
+    match found {
+        Ok(service) => Some(service),
+        Err(why) if services_required() => {
+            panic!("{test}: {why}, and KERB_REQUIRE_SERVICES is set")
+        }
+        Err(why) => {
+            report_skip(test, &why);
+            None
+        }
+    }
+}
+
+/// The address a `kerb` child process prints on its first stdout line (`kerb listening on
+/// http://…`), read from its piped stdout.
+pub fn listening_address(child: &mut std::process::Child) -> String {
+    use std::io::BufRead;
+    let stdout = child.stdout.take().expect("the child's stdout is piped");
+    let mut line = String::new();
+    std::io::BufReader::new(stdout)
+        .read_line(&mut line)
+        .expect("kerb prints its address");
+    assert!(line.starts_with("kerb listening on "), "{line:?}");
+    line.trim()
+        .rsplit(' ')
+        .next()
+        .unwrap_or_default()
+        .to_string()
+}
+
 /// The PostgreSQL server for tests, if one answers. Panics when none does and services are
 /// required.
 pub async fn postgres_server(test: &str) -> Option<String> {
@@ -44,12 +76,10 @@ pub async fn postgres_server(test: &str) -> Option<String> {
         Ok(Err(e)) => e.to_string(),
         Err(_) => "no answer within 5 s".to_string(),
     };
-    let why = format!("no PostgreSQL at {} ({cause})", redacted(&url));
-    if services_required() {
-        panic!("{test}: {why}, and KERB_REQUIRE_SERVICES is set");
-    }
-    report_skip(test, &why);
-    None
+    needed(
+        test,
+        Err(format!("no PostgreSQL at {} ({cause})", redacted(&url))),
+    )
 }
 
 /// A database of its own on the test server, dropped (with any connections left) on drop.
@@ -163,16 +193,7 @@ impl ThrowawayPostgres {
     /// Initialises and starts one; `None` (said on stderr) when the server's programs are
     /// not installed, or they cannot run here. Panics instead when services are required.
     pub fn start(test: &str) -> Option<ThrowawayPostgres> {
-        match Self::try_start() {
-            Ok(server) => Some(server),
-            Err(why) if services_required() => {
-                panic!("{test}: {why}, and KERB_REQUIRE_SERVICES is set")
-            }
-            Err(why) => {
-                report_skip(test, &why);
-                None
-            }
-        }
+        needed(test, Self::try_start())
     }
 
     fn try_start() -> Result<ThrowawayPostgres, String> {
@@ -299,16 +320,7 @@ impl S3Server {
     /// Starts one; `None` (said on stderr) when moto is not installed, unless services are
     /// required.
     pub fn start(test: &str) -> Option<S3Server> {
-        match Self::try_start() {
-            Ok(server) => Some(server),
-            Err(why) if services_required() => {
-                panic!("{test}: {why}, and KERB_REQUIRE_SERVICES is set")
-            }
-            Err(why) => {
-                report_skip(test, &why);
-                None
-            }
-        }
+        needed(test, Self::try_start())
     }
 
     fn try_start() -> Result<S3Server, String> {
