@@ -13,7 +13,8 @@
 //! every episode once.
 //!
 //! Needs PostgreSQL and moto (see `kerb_service::testing`): skipped, and said so, without.
-//! Also: a fleet refuses to start on a store it cannot use, with the cause.
+//! Also: a process refuses to start on a store it cannot use (a wrong or unreachable database,
+//! an unreachable S3 endpoint, a missing bucket, credentials the server refuses), with the cause.
 
 use kerb_service::jobs::JobStatus;
 use kerb_service::store::{ClaimRow, Store};
@@ -149,9 +150,19 @@ where
     }
 }
 
-/// Collects one job's SSE stream until its final status: (event name, id) pairs.
-async fn collect_events(client: reqwest::Client, url: String) -> Vec<(String, String)> {
-    let mut response = client.get(url).send().await.expect("the stream opens");
+/// Collects one job's SSE stream, from `Last-Event-ID: resume` if given, until its final
+/// status or, with `most`, that many events: (event name, id) pairs.
+async fn collect_events(
+    client: reqwest::Client,
+    url: String,
+    resume: Option<String>,
+    most: Option<usize>,
+) -> Vec<(String, String)> {
+    let mut request = client.get(url);
+    if let Some(id) = resume {
+        request = request.header("last-event-id", id);
+    }
+    let mut response = request.send().await.expect("the stream opens");
     let mut seen = Vec::new();
     let mut buffer = String::new();
     let (mut event, mut id) = (String::new(), String::new());
@@ -166,6 +177,9 @@ async fn collect_events(client: reqwest::Client, url: String) -> Vec<(String, St
                 id = value.trim().to_string();
             } else if line.is_empty() && !event.is_empty() {
                 seen.push((std::mem::take(&mut event), std::mem::take(&mut id)));
+                if most == Some(seen.len()) {
+                    return seen;
+                }
             }
         }
     }
@@ -237,10 +251,18 @@ async fn a_fleet_survives_a_killed_and_a_frozen_worker() {
     for seed in [0, 1, 2, 0, 1, 2] {
         ids.push(submit(&client, &api.address, &job(seed)).await);
     }
-    let stream = tokio::spawn(collect_events(
-        client.clone(),
-        format!("{}/v1/jobs/{}/events", api.address, ids[0]),
-    ));
+    // A client of the API (which runs no job) reads a job's first events, drops the
+    // connection, and reconnects with the last id it saw.
+    let events_url = format!("{}/v1/jobs/{}/events", api.address, ids[0]);
+    let stream = tokio::spawn({
+        let client = client.clone();
+        async move {
+            let mut seen = collect_events(client.clone(), events_url.clone(), None, Some(12)).await;
+            let last = seen.last().map(|(_, id)| id.clone());
+            seen.extend(collect_events(client, events_url, last, None).await);
+            seen
+        }
+    });
 
     // Once each worker is a few episodes into a job: kill one, freeze another.
     let running = wait_until(
@@ -343,7 +365,8 @@ async fn a_fleet_survives_a_killed_and_a_frozen_worker() {
         .unwrap();
     assert_eq!(health.status(), 200);
 
-    // The API ran nothing itself, yet its stream carried every episode of a job, once each.
+    // The API ran nothing itself, yet its stream carried every episode of a job, once each,
+    // across the reconnection.
     let events = stream.await.unwrap();
     let episode_ids: Vec<&str> = events
         .iter()
@@ -530,12 +553,16 @@ fn stores_it_cannot_use_stop_a_start_with_the_cause() {
         ("AWS_ENDPOINT_URL", "http://127.0.0.1:1".to_string()),
         ("AWS_ALLOW_HTTP", "true".to_string()),
     ];
-    assert_refuses(&["--artifacts", "s3://kerb/x"], &nowhere, "does not answer");
-    if let Some(s3) = S3Server::start("stores_it_cannot_use_stop_a_start_with_the_cause") {
+    assert_refuses(&["--artifacts", "s3://kerb/x"], &nowhere, "cannot be used");
+    let test = "stores_it_cannot_use_stop_a_start_with_the_cause";
+    if let Some(s3) = S3Server::start(test) {
         assert_refuses(
             &["--artifacts", "s3://no-such-bucket/x"],
             &s3.env(),
-            "does not answer",
+            "NoSuchBucket",
         );
+    }
+    if let Some(s3) = S3Server::start_refusing_credentials(test) {
+        assert_refuses(&["--artifacts", &s3.url("x")], &s3.env(), "403 Forbidden");
     }
 }

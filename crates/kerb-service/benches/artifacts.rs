@@ -21,14 +21,25 @@ fn peak_mib() -> f64 {
         .map_or(f64::NAN, |kb| kb / 1024.0)
 }
 
-async fn measure(name: &str, artifacts: &Artifacts, file: &std::path::Path, back: &std::path::Path) {
+async fn measure(
+    name: &str,
+    artifacts: &Artifacts,
+    file: &std::path::Path,
+    back: &std::path::Path,
+) {
     let before = peak_mib();
     let t = Instant::now();
-    artifacts.upload(file, "bench/replay.bin").await.expect("upload");
+    artifacts
+        .upload(file, "bench/replay.bin")
+        .await
+        .expect("upload");
     let up = t.elapsed().as_secs_f64();
     let after_up = peak_mib();
     let t = Instant::now();
-    artifacts.download("bench/replay.bin", back).await.expect("download");
+    artifacts
+        .download("bench/replay.bin", back)
+        .await
+        .expect("download");
     let down = t.elapsed().as_secs_f64();
     let after_down = peak_mib();
     let mb = BYTES as f64 / 1e6;
@@ -60,7 +71,11 @@ fn main() {
         }
     }
     let back = dir.path().join("back.bin");
-    println!("file: {} MiB; peak RSS after writing it {:.0} MiB", BYTES >> 20, peak_mib());
+    println!(
+        "file: {} MiB; peak RSS after writing it {:.0} MiB",
+        BYTES >> 20,
+        peak_mib()
+    );
     let runtime = tokio::runtime::Runtime::new().unwrap();
     runtime.block_on(async {
         let local = Artifacts::open(dir.path().join("store").to_str().unwrap()).unwrap();

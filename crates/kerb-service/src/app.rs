@@ -76,7 +76,7 @@ impl Application {
         artifacts
             .check()
             .await
-            .with_context(|| format!("The artifact store {artifacts_url} does not answer"))?;
+            .with_context(|| format!("The artifact store {artifacts_url} cannot be used"))?;
         let scheduler = Scheduler::new(
             store.clone(),
             runner,

@@ -320,17 +320,28 @@ impl S3Server {
     /// Starts one; `None` (said on stderr) when moto is not installed, unless services are
     /// required.
     pub fn start(test: &str) -> Option<S3Server> {
-        needed(test, Self::try_start())
+        needed(test, Self::try_start(false))
     }
 
-    fn try_start() -> Result<S3Server, String> {
+    /// As [`S3Server::start`], checking credentials: it knows none, so every request after
+    /// the bucket is made is refused (403), as wrong credentials are.
+    pub fn start_refusing_credentials(test: &str) -> Option<S3Server> {
+        needed(test, Self::try_start(true))
+    }
+
+    fn try_start(authenticate: bool) -> Result<S3Server, String> {
         let program =
             std::env::var("KERB_TEST_MOTO_SERVER").unwrap_or_else(|_| "moto_server".into());
         let port = std::net::TcpListener::bind("127.0.0.1:0")
             .and_then(|l| l.local_addr())
             .map_err(|e| e.to_string())?
             .port();
-        let child = Command::new(&program)
+        let mut command = Command::new(&program);
+        if authenticate {
+            // moto's switch for checking credentials, after this many requests (the bucket's).
+            command.env("INITIAL_NO_AUTH_ACTION_COUNT", "1");
+        }
+        let child = command
             .args(["-H", "127.0.0.1", "-p", &port.to_string()])
             .stdout(std::process::Stdio::null())
             .stderr(std::process::Stdio::null())
