@@ -3,7 +3,7 @@
 #   1. training throughput of one job alone inside the service vs `kerb train` (same preset,
 #      same seed), REPS alternating runs each, medians;
 #   2. requests/s and latency (p50/p99) of GET /v1/jobs/{id} and of the CSV export of a
-#      1,500-episode job, measured with wrk while two training jobs run (--max-jobs 2).
+#      1,500-episode job, measured with wrk while two training jobs run (--workers 2).
 #
 # Usage: cargo build --release && bench/service_load.sh
 # Settings (environment): KERB (binary), DURATION (wrk seconds per endpoint, default 10),

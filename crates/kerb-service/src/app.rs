@@ -81,7 +81,7 @@ impl Application {
             store.clone(),
             runner,
             SchedulerConfig {
-                max_jobs: runner_config.workers,
+                workers: runner_config.workers,
                 lease: runner_config.lease(),
                 tick: runner_config.tick(),
                 data_dir: data_dir.clone(),

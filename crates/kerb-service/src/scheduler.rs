@@ -77,7 +77,7 @@ impl JobRunner for CoreRunner {
 #[derive(Clone, Debug)]
 pub struct SchedulerConfig {
     /// Jobs at once.
-    pub max_jobs: usize,
+    pub workers: usize,
     /// Lease length.
     pub lease: Duration,
     /// Tick period.
@@ -295,7 +295,7 @@ impl Scheduler {
         }
         self.reclaim().await?;
         let mut started = Vec::new();
-        while self.running_jobs().len() < self.config.max_jobs {
+        while self.running_jobs().len() < self.config.workers {
             let Some(row) = self
                 .store
                 .claim_next(&self.owner, self.config.lease)
