@@ -8,8 +8,9 @@ use std::time::Duration;
 /// Where the state lives and how jobs run: what `kerb serve` and `kerb worker` share.
 #[derive(Debug, Clone, clap::Args)]
 pub struct RunnerConfig {
-    /// Directory for the database (by default) and each job's files (`jobs/<id>/`). Every
-    /// process of one deployment must see the same directory.
+    /// Directory for the default database and artifact store, and for the working copies of
+    /// the jobs this process runs (`jobs/<id>/`). With a shared database and artifact store,
+    /// each process may have its own.
     #[arg(long, env = "KERB_DATA_DIR", default_value = "./kerb-data")]
     pub data_dir: PathBuf,
 
