@@ -7,7 +7,8 @@
 #
 # Usage: cargo build --release && bench/service_load.sh
 # Settings (environment): KERB (binary), DURATION (wrk seconds per endpoint, default 10),
-# TRAIN_EPISODES (per throughput run, default 60), REPS (default 3), CONNECTIONS (default 16),
+# TRAIN_EPISODES (per throughput run, default 60), PRESET (of the throughput runs, default
+# seed), REPS (default 3), CONNECTIONS (default 16), SKIP_LOAD=1 (part 1 only),
 # POSTGRES (a server URL without database, e.g. postgres://postgres@127.0.0.1:5432: each
 # server then gets a fresh database there instead of SQLite).
 # Needs wrk (apt-get install -y wrk), curl and python3 (and psql with POSTGRES).
@@ -16,6 +17,7 @@ set -euo pipefail
 KERB=${KERB:-target/release/kerb}
 DURATION=${DURATION:-10}
 TRAIN_EPISODES=${TRAIN_EPISODES:-60}
+PRESET=${PRESET:-seed}
 REPS=${REPS:-3}
 CONNECTIONS=${CONNECTIONS:-16}
 WORK=$(mktemp -d)
@@ -89,7 +91,7 @@ cli_run() {
     local out="$WORK/cli_$1"
     local t0 t1
     t0=$(date +%s.%N)
-    "$KERB" train --preset seed --seed 0 --episodes "$TRAIN_EPISODES" --out "$out" --quiet 2>/dev/null &
+    "$KERB" train --preset "$PRESET" --seed 0 --episodes "$TRAIN_EPISODES" --out "$out" --quiet 2>/dev/null &
     local pid=$! cpu=0
     while kill -0 "$pid" 2>/dev/null; do cpu=$(cpu_seconds "$pid" 2>/dev/null || echo "$cpu"); sleep 0.05; done
     wait "$pid"
@@ -109,7 +111,7 @@ service_run() {
     start_server "$dir" 1
     local id cpu0 cpu
     cpu0=$(cpu_seconds "$SERVER_PID")
-    id=$(submit "{\"kind\":\"train\",\"preset\":\"seed\",\"seed\":0,\"episodes\":$TRAIN_EPISODES}")
+    id=$(submit "{\"kind\":\"train\",\"preset\":\"$PRESET\",\"seed\":0,\"episodes\":$TRAIN_EPISODES}")
     wait_for "$id" succeeded
     cpu=$(python3 -c "print($(cpu_seconds "$SERVER_PID") - $cpu0)")
     local progress_sps
@@ -138,7 +140,7 @@ cpu_seconds() {
 median() { python3 -c "import statistics,sys; print(f'{statistics.median(float(x) for x in sys.argv[1:]):.1f}')" "$@"; }
 
 echo "# machine: $(nproc) cores, load average $(cut -d' ' -f1-3 /proc/loadavg); store: ${POSTGRES:-SQLite}"
-echo "# 1. training throughput: seed preset, seed 0, $TRAIN_EPISODES episodes, $REPS runs each"
+echo "# 1. training throughput: $PRESET preset, seed 0, $TRAIN_EPISODES episodes, $REPS runs each"
 declare -a CLI_ALL CLI_LAST CLI_WALL CLI_CPU SVC_ALL SVC_LAST SVC_WALL SVC_PROGRESS SVC_CPU
 for rep in $(seq "$REPS"); do
     read -r a l s w c < <(cli_run "$rep")
@@ -153,6 +155,7 @@ echo "median service: episodes $(median "${SVC_ALL[@]}"), last 10 (progress) $(m
 ratio() { python3 -c "print(f'{$(median "${@:2}") / $1:.3f}')"; }
 echo "ratio service/cli: episodes $(ratio "$(median "${CLI_ALL[@]}")" "${SVC_ALL[@]}"), progress vs cli last 10 $(ratio "$(median "${CLI_LAST[@]}")" "${SVC_PROGRESS[@]}"), end to end $(ratio "$(median "${CLI_WALL[@]}")" "${SVC_WALL[@]}"), per CPU second $(ratio "$(median "${CLI_CPU[@]}")" "${SVC_CPU[@]}")"
 
+[[ "${SKIP_LOAD:-0}" == 1 ]] && exit 0
 echo "# 2. read load while two training jobs run (--workers 2)"
 start_server "$WORK/load" 2
 # 1,500 short episodes (no learning, 30 frames each) make the export's data quickly.

@@ -30,11 +30,18 @@ const EPISODES: u64 = 60;
 
 /// A training job of a few seconds: the seed preset on episodes of up to 150 frames.
 fn job(seed: u64) -> Value {
+    let mut body = job_lasting(EPISODES);
+    body["seed"] = json!(seed);
+    body
+}
+
+/// The same job with an episode budget of `episodes`.
+fn job_lasting(episodes: u64) -> Value {
     json!({
         "kind": "train",
         "preset": "seed",
-        "seed": seed,
-        "episodes": EPISODES,
+        "seed": 0,
+        "episodes": episodes,
         "hyperparameters": {
             "max_episode_steps": 150, "batch_size": 4, "buffer_size": 512, "learning_starts": 8
         }
@@ -423,6 +430,46 @@ async fn a_fleet_survives_a_killed_and_a_frozen_worker() {
         .unwrap();
     assert_eq!(gif.status(), 200);
     assert_eq!(&gif.bytes().await.unwrap()[..3], b"GIF");
+    // Cancel and resume reach whichever worker runs the job: the API only writes the store.
+    let long = submit(&client, &api.address, &job_lasting(1_000_000)).await;
+    for round in 0..2 {
+        wait_until(
+            "the long job to run on a worker",
+            Duration::from_secs(60),
+            || async {
+                let row = store.job(&long).await.unwrap()?;
+                (row.status == JobStatus::Running && row.episodes_done > 0).then_some(())
+            },
+        )
+        .await;
+        let url = format!("{}/v1/jobs/{long}/cancel", api.address);
+        assert_eq!(
+            client.post(url).send().await.unwrap().status(),
+            200,
+            "round {round}"
+        );
+        wait_until(
+            "the worker to cancel it",
+            Duration::from_secs(30),
+            || async {
+                let row = store.job(&long).await.unwrap()?;
+                (row.status == JobStatus::Cancelled).then_some(())
+            },
+        )
+        .await;
+        if round == 0 {
+            let url = format!("{}/v1/jobs/{long}/resume", api.address);
+            assert_eq!(client.post(url).send().await.unwrap().status(), 200);
+        }
+    }
+    let episodes = store.episodes(&long).await.unwrap();
+    let numbers: Vec<u64> = episodes.iter().map(|e| e.episode).collect();
+    assert_eq!(
+        numbers,
+        (0..numbers.len() as u64).collect::<Vec<_>>(),
+        "resumed where it stopped"
+    );
+
     // Deleting a job deletes its objects: its checkpoint is gone for every machine.
     let deleted = client
         .delete(format!("{}/v1/jobs/{}", api.address, ids[0]))
