@@ -21,7 +21,8 @@ cleanup() {
 }
 trap cleanup EXIT
 
-# start ROLE DIR ARGS…: starts a kerb process, waits for its address, prints it.
+# start ROLE DIR ARGS…: starts a kerb process and waits for its address, in ADDRESS. Not
+# called in a subshell, so that PIDS keeps every process to stop.
 start() {
     local role=$1 dir=$2; shift 2
     mkdir -p "$dir"
@@ -30,7 +31,7 @@ start() {
         >"$dir/out" 2>"$dir/err" &
     PIDS+=($!)
     for _ in $(seq 100); do grep -q "listening on" "$dir/out" 2>/dev/null && break; sleep 0.1; done
-    grep -o 'http://[0-9.:]*' "$dir/out" | head -1
+    ADDRESS=$(grep -o 'http://[0-9.:]*' "$dir/out" | head -1)
 }
 
 JOB='{"kind":"train","preset":"seed","episodes":2,
@@ -41,12 +42,13 @@ for workers in ${WORKERS:-1 2 4}; do
     name="kerb_fleet_$(date +%s%N)"
     psql "$POSTGRES/postgres" -qc "CREATE DATABASE $name"
     URL="$POSTGRES/$name"
-    api=$(start serve "$WORK/api-$workers" --workers 0)
+    start serve "$WORK/api-$workers" --workers 0
+    api=$ADDRESS
     for _ in $(seq "$JOBS"); do
         curl -sf -X POST "$api/v1/jobs" -H 'content-type: application/json' -d "$JOB" >/dev/null
     done
     t0=$(date +%s.%N)
-    for w in $(seq "$workers"); do start worker "$WORK/worker-$workers-$w" >/dev/null; done
+    for w in $(seq "$workers"); do start worker "$WORK/worker-$workers-$w"; done
     while true; do
         done_count=$(psql "$URL" -Atc "SELECT COUNT(*) FROM jobs WHERE status = 'succeeded'")
         failed=$(psql "$URL" -Atc "SELECT COUNT(*) FROM jobs WHERE status = 'failed'")

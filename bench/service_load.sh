@@ -23,20 +23,24 @@ CONNECTIONS=${CONNECTIONS:-16}
 WORK=$(mktemp -d)
 SERVER_PID=""
 
+DATABASE=""
+
 cleanup() {
-    if [[ -n "$SERVER_PID" ]]; then kill "$SERVER_PID" 2>/dev/null || true; fi
+    stop_server
     rm -rf "$WORK"
 }
 trap cleanup EXIT
 
 json() { python3 -c "import json,sys; d=json.load(sys.stdin); print($1)"; }
 
-# database_args: --database-url of a fresh PostgreSQL database when POSTGRES is set.
+# database_args: sets DATABASE_ARGS to the --database-url of a fresh PostgreSQL database
+# (DATABASE, dropped by stop_server) when POSTGRES is set, else to nothing.
 database_args() {
+    DATABASE_ARGS=()
     if [[ -n "${POSTGRES:-}" ]]; then
-        local name="kerb_bench_$(date +%s%N)"
-        psql "$POSTGRES/postgres" -qc "CREATE DATABASE $name" >&2
-        echo "--database-url $POSTGRES/$name"
+        DATABASE="kerb_bench_$(date +%s%N)"
+        psql "$POSTGRES/postgres" -qc "CREATE DATABASE $DATABASE" >&2
+        DATABASE_ARGS=(--database-url "$POSTGRES/$DATABASE")
     fi
 }
 
@@ -44,8 +48,8 @@ database_args() {
 start_server() {
     local log="$1/server.out"
     mkdir -p "$1"
-    # shellcheck disable=SC2046 # database_args is empty or two words
-    "$KERB" serve --bind 127.0.0.1:0 --data-dir "$1" --workers "$2" $(database_args) \
+    database_args
+    "$KERB" serve --bind 127.0.0.1:0 --data-dir "$1" --workers "$2" "${DATABASE_ARGS[@]}" \
         >"$log" 2>"$1/server.err" &
     SERVER_PID=$!
     for _ in $(seq 100); do
@@ -57,9 +61,15 @@ start_server() {
 }
 
 stop_server() {
-    kill "$SERVER_PID" 2>/dev/null || true
-    wait "$SERVER_PID" 2>/dev/null || true
+    if [[ -n "$SERVER_PID" ]]; then
+        kill "$SERVER_PID" 2>/dev/null || true
+        wait "$SERVER_PID" 2>/dev/null || true
+    fi
     SERVER_PID=""
+    if [[ -n "$DATABASE" ]]; then
+        psql "$POSTGRES/postgres" -qc "DROP DATABASE IF EXISTS $DATABASE WITH (FORCE)" || true
+    fi
+    DATABASE=""
 }
 
 submit() {
