@@ -151,11 +151,6 @@ impl Artifacts {
         self.store.delete(&probe).await.map_err(|e| self.error(e))
     }
 
-    /// The store, as given.
-    pub fn describe(&self) -> &str {
-        &self.description
-    }
-
     fn error(&self, source: object_store::Error) -> ArtifactError {
         ArtifactError::Store {
             store: self.description.clone(),

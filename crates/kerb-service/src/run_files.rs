@@ -20,7 +20,6 @@ use kerb_agent::run::train::{checkpoint_dir, latest_checkpoint, replay_log_dir};
 use kerb_agent::run::{CheckpointKind, CheckpointRecord};
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
 
 /// One run's files: the job, the epoch it runs under, and what it has uploaded.
 pub struct RunFiles {
@@ -28,8 +27,9 @@ pub struct RunFiles {
     job_id: String,
     epoch: i64,
     dir: PathBuf,
-    /// Segment file names this run has uploaded under its epoch.
-    uploaded: Mutex<BTreeSet<String>>,
+    /// Segment file names this run has uploaded under its epoch (one boundary at a time
+    /// holds it).
+    uploaded: tokio::sync::Mutex<BTreeSet<String>>,
 }
 
 impl RunFiles {
@@ -40,7 +40,7 @@ impl RunFiles {
             job_id: job_id.to_string(),
             epoch,
             dir: job_dir(data_dir, job_id),
-            uploaded: Mutex::new(BTreeSet::new()),
+            uploaded: tokio::sync::Mutex::new(BTreeSet::new()),
         }
     }
 
@@ -117,21 +117,18 @@ impl RunFiles {
     async fn publish_replay_log(&self) -> Result<(), ArtifactError> {
         let log = replay_log_dir(&self.dir);
         let local = local_segments(&log).await?;
-        let uploaded = self.uploaded.lock().map(|u| u.clone()).unwrap_or_default();
-        for name in local.difference(&uploaded) {
-            let key = segment_key(&self.job_id, self.epoch, name);
-            self.artifacts.upload(&log.join(name), &key).await?;
-            if let Ok(mut set) = self.uploaded.lock() {
-                set.insert(name.clone());
-            }
+        let mut uploaded = self.uploaded.lock().await;
+        let added: Vec<String> = local.difference(&uploaded).cloned().collect();
+        for name in added {
+            let key = segment_key(&self.job_id, self.epoch, &name);
+            self.artifacts.upload(&log.join(&name), &key).await?;
+            uploaded.insert(name);
         }
-        for name in uploaded.difference(&local) {
-            self.artifacts
-                .delete(&segment_key(&self.job_id, self.epoch, name))
-                .await?;
-            if let Ok(mut set) = self.uploaded.lock() {
-                set.remove(name);
-            }
+        let pruned: Vec<String> = uploaded.difference(&local).cloned().collect();
+        for name in pruned {
+            let key = segment_key(&self.job_id, self.epoch, &name);
+            self.artifacts.delete(&key).await?;
+            uploaded.remove(&name);
         }
         Ok(())
     }
