@@ -8,7 +8,10 @@
 # Usage: cargo build --release && bench/service_load.sh
 # Settings (environment): KERB (binary), DURATION (wrk seconds per endpoint, default 10),
 # TRAIN_EPISODES (per throughput run, default 60), PRESET (of the throughput runs, default
-# seed), REPS (default 3), CONNECTIONS (default 16), SKIP_LOAD=1 (part 1 only),
+# seed), REPS (default 3), CONNECTIONS (default 16), SKIP_LOAD=1 (part 1 only), PAIRED=1
+# (part 1 runs each CLI run and its service run at the same time, each pinned to a core of
+# its own, the cores swapped every run: both then see the same host speed, which on this VM
+# swings by tens of per cent within minutes; needs 2 cores and taskset),
 # POSTGRES (a server URL without database, e.g. postgres://postgres@127.0.0.1:5432: each
 # server then gets a fresh database there instead of SQLite).
 # Needs wrk (apt-get install -y wrk), curl and python3 (and psql with POSTGRES).
@@ -22,6 +25,8 @@ REPS=${REPS:-3}
 CONNECTIONS=${CONNECTIONS:-16}
 WORK=$(mktemp -d)
 SERVER_PID=""
+CLI_PIN=()
+SERVICE_PIN=()
 
 DATABASE=""
 
@@ -49,7 +54,7 @@ start_server() {
     local log="$1/server.out"
     mkdir -p "$1"
     database_args
-    "$KERB" serve --bind 127.0.0.1:0 --data-dir "$1" --workers "$2" "${DATABASE_ARGS[@]}" \
+    "${SERVICE_PIN[@]}" "$KERB" serve --bind 127.0.0.1:0 --data-dir "$1" --workers "$2" "${DATABASE_ARGS[@]}" \
         >"$log" 2>"$1/server.err" &
     SERVER_PID=$!
     for _ in $(seq 100); do
@@ -101,7 +106,7 @@ cli_run() {
     local out="$WORK/cli_$1"
     local t0 t1
     t0=$(date +%s.%N)
-    "$KERB" train --preset "$PRESET" --seed 0 --episodes "$TRAIN_EPISODES" --out "$out" --quiet 2>/dev/null &
+    "${CLI_PIN[@]}" "$KERB" train --preset "$PRESET" --seed 0 --episodes "$TRAIN_EPISODES" --out "$out" --quiet 2>/dev/null &
     local pid=$! cpu=0
     while kill -0 "$pid" 2>/dev/null; do cpu=$(cpu_seconds "$pid" 2>/dev/null || echo "$cpu"); sleep 0.05; done
     wait "$pid"
@@ -153,10 +158,21 @@ echo "# machine: $(nproc) cores, load average $(cut -d' ' -f1-3 /proc/loadavg); 
 echo "# 1. training throughput: $PRESET preset, seed 0, $TRAIN_EPISODES episodes, $REPS runs each"
 declare -a CLI_ALL CLI_LAST CLI_WALL CLI_CPU SVC_ALL SVC_LAST SVC_WALL SVC_PROGRESS SVC_CPU
 for rep in $(seq "$REPS"); do
-    read -r a l s w c < <(cli_run "$rep")
+    if [[ "${PAIRED:-0}" == 1 ]]; then
+        CLI_PIN=(taskset -c $((rep % 2))); SERVICE_PIN=(taskset -c $(((rep + 1) % 2)))
+        cli_run "$rep" >"$WORK/cli_result_$rep" &
+        cli_pid=$!
+        service_run "$rep" >"$WORK/service_result_$rep"
+        wait "$cli_pid"
+        echo "run $rep: cli on core ${CLI_PIN[2]}, service on core ${SERVICE_PIN[2]}"
+    else
+        cli_run "$rep" >"$WORK/cli_result_$rep"
+        service_run "$rep" >"$WORK/service_result_$rep"
+    fi
+    read -r a l s w c <"$WORK/cli_result_$rep"
     echo "cli     run $rep: steps/s in episodes $a (last 10: $l), end to end $w, per CPU second $c, $s steps"
     CLI_ALL+=("$a"); CLI_LAST+=("$l"); CLI_WALL+=("$w"); CLI_CPU+=("$c")
-    read -r a l s w p c < <(service_run "$rep")
+    read -r a l s w p c <"$WORK/service_result_$rep"
     echo "service run $rep: steps/s in episodes $a (last 10: $l), end to end $w, progress $p, per CPU second $c, $s steps"
     SVC_ALL+=("$a"); SVC_LAST+=("$l"); SVC_WALL+=("$w"); SVC_PROGRESS+=("$p"); SVC_CPU+=("$c")
 done

@@ -1,6 +1,7 @@
-//! Crash safety of the episode record: every reported episode is committed before the run
-//! moves on (so before the checkpoint that skips it on resume), and an episode replayed after
-//! a crash between its commit and its checkpoint replaces its row instead of duplicating it.
+//! Crash safety of the episode record: the run goes on at most one event ahead of the store
+//! (each event is committed before the next one is reported, so an episode before the
+//! checkpoint row that skips it on resume), and an episode replayed after a crash between its
+//! commit and its checkpoint replaces its row instead of duplicating it.
 
 use crate::helpers::{Options, TestApp, short_train, spawn_app_with};
 use kerb_agent::ddqn::DdqnAgent;
@@ -17,19 +18,22 @@ use std::time::Duration;
 const WAIT: Duration = Duration::from_secs(60);
 
 /// The real training runner, with an observer that looks into the database right after each
-/// event returns, and that can stall in the window between an episode's event and its
-/// checkpoint, where a kill -9 hurts most.
+/// event returns (for the row of the event before it), and that can stall in the window
+/// between an episode's event and its checkpoint, where a kill -9 hurts most.
 struct ProbingRunner {
     /// Stall (until cancelled) after reporting this episode, then end the run before its
     /// checkpoint is written.
     stall_after: Option<u64>,
-    /// Each reported episode, and whether its row was in the database when `on_event`
-    /// returned.
-    seen: Mutex<Vec<(EpisodeRecord, bool)>>,
+    /// Each reported episode.
+    seen: Mutex<Vec<EpisodeRecord>>,
+    /// The event reported last.
+    previous: Mutex<Option<RunEvent>>,
     /// Checkpoints reported.
     checkpoints: AtomicU64,
-    /// Checkpoints whose row was missing when `on_event` returned.
-    missing_checkpoints: AtomicU64,
+    /// Events whose row was looked for when the next event's `on_event` returned.
+    checked: AtomicU64,
+    /// Of those, the ones whose row was missing.
+    missing: AtomicU64,
 }
 
 impl ProbingRunner {
@@ -37,8 +41,10 @@ impl ProbingRunner {
         Arc::new(ProbingRunner {
             stall_after,
             seen: Mutex::new(Vec::new()),
+            previous: Mutex::new(None),
             checkpoints: AtomicU64::new(0),
-            missing_checkpoints: AtomicU64::new(0),
+            checked: AtomicU64::new(0),
+            missing: AtomicU64::new(0),
         })
     }
 
@@ -47,7 +53,7 @@ impl ProbingRunner {
             .lock()
             .unwrap()
             .iter()
-            .map(|s| s.0.episode)
+            .map(|s| s.episode)
             .collect()
     }
 
@@ -56,22 +62,29 @@ impl ProbingRunner {
             .lock()
             .unwrap()
             .iter()
-            .map(|s| s.0.wall_time_s)
+            .map(|s| s.wall_time_s)
             .collect()
     }
 
-    /// Probes the database after the real observer has taken `event`. Returns the episode
-    /// to stop in when this is the one to stall after (once the run is cancelled).
+    /// Probes the database after the real observer has taken `event`, for the row of the
+    /// event before it. Returns the episode to stop in when this is the one to stall after
+    /// (once the run is cancelled).
     fn probe(
         &self,
         probe: &Probe,
         event: &RunEvent,
         cancel: &CancelToken,
     ) -> anyhow::Result<Option<EpisodeRecord>> {
+        let previous = self.previous.lock().unwrap().replace(event.clone());
+        if let Some(previous) = previous {
+            self.checked.fetch_add(1, Ordering::SeqCst);
+            if !probe.stored(&previous)? {
+                self.missing.fetch_add(1, Ordering::SeqCst);
+            }
+        }
         match event {
             RunEvent::Episode(record) => {
-                let stored = probe.episode_rows(record.episode)? == 1;
-                self.seen.lock().unwrap().push((record.clone(), stored));
+                self.seen.lock().unwrap().push(record.clone());
                 if self.stall_after == Some(record.episode) {
                     while !cancel.is_cancelled() {
                         std::thread::sleep(Duration::from_millis(5));
@@ -79,12 +92,8 @@ impl ProbingRunner {
                     return Ok(Some(record.clone()));
                 }
             }
-            RunEvent::Checkpoint(c) => {
+            RunEvent::Checkpoint(_) => {
                 self.checkpoints.fetch_add(1, Ordering::SeqCst);
-                let kind = serde_json::to_value(c.kind)?;
-                if probe.checkpoint_rows(kind.as_str().unwrap_or(""), c.episode)? != 1 {
-                    self.missing_checkpoints.fetch_add(1, Ordering::SeqCst);
-                }
             }
             RunEvent::Evaluation(_) => {}
         }
@@ -125,6 +134,19 @@ impl Probe {
             pool,
             job_id,
         })
+    }
+
+    /// Whether the row an event is stored as exists (evaluations are not probed).
+    fn stored(&self, event: &RunEvent) -> anyhow::Result<bool> {
+        let rows = match event {
+            RunEvent::Episode(record) => self.episode_rows(record.episode)?,
+            RunEvent::Checkpoint(c) => {
+                let kind = serde_json::to_value(c.kind)?;
+                self.checkpoint_rows(kind.as_str().unwrap_or(""), c.episode)?
+            }
+            RunEvent::Evaluation(_) => 1,
+        };
+        Ok(rows == 1)
     }
 
     /// Rows stored for episode `n` of the job.
@@ -207,7 +229,7 @@ fn checkpoint_episode(path: &Path) -> String {
 }
 
 #[tokio::test]
-async fn events_are_committed_before_on_event_returns() {
+async fn each_event_is_committed_before_the_next_one_is_reported() {
     let runner = ProbingRunner::new(None);
     let app = spawn_app_with(Options {
         runner: runner.clone(),
@@ -220,20 +242,19 @@ async fn events_are_committed_before_on_event_returns() {
         .to_string();
     let job = app.wait_for(&id, &["succeeded", "failed"], WAIT).await;
     assert_eq!(job["status"], "succeeded", "{job}");
-    let seen: Vec<(u64, bool)> = runner
-        .seen
-        .lock()
-        .unwrap()
-        .iter()
-        .map(|(record, stored)| (record.episode, *stored))
-        .collect();
-    assert_eq!(seen, (0..6).map(|n| (n, true)).collect::<Vec<_>>());
+    assert_eq!(runner.episodes_seen(), (0..6).collect::<Vec<_>>());
     assert_eq!(
         runner.checkpoints.load(Ordering::SeqCst),
         6,
         "a latest per episode"
     );
-    assert_eq!(runner.missing_checkpoints.load(Ordering::SeqCst), 0);
+    assert_eq!(
+        runner.checked.load(Ordering::SeqCst),
+        11,
+        "every event but the last"
+    );
+    assert_eq!(runner.missing.load(Ordering::SeqCst), 0);
+    assert_eq!(app.stored_episodes(&id).await, (0..6).collect::<Vec<i64>>());
     app.stop().await;
 }
 

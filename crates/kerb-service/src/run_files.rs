@@ -21,6 +21,17 @@ use kerb_agent::run::{CheckpointKind, CheckpointRecord};
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
+/// Where a training run's starting state came from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Restored {
+    /// The artifact store (or nothing, for a fresh run): the store's rows are the record,
+    /// whatever the working directory held.
+    FromStore,
+    /// The working directory as it was, named by a row from before artifacts: its files are
+    /// the record, so no file may get ahead of the rows.
+    LocalOnly,
+}
+
 /// One run's files: the job, the epoch it runs under, and what it has uploaded.
 pub struct RunFiles {
     artifacts: Artifacts,
@@ -50,9 +61,9 @@ impl RunFiles {
     pub async fn restore_training(
         &self,
         latest: Option<&CheckpointRow>,
-    ) -> Result<(), ArtifactError> {
+    ) -> Result<Restored, ArtifactError> {
         if latest.is_some_and(|row| Path::new(&row.path).is_absolute()) {
-            return Ok(());
+            return Ok(Restored::LocalOnly);
         }
         let checkpoints = checkpoint_dir(&self.dir);
         match tokio::fs::remove_dir_all(&checkpoints).await {
@@ -66,13 +77,13 @@ impl RunFiles {
             }
         }
         let Some(row) = latest else {
-            return Ok(());
+            return Ok(Restored::FromStore);
         };
         self.artifacts
             .download(&row.path, &latest_checkpoint(&self.dir))
             .await?;
         let Some((job, epoch)) = epoch_of_key(&row.path) else {
-            return Ok(());
+            return Ok(Restored::FromStore);
         };
         let log = replay_log_dir(&self.dir);
         let written = segment_key(&job, epoch, "");
@@ -86,7 +97,7 @@ impl RunFiles {
                     .await?;
             }
         }
-        Ok(())
+        Ok(Restored::FromStore)
     }
 
     /// Fetches an evaluation job's checkpoint into its working directory.
@@ -121,8 +132,17 @@ impl RunFiles {
         let added: Vec<String> = local.difference(&uploaded).cloned().collect();
         for name in added {
             let key = segment_key(&self.job_id, self.epoch, &name);
-            self.artifacts.upload(&log.join(&name), &key).await?;
-            uploaded.insert(name);
+            match self.artifacts.upload(&log.join(&name), &key).await {
+                Ok(_) => {
+                    uploaded.insert(name);
+                }
+                // The run goes on while its boundary is stored and prunes the log right after
+                // its `latest` checkpoint: a segment gone since the listing is one that
+                // checkpoint does not need.
+                Err(ArtifactError::Local { source, .. })
+                    if source.kind() == std::io::ErrorKind::NotFound => {}
+                Err(e) => return Err(e),
+            }
         }
         let pruned: Vec<String> = uploaded.difference(&local).cloned().collect();
         for name in pruned {

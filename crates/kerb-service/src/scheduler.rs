@@ -2,11 +2,17 @@
 //! lease alive with heartbeats, and turns the run's events into stored rows and live events.
 //!
 //! Sync and async meet at one channel per job: the run's observer sends every [`RunEvent`]
-//! into it, and an async writer task drains it into the store and the broadcast channel. The
-//! observer waits for the writer's acknowledgement before it returns, so a reported episode
-//! is committed before the runner writes the checkpoint that skips it on resume: a kill -9 at
-//! any moment loses no episode, and one replayed after a crash between commit and checkpoint
-//! overwrites its row. The lease (owner, expiry, heartbeat, attempts, cancel flag) lives in
+//! into it, and an async writer task drains it, in order, into the store and the broadcast
+//! channel. The observer runs one event ahead of the writer ([`Pace::OneBehind`]): a report
+//! first waits until the previous event is stored, then hands over its own and returns, so
+//! the writer uploads a boundary's checkpoint while the run plays the next episode. That is
+//! safe because a run resumes from the store's latest checkpoint row, never from its local
+//! files, and the writer stores in order: a checkpoint row exists only once every episode
+//! before it is committed, a kill -9 at any moment loses no episode, and an episode replayed
+//! after a crash overwrites its row. A local file is never rewritten while the writer may
+//! still read it: the next write of the same file comes after a later report, which waited.
+//! A run resumed from a row written before artifacts (its files only on this disk) waits for
+//! each of its own events instead ([`Pace::Lockstep`]). The lease (owner, expiry, heartbeat, attempts, cancel flag) lives in
 //! the `jobs` row, so a job whose worker died is found by its expired lease and resumed from
 //! its latest checkpoint.
 
@@ -14,7 +20,7 @@ use super::artifacts::{ArtifactError, Artifacts};
 use super::events::{CheckpointNotice, JobEvent};
 use super::jobs::CheckpointSlot;
 use super::jobs::{CheckpointWhich, EvalJobSettings, JobSettings, JobStatus};
-use super::run_files::RunFiles;
+use super::run_files::{Restored, RunFiles};
 use super::store::{JobRow, Lease, Store, StoreError};
 use kerb_agent::run::events::EvaluationRecord;
 use kerb_agent::run::{
@@ -424,10 +430,13 @@ impl Scheduler {
             &id,
             row.lease_epoch,
         ));
-        if let Err(message) = self.restore_files(&id, &plan, &files).await {
-            self.fail_unstarted(&id, &lease, &message).await;
-            return true;
-        }
+        let pace = match self.restore_files(&id, &plan, &files).await {
+            Ok(pace) => pace,
+            Err(message) => {
+                self.fail_unstarted(&id, &lease, &message).await;
+                return true;
+            }
+        };
         let eval_settings = match &plan {
             Plan::Eval(_, settings) => Some(settings.clone()),
             Plan::Train(_) => None,
@@ -450,7 +459,7 @@ impl Scheduler {
         let runner = Arc::clone(&self.runner);
         let spawned = std::thread::Builder::new()
             .name(format!("job-{}", &id[..id.len().min(8)]))
-            .spawn(move || execute(runner.as_ref(), plan, &cancel, tx));
+            .spawn(move || execute(runner.as_ref(), plan, &cancel, tx, pace));
         if let Err(e) = spawned {
             self.forget(&id);
             let message = format!("could not start a job thread: {e}");
@@ -461,8 +470,9 @@ impl Scheduler {
         true
     }
 
-    /// Fetches what a run starts from into its working directory.
-    async fn restore_files(&self, id: &str, plan: &Plan, files: &RunFiles) -> Result<(), String> {
+    /// Fetches what a run starts from into its working directory; says how the run may pace
+    /// its reports.
+    async fn restore_files(&self, id: &str, plan: &Plan, files: &RunFiles) -> Result<Pace, String> {
         let restored = match plan {
             Plan::Train(_) => {
                 let latest = CheckpointWhich::Slot(CheckpointSlot::Latest);
@@ -473,9 +483,16 @@ impl Scheduler {
                     .map_err(|e| e.to_string())?;
                 files.restore_training(row.as_ref()).await
             }
-            Plan::Eval(..) => files.restore_evaluation(&self.config.data_dir).await,
+            Plan::Eval(..) => files
+                .restore_evaluation(&self.config.data_dir)
+                .await
+                .map(|()| Restored::FromStore),
         };
-        restored.map_err(|e| format!("could not fetch the job's files: {e}"))
+        match restored {
+            Ok(Restored::FromStore) => Ok(Pace::OneBehind),
+            Ok(Restored::LocalOnly) => Ok(Pace::Lockstep),
+            Err(e) => Err(format!("could not fetch the job's files: {e}")),
+        }
     }
 
     async fn fail_unstarted(&self, id: &str, lease: &Lease, message: &str) {
@@ -637,6 +654,8 @@ impl Scheduler {
         files: &RunFiles,
         event: RunEvent,
     ) -> Result<(), EventError> {
+        let started = std::time::Instant::now();
+        let kind = event_kind(&event);
         let live = match event {
             RunEvent::Episode(record) => {
                 self.store.upsert_episode(id, lease, &record).await?;
@@ -668,7 +687,17 @@ impl Scheduler {
             }
         };
         let _ = self.events.send(live);
+        tracing::debug!(job = %id, kind, micros = started.elapsed().as_micros() as u64, "run event stored");
         Ok(())
+    }
+}
+
+/// A run event's kind, as logged: a checkpoint by its slot.
+fn event_kind(event: &RunEvent) -> &'static str {
+    match event {
+        RunEvent::Episode(_) => "episode",
+        RunEvent::Checkpoint(record) => record.kind.into(),
+        RunEvent::Evaluation(_) => "evaluation",
     }
 }
 
@@ -699,9 +728,10 @@ fn execute(
     plan: Plan,
     cancel: &CancelToken,
     tx: mpsc::UnboundedSender<WorkerMsg>,
+    pace: Pace,
 ) {
-    let events = tx.clone();
-    let mut observer = move |event: &RunEvent| report(&events, event);
+    let mut reporter = Reporter::new(tx.clone(), pace);
+    let mut observer = |event: &RunEvent| reporter.report(event);
     let result = catch_unwind(AssertUnwindSafe(|| match &plan {
         Plan::Train(request) => runner
             .train(request, &mut observer, cancel)
@@ -721,22 +751,67 @@ fn execute(
         Ok(Err(e)) => Err(format!("{e:#}")),
         Err(panic) => Err(format!("the run panicked: {}", panic_message(&panic))),
     };
+    // The run's end is reported once its last event is stored (or has failed).
+    let end = match (end, reporter.wait_for_writer()) {
+        (Ok(_), Err(e)) => Err(format!("{e:#}")),
+        (end, _) => end,
+    };
     let _ = tx.send(WorkerMsg::Done(end));
 }
 
-/// Sends one event to the writer and blocks this (job) thread until it is committed, so the
-/// runner's next step, usually a checkpoint, happens strictly after the row exists.
-fn report(events: &mpsc::UnboundedSender<WorkerMsg>, event: &RunEvent) -> anyhow::Result<()> {
-    let (ack, stored) = oneshot::channel();
-    events
-        .send(WorkerMsg::Event(event.clone(), ack))
-        .map_err(|_| anyhow::anyhow!("the service stopped listening to this run"))?;
-    match stored.blocking_recv() {
-        Ok(Ok(())) => Ok(()),
-        Ok(Err(message)) => Err(anyhow::anyhow!("storing a run event failed: {message}")),
-        Err(_) => Err(anyhow::anyhow!(
-            "the service stopped before storing an event"
-        )),
+/// How far a run may go ahead of the writer storing its events.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Pace {
+    /// A report waits for the previous event to be stored, not for its own.
+    OneBehind,
+    /// A report waits for its own event to be stored.
+    Lockstep,
+}
+
+/// The job thread's side of the writer's channel.
+struct Reporter {
+    events: mpsc::UnboundedSender<WorkerMsg>,
+    pace: Pace,
+    /// Where the writer will say whether the last event handed over is stored.
+    unacknowledged: Option<oneshot::Receiver<Result<(), String>>>,
+}
+
+impl Reporter {
+    fn new(events: mpsc::UnboundedSender<WorkerMsg>, pace: Pace) -> Reporter {
+        Reporter {
+            events,
+            pace,
+            unacknowledged: None,
+        }
+    }
+
+    /// Hands one event to the writer, blocking this (job) thread as its pace says; an error
+    /// is the failure to store this event or, one behind, the one before.
+    fn report(&mut self, event: &RunEvent) -> anyhow::Result<()> {
+        self.wait_for_writer()?;
+        let (ack, stored) = oneshot::channel();
+        self.events
+            .send(WorkerMsg::Event(event.clone(), ack))
+            .map_err(|_| anyhow::anyhow!("the service stopped listening to this run"))?;
+        self.unacknowledged = Some(stored);
+        if self.pace == Pace::Lockstep {
+            self.wait_for_writer()?;
+        }
+        Ok(())
+    }
+
+    /// Blocks until every event handed over is stored.
+    fn wait_for_writer(&mut self) -> anyhow::Result<()> {
+        let Some(stored) = self.unacknowledged.take() else {
+            return Ok(());
+        };
+        match stored.blocking_recv() {
+            Ok(Ok(())) => Ok(()),
+            Ok(Err(message)) => Err(anyhow::anyhow!("storing a run event failed: {message}")),
+            Err(_) => Err(anyhow::anyhow!(
+                "the service stopped before storing an event"
+            )),
+        }
     }
 }
 
@@ -791,35 +866,91 @@ mod tests {
         })
     }
 
-    #[test]
-    fn report_returns_only_after_the_writer_acknowledges() {
-        let (tx, mut rx) = mpsc::unbounded_channel();
-        let returned = Arc::new(std::sync::atomic::AtomicBool::new(false));
-        let flag = Arc::clone(&returned);
-        let event = evaluation_event();
-        let sent = event.clone();
+    /// Runs `reports` reports of one event on a thread with `pace`; returns the writer's end
+    /// of the channel, a counter of returned reports, and the thread.
+    fn reporting(
+        pace: Pace,
+        reports: usize,
+    ) -> (
+        mpsc::UnboundedReceiver<WorkerMsg>,
+        Arc<std::sync::atomic::AtomicUsize>,
+        std::thread::JoinHandle<anyhow::Result<()>>,
+    ) {
+        let (tx, rx) = mpsc::unbounded_channel();
+        let returned = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let counter = Arc::clone(&returned);
         let thread = std::thread::spawn(move || {
-            let result = report(&tx, &sent);
-            flag.store(true, std::sync::atomic::Ordering::SeqCst);
-            result
+            let mut reporter = Reporter::new(tx, pace);
+            for _ in 0..reports {
+                reporter.report(&evaluation_event())?;
+                counter.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+            }
+            reporter.wait_for_writer()
         });
-        let Some(WorkerMsg::Event(got, ack)) = rx.blocking_recv() else {
-            panic!("an event arrives")
-        };
-        assert_eq!(got, event);
+        (rx, returned, thread)
+    }
+
+    fn next_ack(
+        rx: &mut mpsc::UnboundedReceiver<WorkerMsg>,
+    ) -> oneshot::Sender<Result<(), String>> {
+        match rx.blocking_recv() {
+            Some(WorkerMsg::Event(got, ack)) => {
+                assert_eq!(got, evaluation_event());
+                ack
+            }
+            _ => panic!("an event arrives"),
+        }
+    }
+
+    fn reports_returned(counter: &std::sync::atomic::AtomicUsize) -> usize {
         std::thread::sleep(Duration::from_millis(50));
-        assert!(!returned.load(std::sync::atomic::Ordering::SeqCst));
-        ack.send(Err("disk full".into())).unwrap();
+        counter.load(std::sync::atomic::Ordering::SeqCst)
+    }
+
+    #[test]
+    fn one_behind_a_report_waits_for_the_previous_event_only() {
+        let (mut rx, returned, thread) = reporting(Pace::OneBehind, 2);
+        let first = next_ack(&mut rx);
+        assert_eq!(reports_returned(&returned), 1, "the first returns unstored");
+        assert!(rx.try_recv().is_err(), "the second waits for the first");
+        first.send(Ok(())).unwrap();
+        let second = next_ack(&mut rx);
+        assert_eq!(reports_returned(&returned), 2);
+        assert!(!thread.is_finished(), "the run's end waits for the last");
+        second.send(Err("disk full".into())).unwrap();
         let error = thread.join().unwrap().unwrap_err();
         assert!(error.to_string().contains("disk full"), "{error}");
+    }
+
+    #[test]
+    fn one_behind_the_previous_failure_stops_the_next_report() {
+        let (mut rx, returned, thread) = reporting(Pace::OneBehind, 2);
+        next_ack(&mut rx).send(Err("lease lost".into())).unwrap();
+        let error = thread.join().unwrap().unwrap_err();
+        assert!(error.to_string().contains("lease lost"), "{error}");
+        assert_eq!(returned.load(std::sync::atomic::Ordering::SeqCst), 1);
+        assert!(
+            rx.try_recv().is_err(),
+            "the second event was never handed over"
+        );
+    }
+
+    #[test]
+    fn in_lockstep_a_report_returns_only_once_stored() {
+        let (mut rx, returned, thread) = reporting(Pace::Lockstep, 1);
+        let ack = next_ack(&mut rx);
+        assert_eq!(reports_returned(&returned), 0);
+        ack.send(Ok(())).unwrap();
+        thread.join().unwrap().unwrap();
+        assert_eq!(returned.load(std::sync::atomic::Ordering::SeqCst), 1);
     }
 
     #[test]
     fn report_fails_when_the_writer_is_gone() {
         let (tx, rx) = mpsc::unbounded_channel();
         drop(rx);
-        let event = evaluation_event();
-        assert!(report(&tx, &event).is_err());
+        let mut reporter = Reporter::new(tx, Pace::OneBehind);
+        assert!(reporter.report(&evaluation_event()).is_err());
     }
 
     #[test]
