@@ -1,0 +1,48 @@
+"""Type stubs for the compiled core (``python/src/``); use ``kerb_racing.CarRacing`` and
+``kerb_racing.CarRacingVec`` rather than these classes."""
+
+from typing import Any
+
+import numpy as np
+
+STATE_W: int
+STATE_H: int
+VIDEO_W: int
+VIDEO_H: int
+MAX_EPISODE_STEPS: int
+
+class Env:
+    """One CarRacing environment."""
+
+    def __init__(
+        self,
+        continuous: bool,
+        lap_rule: str,
+        lap_complete_percent: float,
+        max_episode_steps: int | None,
+    ) -> None: ...
+    def reset(self, seed: int | None) -> np.ndarray: ...
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]: ...
+    def render_observation(self) -> np.ndarray: ...
+    def render_video(self) -> np.ndarray: ...
+    def track(self) -> np.ndarray: ...
+    def episode_return(self) -> float: ...
+
+class VecEnv:
+    """N CarRacing environments stepped on a thread pool."""
+
+    def __init__(
+        self,
+        num_envs: int,
+        continuous: bool,
+        lap_rule: str,
+        lap_complete_percent: float,
+        max_episode_steps: int | None,
+        num_threads: int,
+        autoreset: str,
+    ) -> None: ...
+    def reset(self, seeds: list[int | None]) -> np.ndarray: ...
+    def step(
+        self, actions: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]: ...
+    def __len__(self) -> int: ...

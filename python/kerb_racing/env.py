@@ -1,0 +1,161 @@
+"""kerb's CarRacing-v3 as a ``gymnasium.Env``: Gymnasium's constructor, spaces and episode
+contract, with the physics and the drawing in Rust."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from kerb_racing import _kerb_racing
+
+#: The render modes kerb can draw ("human" needs a window, which kerb does not open).
+RENDER_MODES = ["rgb_array", "state_pixels"]
+#: The lap rules: Gymnasium's (the lap check never fires) and the fixed one (PR #1670).
+LAP_RULES = ("reference", "fixed")
+#: Seeds kerb's NumPy-exact PCG64 seeding takes (Gymnasium takes any int >= 0).
+SEED_LIMIT = 2**64
+
+
+def observation_space() -> spaces.Box:
+    """The 96x96 RGB observation space, as Gymnasium's."""
+    shape = (_kerb_racing.STATE_H, _kerb_racing.STATE_W, 3)
+    return spaces.Box(low=0, high=255, shape=shape, dtype=np.uint8)
+
+
+def action_space(continuous: bool) -> spaces.Space[Any]:
+    """``Box([-1, 0, 0], [1, 1, 1])`` (steer, gas, brake) or ``Discrete(5)`` (nothing, right,
+    left, gas, brake), as Gymnasium's."""
+    if continuous:
+        return spaces.Box(
+            np.array([-1, 0, 0], dtype=np.float32),
+            np.array([1, 1, 1], dtype=np.float32),
+            dtype=np.float32,
+        )
+    return spaces.Discrete(5)
+
+
+def check_options(
+    render_mode: str | None, domain_randomize: bool, lap_rule: str
+) -> None:
+    """Refuses, with the reason, the options kerb cannot honour."""
+    if render_mode is not None and render_mode not in RENDER_MODES:
+        raise ValueError(
+            f"render_mode must be None or one of {RENDER_MODES}, got {render_mode!r}"
+            " (kerb opens no window: record rgb_array frames instead of 'human')"
+        )
+    if domain_randomize:
+        raise ValueError(
+            "domain_randomize=True is not supported: kerb draws Gymnasium's default colours only"
+        )
+    if lap_rule not in LAP_RULES:
+        raise ValueError(f"lap_rule must be one of {LAP_RULES}, got {lap_rule!r}")
+
+
+def checked_seed(seed: int | None) -> int | None:
+    """A seed kerb can take (Gymnasium's own check, in ``Env.reset``, runs first)."""
+    if seed is not None and seed >= SEED_LIMIT:
+        raise ValueError(f"seed must be below 2**64 for kerb, got {seed}")
+    return seed
+
+
+class CarRacing(gym.Env[np.ndarray, Any]):
+    """Gymnasium's ``CarRacing-v3``, seed for seed: the same track for the same seed, the same
+    rewards and flags, the same 96x96 observation (see the repository's docs/FRAMES.md for the
+    pixels that differ from pygame's by a level or two at polygon edges).
+
+    Args:
+        render_mode: None, "rgb_array" (the 600x400 frame with the HUD; skid marks are not
+            drawn) or "state_pixels" (the 96x96 observation).
+        verbose: accepted for Gymnasium's signature; kerb prints nothing.
+        lap_complete_percent: visited fraction the fixed lap rule needs (0.95).
+        domain_randomize: must be False (kerb has no colour randomisation).
+        continuous: ``Box(3)`` actions if True (the default), ``Discrete(5)`` if False.
+        lap_rule: "reference" (Gymnasium's: an episode ends when every tile is visited) or
+            "fixed" (touching tile 0 with more than ``lap_complete_percent`` visited ends it).
+
+    The env itself never truncates: ``gymnasium.make("kerb_racing/CarRacing-v3")`` adds
+    Gymnasium's ``TimeLimit`` of 1,000 steps, as for Gymnasium's own env.
+    """
+
+    metadata = {"render_modes": RENDER_MODES, "render_fps": 50}
+
+    def __init__(
+        self,
+        render_mode: str | None = None,
+        verbose: bool = False,
+        lap_complete_percent: float = 0.95,
+        domain_randomize: bool = False,
+        continuous: bool = True,
+        lap_rule: str = "reference",
+    ) -> None:
+        check_options(render_mode, domain_randomize, lap_rule)
+        self._core = _kerb_racing.Env(
+            bool(continuous), lap_rule, float(lap_complete_percent), None
+        )
+        self._stream_started = False
+        self.render_mode = render_mode
+        self.continuous = bool(continuous)
+        self.lap_complete_percent = float(lap_complete_percent)
+        self.lap_rule = lap_rule
+        self.domain_randomize = False
+        self.verbose = verbose
+        self.observation_space = observation_space()
+        self.action_space = action_space(self.continuous)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Starts an episode: on the track of ``seed``, or without one on the next track of
+        the env's random stream (a fresh env's stream starts from a random seed, as
+        Gymnasium's). ``options`` is accepted and ignored, as Gymnasium's env does without
+        domain randomisation. Returns the first observation and an empty info dict."""
+        super().reset(seed=checked_seed(seed))
+        if seed is None and not self._stream_started:
+            seed = int(self.np_random.integers(SEED_LIMIT, dtype=np.uint64))
+        self._stream_started = True
+        return self._core.reset(seed), {}
+
+    def step(
+        self, action: Any
+    ) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """One step (1/50 s). ``info`` holds ``tiles_visited``, ``total_tiles``, ``speed``,
+        ``on_grass``, ``steps`` and, on termination, ``lap_finished`` (Gymnasium's key).
+
+        Raises ``TypeError`` for an action of the wrong kind, ``ValueError`` for one outside
+        the action space (NaN included), and ``gymnasium.error.ResetNeeded`` before ``reset``.
+        """
+        return self._core.step(action)
+
+    def render(self) -> np.ndarray | None:
+        """The current frame in ``render_mode``: 400x600x3 for "rgb_array", 96x96x3 for
+        "state_pixels"; None (with Gymnasium's warning) when no render mode was given."""
+        if self.render_mode is None:
+            gym.logger.warn(
+                "You are calling render method without specifying any render mode. "
+                'You can specify the render_mode at initialization, e.g. render_mode="rgb_array"'
+            )
+            return None
+        if self.render_mode == "rgb_array":
+            return self._core.render_video()
+        return self._core.render_observation()
+
+    @property
+    def track(self) -> np.ndarray:
+        """The current track's centre line, one row ``[alpha, beta, x, y]`` per tile (the
+        values of Gymnasium's ``env.unwrapped.track``)."""
+        return self._core.track()
+
+    @property
+    def episode_return(self) -> float:
+        """Sum of the rewards returned this episode."""
+        return self._core.episode_return()
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> CarRacing:
+        """Refuses with the reason: the physics state lives in Rust."""
+        raise TypeError(
+            "kerb_racing.CarRacing cannot be copied: its physics state lives in Rust; make a "
+            "new env with the same arguments and reset it with the same seed instead"
+        )

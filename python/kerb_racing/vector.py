@@ -1,0 +1,218 @@
+"""N kerb CarRacing envs as one ``gymnasium.vector.VectorEnv``, stepped in Rust threads with
+the GIL released, observations written into one NumPy array."""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import numpy as np
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from kerb_racing import _kerb_racing
+from kerb_racing.env import (
+    SEED_LIMIT,
+    action_space,
+    check_options,
+    checked_seed,
+    observation_space,
+)
+
+#: The autoreset modes supported, by the name the Rust core knows them.
+AUTORESET_MODES = {
+    AutoresetMode.NEXT_STEP: "next_step",
+    AutoresetMode.SAME_STEP: "same_step",
+}
+#: The per-step info keys and the dtype Gymnasium's ``SyncVectorEnv`` gives each.
+INFO_KEYS = {
+    "tiles_visited": np.int64,
+    "total_tiles": np.int64,
+    "speed": np.float64,
+    "on_grass": np.bool_,
+    "steps": np.int64,
+}
+
+
+def default_threads(num_envs: int) -> int:
+    """One thread per env, at most one per CPU this process may use."""
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cpus = os.cpu_count() or 1
+    return max(1, min(num_envs, cpus))
+
+
+def masked(values: np.ndarray, mask: np.ndarray, dtype: type) -> np.ndarray:
+    """``values`` where ``mask`` holds and zero elsewhere, as Gymnasium batches a key that
+    only some envs reported."""
+    return np.where(mask, values, 0).astype(dtype)
+
+
+def add_step_info(infos: dict[str, Any], raw: dict[str, Any], mask: np.ndarray) -> None:
+    """Adds the step info of the envs in ``mask`` in Gymnasium's vector layout: per key an
+    array and a ``_key`` mask; ``lap_finished`` only for envs that terminated."""
+    if mask.any():
+        for key, dtype in INFO_KEYS.items():
+            infos[key] = masked(raw[key], mask, dtype)
+            infos[f"_{key}"] = mask.copy()
+    lap = raw["lap_finished"]
+    ended = mask & (lap >= 0)
+    if ended.any():
+        infos["lap_finished"] = ended & (lap == 1)
+        infos["_lap_finished"] = ended
+
+
+class CarRacingVec(VectorEnv):
+    """``num_envs`` CarRacing-v3 envs, each equal to a ``kerb_racing.CarRacing`` in
+    Gymnasium's ``TimeLimit`` (bit for bit: the tests compare it with a ``SyncVectorEnv`` of
+    those), stepped on ``num_threads`` Rust threads.
+
+    Args:
+        num_envs: how many envs.
+        continuous, lap_complete_percent, domain_randomize, lap_rule: as ``CarRacing``.
+        max_episode_steps: truncation after this many steps (1,000, the registered
+            ``TimeLimit``); None for none.
+        num_threads: worker threads (default: one per env, at most one per usable CPU).
+        autoreset_mode: ``AutoresetMode.NEXT_STEP`` (the default, Gymnasium 1.x's) or
+            ``SAME_STEP`` (the last observation in ``info["final_obs"]``, the last info in
+            ``info["final_info"]``). ``DISABLED`` is not supported.
+        render_mode: must be None (render the single env instead).
+
+    ``reset(seed=s)`` seeds env i with ``s + i``, as ``SyncVectorEnv`` does; a list gives
+    each env its own seed.
+    """
+
+    def __init__(
+        self,
+        num_envs: int,
+        *,
+        continuous: bool = True,
+        lap_complete_percent: float = 0.95,
+        domain_randomize: bool = False,
+        lap_rule: str = "reference",
+        max_episode_steps: int | None = _kerb_racing.MAX_EPISODE_STEPS,
+        num_threads: int | None = None,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+        render_mode: str | None = None,
+    ) -> None:
+        if render_mode is not None:
+            raise ValueError("CarRacingVec does not render; use kerb_racing.CarRacing")
+        check_options(None, domain_randomize, lap_rule)
+        mode = AutoresetMode(autoreset_mode)
+        if mode not in AUTORESET_MODES:
+            raise ValueError(
+                f"autoreset_mode {mode} is not supported; use NEXT_STEP or SAME_STEP"
+            )
+        self.num_envs = int(num_envs)
+        self.continuous = bool(continuous)
+        self.autoreset_mode = mode
+        self.num_threads = default_threads(self.num_envs) if num_threads is None else num_threads
+        self._core = _kerb_racing.VecEnv(
+            self.num_envs,
+            self.continuous,
+            lap_rule,
+            float(lap_complete_percent),
+            max_episode_steps,
+            int(self.num_threads),
+            AUTORESET_MODES[mode],
+        )
+        self._streams_started = np.zeros(self.num_envs, dtype=bool)
+        self.metadata = {"autoreset_mode": mode}
+        self.render_mode = None
+        self.single_observation_space = observation_space()
+        self.single_action_space = action_space(self.continuous)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+
+    def reset(
+        self,
+        *,
+        seed: int | list[int | None] | None = None,
+        options: dict[str, Any] | None = None,
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Resets every env and returns the (N, 96, 96, 3) observations and an empty info."""
+        if options and "reset_mask" in options:
+            raise ValueError(
+                "partial resets (options['reset_mask']) belong to autoreset_mode DISABLED, "
+                "which CarRacingVec does not support"
+            )
+        super().reset(seed=seed if isinstance(seed, int) else None)
+        seeds = self._seeds(seed)
+        self._streams_started[:] = True
+        return self._core.reset(seeds), {}
+
+    def _seeds(self, seed: int | list[int | None] | None) -> list[int | None]:
+        """One seed per env, ``SyncVectorEnv``'s way; an env whose stream has not started and
+        gets no seed starts from a random one (as a fresh Gymnasium env does)."""
+        if seed is None:
+            seeds: list[int | None] = [None] * self.num_envs
+        elif isinstance(seed, int):
+            seeds = [seed + i for i in range(self.num_envs)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != self.num_envs:
+                raise ValueError(
+                    f"reset got {len(seeds)} seeds for {self.num_envs} envs"
+                )
+        for i, s in enumerate(seeds):
+            if s is None and not self._streams_started[i]:
+                seeds[i] = int(self.np_random.integers(SEED_LIMIT, dtype=np.uint64))
+            elif s is not None and (not isinstance(s, (int, np.integer)) or s < 0):
+                raise ValueError(f"seed for env {i} must be an int >= 0, got {s!r}")
+            checked_seed(seeds[i])
+        return seeds
+
+    def step(
+        self, actions: Any
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        """Steps every env; ``actions`` is (N, 3) for continuous envs, (N,) for discrete.
+        Every action is checked before any env moves; a bad one raises ``TypeError`` or
+        ``ValueError`` naming the env."""
+        observations, rewards, terminated, truncated, raw = self._core.step(
+            self._batched(actions)
+        )
+        return observations, rewards, terminated, truncated, self._infos(raw, terminated | truncated)
+
+    def _batched(self, actions: Any) -> np.ndarray:
+        """The actions as the contiguous float64 (N, 3) or int64 (N,) array the core reads."""
+        array = np.asarray(actions)
+        kinds, shape, dtype = (
+            ("fiu", (self.num_envs, 3), np.float64)
+            if self.continuous
+            else ("iu", (self.num_envs,), np.int64)
+        )
+        if array.dtype.kind not in kinds:
+            raise TypeError(
+                f"actions must be an array of {'real numbers' if self.continuous else 'integers'}"
+                f", got dtype {array.dtype}"
+            )
+        if array.shape != shape:
+            raise ValueError(f"actions must have shape {shape}, got {array.shape}")
+        return np.ascontiguousarray(array, dtype=dtype)
+
+    def _infos(self, raw: dict[str, Any], ended: np.ndarray) -> dict[str, Any]:
+        """``info`` in Gymnasium's vector layout, as ``SyncVectorEnv`` would build it."""
+        infos: dict[str, Any] = {}
+        if self.autoreset_mode == AutoresetMode.NEXT_STEP:
+            add_step_info(infos, raw, raw["stepped"])
+            return infos
+        # SAME_STEP: an env that ended reports the reset's (empty) info, its last step's info
+        # and observation go under final_info and final_obs.
+        if ended.any():
+            final_obs = np.full(self.num_envs, fill_value=None, dtype=object)
+            for i in np.flatnonzero(ended):
+                final_obs[i] = raw["final_obs"][i]
+            infos["final_obs"], infos["_final_obs"] = final_obs, ended.copy()
+            final_info: dict[str, Any] = {}
+            add_step_info(final_info, raw, ended)
+            infos["final_info"], infos["_final_info"] = final_info, ended.copy()
+        add_step_info(infos, raw, ~ended)
+        return infos
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> CarRacingVec:
+        """Refuses with the reason: the physics state lives in Rust."""
+        raise TypeError(
+            "kerb_racing.CarRacingVec cannot be copied: its physics state lives in Rust; make "
+            "a new one with the same arguments and reset it with the same seed instead"
+        )

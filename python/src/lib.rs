@@ -1,0 +1,28 @@
+//! The compiled half of the `kerb_racing` Python package: kerb-env's CarRacing behind PyO3.
+//!
+//! `Env` is one environment, `VecEnv` N of them stepped on threads with the GIL released. The
+//! Python half (`kerb_racing/`) wraps them as a `gymnasium.Env` and a
+//! `gymnasium.vector.VectorEnv`; everything Gymnasium-shaped lives there, everything per step
+//! here.
+
+mod action;
+mod error;
+mod frames;
+mod options;
+mod single;
+mod vector;
+
+use pyo3::prelude::*;
+
+/// The `kerb_racing._kerb_racing` module.
+#[pymodule]
+fn _kerb_racing(module: &Bound<'_, PyModule>) -> PyResult<()> {
+    module.add_class::<single::Env>()?;
+    module.add_class::<vector::VecEnv>()?;
+    module.add("STATE_W", kerb_env::STATE_W)?;
+    module.add("STATE_H", kerb_env::STATE_H)?;
+    module.add("VIDEO_W", kerb_env::constants::VIDEO_W)?;
+    module.add("VIDEO_H", kerb_env::constants::VIDEO_H)?;
+    module.add("MAX_EPISODE_STEPS", kerb_env::constants::MAX_EPISODE_STEPS)?;
+    Ok(())
+}
