@@ -1,0 +1,194 @@
+"""kerb_racing.CarRacingVec against N single envs in Gymnasium's own SyncVectorEnv."""
+
+from __future__ import annotations
+
+import copy
+import pickle
+import threading
+import time
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.vector import AutoresetMode, SyncVectorEnv
+from gymnasium.wrappers import TimeLimit
+
+import kerb_racing
+from kerb_racing import CarRacing, CarRacingVec
+
+#: Short episodes, so that the runs below cross several autoresets.
+EPISODE_STEPS = 25
+
+
+def assert_same(got: Any, want: Any, where: str = "") -> None:
+    """Equal values, dtypes and keys, recursively (infos are dicts of arrays)."""
+    if isinstance(want, dict):
+        assert isinstance(got, dict) and got.keys() == want.keys(), (where, got.keys(), want.keys())
+        for key in want:
+            assert_same(got[key], want[key], f"{where}.{key}")
+    elif isinstance(want, (tuple, list)):
+        assert len(got) == len(want), where
+        for i, (g, w) in enumerate(zip(got, want)):
+            assert_same(g, w, f"{where}[{i}]")
+    elif isinstance(want, np.ndarray) and want.dtype == object:
+        assert got.dtype == object and got.shape == want.shape, where
+        for i, (g, w) in enumerate(zip(got, want)):
+            assert_same(g, w, f"{where}[{i}]")
+    elif isinstance(want, np.ndarray):
+        assert isinstance(got, np.ndarray) and got.dtype == want.dtype, (where, got, want)
+        np.testing.assert_array_equal(got, want, err_msg=where)
+    else:
+        assert got == want, (where, got, want)
+
+
+def random_actions(rng: np.random.Generator, continuous: bool, n: int) -> np.ndarray:
+    """Actions inside the space; steer and gas biased so that the cars move."""
+    if continuous:
+        return np.stack(
+            [rng.uniform(-1, 1, n), rng.uniform(0.3, 1, n), rng.uniform(0, 0.2, n)], axis=1
+        ).astype(np.float32)
+    return rng.integers(0, 5, n)
+
+
+@pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
+@pytest.mark.parametrize("continuous", [True, False])
+def test_the_vector_env_equals_n_single_envs_in_a_sync_vector_env(
+    mode: AutoresetMode, continuous: bool
+) -> None:
+    n = 3
+    reference = SyncVectorEnv(
+        [
+            lambda: TimeLimit(CarRacing(continuous=continuous), EPISODE_STEPS)
+            for _ in range(n)
+        ],
+        autoreset_mode=mode,
+    )
+    kerb = CarRacingVec(
+        n,
+        continuous=continuous,
+        max_episode_steps=EPISODE_STEPS,
+        num_threads=2,
+        autoreset_mode=mode,
+    )
+    assert kerb.single_observation_space == reference.single_observation_space
+    assert kerb.single_action_space == reference.single_action_space
+    assert kerb.action_space == reference.action_space
+    assert kerb.metadata["autoreset_mode"] == mode
+    assert_same(kerb.reset(seed=40), reference.reset(seed=40), "reset")
+    rng = np.random.default_rng(0)
+    for t in range(3 * EPISODE_STEPS + 4):
+        actions = random_actions(rng, continuous, n)
+        assert_same(kerb.step(actions), reference.step(actions), f"step {t}")
+    assert_same(kerb.reset(seed=[7, None, 9]), reference.reset(seed=[7, None, 9]), "reseed")
+    actions = random_actions(rng, continuous, n)
+    assert_same(kerb.step(actions), reference.step(actions), "after reseed")
+
+
+def test_one_and_two_threads_give_the_same_results() -> None:
+    runs = []
+    for threads in (1, 2):
+        envs = CarRacingVec(4, num_threads=threads, max_episode_steps=EPISODE_STEPS)
+        envs.reset(seed=3)
+        rng = np.random.default_rng(1)
+        runs.append([envs.step(random_actions(rng, True, 4)) for _ in range(40)])
+    assert_same(runs[0], runs[1])
+
+
+def test_make_vec_builds_it_with_the_registered_time_limit() -> None:
+    envs = gym.make_vec(
+        kerb_racing.ENV_ID, num_envs=2, vectorization_mode="vector_entry_point", continuous=False
+    )
+    assert isinstance(envs.unwrapped, CarRacingVec)
+    obs, _ = envs.reset(seed=0)
+    assert obs.shape == (2, 96, 96, 3) and obs.dtype == np.uint8
+    for step in range(1, 1001):
+        _, _, _, truncated, _ = envs.step(np.zeros(2, dtype=np.int64))
+        assert truncated.all() == (step == 1000), step
+
+
+def test_unseeded_envs_start_on_different_tracks() -> None:
+    envs = CarRacingVec(2, num_threads=1)
+    obs, _ = envs.reset()
+    for _ in range(60):  # the zoom-in is over by then, so the frames show the tracks
+        obs, *_ = envs.step(np.zeros((2, 3)))
+    assert not np.array_equal(obs[0], obs[1])
+
+
+@pytest.mark.parametrize(
+    ("actions", "error", "match"),
+    [
+        (np.array([[0, 1, 0], [np.nan, 0, 0]]), ValueError, "env 1: .*not a finite"),
+        (np.array([[0, 1, 0], [0, 2, 0]]), ValueError, "env 1: .*outside the action space"),
+        (np.zeros((3, 3)), ValueError, r"shape \(2, 3\)"),
+        (np.zeros(3), ValueError, r"shape \(2, 3\)"),
+        (np.array([["a", "b", "c"]] * 2), TypeError, "real numbers"),
+        (None, TypeError, "real numbers"),
+    ],
+)
+def test_bad_vector_actions_raise_before_any_env_moves(
+    actions: Any, error: type[Exception], match: str
+) -> None:
+    envs = CarRacingVec(2, num_threads=2)
+    envs.reset(seed=0)
+    with pytest.raises(error, match=match):
+        envs.step(actions)
+    _, _, _, _, infos = envs.step(np.zeros((2, 3)))
+    np.testing.assert_array_equal(infos["steps"], [1, 1])
+
+
+def test_bad_discrete_vector_actions_raise() -> None:
+    envs = CarRacingVec(2, continuous=False)
+    envs.reset(seed=0)
+    with pytest.raises(ValueError, match="env 0: .*out of range"):
+        envs.step(np.array([5, 0]))
+    with pytest.raises(TypeError, match="integers"):
+        envs.step(np.array([0.0, 1.0]))
+
+
+def test_misuse_is_refused_with_clear_errors() -> None:
+    with pytest.raises(gym.error.ResetNeeded):
+        CarRacingVec(2).step(np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="num_envs"):
+        CarRacingVec(0)
+    with pytest.raises(ValueError, match="num_threads"):
+        CarRacingVec(2, num_threads=0)
+    with pytest.raises(ValueError, match="not supported"):
+        CarRacingVec(2, autoreset_mode=AutoresetMode.DISABLED)
+    with pytest.raises(ValueError, match="domain_randomize"):
+        CarRacingVec(2, domain_randomize=True)
+    envs = CarRacingVec(2)
+    with pytest.raises(ValueError, match="2 envs"):
+        envs.reset(seed=[1, 2, 3])
+    with pytest.raises(ValueError, match="reset_mask"):
+        envs.reset(options={"reset_mask": np.array([True, False])})
+    with pytest.raises(TypeError, match="cannot be (pickled|copied)"):
+        pickle.dumps(envs)
+    with pytest.raises(TypeError, match="cannot be copied"):
+        copy.deepcopy(envs)
+
+
+def test_steps_release_the_gil() -> None:
+    """A Python thread keeps running while the envs step (it would stall if the GIL were
+    held for the whole batch)."""
+    envs = CarRacingVec(2, num_threads=1, continuous=False)
+    envs.reset(seed=0)
+    ticks = 0
+    stop = threading.Event()
+
+    def count() -> None:
+        nonlocal ticks
+        while not stop.is_set():
+            ticks += 1
+            time.sleep(0)
+
+    counter = threading.Thread(target=count)
+    counter.start()
+    try:
+        before = ticks
+        for _ in range(200):
+            envs.step(np.zeros(2, dtype=np.int64))
+        assert ticks > before
+    finally:
+        stop.set()
+        counter.join()
