@@ -93,10 +93,10 @@ fn array_values(array: &Bound<'_, PyUntypedArray>) -> Result<[f64; 3], BindingEr
         let v = values.as_array();
         return Ok([v[0], v[1], v[2]].map(f64::from));
     }
-    // Any other real dtype: NumPy's own conversion, exact for every float32 and int value.
+    // Any other real dtype (float64, integers): NumPy's own conversion.
     let converted = array
         .call_method1("astype", ("float64",))
-        .and_then(|a| a.extract::<PyReadonlyArray1<'_, f64>>().map_err(PyErr::from))
+        .and_then(|a| a.extract::<PyReadonlyArray1<'_, f64>>())
         .map_err(|e| BindingError::ActionType(format!("continuous action: {e}")))?;
     let v = converted.as_array();
     Ok([v[0], v[1], v[2]])

@@ -57,7 +57,9 @@ fn reset_needed(message: String) -> PyErr {
             .import("gymnasium.error")
             .and_then(|module| module.getattr("ResetNeeded"));
         match class {
-            Ok(class) => PyErr::from_type(class.cast_into().expect("ResetNeeded is a class"), message),
+            Ok(class) => {
+                PyErr::from_type(class.cast_into().expect("ResetNeeded is a class"), message)
+            }
             Err(_) => PyRuntimeError::new_err(message),
         }
     })

@@ -12,7 +12,13 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 /// What `step` returns: observation, reward, terminated, truncated, info.
-type StepResult<'py> = (Bound<'py, PyArray3<u8>>, f64, bool, bool, Bound<'py, PyDict>);
+type StepResult<'py> = (
+    Bound<'py, PyArray3<u8>>,
+    f64,
+    bool,
+    bool,
+    Bound<'py, PyDict>,
+);
 
 /// One CarRacing environment.
 #[pyclass(module = "kerb_racing._kerb_racing", name = "Env")]
@@ -68,7 +74,13 @@ impl Env {
         let (reward, terminated, truncated, info) =
             (step.reward, step.terminated, step.truncated, step.info);
         let observation = frames::observation(py, &self.env).map_err(BindingError::from)?;
-        Ok((observation, reward, terminated, truncated, info_dict(py, &info)?))
+        Ok((
+            observation,
+            reward,
+            terminated,
+            truncated,
+            info_dict(py, &info)?,
+        ))
     }
 
     /// The current 96×96 observation (`render_mode="state_pixels"`).

@@ -231,7 +231,9 @@ impl VecEnv {
 /// A pool of `num_threads` workers, or none for one thread.
 fn thread_pool(num_threads: usize) -> Result<Option<rayon::ThreadPool>, BindingError> {
     match num_threads {
-        0 => Err(BindingError::Option("num_threads must be at least 1".into())),
+        0 => Err(BindingError::Option(
+            "num_threads must be at least 1".into(),
+        )),
         1 => Ok(None),
         n => rayon::ThreadPoolBuilder::new()
             .num_threads(n)
