@@ -137,6 +137,8 @@ class CarRacingVec(VectorEnv):
                 "partial resets (options['reset_mask']) belong to autoreset_mode DISABLED, "
                 "which CarRacingVec does not support"
             )
+        if isinstance(seed, np.integer):
+            seed = int(seed)
         super().reset(seed=seed if isinstance(seed, int) else None)
         seeds = self._seeds(seed)
         self._streams_started[:] = True
