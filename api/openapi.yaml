@@ -30,6 +30,22 @@ paths:
       security: []
       responses:
         "200": { description: OpenMetrics text (Prometheus scrapes it)., content: { application/openmetrics-text: { schema: { type: string } } } }
+  /:
+    get:
+      summary: The dashboard (docs/SERVICE.md#dashboard), a page whose scripts call this API with the token the user gives it.
+      security: []
+      responses:
+        "200": { description: The page., content: { text/html: { schema: { type: string } } } }
+        "400": { $ref: "#/components/responses/Error" }
+  /ui/{file}:
+    get:
+      summary: A script or style sheet of the dashboard, embedded in the binary.
+      security: []
+      parameters: [{ name: file, in: path, required: true, schema: { type: string } }]
+      responses:
+        "200": { description: The file., content: { text/javascript: { schema: { type: string } }, text/css: { schema: { type: string } } } }
+        "400": { $ref: "#/components/responses/Error" }
+        "404": { $ref: "#/components/responses/Error" }
   /v1/jobs:
     post:
       summary: Submit a training or evaluation job.

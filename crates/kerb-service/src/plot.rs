@@ -30,6 +30,9 @@ use thiserror::Error;
 pub const WIDTH: u32 = 960;
 /// Image height in pixels.
 pub const HEIGHT: u32 = 540;
+/// The paper's human-level score, the reference line of its learning curves (and the
+/// dashboard's "human" line).
+pub const HUMAN_RETURN: f64 = 829.0;
 /// The moving-average window callers use when they have no reason to pick another.
 pub const DEFAULT_WINDOW: usize = 20;
 

@@ -1,7 +1,9 @@
 //! The HTTP layer: one `router()` per resource, merged by [`router`], with JSON errors
-//! everywhere, bearer auth on `/v1`, request metrics, a timeout and a body limit.
+//! everywhere, bearer auth on `/v1`, request metrics, a timeout and a body limit; the
+//! dashboard (`GET /`) is served beside the API.
 
 pub mod csv;
+pub mod dashboard;
 pub mod error;
 pub mod events;
 pub mod jobs;
@@ -139,9 +141,18 @@ fn api_routes() -> Vec<Route> {
         .collect()
 }
 
-/// Every route as (path, methods), ops routes first.
-pub fn route_table() -> Vec<(&'static str, &'static [&'static str])> {
+/// The routes open without a token: probes, metrics and the dashboard's page and files (the
+/// page asks for the token and sends it on `/v1`).
+fn open_routes() -> Vec<Route> {
     ops::routes()
+        .into_iter()
+        .chain(dashboard::routes())
+        .collect()
+}
+
+/// Every route as (path, methods), open routes first.
+pub fn route_table() -> Vec<(&'static str, &'static [&'static str])> {
+    open_routes()
         .into_iter()
         .chain(api_routes())
         .map(|r| (r.path, r.methods))
@@ -152,7 +163,7 @@ pub fn route_table() -> Vec<(&'static str, &'static [&'static str])> {
 pub fn router(state: AppState) -> Router {
     let v1 = mount(api_routes())
         .route_layer(middleware::from_fn_with_state(state.clone(), require_token));
-    with_layers(mount(ops::routes()).merge(v1), state)
+    with_layers(mount(open_routes()).merge(v1), state)
 }
 
 /// A worker's endpoint: the ops routes alone (probes and metrics), everything else 404.

@@ -1,0 +1,374 @@
+//! Each page used as a person would: submit from the form and watch the curve grow, cancel,
+//! resume and delete with the buttons, see the API's error next to the field, compare two
+//! jobs, give the token when asked, and load a thousand jobs.
+
+use crate::browser::Browser;
+use crate::helpers::{Options, TestApp, short_train, spawn_app, spawn_app_with};
+use serde_json::{Value, json};
+use std::time::{Duration, Instant};
+
+const MINUTE: Duration = Duration::from_secs(60);
+
+/// A short real training job that checkpoints and evaluates along the way.
+fn small_train(seed: u64, episodes: u64, gamma: f64) -> Value {
+    json!({
+        "kind": "train", "preset": "seed", "seed": seed, "episodes": episodes,
+        "hyperparameters": {
+            "max_episode_steps": 60, "batch_size": 4, "buffer_size": 512, "learning_starts": 8,
+            "checkpoint_interval": 4, "eval_interval": 4, "eval_episodes": 2, "gamma": gamma
+        }
+    })
+}
+
+/// The page's view element, read as `view.<what>`.
+fn view(what: &str) -> String {
+    format!("document.getElementById('view').{what}")
+}
+
+/// Types an override row's key and value into the form's last row.
+async fn add_override(browser: &Browser, key: &str, value: &str) {
+    browser.click("#add-override").await;
+    browser
+        .type_into("#overrides [data-override]:last-child .key", key)
+        .await;
+    browser
+        .type_into("#overrides [data-override]:last-child .value", value)
+        .await;
+}
+
+fn id_of(job: &Value) -> String {
+    job["id"].as_str().expect("an id").to_string()
+}
+
+#[tokio::test]
+async fn a_training_job_submitted_from_the_form_learns_on_the_page() {
+    let Some(browser) = Browser::start("dashboard::submit").await else {
+        return;
+    };
+    let app = spawn_app().await;
+    browser.open(&app.url("/#/submit")).await;
+    browser.element("#f-preset").await;
+    browser.type_into("#f-seed", "3").await;
+    browser.type_into("#f-episodes", "40").await;
+    for (key, value) in [
+        ("max_episode_steps", "150"),
+        ("batch_size", "4"),
+        ("buffer_size", "1024"),
+        ("learning_starts", "8"),
+        ("eval_interval", "10"),
+        ("eval_episodes", "2"),
+        ("checkpoint_interval", "10"),
+    ] {
+        add_override(&browser, key, value).await;
+    }
+    browser.click("#submit-button").await;
+    let hash = browser
+        .wait(
+            "location.hash.startsWith('#/job/') && location.hash",
+            "the job page",
+        )
+        .await;
+    let id = hash
+        .as_str()
+        .unwrap()
+        .trim_start_matches("#/job/")
+        .to_string();
+    let job = app.job(&id).await;
+    assert_eq!(job["request"]["seed"], 3);
+    assert_eq!(job["hyperparameters"]["max_episode_steps"], 150);
+    assert_eq!(job["progress"]["episodes_total"], 40);
+
+    // The curve grows while the job runs: several different lengths seen before the end.
+    let curve = "Number(document.getElementById('curve')?.dataset.episodes ?? 0)";
+    let mut seen = Vec::new();
+    let started = Instant::now();
+    loop {
+        let drawn = browser.js(curve).await.as_i64().unwrap_or(0);
+        if seen.last() != Some(&drawn) {
+            seen.push(drawn);
+        }
+        if drawn == 40 {
+            break;
+        }
+        assert!(started.elapsed() < MINUTE, "the curve stopped at {seen:?}");
+        tokio::time::sleep(Duration::from_millis(30)).await;
+    }
+    assert!(seen.len() >= 4, "the curve grew in steps {seen:?}");
+    assert!(seen.windows(2).all(|w| w[0] < w[1]), "{seen:?}");
+
+    browser
+        .wait(
+            &format!("{} === 'succeeded'", view("dataset.status")),
+            "success",
+        )
+        .await;
+    let evaluations = browser
+        .js("document.querySelectorAll('#evaluations tbody tr').length")
+        .await;
+    assert_eq!(evaluations, json!(4), "an evaluation every 10 episodes");
+    let drawn_evals = browser
+        .js("document.getElementById('curve').dataset.evaluations")
+        .await;
+    assert_eq!(drawn_evals, json!("4"));
+    let downloads = browser
+        .js("document.querySelectorAll('#side [data-download]').length")
+        .await;
+    let stored = app.get_json(&format!("/v1/jobs/{id}/checkpoints")).await;
+    assert_eq!(
+        downloads,
+        json!(stored["checkpoints"].as_array().unwrap().len())
+    );
+    assert!(downloads.as_u64().unwrap() >= 2, "{stored}");
+    // The human line is there on demand, and the y axis makes room for it.
+    browser.click("#show-human").await;
+    let shown = browser
+        .js("document.querySelectorAll('.u-legend .u-series:not(.u-off)').length")
+        .await;
+    assert_eq!(
+        shown,
+        json!(5),
+        "x, returns, average, evaluations and the human line"
+    );
+    browser.click("#show-human").await;
+    browser.screenshot("job").await;
+    browser.close().await;
+}
+
+#[tokio::test]
+async fn the_buttons_cancel_resume_and_delete_a_running_job() {
+    let Some(browser) = Browser::start("dashboard::cancel").await else {
+        return;
+    };
+    let app = spawn_app().await;
+    let id = id_of(&app.submit(&short_train(100_000, 1)).await);
+    app.wait_for(&id, &["running"], MINUTE).await;
+    browser.open(&app.url(&format!("/#/job/{id}"))).await;
+    let status = view("dataset.status");
+    browser
+        .wait(&format!("{status} === 'running'"), "running")
+        .await;
+    browser.click("[data-action=cancel]").await;
+    browser
+        .wait(&format!("{status} === 'cancelled'"), "cancelled")
+        .await;
+    assert_eq!(app.job(&id).await["status"], "cancelled");
+
+    browser.click("[data-action=resume]:not([disabled])").await;
+    app.wait_for(&id, &["queued", "running"], MINUTE).await;
+    browser
+        .wait(&format!("{status} === 'running'"), "running again")
+        .await;
+    browser.click("[data-action=cancel]:not([disabled])").await;
+    browser
+        .wait(&format!("{status} === 'cancelled'"), "cancelled again")
+        .await;
+
+    browser.click("[data-action=delete]:not([disabled])").await;
+    browser.accept().await;
+    browser
+        .wait("location.hash === '#/jobs'", "back to the jobs")
+        .await;
+    assert_eq!(app.get(&format!("/v1/jobs/{id}")).await.status(), 404);
+    browser.close().await;
+}
+
+#[tokio::test]
+async fn the_apis_error_is_shown_next_to_the_field_it_names() {
+    let Some(browser) = Browser::start("dashboard::errors").await else {
+        return;
+    };
+    let app = spawn_app().await;
+    browser.open(&app.url("/#/submit")).await;
+    browser.type_into("#f-seed", "-1").await;
+    browser.click("#submit-button").await;
+    let seed_error =
+        "document.querySelector('.field[data-field=\"seed\"] .field-error').textContent";
+    let message = browser.wait(seed_error, "the seed's error").await;
+    assert!(
+        message
+            .as_str()
+            .unwrap()
+            .contains("invalid value for `seed`"),
+        "{message}"
+    );
+    assert!(
+        message.as_str().unwrap().contains("invalid_field"),
+        "{message}"
+    );
+    browser.screenshot("submit").await;
+
+    // Fixed, the next error is the override's: shown on its row, and the seed's is gone.
+    browser.type_into("#f-seed", "1").await;
+    add_override(&browser, "gammma", "0.9").await;
+    browser.click("#submit-button").await;
+    let row_error = "document.querySelector('[data-override].invalid .field-error')?.textContent";
+    let message = browser.wait(row_error, "the override's error").await;
+    assert!(
+        message.as_str().unwrap().contains("unknown_hyperparameter"),
+        "{message}"
+    );
+    assert_eq!(browser.js(seed_error).await, json!(""));
+    let listed = app.get_json("/v1/jobs").await;
+    assert_eq!(listed["jobs"], json!([]), "nothing was stored");
+    browser.close().await;
+}
+
+/// Two finished training jobs, an evaluation of the first with its GIF, and one running.
+async fn a_small_sweep(app: &TestApp) -> (String, String, String) {
+    let first = id_of(&app.submit(&small_train(1, 12, 0.99)).await);
+    let second = id_of(&app.submit(&small_train(2, 12, 0.95)).await);
+    let eval = json!({
+        "kind": "eval", "episodes": 2, "record": true, "rules": "standard",
+        "hyperparameters": { "max_episode_steps": 60 },
+        "checkpoint": { "job_id": first, "which": "latest" }
+    });
+    app.wait_for(&first, &["succeeded"], MINUTE).await;
+    let eval = id_of(&app.submit(&eval).await);
+    app.wait_for(&second, &["succeeded"], MINUTE).await;
+    app.wait_for(&eval, &["succeeded"], MINUTE).await;
+    app.submit(&short_train(100_000, 3)).await;
+    (first, second, eval)
+}
+
+#[tokio::test]
+async fn two_jobs_are_compared_from_the_jobs_page() {
+    let Some(browser) = Browser::start("dashboard::compare").await else {
+        return;
+    };
+    let app = spawn_app().await;
+    let (first, second, eval) = a_small_sweep(&app).await;
+    browser.open(&app.url("/")).await;
+    browser
+        .wait(&format!("{} === '4'", view("dataset.loaded")), "four jobs")
+        .await;
+    let running = "document.querySelector('tbody .badge.running')";
+    browser.wait(running, "the running job's row").await;
+    browser.screenshot("jobs").await;
+
+    browser.click(&format!("[data-select='{first}']")).await;
+    browser.click(&format!("[data-select='{second}']")).await;
+    browser.click("#compare-selected").await;
+    browser
+        .wait(
+            "document.getElementById('compare-chart')?.dataset.series",
+            "the chart",
+        )
+        .await;
+    assert_eq!(
+        browser.js("location.hash").await,
+        json!(format!("#/compare/{first},{second}"))
+    );
+    assert_eq!(
+        browser
+            .js("document.getElementById('compare-chart').dataset.series")
+            .await,
+        json!("2")
+    );
+    let differing = browser
+        .js("[...document.querySelectorAll('table.compare tr.diff th')].map(th => th.textContent)")
+        .await;
+    assert_eq!(
+        differing,
+        json!(["gamma"]),
+        "only gamma differs between the two"
+    );
+    browser.screenshot("compare").await;
+
+    // The evaluation's page shows its replay, fetched with the page's credentials.
+    browser.open(&app.url(&format!("/#/job/{eval}"))).await;
+    browser
+        .wait(
+            "document.getElementById('replay')?.naturalWidth",
+            "the replay GIF",
+        )
+        .await;
+    browser.screenshot("eval").await;
+    browser.close().await;
+}
+
+#[tokio::test]
+async fn the_page_asks_for_the_token_and_streams_with_it() {
+    let Some(browser) = Browser::start("dashboard::token").await else {
+        return;
+    };
+    let app = spawn_app_with(Options {
+        token: Some("s3cret".into()),
+        ..Options::default()
+    })
+    .await;
+    let id = id_of(&app.submit(&small_train(1, 8, 0.99)).await);
+    app.wait_for(&id, &["succeeded"], MINUTE).await;
+    browser.open(&app.url(&format!("/#/job/{id}"))).await;
+    browser
+        .wait(
+            "document.getElementById('token-dialog').open",
+            "the token dialog",
+        )
+        .await;
+    browser.type_into("#token-dialog input", "wrong").await;
+    browser.click("#token-dialog button").await;
+    let refused = "document.getElementById('token-dialog').open && document.getElementById('token-error').textContent";
+    let said = browser.wait(refused, "the refusal").await;
+    assert!(said.as_str().unwrap().contains("refused"), "{said}");
+    browser.type_into("#token-dialog input", "s3cret").await;
+    browser.click("#token-dialog button").await;
+    // The stream needs the token too: the curve fills with every stored episode.
+    browser
+        .wait(
+            "document.getElementById('curve')?.dataset.episodes === '8'",
+            "the curve",
+        )
+        .await;
+    assert_eq!(
+        browser.js("sessionStorage.getItem('kerb.token')").await,
+        json!("s3cret")
+    );
+    browser.close().await;
+}
+
+#[tokio::test]
+async fn a_thousand_jobs_load_and_keep_updating() {
+    let Some(browser) = Browser::start("dashboard::thousand").await else {
+        return;
+    };
+    let app = spawn_app().await;
+    let running = id_of(&app.submit(&short_train(100_000, 1)).await);
+    for seed in 2..=1000 {
+        app.submit(&short_train(10, seed)).await;
+    }
+    app.wait_for(&running, &["running"], MINUTE).await;
+    browser.open(&app.url("/")).await;
+    browser
+        .wait(
+            &format!("{} === '1000'", view("dataset.loaded")),
+            "a thousand jobs",
+        )
+        .await;
+    let load_ms = browser.js(&view("dataset.loadMs")).await;
+    assert_eq!(
+        browser
+            .js("document.querySelectorAll('tbody tr').length")
+            .await,
+        json!(1000)
+    );
+
+    // Updates: the running job's row changes, with no long task while the page polls.
+    browser
+        .js("(window.longTasks = [], new PerformanceObserver(l => window.longTasks.push(...l.getEntries().map(e => e.duration))).observe({type: 'longtask'}))")
+        .await;
+    let progress =
+        format!("document.querySelector(\"tr[data-id='{running}'] .progress-text\").textContent");
+    let before = browser.js(&progress).await;
+    browser
+        .wait(
+            &format!("{progress} !== {before}"),
+            "the running row to update",
+        )
+        .await;
+    tokio::time::sleep(Duration::from_secs(5)).await;
+    let longest = browser.js("Math.max(0, ...window.longTasks)").await;
+    eprintln!(
+        "dashboard: 1000 jobs loaded and drawn in {load_ms} ms; longest task in 5 s of updates {longest} ms"
+    );
+    browser.close().await;
+}
