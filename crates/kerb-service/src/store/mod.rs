@@ -349,26 +349,38 @@ impl Store {
     pub async fn reclaim_expired(&self) -> Result<Vec<String>, StoreError> {
         let now = now();
         let mut tx = self.begin_write().await?;
-        sqlx::query(
-            "UPDATE claims SET outcome = 'expired', ended_at = \
-               (SELECT lease_expires_at FROM jobs WHERE jobs.id = claims.job_id) \
-             WHERE ended_at IS NULL AND (job_id, epoch) IN \
-               (SELECT id, lease_epoch FROM jobs WHERE status = 'running' \
-                AND lease_expires_at < $1)",
-        )
-        .bind(&now)
-        .execute(&mut *tx)
-        .await?;
-        let ids = sqlx::query_scalar(
-            "UPDATE jobs SET status = 'queued', lease_owner = NULL, lease_expires_at = NULL, \
-               updated_at = $1 \
-             WHERE status = 'running' AND lease_expires_at < $1 RETURNING id",
-        )
+        // A row another connection holds locked is left for a later round: its writer may be
+        // a frozen process in the middle of a transaction, and waiting on it would stall this
+        // one's every tick (the server ends such a transaction after
+        // IDLE_IN_TRANSACTION_TIMEOUT).
+        let expired: Vec<String> = sqlx::query_scalar(sql(format!(
+            "SELECT id FROM jobs WHERE status = 'running' AND lease_expires_at < $1 {}",
+            self.backend.skip_locked()
+        )))
         .bind(&now)
         .fetch_all(&mut *tx)
         .await?;
+        for id in &expired {
+            sqlx::query(
+                "UPDATE claims SET outcome = 'expired', ended_at = \
+                   (SELECT lease_expires_at FROM jobs WHERE jobs.id = claims.job_id) \
+                 WHERE job_id = $1 AND ended_at IS NULL \
+                   AND epoch = (SELECT lease_epoch FROM jobs WHERE jobs.id = $1)",
+            )
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+            sqlx::query(
+                "UPDATE jobs SET status = 'queued', lease_owner = NULL, \
+                   lease_expires_at = NULL, updated_at = $2 WHERE id = $1",
+            )
+            .bind(id)
+            .bind(&now)
+            .execute(&mut *tx)
+            .await?;
+        }
         tx.commit().await?;
-        Ok(ids)
+        Ok(expired)
     }
 
     /// Ids of `owner`'s running jobs with a cancel request (set by any process).
@@ -535,21 +547,30 @@ fn sqlite_url(url: &str) -> Result<String, StoreError> {
     })
 }
 
+/// How long PostgreSQL lets a connection sit idle inside a transaction before it ends the
+/// session. The store's transactions are a few statements issued back to back; one left
+/// open is a process frozen (SIGSTOP, a paused VM) or cut off mid-write, and its row locks
+/// would otherwise hold its job (the fence locks the job row) from every other worker until
+/// it woke.
+pub const IDLE_IN_TRANSACTION_TIMEOUT: Duration = Duration::from_secs(5);
+
 /// Per-connection settings. SQLite: WAL (readers never block the writer), a writer waits
 /// up to 5 s for the lock instead of failing, and foreign keys are enforced (SQLite's
-/// default leaves them off). PostgreSQL needs none.
+/// default leaves them off). PostgreSQL: [`IDLE_IN_TRANSACTION_TIMEOUT`].
 async fn prepare_connection(
     connection: &mut AnyConnection,
     backend: Backend,
 ) -> Result<(), sqlx::Error> {
-    if backend == Backend::Sqlite {
-        connection
-            .execute(
-                "PRAGMA journal_mode = WAL; PRAGMA synchronous = NORMAL; \
-                 PRAGMA busy_timeout = 5000; PRAGMA foreign_keys = ON;",
-            )
-            .await?;
-    }
+    let settings = match backend {
+        Backend::Sqlite => "PRAGMA journal_mode = WAL; PRAGMA synchronous = NORMAL; \
+                 PRAGMA busy_timeout = 5000; PRAGMA foreign_keys = ON;"
+            .to_string(),
+        Backend::Postgres => format!(
+            "SET idle_in_transaction_session_timeout = {}",
+            IDLE_IN_TRANSACTION_TIMEOUT.as_millis()
+        ),
+    };
+    connection.execute(sql(settings)).await?;
     Ok(())
 }
 

@@ -349,3 +349,39 @@ async fn bad_urls_fail_at_once_with_the_cause() {
         "a missing SQLite file is created"
     );
 }
+
+/// A worker frozen inside a transaction (SIGSTOP between the fence and the commit) holds its
+/// job's row lock: another worker's reclaim passes over the row instead of waiting on it, and
+/// the server ends the frozen transaction after the idle timeout, so the job comes back.
+#[tokio::test]
+async fn a_transaction_left_open_stalls_nobody() {
+    let test = "a_transaction_left_open_stalls_nobody";
+    let Some((_db, url)) = Scratch::postgres(test).await else {
+        return;
+    };
+    let (alive, frozen) = (
+        Store::connect(&url).await.unwrap(),
+        Store::connect(&url).await.unwrap(),
+    );
+    claimed(&frozen, "held", "w1", Duration::from_millis(1)).await;
+    let mut open = frozen.pool.begin().await.unwrap();
+    sqlx::query("SELECT id FROM jobs WHERE id = 'held' FOR UPDATE")
+        .fetch_all(&mut *open)
+        .await
+        .unwrap();
+    tokio::time::sleep(Duration::from_millis(10)).await;
+
+    let passed = tokio::time::timeout(Duration::from_secs(2), alive.reclaim_expired()).await;
+    assert_eq!(
+        passed.expect("reclaim does not wait").unwrap(),
+        Vec::<String>::new()
+    );
+    tokio::time::sleep(IDLE_IN_TRANSACTION_TIMEOUT + Duration::from_millis(500)).await;
+    assert_eq!(alive.reclaim_expired().await.unwrap(), ["held"]);
+    let row = alive.claim_next("w2", LEASE).await.unwrap().unwrap();
+    assert_eq!((row.id.as_str(), row.lease_epoch), ("held", 2));
+    assert!(
+        sqlx::query("SELECT 1").execute(&mut *open).await.is_err(),
+        "the server ended the frozen session"
+    );
+}
