@@ -756,6 +756,12 @@ fn execute(
         (Ok(_), Err(e)) => Err(format!("{e:#}")),
         (end, _) => end,
     };
+    tracing::debug!(
+        events = reporter.reported,
+        waited_ms = reporter.waited.as_millis() as u64,
+        pace = ?reporter.pace,
+        "the run's reports waited on the store"
+    );
     let _ = tx.send(WorkerMsg::Done(end));
 }
 
@@ -774,6 +780,10 @@ struct Reporter {
     pace: Pace,
     /// Where the writer will say whether the last event handed over is stored.
     unacknowledged: Option<oneshot::Receiver<Result<(), String>>>,
+    /// Events handed over, and the time this thread spent blocked on the writer: what the
+    /// store costs the run beyond what the CLI pays.
+    reported: u64,
+    waited: Duration,
 }
 
 impl Reporter {
@@ -782,6 +792,8 @@ impl Reporter {
             events,
             pace,
             unacknowledged: None,
+            reported: 0,
+            waited: Duration::ZERO,
         }
     }
 
@@ -794,6 +806,7 @@ impl Reporter {
             .send(WorkerMsg::Event(event.clone(), ack))
             .map_err(|_| anyhow::anyhow!("the service stopped listening to this run"))?;
         self.unacknowledged = Some(stored);
+        self.reported += 1;
         if self.pace == Pace::Lockstep {
             self.wait_for_writer()?;
         }
@@ -805,7 +818,10 @@ impl Reporter {
         let Some(stored) = self.unacknowledged.take() else {
             return Ok(());
         };
-        match stored.blocking_recv() {
+        let started = std::time::Instant::now();
+        let stored = stored.blocking_recv();
+        self.waited += started.elapsed();
+        match stored {
             Ok(Ok(())) => Ok(()),
             Ok(Err(message)) => Err(anyhow::anyhow!("storing a run event failed: {message}")),
             Err(_) => Err(anyhow::anyhow!(
