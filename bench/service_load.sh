@@ -81,15 +81,16 @@ submit() {
     curl -sf -X POST "$ADDR/v1/jobs" -H 'content-type: application/json' -d "$1" | json 'd["id"]'
 }
 
-# wait_for ID STATUS...: polls until the job is in one of the states.
+# wait_for ID STATUS...: polls until the job is in one of the states, every 0.5 s and without
+# starting a Python per poll (the timings come from the job's own timestamps, not from here).
 wait_for() {
     local id=$1; shift
     while true; do
         local status
-        status=$(curl -sf "$ADDR/v1/jobs/$id" | json 'd["status"]')
+        status=$(curl -sf "$ADDR/v1/jobs/$id" | grep -o '"status":"[a-z]*"' | head -1 | cut -d'"' -f4)
         for s in "$@"; do [[ "$status" == "$s" ]] && return 0; done
         [[ "$status" == "failed" ]] && { echo "job $id failed" >&2; exit 1; }
-        sleep 0.2
+        sleep 0.5
     done
 }
 
@@ -105,11 +106,16 @@ print(f"{pace(rows):.1f} {pace(rows[-10:]):.1f} {steps}")
 cli_run() {
     local out="$WORK/cli_$1"
     local t0 t1
+    local cpu
     t0=$(date +%s.%N)
-    "${CLI_PIN[@]}" "$KERB" train --preset "$PRESET" --seed 0 --episodes "$TRAIN_EPISODES" --out "$out" --quiet 2>/dev/null &
-    local pid=$! cpu=0
-    while kill -0 "$pid" 2>/dev/null; do cpu=$(cpu_seconds "$pid" 2>/dev/null || echo "$cpu"); sleep 0.05; done
-    wait "$pid"
+    # The run's CPU time from its rusage once it has exited (polling /proc would cost the
+    # machine a process start every few milliseconds, on the cores being measured).
+    cpu=$(python3 -c "
+import resource, subprocess, sys
+subprocess.run(sys.argv[1:], stderr=subprocess.DEVNULL, check=True)
+r = resource.getrusage(resource.RUSAGE_CHILDREN)
+print(r.ru_utime + r.ru_stime)" "${CLI_PIN[@]}" "$KERB" train --preset "$PRESET" --seed 0 \
+        --episodes "$TRAIN_EPISODES" --out "$out" --quiet)
     t1=$(date +%s.%N)
     python3 -c "
 import csv, json
@@ -180,6 +186,20 @@ echo "median cli:     episodes $(median "${CLI_ALL[@]}"), last 10 $(median "${CL
 echo "median service: episodes $(median "${SVC_ALL[@]}"), last 10 (progress) $(median "${SVC_PROGRESS[@]}"), end to end $(median "${SVC_WALL[@]}"), per CPU second $(median "${SVC_CPU[@]}")"
 ratio() { python3 -c "print(f'{$(median "${@:2}") / $1:.3f}')"; }
 echo "ratio service/cli: episodes $(ratio "$(median "${CLI_ALL[@]}")" "${SVC_ALL[@]}"), progress vs cli last 10 $(ratio "$(median "${CLI_LAST[@]}")" "${SVC_PROGRESS[@]}"), end to end $(ratio "$(median "${CLI_WALL[@]}")" "${SVC_WALL[@]}"), per CPU second $(ratio "$(median "${CLI_CPU[@]}")" "${SVC_CPU[@]}")"
+
+if [[ "${PAIRED:-0}" == 1 ]]; then
+    # Each pair ran at once on the two cores, which can differ in speed by tens of per cent
+    # (a neighbour on one vCPU's host core); the cores swap every run, so the geometric mean
+    # of the per-pair ratios cancels that, where a ratio of medians would not.
+    pairs() { python3 -c "
+import math, sys
+n = len(sys.argv) // 2
+r = [float(s) / float(c) for c, s in zip(sys.argv[1:n + 1], sys.argv[n + 1:])]
+print(' '.join(f'{x:.3f}' for x in r), f'geometric mean {math.exp(sum(map(math.log, r)) / n):.3f}')" "$@"; }
+    echo "paired ratios service/cli, in episodes: $(pairs "${CLI_ALL[@]}" "${SVC_ALL[@]}")"
+    echo "paired ratios service/cli, end to end: $(pairs "${CLI_WALL[@]}" "${SVC_WALL[@]}")"
+    echo "paired ratios service/cli, per CPU second: $(pairs "${CLI_CPU[@]}" "${SVC_CPU[@]}")"
+fi
 
 [[ "${SKIP_LOAD:-0}" == 1 ]] && exit 0
 echo "# 2. read load while two training jobs run (--workers 2)"
