@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 /// Browsers tried on `PATH` when `KERB_TEST_CHROMIUM` is not set (Debian's first).
 const BROWSERS: [&str; 3] = ["chromium", "chromium-browser", "google-chrome"];
 /// The window every page is drawn in, screenshots included.
-const WINDOW: (u32, u32) = (1440, 1000);
+const WINDOW: (u32, u32) = (1440, 1100);
 
 /// `name` on `PATH`, or the program an environment variable names.
 fn program(variable: &str, names: &[&str]) -> Result<PathBuf, String> {
@@ -128,10 +128,17 @@ impl Browser {
         }
     }
 
-    /// Clicks the element `css` names.
+    /// Clicks the element `css` names; found again if the page redrew it meanwhile (the job
+    /// page rewrites its header as the job moves on).
     pub async fn click(&self, css: &str) {
-        let element = self.element(css).await;
-        self.session.click(&element).await.expect("click");
+        for _ in 0..20 {
+            let element = self.element(css).await;
+            match self.session.click(&element).await {
+                Err(e) if e.code == "stale element reference" => continue,
+                clicked => return clicked.unwrap_or_else(|e| panic!("click {css}: {e}")),
+            }
+        }
+        panic!("{css} was redrawn under every click");
     }
 
     /// Types `text` into the element `css` names, after clearing it.

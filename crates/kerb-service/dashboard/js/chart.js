@@ -25,7 +25,8 @@ export function movingAverage(values, window) {
 function axes() {
   const grid = { stroke: "#e8e8ee", width: 1 };
   return [
-    { label: "episode", grid, ticks: grid },
+    // Episodes are whole numbers: no tick between two of them.
+    { label: "episode", grid, ticks: grid, incrs: [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000, 10000] },
     { label: "return", grid, ticks: grid, size: 60 },
   ];
 }

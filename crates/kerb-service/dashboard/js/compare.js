@@ -75,7 +75,7 @@ export async function comparePage(view, ids, signal) {
     <section class="card"><div class="toolbar"><h2>Settings</h2>
       <span class="muted" id="differing">${table.differing} differ</span><span class="spacer"></span>
       <label><input type="checkbox" id="only-diff"> only differences</label></div>${table.html}</section>`;
-  const runs = jobs.map((j, i) => ({ label: `${shortId(j.id)} ${origin(j)} seed ${j.seed}`, returns: returns[i] }));
+  const runs = jobs.map((j, i) => ({ label: `${shortId(j.id)} · ${j.request?.preset ?? "seed"} · seed ${j.seed}`, returns: returns[i] }));
   const observer = compareChart(view.querySelector("#compare-chart"), runs, CONFIG.average_window);
   signal.addEventListener("abort", () => observer.disconnect());
   view.querySelector("#only-diff").onchange = (e) => view.querySelector("table.compare").classList.toggle("only-diff", e.target.checked);

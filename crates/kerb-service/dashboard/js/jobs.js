@@ -21,7 +21,7 @@ function row(job, selected) {
     + `<td class="num">${esc(job.seed)}</td><td class="progress-cell">${progressBar(p.episodes_done, p.episodes_total)}</td>`
     + `<td class="num">${duration(p.eta_seconds)}</td>`
     + `<td class="num">${num(job.latest_return)}</td><td class="num">${num(job.best_return)}</td>`
-    + `<td class="mono small">${esc(job.lease.owner ?? "")}</td><td class="small muted">${esc(age(job.created_at))}</td>`;
+    + `<td class="mono small worker" title="${esc(job.lease.owner ?? "")}">${esc(job.lease.owner ?? "")}</td><td class="small muted">${esc(age(job.created_at))}</td>`;
 }
 
 const HEAD = `<tr><th></th><th>job</th><th>kind</th><th>status</th><th>preset</th><th class="num">seed</th>
