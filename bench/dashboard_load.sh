@@ -46,7 +46,8 @@ import re, sys
 unit = {"us": 0.001, "ms": 1.0, "s": 1000.0}
 got = dict(re.findall(r"^\s+(50|99)%\s+([\d.]+\w+)", sys.stdin.read(), re.M))
 ms = lambda v: float(re.match(r"[\d.]+", v).group()) * unit[re.search(r"[a-z]+", v).group()]
-print(f"{ms(got[\"50\"]):.3f} {ms(got[\"99\"]):.3f}")'
+p50, p99 = ms(got["50"]), ms(got["99"])
+print(f"{p50:.3f} {p99:.3f}")'
 }
 
 open_page() {
