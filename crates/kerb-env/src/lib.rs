@@ -110,6 +110,20 @@ pub struct Step<'a> {
     pub info: StepInfo,
 }
 
+/// One step's outcome without its observation ([`CarRacing::advance`]): the frame is drawn
+/// only when asked for ([`CarRacing::observe`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Advance {
+    /// This step's reward.
+    pub reward: f64,
+    /// Every tile visited (or lap finished), or the car left the playfield.
+    pub terminated: bool,
+    /// The step limit was reached.
+    pub truncated: bool,
+    /// Counters and car state.
+    pub info: StepInfo,
+}
+
 /// Errors from the environment's API.
 #[derive(Debug, Error, PartialEq)]
 pub enum EnvError {
@@ -293,6 +307,8 @@ pub struct CarRacing {
     rng: Pcg64,
     episode: Option<Episode>,
     frame: Vec<u8>,
+    /// Whether `frame` shows the current state (false after an [`CarRacing::advance`]).
+    frame_current: bool,
 }
 
 impl CarRacing {
@@ -303,6 +319,7 @@ impl CarRacing {
             rng: Pcg64::from_seed(0),
             episode: None,
             frame: vec![0; FRAME_BYTES],
+            frame_current: false,
         }
     }
 
@@ -333,11 +350,33 @@ impl CarRacing {
     fn render(&mut self) {
         if let (true, Some(episode)) = (self.options.render_observation, &self.episode) {
             render::render_observation(&episode.scene(), &mut self.frame);
+            self.frame_current = true;
         }
     }
 
     /// Advances one physics step (1/50 s) with the given action.
     pub fn step(&mut self, action: Action) -> Result<Step<'_>, EnvError> {
+        let Advance {
+            reward,
+            terminated,
+            truncated,
+            info,
+        } = self.advance(action)?;
+        self.render();
+        Ok(Step {
+            observation: &self.frame,
+            reward,
+            terminated,
+            truncated,
+            info,
+        })
+    }
+
+    /// [`CarRacing::step`] without drawing the observation: the frame is a pure function of
+    /// the state, so a caller that holds an action for several steps and looks only at the
+    /// last frame draws that one with [`CarRacing::observe`] and gets the same pixels, having
+    /// skipped most of a step's cost on every other.
+    pub fn advance(&mut self, action: Action) -> Result<Advance, EnvError> {
         let controls = action.controls()?;
         let episode = self.episode.as_mut().ok_or(EnvError::NotReset)?;
         episode.car.steer(-controls.steer);
@@ -365,14 +404,23 @@ impl CarRacing {
             .max_episode_steps
             .is_some_and(|limit| episode.steps >= limit);
         let info = episode.info(lap_finished);
-        self.render();
-        Ok(Step {
-            observation: &self.frame,
+        self.frame_current = false;
+        Ok(Advance {
             reward,
             terminated,
             truncated,
             info,
         })
+    }
+
+    /// The observation of the current state, drawn now if an [`CarRacing::advance`] left it
+    /// behind (with `render_observation` off, the last frame drawn, as
+    /// [`CarRacing::observation`]).
+    pub fn observe(&mut self) -> &[u8] {
+        if !self.frame_current {
+            self.render();
+        }
+        &self.frame
     }
 
     fn episode(&self) -> Result<&Episode, EnvError> {
@@ -405,7 +453,8 @@ impl CarRacing {
         self.episode.as_ref().map_or(0.0, |e| e.reward)
     }
 
-    /// The latest observation (all zeros before the first render).
+    /// The latest observation drawn (all zeros before the first render); after an
+    /// [`CarRacing::advance`] that is an earlier state's, until [`CarRacing::observe`].
     pub fn observation(&self) -> &[u8] {
         &self.frame
     }
@@ -497,5 +546,46 @@ mod tests {
     fn env_is_send() {
         fn assert_send<T: Send>() {}
         assert_send::<CarRacing>();
+    }
+
+    /// Holding each action for 4 frames and drawing only the last gives, step for step, the
+    /// outcomes of drawing every frame, and the drawn frames are the same pixels.
+    #[test]
+    fn advancing_then_observing_equals_stepping() {
+        let (mut drawn, mut deferred) = (
+            CarRacing::new(EnvOptions::default()),
+            CarRacing::new(EnvOptions::default()),
+        );
+        assert_eq!(drawn.reset(3), deferred.reset(3));
+        for decision in 0..250 {
+            // Gas, then a weave that leaves the road, so tiles, grass and turns all show.
+            let action = Action::Paper([4, 0, 4, 2, 4, 11][decision % 6]);
+            for _ in 0..4 {
+                let stepped = drawn.step(action).unwrap();
+                let (reward, terminated, truncated, info) = (
+                    stepped.reward,
+                    stepped.terminated,
+                    stepped.truncated,
+                    stepped.info,
+                );
+                let advanced = deferred.advance(action).unwrap();
+                assert_eq!(
+                    advanced,
+                    Advance {
+                        reward,
+                        terminated,
+                        truncated,
+                        info
+                    }
+                );
+            }
+            assert_ne!(deferred.observation(), drawn.observation(), "{decision}");
+            assert_eq!(deferred.observe(), drawn.observation(), "{decision}");
+        }
+        let info = drawn.info().unwrap();
+        assert!(
+            info.tiles_visited > 10 && info.on_grass && info.steps == 1000,
+            "{info:?}"
+        );
     }
 }

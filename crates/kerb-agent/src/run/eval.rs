@@ -2,7 +2,7 @@
 //! on a checkpoint file ([`evaluate`]) and inside training ([`evaluate_agent`]).
 
 use super::events::EpisodeRecord;
-use super::rules::{Controller, RuleParams, Transition, play_episode};
+use super::rules::{Controller, FrameSink, RuleParams, Transition, play_episode};
 use super::train::{env_options, meta};
 use super::{CancelToken, EpisodeRules, Hyperparameters, ReturnSummary, RunEvent, RunObserver};
 use crate::AgentConfig;
@@ -160,6 +160,13 @@ pub fn evaluate_agent(
             (Some(path), 0) => Some(ReplayRecorder::create(path)?),
             _ => None,
         };
+        let recording = recorder.is_some();
+        let mut push = |frame: &[u8]| {
+            if let Some(r) = recorder.as_mut() {
+                r.push(frame);
+            }
+        };
+        let frames: FrameSink<'_> = if recording { Some(&mut push) } else { None };
         let played = play_episode(
             &mut env,
             &mut preprocessor,
@@ -167,11 +174,7 @@ pub fn evaluate_agent(
             seed,
             &mut Greedy(agent),
             cancel,
-            |env| {
-                if let Some(r) = recorder.as_mut() {
-                    r.push(env.observation());
-                }
-            },
+            frames,
         )?;
         let Some(outcome) = played else { break };
         if let Some(r) = recorder {

@@ -212,6 +212,12 @@ struct Tally {
     q_sum: f64,
 }
 
+/// Where every frame of an episode goes, for a caller that records them (a GIF). With one,
+/// each frame is drawn as it is stepped; without, only a decision's last frame is drawn, the
+/// only one the agent sees: the frame is a pure function of the state, so its pixels are the
+/// same, and the frames an action is held for cost their physics only.
+pub type FrameSink<'a> = Option<&'a mut dyn FnMut(&[u8])>;
+
 /// Plays one episode on the track of `seed` under `rules`, feeding `controller`. Returns
 /// `None` if `cancel` was set before the episode ended (the partial episode is dropped).
 pub fn play_episode(
@@ -221,11 +227,13 @@ pub fn play_episode(
     seed: u64,
     controller: &mut dyn Controller,
     cancel: &CancelToken,
-    mut on_frame: impl FnMut(&CarRacing),
+    mut frames: FrameSink<'_>,
 ) -> anyhow::Result<Option<EpisodeOutcome>> {
     let first = env.reset(seed);
     let mut state = preprocessor.reset(first)?.to_vec();
-    on_frame(env);
+    if let Some(sink) = frames.as_deref_mut() {
+        sink(env.observation());
+    }
     let mut tally = Tally::default();
     loop {
         if cancel.is_cancelled() {
@@ -233,7 +241,7 @@ pub fn play_episode(
         }
         let decision = controller.decide(&state)?;
         tally.q_sum += decision.max_q as f64;
-        let step = step_decision(env, rules, decision.action, &mut tally, &mut on_frame)?;
+        let step = step_decision(env, rules, decision.action, &mut tally, &mut frames)?;
         tally.frames += step.frames;
         tally.decisions += 1;
         if step.negative_frame_streak_hit {
@@ -279,13 +287,27 @@ pub fn play_episode(
 }
 
 /// Steps the env up to `action_repeat` frames with one action, stopping early when the env
-/// reports done (as the seed code's frame-skip loop) or a frame-counted streak runs out.
+/// reports done (as the seed code's frame-skip loop) or a frame-counted streak runs out;
+/// leaves the env's observation that of the last frame.
 fn step_decision(
     env: &mut CarRacing,
     rules: &RuleParams,
     action: usize,
     tally: &mut Tally,
-    on_frame: &mut impl FnMut(&CarRacing),
+    frames: &mut FrameSink<'_>,
+) -> anyhow::Result<DecisionStep> {
+    let step = hold_action(env, rules, action, tally, frames)?;
+    env.observe();
+    Ok(step)
+}
+
+/// [`step_decision`]'s frames, drawn only for a [`FrameSink`].
+fn hold_action(
+    env: &mut CarRacing,
+    rules: &RuleParams,
+    action: usize,
+    tally: &mut Tally,
+    frames: &mut FrameSink<'_>,
 ) -> anyhow::Result<DecisionStep> {
     let mut out = DecisionStep {
         raw_reward: 0.0,
@@ -295,10 +317,12 @@ fn step_decision(
         negative_frame_streak_hit: false,
     };
     for _ in 0..rules.action_repeat {
-        let step = env.step(Action::Paper(action))?;
+        let step = env.advance(Action::Paper(action))?;
         let (reward, terminated, truncated) = (step.reward, step.terminated, step.truncated);
         out.frames += 1;
-        on_frame(env);
+        if let Some(sink) = frames.as_deref_mut() {
+            sink(env.observe());
+        }
         if let Some((limit, false)) = rules.negative_streak {
             tally.negative_frames = if reward < 0.0 {
                 tally.negative_frames + 1
@@ -413,7 +437,7 @@ mod tests {
             0,
             &mut driver,
             &CancelToken::new(),
-            |_| {},
+            None,
         )
         .unwrap()
         .unwrap();

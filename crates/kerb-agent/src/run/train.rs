@@ -145,7 +145,7 @@ pub fn train(
             seed,
             &mut controller,
             cancel,
-            |_| {},
+            None,
         )?;
         let (loss_sum, loss_count) = (controller.loss_sum, controller.loss_count);
         let Some(outcome) = played else {
