@@ -1,7 +1,12 @@
 // Learning curves drawn with uPlot (vendored, see vendor/uplot/README.md): one job's returns,
 // moving average, evaluations with ±std bars and the optional human line, or several jobs'
-// moving averages on one chart. Data arrive one episode at a time; redraws are batched to
-// one per animation frame, so a long history streamed at once costs one draw.
+// moving averages on one chart. Data arrive one episode at a time; redraws are batched, at
+// most one per MIN_REDRAW_MS and per animation frame, so a long history streamed at once
+// costs one draw and a live job (an episode every few tens of milliseconds) a few a second.
+
+/** The least time between two redraws of a chart: faster is not seen, and each redraw of a
+ * long curve costs the browser's CPU, which is the server's when both share a machine. */
+const MIN_REDRAW_MS = 250;
 
 const COLOURS = { raw: "#9db8e0", average: "#1946aa", evaluation: "#e8730c", human: "#c8283c" };
 /** Distinct colours for compared jobs. */
@@ -120,12 +125,14 @@ export class LearningCurve {
   schedule() {
     if (this.pending) return;
     this.pending = true;
-    requestAnimationFrame(() => {
+    const wait = Math.max(0, (this.drawnAt ?? -Infinity) + MIN_REDRAW_MS - performance.now());
+    setTimeout(() => requestAnimationFrame(() => {
       this.pending = false;
+      this.drawnAt = performance.now();
       this.plot.setData(this.data());
       this.el.dataset.episodes = String(this.returns.length);
       this.el.dataset.evaluations = String(this.evaluations.size);
-    });
+    }), wait);
   }
 
   data() {
