@@ -160,13 +160,8 @@ pub fn evaluate_agent(
             (Some(path), 0) => Some(ReplayRecorder::create(path)?),
             _ => None,
         };
-        let recording = recorder.is_some();
-        let mut push = |frame: &[u8]| {
-            if let Some(r) = recorder.as_mut() {
-                r.push(frame);
-            }
-        };
-        let frames: FrameSink<'_> = if recording { Some(&mut push) } else { None };
+        let mut push = recorder.as_mut().map(|r| move |frame: &[u8]| r.push(frame));
+        let frames: FrameSink<'_> = push.as_mut().map(|p| p as &mut dyn FnMut(&[u8]));
         let played = play_episode(
             &mut env,
             &mut preprocessor,
