@@ -293,6 +293,23 @@ components:
             "minimum": 1,
             "type": "integer"
           },
+          "early_stop_after": {
+            "default": 0,
+            "description": "Episodes before which no early stop is made, however long the best has stood: early\nin training the validation mean can sit still while the agent is still exploring.",
+            "maximum": 1000000,
+            "minimum": 0,
+            "type": "integer"
+          },
+          "early_stop_patience": {
+            "default": null,
+            "description": "Stop training once this many evaluations in a row have not beaten the best one (whose\ncheckpoint is kept as `best`); none: train every episode of the budget.",
+            "maximum": 1000000,
+            "minimum": 1,
+            "type": [
+              "integer",
+              "null"
+            ]
+          },
           "episodes": {
             "description": "Training episodes.",
             "maximum": 1000000,
@@ -552,6 +569,13 @@ components:
               "kerb-train"
             ],
             "type": "string"
+          },
+          "update_shards": {
+            "default": 1,
+            "description": "Parts the batch of a gradient step is split into: each part's gradient is computed on\nits own (up to one thread each) and the parts are summed in order. The arithmetic\ndepends on this number alone, never on how many threads run it, so a run gives the same\nbits on one core or many. 1 (the default, and the seed code's arithmetic): the whole\nbatch in one pass.",
+            "maximum": 8,
+            "minimum": 1,
+            "type": "integer"
           }
         },
         "type": "object"

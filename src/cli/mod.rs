@@ -131,6 +131,10 @@ pub struct TrainArgs {
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
+    /// Threads for the update's batch shards and the evaluations (default: every core). Only
+    /// the speed depends on it: the run's records and checkpoints are the same for any number.
+    #[arg(long, value_parser = clap::value_parser!(u16).range(1..=256))]
+    pub threads: Option<u16>,
 }
 
 /// Arguments of `kerb eval`.
@@ -158,6 +162,14 @@ pub struct EvalArgs {
     /// Record the first episode as an animated GIF.
     #[arg(long)]
     pub gif: Option<PathBuf>,
+    /// Episodes played at once (default: every core); the results are the same for any number.
+    #[arg(long, value_parser = clap::value_parser!(u16).range(1..=256))]
+    pub threads: Option<u16>,
+}
+
+/// `--threads`, or every core the process may use.
+pub fn threads_or_all(threads: Option<u16>) -> usize {
+    threads.map_or_else(kerb_agent::process::available_cores, usize::from)
 }
 
 /// Arguments of `kerb plot`.

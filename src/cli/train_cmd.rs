@@ -53,6 +53,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         seed: run.seed,
         out_dir: dir.clone(),
         resume,
+        threads: super::threads_or_all(args.threads),
     };
     let episodes = run.hyperparameters.run.episodes;
     // Episode rows are numbered from 0, evaluation rows by the episodes done before them.
@@ -283,6 +284,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         action_repeat: args.action_repeat.map(usize::from),
         max_episode_steps: None,
         record_gif: args.gif.clone(),
+        threads: super::threads_or_all(args.threads),
     };
     let mut writer = args
         .out

@@ -198,6 +198,7 @@ impl JobRunner for ProbingRunner {
                 episodes_done: record.episode,
                 global_step: record.global_step - record.steps,
                 cancelled: true,
+                stopped_early: false,
             }),
             None => result,
         }

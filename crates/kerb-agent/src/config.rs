@@ -10,6 +10,14 @@ use strum::{Display, EnumString, IntoStaticStr, VariantNames};
 /// replacement always fits the buffer, so no pair of values in range is refused.
 pub const MAX_BATCH: usize = 512;
 
+/// The most parts a gradient step's batch may be split into ([`AgentConfig::update_shards`]).
+pub const MAX_UPDATE_SHARDS: usize = 8;
+
+/// serde's default for `update_shards` (configs written before it existed).
+fn one() -> usize {
+    1
+}
+
 /// What the network sees of a frame (see `preprocess`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, EnumString, IntoStaticStr, Display)]
 #[strum(serialize_all = "kebab-case")]
@@ -117,6 +125,14 @@ pub struct AgentConfig {
     /// Updates begin once the buffer holds more than this many transitions (`learning_starts`).
     #[schemars(range(min = 0, max = 2_000_000))]
     pub learning_starts: usize,
+    /// Parts the batch of a gradient step is split into: each part's gradient is computed on
+    /// its own (up to one thread each) and the parts are summed in order. The arithmetic
+    /// depends on this number alone, never on how many threads run it, so a run gives the same
+    /// bits on one core or many. 1 (the default, and the seed code's arithmetic): the whole
+    /// batch in one pass.
+    #[serde(default = "one")]
+    #[schemars(range(min = 1, max = MAX_UPDATE_SHARDS))]
+    pub update_shards: usize,
     /// Decisions between gradient steps (`train_frequency`).
     #[schemars(range(min = 1, max = 10_000))]
     pub train_frequency: usize,

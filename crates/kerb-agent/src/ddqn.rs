@@ -91,6 +91,8 @@ pub struct DdqnAgent {
     rng: Pcg64,
     progress: AgentProgress,
     batch: Batch,
+    /// Threads a gradient step's shards may run on: speed only, never the result.
+    threads: usize,
 }
 
 impl DdqnAgent {
@@ -141,6 +143,7 @@ impl DdqnAgent {
             rng,
             progress,
             batch: Batch::default(),
+            threads: 1,
         })
     }
 
@@ -192,6 +195,17 @@ impl DdqnAgent {
     /// Gradient steps so far.
     pub fn gradient_steps(&self) -> u64 {
         self.progress.gradient_steps
+    }
+
+    /// Threads a gradient step may use (at least 1; more than `update_shards` go unused).
+    /// Only the speed changes: the shards and their sum are the same whoever runs them.
+    pub fn set_threads(&mut self, threads: usize) {
+        self.threads = threads.max(1);
+    }
+
+    /// Threads a gradient step may use.
+    pub fn threads(&self) -> usize {
+        self.threads
     }
 
     // ---------------------------------------------------------------- acting
@@ -292,17 +306,8 @@ impl DdqnAgent {
     fn train_on(&mut self, batch: &mut Batch) -> Result<f32, AgentError> {
         let n = self.config.batch_size;
         self.replay.sample_into(n, &mut self.rng, batch)?;
-        let (q_online_next, q_target_next) =
-            QNetwork::q_values_pair(&self.online, &self.target, &batch.next_states, n)?;
-        let targets = td_targets(
-            &q_online_next,
-            &q_target_next,
-            &batch.returns,
-            &batch.discounts,
-        );
-        let (q, cache) = self.online.forward(&batch.states, n)?;
-        let (loss, dq) = huber_loss(&q, &batch.actions, &targets, self.config.loss_reduction);
-        let mut grads = self.online.backward(&cache, &dq)?;
+        let shards = shard_ranges(n, self.config.update_shards);
+        let (loss, mut grads) = self.shard_gradients(batch, &shards)?;
         if let Some(max_norm) = self.config.max_grad_norm {
             clip_grad_norm(&mut grads, max_norm);
         }
@@ -310,6 +315,76 @@ impl DdqnAgent {
         adam.learning_rate = scheduled_learning_rate(&self.config, self.progress.gradient_steps);
         self.online.update(|params| adam.step(params, &grads))?;
         Ok(loss)
+    }
+
+    /// The batch loss and its gradient, each shard's computed on its own and summed in shard
+    /// order; the shards run on up to `threads` threads (the caller's among them).
+    fn shard_gradients(
+        &self,
+        batch: &Batch,
+        shards: &[std::ops::Range<usize>],
+    ) -> Result<LossGradient, AgentError> {
+        let parts: Vec<LossGradient> = if self.threads > 1 && shards.len() > 1 {
+            let (first, rest) = shards.split_first().expect("at least one shard");
+            std::thread::scope(|scope| {
+                let others: Vec<_> = rest
+                    .iter()
+                    .map(|r| scope.spawn(move || self.shard_gradient(batch, r.clone())))
+                    .collect();
+                let mut parts = vec![self.shard_gradient(batch, first.clone())];
+                for handle in others {
+                    parts.push(handle.join().expect("a gradient shard panicked"));
+                }
+                parts.into_iter().collect::<Result<_, _>>()
+            })?
+        } else {
+            shards
+                .iter()
+                .map(|r| self.shard_gradient(batch, r.clone()))
+                .collect::<Result<_, _>>()?
+        };
+        let mut parts = parts.into_iter();
+        let (mut loss, mut grads) = parts.next().expect("at least one shard");
+        for (shard_loss, shard_grads) in parts {
+            loss += shard_loss;
+            for (total, part) in grads.iter_mut().zip(&shard_grads) {
+                total.iter_mut().zip(part).for_each(|(t, p)| *t += p);
+            }
+        }
+        Ok((loss, grads))
+    }
+
+    /// One shard's share of the batch loss and its gradient: Double-DQN targets for the
+    /// shard's transitions, the Huber loss normalised by the whole batch, the backward pass.
+    fn shard_gradient(
+        &self,
+        batch: &Batch,
+        range: std::ops::Range<usize>,
+    ) -> Result<LossGradient, AgentError> {
+        let len = range.len();
+        let state_len = self.online.geometry().state_len();
+        let bytes = range.start * state_len..range.end * state_len;
+        let (q_online_next, q_target_next) = QNetwork::q_values_pair(
+            &self.online,
+            &self.target,
+            &batch.next_states[bytes.clone()],
+            len,
+        )?;
+        let targets = td_targets(
+            &q_online_next,
+            &q_target_next,
+            &batch.returns[range.clone()],
+            &batch.discounts[range.clone()],
+        );
+        let (q, cache) = self.online.forward(&batch.states[bytes], len)?;
+        let (loss, dq) = huber_loss(
+            &q,
+            &batch.actions[range],
+            &targets,
+            self.config.loss_reduction,
+            batch.len,
+        );
+        Ok((loss, self.online.backward(&cache, &dq)?))
     }
 
     fn after_gradient_step(&mut self) {
@@ -475,6 +550,26 @@ fn linear_schedule(start: f64, end: f64, steps: u64, t: u64) -> f64 {
     start + (t as f64 / steps as f64) * (end - start)
 }
 
+/// A loss and its parameter gradients, in [`crate::network::PARAM_NAMES`] order.
+type LossGradient = (f32, Vec<Vec<f32>>);
+
+/// `batch` rows split into `shards` consecutive ranges, the first ones one row longer when
+/// the split is uneven; never an empty range (a batch smaller than the shard count gives
+/// one row per shard).
+pub fn shard_ranges(batch: usize, shards: usize) -> Vec<std::ops::Range<usize>> {
+    let shards = shards.clamp(1, batch.max(1));
+    let (base, extra) = (batch / shards, batch % shards);
+    let mut start = 0;
+    (0..shards)
+        .map(|i| {
+            let len = base + usize::from(i < extra);
+            let range = start..start + len;
+            start += len;
+            range
+        })
+        .collect()
+}
+
 /// Index of the largest value; the first one on ties (NumPy's `argmax`).
 pub fn argmax(q: &[f32]) -> usize {
     let mut best = 0;
@@ -511,19 +606,21 @@ pub fn huber(error: f32) -> (f32, f32) {
     }
 }
 
-/// The batch loss and dLoss/dQ (batch, 12): Huber on Q(s, a) − y for the taken actions,
-/// averaged over the batch, and over the 12 outputs too for [`LossReduction::AllOutputs`].
+/// The loss and dLoss/dQ (rows, 12) of some rows of a batch of `batch_len`: Huber on
+/// Q(s, a) − y for the taken actions, averaged over the whole batch (so that the shards of a
+/// batch sum to its loss), and over the 12 outputs too for [`LossReduction::AllOutputs`].
 pub fn huber_loss(
     q: &[f32],
     actions: &[usize],
     targets: &[f32],
     reduction: LossReduction,
+    batch_len: usize,
 ) -> (f32, Vec<f32>) {
     let per_output = match reduction {
         LossReduction::TakenAction => 1.0,
         LossReduction::AllOutputs => N_ACTIONS as f32,
     };
-    let norm = 1.0 / (actions.len() as f32 * per_output);
+    let norm = 1.0 / (batch_len as f32 * per_output);
     let mut dq = vec![0f32; q.len()];
     let mut loss = 0f32;
     for (b, (&a, &y)) in actions.iter().zip(targets).enumerate() {
@@ -561,11 +658,11 @@ mod tests {
         let mut q = vec![0f32; 24];
         q[2] = 1.5; // error 1.5 - 1.0 = 0.5
         q[12 + 4] = -2.0; // error −2 − 1 = −3
-        let (loss, dq) = huber_loss(&q, &[2, 4], &[1.0, 1.0], LossReduction::TakenAction);
+        let (loss, dq) = huber_loss(&q, &[2, 4], &[1.0, 1.0], LossReduction::TakenAction, 2);
         assert!((loss - (0.125 + 2.5) / 2.0).abs() < 1e-7);
         assert_eq!((dq[2], dq[16]), (0.25, -0.5));
         assert_eq!(dq.iter().filter(|&&g| g != 0.0).count(), 2);
-        let (loss12, dq12) = huber_loss(&q, &[2, 4], &[1.0, 1.0], LossReduction::AllOutputs);
+        let (loss12, dq12) = huber_loss(&q, &[2, 4], &[1.0, 1.0], LossReduction::AllOutputs, 2);
         assert!((loss12 - loss / 12.0).abs() < 1e-7);
         assert!((dq12[2] - 0.25 / 12.0).abs() < 1e-9);
     }
@@ -607,6 +704,62 @@ mod tests {
         assert_ne!(agent.online().values(), agent.target().values());
         agent.end_episode(5);
         assert_eq!(agent.online().values(), agent.target().values());
+    }
+
+    #[test]
+    fn shards_split_the_batch_in_order() {
+        assert_eq!(shard_ranges(32, 2), vec![0..16, 16..32]);
+        assert_eq!(shard_ranges(5, 2), vec![0..3, 3..5]);
+        assert_eq!(shard_ranges(7, 1), vec![0..7]);
+        assert_eq!(shard_ranges(2, 4), vec![0..1, 1..2]);
+    }
+
+    /// An agent with `shards`, its buffer filled with 40 distinct transitions.
+    fn filled_agent(shards: usize) -> DdqnAgent {
+        let mut c = Preset::Kerb.hyperparameters().agent;
+        c.update_shards = shards;
+        c.n_step = 1;
+        let mut agent = DdqnAgent::new(&c, 3).unwrap();
+        let mut rng = Pcg64::from_seed(9);
+        let mut state = || {
+            (0..96 * 96)
+                .map(|_| rng.below(256) as u8)
+                .collect::<Vec<_>>()
+        };
+        for i in 0..40 {
+            let (s, next) = (state(), state());
+            let reward = (i % 7) as f32 * 0.3 - 0.5;
+            agent
+                .remember(&s, i % 12, reward, &next, i % 9 == 8, false)
+                .unwrap();
+        }
+        agent
+    }
+
+    #[test]
+    fn a_sharded_gradient_is_the_whole_batch_s_and_any_thread_count_gives_the_same_bits() {
+        let whole = filled_agent(1);
+        let mut batch = Batch::default();
+        let mut rng = Pcg64::from_seed(5);
+        whole.replay.sample_into(32, &mut rng, &mut batch).unwrap();
+        let (loss, grads) = whole.shard_gradients(&batch, &shard_ranges(32, 1)).unwrap();
+        let (split_loss, split) = whole.shard_gradients(&batch, &shard_ranges(32, 2)).unwrap();
+        assert!(
+            (loss - split_loss).abs() <= 1e-6 * loss.abs(),
+            "{loss} {split_loss}"
+        );
+        for (a, b) in grads.iter().flatten().zip(split.iter().flatten()) {
+            assert!((a - b).abs() <= 1e-5 * (1.0 + a.abs()), "{a} {b}");
+        }
+        // Whole training steps: the sharded agent on one thread and on two agree to the bit.
+        let mut alone = filled_agent(2);
+        let mut paired = filled_agent(2);
+        paired.set_threads(2);
+        for _ in 0..3 {
+            assert_eq!(alone.train_step().unwrap(), paired.train_step().unwrap());
+        }
+        assert_eq!(alone.online().values(), paired.online().values());
+        assert_ne!(alone.online().values(), filled_agent(2).online().values());
     }
 
     #[test]

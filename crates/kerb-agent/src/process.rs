@@ -41,3 +41,9 @@ fn keep_freed_memory() {
         }
     }
 }
+
+/// Cores this process may run on (1 when the system cannot say): the default thread count of
+/// training and evaluation.
+pub fn available_cores() -> usize {
+    std::thread::available_parallelism().map_or(1, usize::from)
+}

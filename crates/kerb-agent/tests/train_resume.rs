@@ -28,6 +28,7 @@ fn request(dir: &Path, resume: bool) -> TrainRequest {
         seed: 11,
         out_dir: dir.to_path_buf(),
         resume,
+        threads: 1,
     }
 }
 
@@ -144,5 +145,40 @@ fn a_finished_run_can_be_extended_exactly() {
     assert_eq!(
         contents(&latest_checkpoint(&dir)).unwrap(),
         contents(&latest_checkpoint(&straight_dir)).unwrap()
+    );
+}
+
+/// Episode and evaluation records of a run at `threads`, the batch split in two shards.
+fn sharded_run(dir: &Path, threads: usize) -> (Vec<EpisodeRecord>, Vec<String>) {
+    let mut sharded = request(dir, false);
+    sharded.hyperparameters.agent.update_shards = 2;
+    sharded.hyperparameters.run.eval_episodes = 3;
+    sharded.threads = threads;
+    let (mut episodes, mut evaluations) = (Vec::new(), Vec::new());
+    let mut observer = |event: &RunEvent| -> anyhow::Result<()> {
+        match event {
+            RunEvent::Episode(e) => episodes.push(e.clone()),
+            RunEvent::Evaluation(e) => evaluations.push(format!("{e:?}")),
+            _ => {}
+        }
+        Ok(())
+    };
+    train(&sharded, &mut observer, &CancelToken::new()).unwrap();
+    (comparable(episodes), evaluations)
+}
+
+#[test]
+fn the_thread_count_changes_nothing_but_the_wall_time() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (one, two) = (tmp.path().join("one"), tmp.path().join("two"));
+    let (episodes_one, evaluations_one) = sharded_run(&one, 1);
+    let (episodes_two, evaluations_two) = sharded_run(&two, 2);
+    assert_eq!(episodes_one.len() as u64, EPISODES);
+    assert_eq!(evaluations_one.len() as u64, EPISODES / 2);
+    assert_eq!(episodes_one, episodes_two);
+    assert_eq!(evaluations_one, evaluations_two);
+    assert_eq!(
+        contents(&latest_checkpoint(&one)).unwrap(),
+        contents(&latest_checkpoint(&two)).unwrap()
     );
 }

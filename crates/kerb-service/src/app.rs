@@ -82,6 +82,7 @@ impl Application {
             runner,
             SchedulerConfig {
                 workers: runner_config.workers,
+                job_threads: runner_config.threads_per_job(),
                 lease: runner_config.lease(),
                 tick: runner_config.tick(),
                 data_dir: data_dir.clone(),

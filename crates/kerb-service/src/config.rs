@@ -28,12 +28,16 @@ pub struct RunnerConfig {
     #[arg(long, env = "KERB_ARTIFACTS")]
     pub artifacts: Option<String>,
 
-    /// Jobs this process runs at once; 0 runs none (an API-only `kerb serve`). A training job
-    /// keeps one core busy (acting and learning take turns on its thread, and `kerb` holds
-    /// candle to one thread unless `RAYON_NUM_THREADS` says otherwise); each job also holds
-    /// its own replay buffer in memory.
+    /// Jobs this process runs at once; 0 runs none (an API-only `kerb serve`). Each job holds
+    /// its own replay buffer in memory and uses `--job-threads` threads.
     #[arg(long, env = "KERB_WORKERS", alias = "max-jobs", default_value_t = 1)]
     pub workers: usize,
+
+    /// Threads each job uses for its updates' batch shards and its evaluations (default: the
+    /// cores divided among `--workers`, at least 1). Speed only: a job's records and
+    /// checkpoints are the same for any number, so jobs may move between unlike machines.
+    #[arg(long, env = "KERB_JOB_THREADS", value_parser = clap::value_parser!(u16).range(1..=256))]
+    pub job_threads: Option<u16>,
 
     /// Seconds a job's lease lasts without a heartbeat before another worker may take it over.
     #[arg(long, env = "KERB_LEASE_SECS", default_value_t = 30)]
@@ -42,6 +46,16 @@ pub struct RunnerConfig {
     /// Milliseconds between scheduler ticks (claim, heartbeat, reclaim, cancel polling).
     #[arg(long, env = "KERB_TICK_MS", default_value_t = 1000)]
     pub tick_ms: u64,
+}
+
+impl RunnerConfig {
+    /// Threads per job: `--job-threads`, else the cores shared among the workers.
+    pub fn threads_per_job(&self) -> usize {
+        self.job_threads.map_or_else(
+            || (kerb_agent::process::available_cores() / self.workers.max(1)).max(1),
+            usize::from,
+        )
+    }
 }
 
 /// How the service (`kerb serve`) runs.

@@ -84,6 +84,8 @@ impl JobRunner for CoreRunner {
 pub struct SchedulerConfig {
     /// Jobs at once.
     pub workers: usize,
+    /// Threads each job's run uses (speed only).
+    pub job_threads: usize,
     /// Lease length.
     pub lease: Duration,
     /// Tick period.
@@ -381,6 +383,7 @@ impl Scheduler {
                 out_dir: dir,
                 // Always resume: a job that never checkpointed simply starts fresh.
                 resume: true,
+                threads: self.config.job_threads,
             })),
             JobSettings::Eval(settings) => Ok(Plan::Eval(
                 EvalRequest {
@@ -393,6 +396,7 @@ impl Scheduler {
                     record_gif: settings
                         .record
                         .then(|| replay_path(&self.config.data_dir, &row.id)),
+                    threads: self.config.job_threads,
                 },
                 settings,
             )),

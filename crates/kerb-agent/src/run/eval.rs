@@ -2,7 +2,7 @@
 //! on a checkpoint file ([`evaluate`]) and inside training ([`evaluate_agent`]).
 
 use super::events::EpisodeRecord;
-use super::rules::{Controller, FrameSink, RuleParams, Transition, play_episode};
+use super::rules::{Controller, EpisodeOutcome, FrameSink, RuleParams, Transition, play_episode};
 use super::train::{env_options, meta};
 use super::{CancelToken, EpisodeRules, Hyperparameters, ReturnSummary, RunEvent, RunObserver};
 use crate::AgentConfig;
@@ -11,7 +11,10 @@ use crate::preprocess::Preprocessor;
 use anyhow::Context;
 use kerb_env::picture::{GifRecorder, PictureError};
 use kerb_env::{CarRacing, EnvOptions, STATE_H, STATE_W};
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc;
 use std::time::Instant;
 
 /// Track seed of the first of the test tracks that results are reported on (episode `i` of an
@@ -43,6 +46,8 @@ pub struct EvalRequest {
     pub max_episode_steps: Option<u32>,
     /// Write the first episode as an animated GIF here.
     pub record_gif: Option<PathBuf>,
+    /// Threads that play episodes at once (speed only: the records are the same).
+    pub threads: usize,
 }
 
 /// How an evaluation ended.
@@ -73,11 +78,13 @@ pub struct EvalSettings {
     pub seed: u64,
     /// Record the first episode's frames as a GIF here.
     pub record_gif: Option<PathBuf>,
+    /// Threads that play episodes at once (speed only: the records are the same).
+    pub threads: usize,
 }
 
 impl EvalSettings {
-    /// The periodic evaluation of a training run.
-    pub fn for_training(h: &Hyperparameters) -> Self {
+    /// The periodic evaluation of a training run, on up to `threads` threads.
+    pub fn for_training(h: &Hyperparameters, threads: usize) -> Self {
         EvalSettings {
             agent: h.agent.clone(),
             action_repeat: h.run.evaluation_action_repeat(),
@@ -89,6 +96,7 @@ impl EvalSettings {
             episodes: h.run.eval_episodes,
             seed: h.run.eval_seed,
             record_gif: None,
+            threads,
         }
     }
 
@@ -130,6 +138,7 @@ pub fn evaluate(
         episodes: request.episodes,
         seed: request.seed,
         record_gif: request.record_gif.clone(),
+        threads: request.threads,
     };
     let mut report = |record: EpisodeRecord| observer.on_event(&RunEvent::Episode(record));
     let summary = evaluate_agent(&agent, &settings, &mut report, cancel)?;
@@ -140,46 +149,127 @@ pub fn evaluate(
     })
 }
 
-/// Plays `settings.episodes` greedy episodes, handing each record to `on_episode`. Returns the
-/// summary of the finished episodes (`None` if none finished).
+/// Plays `settings.episodes` greedy episodes on up to `settings.threads` threads, handing
+/// each record to `on_episode` in episode order. Returns the summary of the episodes finished
+/// before the first that did not (a cancel): `None` if none finished.
+///
+/// Episodes are independent (each its own track, the agent only read), so which thread plays
+/// one changes nothing but the wall time.
 pub fn evaluate_agent(
     agent: &DdqnAgent,
     settings: &EvalSettings,
     on_episode: &mut dyn FnMut(EpisodeRecord) -> anyhow::Result<()>,
     cancel: &CancelToken,
 ) -> anyhow::Result<Option<ReturnSummary>> {
-    let mut env = CarRacing::new(settings.env.clone());
-    let mut preprocessor = Preprocessor::new(&settings.agent);
-    let rules = settings.rule_params();
+    let episodes = settings.episodes;
+    let threads = settings.threads.clamp(1, episodes.max(1) as usize);
+    let next = AtomicU64::new(0);
+    let stop = AtomicBool::new(false);
+    let (sender, receiver) = mpsc::channel();
+    std::thread::scope(|scope| {
+        for _ in 0..threads {
+            let sender = sender.clone();
+            let (next, stop) = (&next, &stop);
+            scope.spawn(move || {
+                let mut player = EpisodePlayer::new(agent, settings);
+                while !stop.load(Ordering::Relaxed) {
+                    let episode = next.fetch_add(1, Ordering::Relaxed);
+                    if episode >= episodes {
+                        break;
+                    }
+                    let played = player.play(episode, cancel);
+                    if !matches!(played, Ok(Some(_))) {
+                        stop.store(true, Ordering::Relaxed);
+                    }
+                    if sender.send((episode, played)).is_err() {
+                        break;
+                    }
+                }
+            });
+        }
+        drop(sender);
+        let reported = report_in_order(receiver, on_episode);
+        // Whatever ended the reporting, no worker starts another episode.
+        stop.store(true, Ordering::Relaxed);
+        reported
+    })
+}
+
+/// One finished evaluation episode: its outcome, track seed and wall time.
+type Played = Option<(EpisodeOutcome, u64, f64)>;
+
+/// Reports episodes as they complete a gapless prefix, until every worker is done, the first
+/// episode that did not finish (a cancel), or an error; returns the reported returns' summary.
+fn report_in_order(
+    receiver: mpsc::Receiver<(u64, anyhow::Result<Played>)>,
+    on_episode: &mut dyn FnMut(EpisodeRecord) -> anyhow::Result<()>,
+) -> anyhow::Result<Option<ReturnSummary>> {
+    let mut waiting = BTreeMap::new();
     let mut returns = Vec::new();
     let mut global_step = 0;
-    for episode in 0..settings.episodes {
-        let seed = settings.seed.wrapping_add(episode);
+    'receive: for (episode, played) in receiver {
+        waiting.insert(episode, played);
+        while let Some(played) = waiting.remove(&(returns.len() as u64)) {
+            let Some((outcome, seed, wall_time_s)) = played? else {
+                break 'receive;
+            };
+            global_step += outcome.frames;
+            returns.push(outcome.raw_return);
+            let episode = returns.len() as u64 - 1;
+            on_episode(outcome.record(episode, seed, global_step, wall_time_s))?;
+        }
+    }
+    Ok(ReturnSummary::of(&returns))
+}
+
+/// One thread's env and input pipeline, playing greedy evaluation episodes.
+struct EpisodePlayer<'a> {
+    agent: &'a DdqnAgent,
+    settings: &'a EvalSettings,
+    rules: RuleParams,
+    env: CarRacing,
+    preprocessor: Preprocessor,
+}
+
+impl<'a> EpisodePlayer<'a> {
+    fn new(agent: &'a DdqnAgent, settings: &'a EvalSettings) -> Self {
+        EpisodePlayer {
+            agent,
+            settings,
+            rules: settings.rule_params(),
+            env: CarRacing::new(settings.env.clone()),
+            preprocessor: Preprocessor::new(&settings.agent),
+        }
+    }
+
+    /// Plays evaluation episode `episode` (recorded as a GIF when it is the first and one is
+    /// asked for); `None` when a cancel cut it short.
+    fn play(&mut self, episode: u64, cancel: &CancelToken) -> anyhow::Result<Played> {
+        let seed = self.settings.seed.wrapping_add(episode);
         let started = Instant::now();
-        let mut recorder = match (&settings.record_gif, episode) {
+        let mut recorder = match (&self.settings.record_gif, episode) {
             (Some(path), 0) => Some(ReplayRecorder::create(path)?),
             _ => None,
         };
         let mut push = recorder.as_mut().map(|r| move |frame: &[u8]| r.push(frame));
         let frames: FrameSink<'_> = push.as_mut().map(|p| p as &mut dyn FnMut(&[u8]));
         let played = play_episode(
-            &mut env,
-            &mut preprocessor,
-            &rules,
+            &mut self.env,
+            &mut self.preprocessor,
+            &self.rules,
             seed,
-            &mut Greedy(agent),
+            &mut Greedy(self.agent),
             cancel,
             frames,
         )?;
-        let Some(outcome) = played else { break };
+        let Some(outcome) = played else {
+            return Ok(None);
+        };
         if let Some(r) = recorder {
             r.finish()?;
         }
-        global_step += outcome.frames;
-        returns.push(outcome.raw_return);
-        on_episode(outcome.record(episode, seed, global_step, started.elapsed().as_secs_f64()))?;
+        Ok(Some((outcome, seed, started.elapsed().as_secs_f64())))
     }
-    Ok(ReturnSummary::of(&returns))
 }
 
 /// Upscale of the recorded 96×96 observations.

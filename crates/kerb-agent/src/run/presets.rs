@@ -74,6 +74,16 @@ pub struct RunConfig {
     /// Track seed of the first evaluation episode; episode i uses `eval_seed + i`.
     #[schemars(range(min = 0, max = u64::MAX))]
     pub eval_seed: u64,
+    /// Stop training once this many evaluations in a row have not beaten the best one (whose
+    /// checkpoint is kept as `best`); none: train every episode of the budget.
+    #[serde(default)]
+    #[schemars(range(min = 1, max = 1_000_000))]
+    pub early_stop_patience: Option<u64>,
+    /// Episodes before which no early stop is made, however long the best has stood: early
+    /// in training the validation mean can sit still while the agent is still exploring.
+    #[serde(default)]
+    #[schemars(range(min = 0, max = 1_000_000))]
+    pub early_stop_after: u64,
 }
 
 /// The complete, resolved hyperparameter set of a run (flat: every key at the top level).
@@ -159,6 +169,7 @@ fn seed() -> Hyperparameters {
             batch_size: 10,
             buffer_size: 10_000,
             learning_starts: 10,
+            update_shards: 1,
             train_frequency: 1,
             n_step: 1,
             target_update_interval: 5,
@@ -186,6 +197,8 @@ fn seed() -> Hyperparameters {
             eval_episodes: DEFAULT_EVAL_EPISODES,
             eval_rules: EpisodeRules::SeedTest,
             eval_seed: TEST_TRACK_SEED,
+            early_stop_patience: None,
+            early_stop_after: 0,
         },
     }
 }
@@ -199,16 +212,19 @@ fn paper() -> Hyperparameters {
     h
 }
 
-/// The configuration of the `kerb` run in docs/RESULTS.md that passes 900. What differs from
-/// the seed code, each tried against the alternatives there: the action held 2 frames while
-/// training and 1 (every frame) when evaluating; 4-step Double-DQN targets with γ 0.9933
-/// (0.99 per 3 frames) on uniform replay of 75,000 decisions; the taken action's loss only; a
-/// copied target synced every 1,500 updates; batch 32; Adam 2.5e-4 decayed linearly to 2.5e-5
-/// over 600,000 updates (ε 1e-8) with gradient-norm clip 10; ε linear to 0.02 over 75,000
-/// decisions; standard episodes cut by `kerb-train` rules, the env's termination honoured; every
-/// 50 episodes a greedy evaluation on 100 validation tracks (seeds 2,000,000+, disjoint from the
-/// test tracks from 1,000,000) keeps the best checkpoint. The seed code's input (full 96×96 frame,
-/// its gray, one frame) stays: cropped gray, 2- and 3-frame stacks and batch 64 did no better.
+/// kerb's configuration (docs/RESULTS.md). What differs from the seed code, each tried against
+/// the alternatives there: the action held 2 frames while training and 1 (every frame) when
+/// evaluating; 4-step Double-DQN targets with γ 0.9933 (0.99 per 3 frames) on uniform replay of
+/// 75,000 decisions; the taken action's loss only; a copied target synced every 1,500 updates;
+/// batch 32, its gradient computed as two shards of 16 (one per core; the same bits on one);
+/// Adam 2.5e-4 decayed linearly to 2.5e-5 over 600,000 updates (ε 1e-8) with gradient-norm clip
+/// 10; ε linear to 0.02 over 75,000 decisions; standard episodes cut by `kerb-train` rules, the
+/// env's termination honoured; every 50 episodes a greedy evaluation on 100 validation tracks
+/// (seeds 2,000,000+, disjoint from the test tracks from 1,000,000) keeps the best checkpoint,
+/// and from episode 800 a run stops once 4 evaluations in a row have not beaten it (at most
+/// 1,200 episodes: the runs to 1,500 peaked between 900 and 1,150 and declined after). The seed
+/// code's input (full 96×96 frame, its gray, one frame) stays: cropped gray, 2- and 3-frame
+/// stacks and batch 64 did no better.
 fn kerb() -> Hyperparameters {
     let mut h = seed();
     h.agent = AgentConfig {
@@ -223,6 +239,7 @@ fn kerb() -> Hyperparameters {
         batch_size: 32,
         buffer_size: 75_000,
         learning_starts: 1_000,
+        update_shards: 2,
         train_frequency: 1,
         n_step: 4,
         target_update_interval: 1_500,
@@ -238,7 +255,7 @@ fn kerb() -> Hyperparameters {
         exploration_steps: 75_000,
     };
     h.run = RunConfig {
-        episodes: 1500,
+        episodes: 1200,
         train_rules: EpisodeRules::KerbTrain,
         action_repeat: 2,
         eval_action_repeat: Some(1),
@@ -250,6 +267,8 @@ fn kerb() -> Hyperparameters {
         eval_episodes: 100,
         eval_rules: EpisodeRules::Standard,
         eval_seed: VALIDATION_TRACK_SEED,
+        early_stop_patience: Some(4),
+        early_stop_after: 800,
     };
     h
 }

@@ -11,6 +11,7 @@
 
 use super::eval::{EvalSettings, evaluate_agent};
 use super::events::{CheckpointKind, CheckpointRecord, EpisodeRecord, EvaluationRecord};
+use super::presets::RunConfig;
 use super::rules::{Controller, Transition, play_episode};
 use super::{CancelToken, Hyperparameters, ReturnSummary, RunEvent, RunObserver};
 use crate::ddqn::{DdqnAgent, Decision};
@@ -34,6 +35,8 @@ pub mod meta {
     pub const RUN_SEED: &str = "run.seed";
     /// Best mean evaluation return so far.
     pub const BEST_EVAL: &str = "run.best_eval_mean_return";
+    /// Episodes completed when the best evaluation was measured (the `best` checkpoint's).
+    pub const BEST_EVAL_EPISODE: &str = "run.best_eval_episode";
     /// How far the replay log (`checkpoints/replay/`) reached when the checkpoint was written (JSON [`ReplayMark`]).
     ///
     /// [`ReplayMark`]: crate::replay::ReplayMark
@@ -54,6 +57,9 @@ pub struct TrainRequest {
     pub out_dir: PathBuf,
     /// Continue from `out_dir`'s latest checkpoint if there is one.
     pub resume: bool,
+    /// Threads for the gradient step's shards and the evaluations' episodes: speed only, the
+    /// run's records and checkpoints are the same for any number.
+    pub threads: usize,
 }
 
 /// How a training run ended.
@@ -66,6 +72,9 @@ pub struct TrainOutcome {
     /// True when it stopped because of the cancel token (the `latest` checkpoint is the last
     /// episode boundary it completed).
     pub cancelled: bool,
+    /// True when it ended before its episode budget because `early_stop_patience`
+    /// evaluations in a row did not beat the best.
+    pub stopped_early: bool,
 }
 
 /// The track seed of training episode `episode` of run `run_seed`: run 0 drives tracks 0, 1, 2, …
@@ -110,6 +119,21 @@ struct RunProgress {
     next_episode: u64,
     global_step: u64,
     best_eval: Option<f64>,
+    /// Episodes done when `best_eval` was measured (unknown for checkpoints from before it
+    /// was recorded: no early stop counts from those).
+    best_eval_episode: Option<u64>,
+}
+
+impl RunProgress {
+    /// Whether the run has gone `early_stop_patience` evaluations without a new best.
+    fn patience_spent(&self, run: &RunConfig) -> bool {
+        let (Some(patience), Some(best)) = (run.early_stop_patience, self.best_eval_episode) else {
+            return false;
+        };
+        run.eval_interval > 0
+            && self.next_episode >= run.early_stop_after
+            && self.next_episode - best >= patience * run.eval_interval
+    }
 }
 
 /// Trains, reporting every episode and checkpoint to `observer`, until the episode budget is
@@ -127,6 +151,7 @@ pub fn train(
         )
     })?;
     let (mut agent, mut progress, mut log) = start_or_resume(request)?;
+    agent.set_threads(request.threads);
     let mut env = CarRacing::new(env_options(h));
     let mut preprocessor = Preprocessor::new(&h.agent);
     let rules = h
@@ -134,6 +159,18 @@ pub fn train(
         .train_rules
         .params(h.run.action_repeat, h.run.ignore_env_termination);
     while progress.next_episode < h.run.episodes {
+        if progress.patience_spent(&h.run) {
+            tracing::info!(
+                episode = progress.next_episode,
+                best = progress.best_eval_episode,
+                "no better evaluation for {} evaluations: stopping early",
+                h.run.early_stop_patience.unwrap_or_default()
+            );
+            return Ok(TrainOutcome {
+                stopped_early: true,
+                ..stopped(&progress, false)
+            });
+        }
         let episode = progress.next_episode;
         let seed = track_seed(request.seed, episode);
         let started = Instant::now();
@@ -195,7 +232,7 @@ fn end_boundary(
     let done = progress.next_episode;
     let mut measured = None;
     if run.eval_interval > 0 && done.is_multiple_of(run.eval_interval) {
-        let settings = EvalSettings::for_training(&request.hyperparameters);
+        let settings = EvalSettings::for_training(&request.hyperparameters, request.threads);
         let summary = evaluate_agent(agent, &settings, &mut |_| Ok(()), cancel)?;
         let Some(summary) = complete(summary, run.eval_episodes) else {
             return Ok(false);
@@ -208,6 +245,7 @@ fn end_boundary(
         measured = Some(summary.mean);
         if progress.best_eval.is_none_or(|best| summary.mean > best) {
             progress.best_eval = Some(summary.mean);
+            progress.best_eval_episode = Some(done);
             save(
                 agent,
                 request,
@@ -258,6 +296,7 @@ fn stopped(progress: &RunProgress, cancelled: bool) -> TrainOutcome {
         episodes_done: progress.next_episode,
         global_step: progress.global_step,
         cancelled,
+        stopped_early: false,
     }
 }
 
@@ -282,6 +321,9 @@ fn start_or_resume(request: &TrainRequest) -> anyhow::Result<(DdqnAgent, RunProg
             next_episode: parse_meta(&metadata, meta::EPISODE)?,
             global_step: parse_meta(&metadata, meta::GLOBAL_STEP)?,
             best_eval: metadata.get(meta::BEST_EVAL).and_then(|v| v.parse().ok()),
+            best_eval_episode: metadata
+                .get(meta::BEST_EVAL_EPISODE)
+                .and_then(|v| v.parse().ok()),
         };
         let log = resume_replay(&mut agent, &metadata, progress.next_episode, &log_dir)?;
         tracing::info!(
@@ -298,6 +340,7 @@ fn start_or_resume(request: &TrainRequest) -> anyhow::Result<(DdqnAgent, RunProg
         next_episode: 0,
         global_step: 0,
         best_eval: None,
+        best_eval_episode: None,
     };
     Ok((agent, progress, log))
 }
@@ -372,6 +415,9 @@ fn save(
     if let Some(best) = progress.best_eval {
         extra.insert(meta::BEST_EVAL.to_string(), best.to_string());
     }
+    if let Some(episode) = progress.best_eval_episode {
+        extra.insert(meta::BEST_EVAL_EPISODE.to_string(), episode.to_string());
+    }
     if let Some(mark) = replay {
         extra.insert(meta::REPLAY_MARK.to_string(), serde_json::to_string(&mark)?);
     }
@@ -429,6 +475,31 @@ impl Controller for Learner<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn patience_counts_evaluations_since_the_best_from_the_first_allowed_episode() {
+        let mut run = crate::run::Preset::Kerb.hyperparameters().run;
+        (
+            run.eval_interval,
+            run.early_stop_patience,
+            run.early_stop_after,
+        ) = (50, Some(4), 800);
+        let at = |next_episode, best| RunProgress {
+            next_episode,
+            global_step: 0,
+            best_eval: Some(900.0),
+            best_eval_episode: best,
+        };
+        assert!(!at(1_100, Some(950)).patience_spent(&run));
+        assert!(at(1_150, Some(950)).patience_spent(&run));
+        // Too early, however long the best has stood.
+        assert!(!at(750, Some(50)).patience_spent(&run));
+        assert!(at(800, Some(50)).patience_spent(&run));
+        // A checkpoint that does not say when its best was measured, or no patience at all.
+        assert!(!at(1_500, None).patience_spent(&run));
+        run.early_stop_patience = None;
+        assert!(!at(1_500, Some(50)).patience_spent(&run));
+    }
 
     #[test]
     fn only_a_full_evaluation_counts() {
