@@ -139,3 +139,64 @@ async fn cancel_and_resume_a_real_run() {
     );
     app.stop().await;
 }
+
+/// A `kerb`-preset training job is the `kerb train` run of the same settings: the same episodes
+/// and the same final checkpoint, though the job runs its two update shards and its
+/// evaluation episodes on the server's threads (every core) and the CLI here on one.
+#[tokio::test]
+async fn a_training_job_is_the_cli_run() {
+    let overrides = json!({
+        "episodes": 4, "max_episode_steps": 80, "batch_size": 8, "buffer_size": 512,
+        "learning_starts": 16, "eval_interval": 2, "eval_episodes": 2
+    });
+    let app = spawn_app().await;
+    let body = json!({"kind": "train", "preset": "kerb", "seed": 7, "hyperparameters": overrides});
+    let id = app.submit(&body).await["id"].as_str().unwrap().to_string();
+    let done = app.wait_for(&id, &["succeeded", "failed"], WAIT).await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+    assert_eq!(done["hyperparameters"]["update_shards"], 2);
+    let page = app.get_json(&format!("/v1/jobs/{id}/episodes")).await;
+    let job_checkpoint = app
+        .dir
+        .path()
+        .join(format!("jobs/{id}/checkpoints/latest.safetensors"));
+
+    let cli = tempfile::tempdir().unwrap();
+    let out = cli.path().join("run");
+    let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_kerb"));
+    command.args([
+        "train",
+        "--preset",
+        "kerb",
+        "--seed",
+        "7",
+        "--threads",
+        "1",
+        "--quiet",
+    ]);
+    command.arg("--out").arg(&out);
+    for (key, value) in overrides.as_object().unwrap() {
+        command.args(["--set", &format!("{key}={value}")]);
+    }
+    let status = command.status().unwrap();
+    assert!(status.success());
+
+    let mut rows = csv::Reader::from_path(out.join("episodes.csv")).unwrap();
+    let headers = rows.headers().unwrap().clone();
+    let rows: Vec<csv::StringRecord> = rows.records().map(Result::unwrap).collect();
+    let episodes = page["episodes"].as_array().unwrap();
+    assert_eq!(rows.len(), episodes.len());
+    for (row, episode) in rows.iter().zip(episodes) {
+        for (name, cell) in headers.iter().zip(row) {
+            if name != "wall_time_s" {
+                assert_cell(cell, &episode[name], name);
+            }
+        }
+    }
+    assert_eq!(
+        kerb_agent::checkpoint::contents(&job_checkpoint).unwrap(),
+        kerb_agent::checkpoint::contents(&out.join("checkpoints/latest.safetensors")).unwrap(),
+        "the job's final checkpoint is the CLI run's"
+    );
+    app.stop().await;
+}
