@@ -219,20 +219,34 @@ pub(super) fn conv_direct_portable<'a, const F: usize, const R: usize>(
     out: &mut [f32],
 ) {
     let by_tap = weights_by_tap::<F>(kernels);
-    for_output_blocks::<F, R>(shape, out, |b, oy, x0| {
-        let mut acc = [[[0f32; VECTOR]; R]; F];
-        for_each_tap(shape, |c, ky, kx, tap| {
-            let values = run(b, c, oy, ky, kx, x0);
-            for (registers, &w) in acc.iter_mut().zip(&by_tap[tap]) {
-                for (register, part) in registers.iter_mut().zip(values.chunks_exact(VECTOR)) {
-                    if let Some(part) = part.as_array() {
-                        *register = multiply_add(*register, w, part);
+    // Both closures must be inlined into the caller's feature frame (`simd::fast`): compiled
+    // as functions of their own they get the baseline SSE2 only (measured: 58 % of a
+    // training run's time in them on an AVX2 machine).
+    for_output_blocks::<F, R>(
+        shape,
+        out,
+        #[inline(always)]
+        |b, oy, x0| {
+            let mut acc = [[[0f32; VECTOR]; R]; F];
+            for_each_tap(
+                shape,
+                #[inline(always)]
+                |c, ky, kx, tap| {
+                    let values = run(b, c, oy, ky, kx, x0);
+                    for (registers, &w) in acc.iter_mut().zip(&by_tap[tap]) {
+                        for (register, part) in
+                            registers.iter_mut().zip(values.chunks_exact(VECTOR))
+                        {
+                            if let Some(part) = part.as_array() {
+                                *register = multiply_add(*register, w, part);
+                            }
+                        }
                     }
-                }
-            }
-        });
-        acc
-    });
+                },
+            );
+            acc
+        },
+    );
 }
 
 /// [`conv_direct`] with AVX-512: `R`·F accumulator registers (24 of the 32 for the paired
