@@ -5,8 +5,8 @@
 
 One line per file: episodes, mean ± population std, min, max, and how the episodes ended:
 `finished` (the env ended the episode with at least 95 % of the tiles visited: the lap),
-`limit` (the 1,000-step limit), `lost` (the env ended it with fewer: the car left the
-playfield). Standard library only.
+`limit` (the 1,000-step limit), `lost` (anything else: the env ended it with fewer tiles, the
+car having left the playfield, or `seed-test` rules stopped it early). Standard library only.
 """
 import csv
 import statistics

@@ -5,7 +5,8 @@
 #   scripts/report_run.sh RUN_DIR NAME [KERB_BINARY]
 # Writes docs/results/NAME_episodes.csv (the training log), NAME_validation.csv (the in-training
 # validations), NAME_test_standard.csv and NAME_test_seed_test.csv (per test episode) and
-# NAME_curve.png, then prints the summary lines (scripts/eval_summary.py).
+# NAME_curve.png, then prints the summary lines (scripts/eval_summary.py). EVAL_EPISODES (default
+# 100) shortens the test evaluations for a trial of the script itself.
 set -euo pipefail
 run=${1:?usage: report_run.sh RUN_DIR NAME [KERB_BINARY]}
 name=${2:?usage: report_run.sh RUN_DIR NAME [KERB_BINARY]}
@@ -19,7 +20,7 @@ echo "$name: best validation at episode $best_episode"
 cp "$run/episodes.csv" "$out/${name}_episodes.csv"
 cp "$run/training_evaluations.csv" "$out/${name}_validation.csv"
 for rules in standard seed-test; do
-  "$kerb" eval --checkpoint "$best" --episodes 100 --seed 1000000 --rules "$rules" \
+  "$kerb" eval --checkpoint "$best" --episodes "${EVAL_EPISODES:-100}" --seed 1000000 --rules "$rules" \
     --out "$out/${name}_test_${rules//-/_}.csv" 2>/dev/null | tail -n 1
 done
 "$kerb" plot --run "$run" --reference 900 --reference-label "solved (mean of 100 standard episodes)" \
