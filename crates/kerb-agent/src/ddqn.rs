@@ -203,11 +203,6 @@ impl DdqnAgent {
         self.threads = threads.max(1);
     }
 
-    /// Threads a gradient step may use.
-    pub fn threads(&self) -> usize {
-        self.threads
-    }
-
     // ---------------------------------------------------------------- acting
 
     /// Q-values of one state under the online network.
