@@ -21,9 +21,22 @@ fi
 
 work=$(mktemp -d)
 pids=()
+# Stops the servers and waits for them to exit before removing their data: a server still
+# draining a job writes checkpoints into the directory that `rm` is emptying (CI once failed
+# on "Directory not empty" that way). SIGTERM first (it drains), SIGKILL after 30 s.
 cleanup() {
+  local status=$?
   for pid in "${pids[@]}"; do kill "$pid" 2>/dev/null || true; done
+  for pid in "${pids[@]}"; do
+    for _ in $(seq 300); do
+      kill -0 "$pid" 2>/dev/null || break
+      sleep 0.1
+    done
+    kill -9 "$pid" 2>/dev/null || true
+    wait "$pid" 2>/dev/null || true
+  done
   rm -rf "$work"
+  exit "$status"
 }
 trap cleanup EXIT
 
