@@ -3,6 +3,8 @@
 //!
 //! Run with `cargo bench --bench agent`. It pins candle to one thread (`RAYON_NUM_THREADS=1`
 //! unless already set) and prints the median with the 10th and 90th percentiles.
+//! `KERB_BENCH_THREADS=N` (default 1) lets an update run its batch's shards (the `kerb`
+//! preset has 2) on up to N threads, as `kerb train --threads N` does.
 
 use kerb_agent::run::Preset;
 use kerb_agent::{AgentConfig, DdqnAgent};
@@ -61,16 +63,22 @@ fn main() {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(200);
+    let threads: usize = std::env::var("KERB_BENCH_THREADS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(1);
     for preset in [Preset::Seed, Preset::Kerb] {
         let config = preset.hyperparameters().agent;
         let (mut agent, probe) = filled_agent(config.clone(), 10, 256);
         let shape = agent.online().geometry();
         let tag = format!(
-            "{} {}x{}x{}",
+            "{} {}x{}x{} {}sh/{}t",
             preset.name(),
             shape.channels,
             shape.height,
-            shape.width
+            shape.width,
+            config.update_shards,
+            threads
         );
         let name = format!("{tag} act");
         if selected(&name) {
@@ -87,6 +95,7 @@ fn main() {
                 continue;
             }
             let (mut agent, _) = filled_agent(config.clone(), batch, 256);
+            agent.set_threads(threads);
             report(
                 &name,
                 time_ms(10, runs, || {
