@@ -13,9 +13,8 @@ import statistics
 import sys
 
 
-def summary(path):
-    rows = list(csv.DictReader(open(path, newline="")))
-    returns = [float(r["episodic_return"]) for r in rows]
+def endings(rows):
+    """How many of the episode rows finished, hit the limit or were lost."""
     counts = {"finished": 0, "limit": 0, "lost": 0}
     for r in rows:
         share = int(r["tiles_visited"]) / int(r["total_tiles"])
@@ -25,6 +24,13 @@ def summary(path):
             counts["finished"] += 1
         else:
             counts["lost"] += 1
+    return counts
+
+
+def summary(path):
+    rows = list(csv.DictReader(open(path, newline="")))
+    returns = [float(r["episodic_return"]) for r in rows]
+    counts = endings(rows)
     return (
         f"{path}: {len(returns)} episodes, {statistics.fmean(returns):.1f} ± "
         f"{statistics.pstdev(returns):.1f}, min {min(returns):.1f}, max {max(returns):.1f}, "
