@@ -518,6 +518,13 @@ components:
               }
             ]
           },
+          "skipped_tile_penalty": {
+            "default": 0.0,
+            "description": "Reward taken off, in `kerb-train` episodes only, for each tile the car passes without\ntouching it (0: none). Such a lap never finishes, so under `standard` rules a skipped\ntile costs the frames up to the step limit (tens of points), while the training reward\nalone sees one tile's reward, and no discounted value can link the two.",
+            "maximum": 1000.0,
+            "minimum": 0.0,
+            "type": "number"
+          },
           "target_init": {
             "description": "Target network initialisation.",
             "oneOf": [

@@ -464,6 +464,11 @@ impl CarRacing {
         Ok(self.episode()?.info(None))
     }
 
+    /// Whether each tile (in track order) has been visited this episode.
+    pub fn visited_tiles(&self) -> Result<&[bool], EnvError> {
+        Ok(&self.episode()?.visited)
+    }
+
     /// Tiles each wheel touched at the last contact update (sorted tile indices).
     pub fn wheel_tiles(&self) -> Result<&[Vec<u32>; 4], EnvError> {
         Ok(&self.episode()?.wheel_tiles)

@@ -84,6 +84,13 @@ pub struct RunConfig {
     #[serde(default)]
     #[schemars(range(min = 0, max = 1_000_000))]
     pub early_stop_after: u64,
+    /// Reward taken off, in `kerb-train` episodes only, for each tile the car passes without
+    /// touching it (0: none). Such a lap never finishes, so under `standard` rules a skipped
+    /// tile costs the frames up to the step limit (tens of points), while the training reward
+    /// alone sees one tile's reward, and no discounted value can link the two.
+    #[serde(default)]
+    #[schemars(range(min = 0.0, max = 1000.0))]
+    pub skipped_tile_penalty: f64,
 }
 
 /// The complete, resolved hyperparameter set of a run (flat: every key at the top level).
@@ -199,6 +206,7 @@ fn seed() -> Hyperparameters {
             eval_seed: TEST_TRACK_SEED,
             early_stop_patience: None,
             early_stop_after: 0,
+            skipped_tile_penalty: 0.0,
         },
     }
 }
@@ -269,6 +277,7 @@ fn kerb() -> Hyperparameters {
         eval_seed: VALIDATION_TRACK_SEED,
         early_stop_patience: Some(4),
         early_stop_after: 800,
+        skipped_tile_penalty: 0.0,
     };
     h
 }
@@ -321,6 +330,12 @@ impl Hyperparameters {
         }
         if self.agent.batch_size > self.agent.buffer_size {
             return Err(invalid("batch_size", "must not exceed buffer_size"));
+        }
+        if self.run.skipped_tile_penalty != 0.0 && self.run.train_rules != EpisodeRules::KerbTrain {
+            return Err(invalid(
+                "skipped_tile_penalty",
+                "applies to kerb-train episodes only (train_rules)",
+            ));
         }
         Ok(())
     }
@@ -468,6 +483,22 @@ mod tests {
                 .unwrap_err();
             assert_eq!(e.field(), "eval_rules", "{rules}");
         }
+    }
+
+    #[test]
+    fn the_skipped_tile_penalty_is_for_kerb_train_episodes_only() {
+        let h = Preset::Kerb
+            .resolve(&map(json!({"skipped_tile_penalty": 10.0})))
+            .unwrap();
+        assert_eq!(h.run.skipped_tile_penalty, 10.0);
+        let e = Preset::Seed
+            .resolve(&map(json!({"skipped_tile_penalty": 10.0})))
+            .unwrap_err();
+        assert_eq!(e.field(), "skipped_tile_penalty");
+        let e = Preset::Kerb
+            .resolve(&map(json!({"skipped_tile_penalty": -1.0})))
+            .unwrap_err();
+        assert_eq!(e.field(), "skipped_tile_penalty");
     }
 
     #[test]

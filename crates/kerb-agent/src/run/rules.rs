@@ -53,6 +53,9 @@ pub struct RuleParams {
     pub require_road: bool,
     /// End on the env's own termination (and cut the bootstrap there).
     pub honour_termination: bool,
+    /// Taken off a decision's shaped reward for each tile it passed without touching (see
+    /// [`SkipTracker`]); 0 for every named rule set, a run's `skipped_tile_penalty` sets it.
+    pub skipped_tile_penalty: f64,
 }
 
 impl EpisodeRules {
@@ -91,6 +94,7 @@ impl EpisodeRules {
             stop_at_total: None,
             require_road: false,
             honour_termination: true,
+            skipped_tile_penalty: 0.0,
         };
         match self {
             EpisodeRules::SeedTrain => RuleParams {
@@ -210,6 +214,59 @@ struct Tally {
     negative_decisions: u64,
     negative_frames: u64,
     q_sum: f64,
+    /// Followed only when the rules penalise skipped tiles.
+    skips: Option<SkipTracker>,
+}
+
+/// Follows the car round the lap to find the tiles it passes without touching: a newly
+/// visited tile up to half a lap ahead of the furthest one reached moves that front there, and
+/// every tile between them still unvisited counts as skipped, once. Tiles reached behind the
+/// front (driving backwards, or picking up a skipped tile later) move nothing.
+#[derive(Debug)]
+struct SkipTracker {
+    /// The env's visited flags as of the last update.
+    seen: Vec<bool>,
+    /// Tiles already counted as skipped.
+    skipped: Vec<bool>,
+    /// The tile furthest along the lap reached so far.
+    front: usize,
+}
+
+impl SkipTracker {
+    /// Starts from the tiles visited at reset (the car stands on the start line).
+    fn new(visited: &[bool]) -> SkipTracker {
+        let mut tracker = SkipTracker {
+            seen: vec![false; visited.len()],
+            skipped: vec![false; visited.len()],
+            front: 0,
+        };
+        tracker.update(visited);
+        tracker
+    }
+
+    /// Tiles newly passed without a touch, given the env's visited flags now.
+    fn update(&mut self, visited: &[bool]) -> u64 {
+        let n = visited.len();
+        let ahead = |front: usize, tile: usize| (tile + n - front) % n;
+        let mut reached: Vec<usize> = (0..n).filter(|&i| visited[i] && !self.seen[i]).collect();
+        reached.sort_by_key(|&tile| ahead(self.front, tile));
+        let mut newly_skipped = 0;
+        for tile in reached {
+            self.seen[tile] = true;
+            let distance = ahead(self.front, tile);
+            if distance == 0 || distance > n / 2 {
+                continue;
+            }
+            for passed in (1..distance).map(|k| (self.front + k) % n) {
+                if !self.seen[passed] && !self.skipped[passed] {
+                    self.skipped[passed] = true;
+                    newly_skipped += 1;
+                }
+            }
+            self.front = tile;
+        }
+        newly_skipped
+    }
 }
 
 /// Where every frame of an episode goes, for a caller that records them (a GIF). With one,
@@ -234,7 +291,12 @@ pub fn play_episode(
     if let Some(sink) = frames.as_deref_mut() {
         sink(env.observation());
     }
-    let mut tally = Tally::default();
+    let mut tally = Tally {
+        skips: (rules.skipped_tile_penalty > 0.0)
+            .then(|| env.visited_tiles().map(SkipTracker::new))
+            .transpose()?,
+        ..Tally::default()
+    };
     loop {
         if cancel.is_cancelled() {
             return Ok(None);
@@ -266,7 +328,7 @@ pub fn play_episode(
         let shaped = match rules.reward_clip {
             Some((low, high)) => step.raw_reward.clamp(low, high),
             None => step.raw_reward,
-        };
+        } - skip_penalty(env, rules, &mut tally)?;
         tally.shaped_return += shaped;
         let next_state = preprocessor.push(env.observation())?.to_vec();
         let terminal = step.terminated && rules.honour_termination;
@@ -284,6 +346,15 @@ pub fn play_episode(
         }
         state = next_state;
     }
+}
+
+/// The penalty for the tiles the last decision passed without touching (0 unless the rules
+/// set one).
+fn skip_penalty(env: &CarRacing, rules: &RuleParams, tally: &mut Tally) -> anyhow::Result<f64> {
+    let Some(skips) = tally.skips.as_mut() else {
+        return Ok(0.0);
+    };
+    Ok(skips.update(env.visited_tiles()?) as f64 * rules.skipped_tile_penalty)
 }
 
 /// Steps the env up to `action_repeat` frames with one action, stopping early when the env
@@ -516,6 +587,68 @@ mod tests {
             EpisodeRules::SeedTrain.params(3, true).reward_clip,
             Some((-10.0, 1.0))
         );
+    }
+
+    /// Visited flags of a lap of `n` tiles with `tiles` set.
+    fn flags(n: usize, tiles: impl IntoIterator<Item = usize>) -> Vec<bool> {
+        let mut visited = vec![false; n];
+        for tile in tiles {
+            visited[tile] = true;
+        }
+        visited
+    }
+
+    #[test]
+    fn driving_the_lap_in_order_skips_nothing() {
+        let mut tracker = SkipTracker::new(&flags(20, [0, 1]));
+        for front in 2..20 {
+            assert_eq!(tracker.update(&flags(20, 0..=front)), 0, "tile {front}");
+        }
+    }
+
+    #[test]
+    fn a_passed_tile_counts_once_and_picking_it_up_later_moves_nothing() {
+        let mut tracker = SkipTracker::new(&flags(20, [0, 1]));
+        assert_eq!(tracker.update(&flags(20, [0, 1, 2, 3, 4])), 0);
+        // Corner cut: 5 and 6 never touched, 7 reached.
+        assert_eq!(tracker.update(&flags(20, [0, 1, 2, 3, 4, 7])), 2);
+        assert_eq!(tracker.update(&flags(20, [0, 1, 2, 3, 4, 7, 8])), 0);
+        // Back for tile 5: behind the front, no new skip, and 6 is not counted again.
+        assert_eq!(tracker.update(&flags(20, [0, 1, 2, 3, 4, 5, 7, 8])), 0);
+        assert_eq!(tracker.update(&flags(20, [0, 1, 2, 3, 4, 5, 7, 8, 9])), 0);
+        // The rest of the lap in order, then tile 6 on the second lap: still nothing.
+        let lap: Vec<usize> = (0..20).filter(|&t| t != 6).collect();
+        assert_eq!(tracker.update(&flags(20, lap.iter().copied())), 0);
+        assert_eq!(tracker.update(&flags(20, 0..20)), 0);
+    }
+
+    #[test]
+    fn driving_backwards_from_the_start_skips_nothing() {
+        let mut tracker = SkipTracker::new(&flags(20, [0, 1]));
+        assert_eq!(tracker.update(&flags(20, [0, 1, 19, 18, 17])), 0);
+        // Turned round: forward from the start again.
+        assert_eq!(tracker.update(&flags(20, [0, 1, 2, 19, 18, 17])), 0);
+    }
+
+    #[test]
+    fn a_car_moved_down_the_track_has_skipped_the_tiles_between() {
+        let mut env = CarRacing::new(EnvOptions::default());
+        env.reset(0);
+        let mut tracker = SkipTracker::new(env.visited_tiles().unwrap());
+        let (start, ahead) = {
+            let points = &env.track().unwrap().points;
+            (points[0], points[12])
+        };
+        env.displace_car(ahead.x - start.x, ahead.y - start.y, [0.0, 0.0])
+            .unwrap();
+        env.advance(Action::Paper(10)).unwrap();
+        let visited = env.visited_tiles().unwrap().to_vec();
+        let front = (0..visited.len() / 2).rev().find(|&t| visited[t]).unwrap();
+        assert!((11..=13).contains(&front), "front {front}");
+        let unvisited_between = (1..front).filter(|&t| !visited[t]).count() as u64;
+        assert!(unvisited_between >= 8);
+        assert_eq!(tracker.update(&visited), unvisited_between);
+        assert_eq!(tracker.update(&visited), 0);
     }
 
     #[test]

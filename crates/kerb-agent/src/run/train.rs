@@ -12,7 +12,7 @@
 use super::eval::{EvalSettings, evaluate_agent};
 use super::events::{CheckpointKind, CheckpointRecord, EpisodeRecord, EvaluationRecord};
 use super::presets::RunConfig;
-use super::rules::{Controller, Transition, play_episode};
+use super::rules::{Controller, RuleParams, Transition, play_episode};
 use super::{CancelToken, Hyperparameters, ReturnSummary, RunEvent, RunObserver};
 use crate::ddqn::{DdqnAgent, Decision};
 use crate::preprocess::Preprocessor;
@@ -154,10 +154,12 @@ pub fn train(
     agent.set_threads(request.threads);
     let mut env = CarRacing::new(env_options(h));
     let mut preprocessor = Preprocessor::new(&h.agent);
-    let rules = h
-        .run
-        .train_rules
-        .params(h.run.action_repeat, h.run.ignore_env_termination);
+    let rules = RuleParams {
+        skipped_tile_penalty: h.run.skipped_tile_penalty,
+        ..h.run
+            .train_rules
+            .params(h.run.action_repeat, h.run.ignore_env_termination)
+    };
     while progress.next_episode < h.run.episodes {
         if progress.patience_spent(&h.run) {
             tracing::info!(
