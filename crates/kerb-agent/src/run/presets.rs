@@ -227,7 +227,9 @@ fn paper() -> Hyperparameters {
 /// batch 32, its gradient computed as two shards of 16 (one per core; the same bits on one);
 /// Adam 2.5e-4 decayed linearly to 2.5e-5 over 600,000 updates (ε 1e-8) with gradient-norm clip
 /// 10; ε linear to 0.02 over 75,000 decisions; standard episodes cut by `kerb-train` rules, the
-/// env's termination honoured; every 50 episodes a greedy evaluation on 100 validation tracks
+/// env's termination honoured, and 10 points off the training reward for each tile the car
+/// passes without touching (a lap with one never finishes: seeds 0–2 scored 916.6 with it,
+/// 883.1 without); every 50 episodes a greedy evaluation on 100 validation tracks
 /// (seeds 2,000,000+, disjoint from the test tracks from 1,000,000) keeps the best checkpoint,
 /// and from episode 800 a run stops once 4 evaluations in a row have not beaten it (at most
 /// 1,200 episodes: the runs to 1,500 peaked between 900 and 1,150 and declined after). The seed
@@ -277,7 +279,7 @@ fn kerb() -> Hyperparameters {
         eval_seed: VALIDATION_TRACK_SEED,
         early_stop_patience: Some(4),
         early_stop_after: 800,
-        skipped_tile_penalty: 0.0,
+        skipped_tile_penalty: 10.0,
     };
     h
 }
