@@ -520,7 +520,7 @@ components:
           },
           "skipped_tile_penalty": {
             "default": 0.0,
-            "description": "Reward taken off, in `kerb-train` episodes only, for each tile the car passes without\ntouching it (0: none). Such a lap never finishes, so under `standard` rules a skipped\ntile costs the frames up to the step limit (tens of points), while the training reward\nalone sees one tile's reward, and no discounted value can link the two.",
+            "description": "Reward taken off a training decision for each tile the car passed without touching it\n(0: none; evaluations never shape). Such a lap never finishes, so under `standard` rules\na skipped tile costs the frames up to the step limit (tens of points), while the training\nreward alone sees one tile's reward, and no discounted value can link the two.",
             "maximum": 1000.0,
             "minimum": 0.0,
             "type": "number"

@@ -84,10 +84,10 @@ pub struct RunConfig {
     #[serde(default)]
     #[schemars(range(min = 0, max = 1_000_000))]
     pub early_stop_after: u64,
-    /// Reward taken off, in `kerb-train` episodes only, for each tile the car passes without
-    /// touching it (0: none). Such a lap never finishes, so under `standard` rules a skipped
-    /// tile costs the frames up to the step limit (tens of points), while the training reward
-    /// alone sees one tile's reward, and no discounted value can link the two.
+    /// Reward taken off a training decision for each tile the car passed without touching it
+    /// (0: none; evaluations never shape). Such a lap never finishes, so under `standard` rules
+    /// a skipped tile costs the frames up to the step limit (tens of points), while the training
+    /// reward alone sees one tile's reward, and no discounted value can link the two.
     #[serde(default)]
     #[schemars(range(min = 0.0, max = 1000.0))]
     pub skipped_tile_penalty: f64,
@@ -333,12 +333,6 @@ impl Hyperparameters {
         if self.agent.batch_size > self.agent.buffer_size {
             return Err(invalid("batch_size", "must not exceed buffer_size"));
         }
-        if self.run.skipped_tile_penalty != 0.0 && self.run.train_rules != EpisodeRules::KerbTrain {
-            return Err(invalid(
-                "skipped_tile_penalty",
-                "applies to kerb-train episodes only (train_rules)",
-            ));
-        }
         Ok(())
     }
 }
@@ -488,15 +482,14 @@ mod tests {
     }
 
     #[test]
-    fn the_skipped_tile_penalty_is_for_kerb_train_episodes_only() {
-        let h = Preset::Kerb
-            .resolve(&map(json!({"skipped_tile_penalty": 10.0})))
-            .unwrap();
-        assert_eq!(h.run.skipped_tile_penalty, 10.0);
-        let e = Preset::Seed
-            .resolve(&map(json!({"skipped_tile_penalty": 10.0})))
-            .unwrap_err();
-        assert_eq!(e.field(), "skipped_tile_penalty");
+    fn the_skipped_tile_penalty_is_any_preset_s_and_never_negative() {
+        // No rule between keys (api/openapi.yaml promises every in-range combination runs).
+        for preset in [Preset::Seed, Preset::Kerb] {
+            let h = preset
+                .resolve(&map(json!({"skipped_tile_penalty": 10.0})))
+                .unwrap();
+            assert_eq!(h.run.skipped_tile_penalty, 10.0);
+        }
         let e = Preset::Kerb
             .resolve(&map(json!({"skipped_tile_penalty": -1.0})))
             .unwrap_err();

@@ -54,7 +54,8 @@ pub struct RuleParams {
     /// End on the env's own termination (and cut the bootstrap there).
     pub honour_termination: bool,
     /// Taken off a decision's shaped reward for each tile it passed without touching (see
-    /// [`SkipTracker`]); 0 for every named rule set, a run's `skipped_tile_penalty` sets it.
+    /// [`SkipTracker`]); 0 for every named rule set, a training run's `skipped_tile_penalty`
+    /// sets it (evaluations keep 0).
     pub skipped_tile_penalty: f64,
 }
 
