@@ -26,8 +26,8 @@ def rows(name, suffix):
     return list(csv.DictReader(open(os.path.join(RESULTS, f"{name}_{suffix}.csv"), newline="")))
 
 
-def returns(name, suffix):
-    return [float(r["episodic_return"]) for r in rows(name, suffix)]
+def returns(episode_rows):
+    return [float(r["episodic_return"]) for r in episode_rows]
 
 
 def time_report(name):
@@ -49,9 +49,10 @@ def time_report(name):
 def row(name):
     validations = rows(name, "validation")
     best = max(validations, key=lambda r: float(r["mean"]))  # max keeps the first of equals
-    standard = returns(name, "test_standard")
-    seed_test = returns(name, "test_seed_test")
-    ends = endings(rows(name, "test_standard"))
+    standard_rows = rows(name, "test_standard")
+    standard = returns(standard_rows)
+    seed_test = returns(rows(name, "test_seed_test"))
+    ends = endings(standard_rows)
     episodes = rows(name, "episodes")
     decisions = sum(int(r["decisions"]) for r in episodes)
     times = time_report(name)
