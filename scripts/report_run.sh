@@ -5,7 +5,8 @@
 #   scripts/report_run.sh RUN_DIR NAME [KERB_BINARY]
 # Writes docs/results/NAME_episodes.csv (the training log), NAME_validation.csv (the in-training
 # validations), NAME_test_standard.csv and NAME_test_seed_test.csv (per test episode) and
-# NAME_curve.png, then prints the summary lines (scripts/eval_summary.py). EVAL_EPISODES (default
+# NAME_curve.png (training returns, the in-training validations, the selected checkpoint's
+# test mean), then prints the summary lines (scripts/eval_summary.py). EVAL_EPISODES (default
 # 100) shortens the test evaluations for a trial of the script itself.
 set -euo pipefail
 run=${1:?usage: report_run.sh RUN_DIR NAME [KERB_BINARY]}
@@ -25,5 +26,6 @@ for rules in standard seed-test; do
 done
 "$kerb" plot --run "$run" --reference 900 --reference-label "solved (mean of 100 standard episodes)" \
   --title "kerb preset, run $name" --out "$out/${name}_curve.png" \
-  --eval-csv "$best_episode=$out/${name}_test_standard.csv" >/dev/null
+  --eval-csv "$best_episode=$out/${name}_test_standard.csv" \
+  --eval-label "test tracks, the selected checkpoint (mean ± std)" >/dev/null
 scripts/eval_summary.py "$out/${name}_test_standard.csv" "$out/${name}_test_seed_test.csv"

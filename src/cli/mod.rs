@@ -182,9 +182,14 @@ pub struct PlotArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// An evaluation's per-episode CSV (`kerb eval --out`), as `EPISODE=FILE`, or `FILE` whose
-    /// name ends in the training episode of its checkpoint (`eval_800.csv`). Repeatable.
+    /// name ends in the training episode of its checkpoint (`eval_800.csv`). Repeatable; drawn
+    /// as one series, beside the run's own in-training evaluations (`training_evaluations.csv`,
+    /// when the run has one).
     #[arg(long = "eval-csv", value_name = "[EPISODE=]FILE")]
     pub eval_csv: Vec<String>,
+    /// Legend text of the `--eval-csv` series.
+    #[arg(long, default_value = "evaluation mean ± std")]
+    pub eval_label: String,
     /// Draw a horizontal reference line at this return (the paper's human baseline is 829).
     #[arg(long)]
     pub reference: Option<f64>,

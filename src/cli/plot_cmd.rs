@@ -1,21 +1,32 @@
-//! `kerb plot`: a run directory's `episodes.csv` (and any evaluation CSVs) as a learning-curve
-//! PNG or SVG, the picture the paper's Figure 2 shows.
+//! `kerb plot`: a run directory's `episodes.csv`, its in-training evaluations and any
+//! evaluation CSVs as a learning-curve PNG or SVG, the picture the paper's Figure 2 shows.
 
 use super::PlotArgs;
+use super::train_cmd::{EVALUATIONS_CSV, EvaluationCsvRow};
 use anyhow::{Context, bail};
 use kerb_agent::run::{EpisodeRecord, ReturnSummary};
-use kerb_service::plot::{EvalPoint, LearningCurve};
+use kerb_service::plot::{EvalPoint, EvalSeries, LearningCurve};
 use std::path::{Path, PathBuf};
 
 /// Draws the curve and writes it to `--out`.
 pub fn plot(args: &PlotArgs) -> anyhow::Result<()> {
     let episodes = read_episodes(&args.run.join("episodes.csv"))?;
-    let mut evaluations = args
+    let mut points = args
         .eval_csv
         .iter()
         .map(|spec| evaluation(spec))
         .collect::<anyhow::Result<Vec<EvalPoint>>>()?;
-    evaluations.sort_by(|a, b| a.episode.total_cmp(&b.episode));
+    points.sort_by(|a, b| a.episode.total_cmp(&b.episode));
+    let evaluations = [
+        training_evaluations(&args.run)?,
+        EvalSeries {
+            label: args.eval_label.clone(),
+            points,
+        },
+    ]
+    .into_iter()
+    .filter(|series| !series.points.is_empty())
+    .collect();
     let curve = LearningCurve {
         title: args.title.clone().unwrap_or_else(|| run_name(&args.run)),
         returns: returns_by_episode(&episodes),
@@ -29,10 +40,10 @@ pub fn plot(args: &PlotArgs) -> anyhow::Result<()> {
     };
     std::fs::write(&args.out, picture)
         .with_context(|| format!("Failed to write {}", args.out.display()))?;
+    let evaluations: usize = curve.evaluations.iter().map(|s| s.points.len()).sum();
     eprintln!(
-        "{} episodes, {} evaluations -> {}",
+        "{} episodes, {evaluations} evaluations -> {}",
         episodes.len(),
-        curve.evaluations.len(),
         args.out.display()
     );
     Ok(())
@@ -46,6 +57,33 @@ fn read_episodes(path: &Path) -> anyhow::Result<Vec<EpisodeRecord>> {
         .deserialize()
         .collect::<Result<Vec<EpisodeRecord>, _>>()
         .with_context(|| format!("{} is not a kerb episodes file", path.display()))
+}
+
+/// The run's in-training evaluations as a series; empty when the run has none (a run that
+/// never evaluated writes no file).
+fn training_evaluations(run: &Path) -> anyhow::Result<EvalSeries> {
+    let path = run.join(EVALUATIONS_CSV);
+    let points = if path.exists() {
+        let mut reader = csv::Reader::from_path(&path)
+            .with_context(|| format!("Failed to open {}", path.display()))?;
+        reader
+            .deserialize()
+            .map(|row| {
+                row.map(|r: EvaluationCsvRow| EvalPoint {
+                    episode: r.episode as f64,
+                    mean: r.mean,
+                    std: r.std,
+                })
+            })
+            .collect::<Result<Vec<_>, _>>()
+            .with_context(|| format!("{} is not a kerb evaluations file", path.display()))?
+    } else {
+        Vec::new()
+    };
+    Ok(EvalSeries {
+        label: "in-training evaluations (mean ± std)".into(),
+        points,
+    })
 }
 
 /// Returns indexed by episode number; an episode missing from the file is a gap.
@@ -175,6 +213,7 @@ mod tests {
             run: dir.path().to_path_buf(),
             out: out.clone(),
             eval_csv: vec![eval.display().to_string()],
+            eval_label: "evaluation mean ± std".into(),
             reference: Some(829.0),
             reference_label: "human 829".into(),
             window: 5,
@@ -193,12 +232,54 @@ mod tests {
     }
 
     #[test]
+    fn the_runs_own_evaluations_are_a_series_of_their_own() {
+        let dir = tempfile::tempdir().unwrap();
+        write_csv(
+            &dir.path().join("episodes.csv"),
+            &(0..30).map(|i| record(i, i as f64)).collect::<Vec<_>>(),
+        );
+        std::fs::write(
+            dir.path().join(EVALUATIONS_CSV),
+            "episode,rules,count,mean,std,min,max\n\
+             10,standard,5,4.5,1.5,2.0,7.0\n\
+             20,standard,5,9.0,2.0,6.0,12.0\n",
+        )
+        .unwrap();
+        let test = dir.path().join("test.csv");
+        write_csv(&test, &[record(0, 11.0), record(1, 13.0)]);
+        let out = dir.path().join("curve.svg");
+        let args = PlotArgs {
+            run: dir.path().to_path_buf(),
+            out: out.clone(),
+            eval_csv: vec![format!("20={}", test.display())],
+            eval_label: "test tracks".into(),
+            reference: None,
+            reference_label: String::new(),
+            window: 5,
+            title: None,
+        };
+        plot(&args).unwrap();
+        let svg = std::fs::read_to_string(&out).unwrap();
+        assert!(svg.contains("in-training evaluations (mean ± std)"));
+        assert!(svg.contains("test tracks"));
+        assert_eq!(training_evaluations(dir.path()).unwrap().points.len(), 2);
+
+        std::fs::write(dir.path().join(EVALUATIONS_CSV), "not,a\nkerb,file\n").unwrap();
+        let err = plot(&args).unwrap_err();
+        assert!(
+            format!("{err:#}").contains("not a kerb evaluations file"),
+            "{err:#}"
+        );
+    }
+
+    #[test]
     fn a_missing_run_is_an_error_not_a_panic() {
         let dir = tempfile::tempdir().unwrap();
         let args = PlotArgs {
             run: dir.path().join("nope"),
             out: dir.path().join("x.png"),
             eval_csv: vec![],
+            eval_label: String::new(),
             reference: None,
             reference_label: String::new(),
             window: 20,

@@ -26,7 +26,8 @@ struct RunFile {
 
 const RUN_FILE: &str = "run.json";
 const EPISODES_CSV: &str = "episodes.csv";
-const EVALUATIONS_CSV: &str = "training_evaluations.csv";
+/// The in-training evaluations of a run directory, one row per evaluation (`kerb plot` reads it).
+pub(super) const EVALUATIONS_CSV: &str = "training_evaluations.csv";
 
 /// Trains from the command line.
 pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
@@ -248,12 +249,15 @@ fn keep_rows<T: Serialize + DeserializeOwned>(
 
 /// One row of `training_evaluations.csv`.
 #[derive(Serialize, Deserialize)]
-struct EvaluationCsvRow {
-    episode: u64,
+pub(super) struct EvaluationCsvRow {
+    /// Training episodes done when it ran.
+    pub(super) episode: u64,
     rules: EpisodeRules,
     count: u64,
-    mean: f64,
-    std: f64,
+    /// Mean return.
+    pub(super) mean: f64,
+    /// Standard deviation of the returns.
+    pub(super) std: f64,
     min: f64,
     max: f64,
 }

@@ -1,5 +1,6 @@
 //! Learning-curve pictures, as the paper's Figure 2 shows training: the return of every
-//! episode, its moving average, the periodic evaluations (mean with a ±std bar) and a
+//! episode, its moving average, series of evaluations (each a line through means with ±std
+//! bars, in a colour of its own: the in-training validations and a test evaluation, say) and a
 //! horizontal reference line such as the human baseline, on labelled axes with numeric ticks.
 //!
 //! Drawn with `plotters`, as PNG (its bitmap backend, encoded with `png`) or SVG. The machines
@@ -8,11 +9,14 @@
 //! and get bytes back.
 //!
 //! ```no_run
-//! use kerb_service::plot::{EvalPoint, LearningCurve};
+//! use kerb_service::plot::{EvalPoint, EvalSeries, LearningCurve};
 //! let curve = LearningCurve {
 //!     title: "seed preset, run 0".into(),
 //!     returns: vec![-5.0, 12.0, 40.0],
-//!     evaluations: vec![EvalPoint { episode: 2.0, mean: 30.0, std: 4.0 }],
+//!     evaluations: vec![EvalSeries {
+//!         label: "evaluation mean ± std".into(),
+//!         points: vec![EvalPoint { episode: 2.0, mean: 30.0, std: 4.0 }],
+//!     }],
 //!     reference: Some((829.0, "human 829".into())),
 //!     window: 20,
 //! };
@@ -47,7 +51,12 @@ const AXIS: RGBColor = RGBColor(90, 90, 96);
 const TEXT: RGBColor = RGBColor(40, 40, 46);
 const RAW: RGBColor = RGBColor(170, 196, 232);
 const AVERAGE: RGBColor = RGBColor(25, 70, 170);
-const EVAL: RGBColor = RGBColor(236, 120, 20);
+/// Evaluation series' colours, in order (a fourth series takes the first again).
+const EVAL: [RGBColor; 3] = [
+    RGBColor(236, 120, 20),
+    RGBColor(30, 150, 80),
+    RGBColor(130, 60, 170),
+];
 const REFERENCE: RGBColor = RGBColor(200, 40, 60);
 
 /// An evaluation during training.
@@ -61,6 +70,24 @@ pub struct EvalPoint {
     pub std: f64,
 }
 
+/// Evaluations drawn as one series under one legend label.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EvalSeries {
+    /// Legend text.
+    pub label: String,
+    /// The evaluations, in episode order.
+    pub points: Vec<EvalPoint>,
+}
+
+impl EvalSeries {
+    /// The points that can be drawn: finite episode, mean and std.
+    fn drawable(&self) -> impl Iterator<Item = &EvalPoint> {
+        self.points
+            .iter()
+            .filter(|e| e.episode.is_finite() && e.mean.is_finite() && e.std.is_finite())
+    }
+}
+
 /// What a learning-curve picture shows.
 #[derive(Clone, Debug, PartialEq)]
 pub struct LearningCurve {
@@ -68,8 +95,8 @@ pub struct LearningCurve {
     pub title: String,
     /// Return of episode `i` at index `i`; non-finite values are skipped.
     pub returns: Vec<f64>,
-    /// Evaluations, drawn as points with ±std bars joined by a line.
-    pub evaluations: Vec<EvalPoint>,
+    /// Series of evaluations, each drawn as points with ±std bars joined by a line.
+    pub evaluations: Vec<EvalSeries>,
     /// A horizontal line at this return, labelled (e.g. `(829.0, "human 829")`).
     pub reference: Option<(f64, String)>,
     /// Episodes in the moving average (0 is taken as 1).
@@ -204,41 +231,24 @@ impl LearningCurve {
         &self,
         chart: &mut Chart<'_, DB>,
     ) -> Result<(), PlotError> {
-        let shown: Vec<&EvalPoint> = self
-            .evaluations
-            .iter()
-            .filter(|e| e.episode.is_finite() && e.mean.is_finite() && e.std.is_finite())
-            .collect();
-        if shown.is_empty() {
-            return Ok(());
+        for (series, colour) in self.evaluations.iter().zip(EVAL.iter().cycle()) {
+            draw_evaluation_series(chart, series, *colour)?;
         }
-        let means = shown.iter().map(|e| (e.episode, e.mean));
-        chart
-            .draw_series(LineSeries::new(means.clone(), EVAL.stroke_width(2)))
-            .map_err(drawing)?
-            .label("evaluation mean ± std")
-            .legend(|(x, y)| legend_mark(x, y, EVAL));
-        let bars = shown.iter().map(|e| {
-            ErrorBar::new_vertical(
-                e.episode,
-                e.mean - e.std,
-                e.mean,
-                e.mean + e.std,
-                EVAL.filled(),
-                9,
-            )
-        });
-        chart.draw_series(bars).map_err(drawing)?;
-        let points = means.map(|p| Rectangle::new([(p.0, p.1), (p.0, p.1)], EVAL.stroke_width(9)));
-        chart.draw_series(points).map_err(drawing)?;
         Ok(())
+    }
+
+    /// Every evaluation point of every series, (episode, mean).
+    fn evaluation_means(&self) -> impl Iterator<Item = (f64, f64)> + '_ {
+        self.evaluations
+            .iter()
+            .flat_map(EvalSeries::drawable)
+            .map(|e| (e.episode, e.mean))
     }
 
     /// The plot corner (top-left first, as in the paper) whose quarter of the plot holds the
     /// fewest points of the curve, so the legend hides the least of it.
     fn legend_position(&self, frame: &Frame) -> SeriesLabelPosition {
-        let points = finite_points(&self.returns)
-            .chain(self.evaluations.iter().map(|e| (e.episode, e.mean)));
+        let points = finite_points(&self.returns).chain(self.evaluation_means());
         let (x_mid, y_mid) = (
             (frame.x.min + frame.x.max) / 2.0,
             (frame.y.min + frame.y.max) / 2.0,
@@ -268,6 +278,38 @@ type Chart<'a, DB> = ChartContext<
     DB,
     Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
 >;
+
+/// One series: a line through its means, a ±std bar and a square mark at each point.
+fn draw_evaluation_series<DB: DrawingBackend>(
+    chart: &mut Chart<'_, DB>,
+    series: &EvalSeries,
+    colour: RGBColor,
+) -> Result<(), PlotError> {
+    let shown: Vec<&EvalPoint> = series.drawable().collect();
+    if shown.is_empty() {
+        return Ok(());
+    }
+    let means = shown.iter().map(|e| (e.episode, e.mean));
+    chart
+        .draw_series(LineSeries::new(means.clone(), colour.stroke_width(2)))
+        .map_err(drawing)?
+        .label(series.label.clone())
+        .legend(move |(x, y)| legend_mark(x, y, colour));
+    let bars = shown.iter().map(|e| {
+        ErrorBar::new_vertical(
+            e.episode,
+            e.mean - e.std,
+            e.mean,
+            e.mean + e.std,
+            colour.filled(),
+            9,
+        )
+    });
+    chart.draw_series(bars).map_err(drawing)?;
+    let points = means.map(|p| Rectangle::new([(p.0, p.1), (p.0, p.1)], colour.stroke_width(9)));
+    chart.draw_series(points).map_err(drawing)?;
+    Ok(())
+}
 
 /// Grid lines at our own nice ticks (plotters' mesh would pick its own).
 fn draw_grid<DB: DrawingBackend>(
@@ -404,6 +446,7 @@ impl Frame {
                 curve
                     .evaluations
                     .iter()
+                    .flat_map(EvalSeries::drawable)
                     .flat_map(|e| [e.mean - e.std, e.mean + e.std]),
             )
             .chain(curve.reference.iter().map(|r| r.0))
@@ -413,10 +456,8 @@ impl Frame {
         });
         let (lo, hi) = if lo.is_finite() { (lo, hi) } else { (0.0, 1.0) };
         let last_eval = curve
-            .evaluations
-            .iter()
-            .map(|e| e.episode)
-            .filter(finite)
+            .evaluation_means()
+            .map(|(episode, _)| episode)
             .fold(0.0, f64::max);
         let x_max = (curve.returns.len().saturating_sub(1) as f64)
             .max(last_eval)
@@ -500,15 +541,28 @@ mod tests {
                 .map(|i| (i as f64 * 0.7).sin() * 80.0 + i as f64 * 2.5)
                 .collect(),
             evaluations: vec![
-                EvalPoint {
-                    episode: 100.0,
-                    mean: 250.0,
-                    std: 30.0,
+                EvalSeries {
+                    label: "validation".into(),
+                    points: vec![
+                        EvalPoint {
+                            episode: 100.0,
+                            mean: 250.0,
+                            std: 30.0,
+                        },
+                        EvalPoint {
+                            episode: 200.0,
+                            mean: 500.0,
+                            std: 40.0,
+                        },
+                    ],
                 },
-                EvalPoint {
-                    episode: 200.0,
-                    mean: 500.0,
-                    std: 40.0,
+                EvalSeries {
+                    label: "test tracks".into(),
+                    points: vec![EvalPoint {
+                        episode: 250.0,
+                        mean: 620.0,
+                        std: 35.0,
+                    }],
                 },
             ],
             reference: Some((829.0, "human 829".into())),
@@ -522,7 +576,8 @@ mod tests {
         assert_eq!((info.width, info.height), (WIDTH, HEIGHT));
         assert!(count(&pixels, AVERAGE) > 1000);
         assert!(count(&pixels, RAW) > 1000, "{}", count(&pixels, RAW));
-        assert!(count(&pixels, EVAL) > 100);
+        assert!(count(&pixels, EVAL[0]) > 100, "{}", count(&pixels, EVAL[0]));
+        assert!(count(&pixels, EVAL[1]) > 50, "{}", count(&pixels, EVAL[1]));
         // The dashed reference line runs across the plot: two thirds of a ~850-pixel line,
         // 2 pixels thick, less what the legend may hide.
         assert!(
@@ -571,6 +626,8 @@ mod tests {
             "return",
             "human 829",
             "moving average (20)",
+            "validation",
+            "test tracks",
         ] {
             assert!(svg.contains(text), "{text}");
         }
@@ -605,8 +662,21 @@ mod tests {
         }
         let mut curve = LearningCurve::new("odd text: ~{}é <&>", vec![1.0, 2.0]);
         curve.reference = Some((f64::NAN, "nan".into()));
+        curve.evaluations = vec![EvalSeries {
+            label: "no drawable point".into(),
+            points: vec![EvalPoint {
+                episode: f64::NAN,
+                mean: 1.0,
+                std: f64::INFINITY,
+            }],
+        }];
         assert!(curve.to_png().is_ok());
-        assert!(curve.to_svg().unwrap().contains("&lt;&amp;&gt;"));
+        let svg = curve.to_svg().unwrap();
+        assert!(svg.contains("&lt;&amp;&gt;"));
+        assert!(
+            !svg.contains("no drawable point"),
+            "a series with nothing to draw has no legend entry"
+        );
     }
 
     #[test]

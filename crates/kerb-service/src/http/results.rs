@@ -213,7 +213,7 @@ async fn learning_curve(state: &AppState, id: &str) -> Result<plot::LearningCurv
         .iter()
         .map(|e| e.episodic_return)
         .collect();
-    let evaluations: Vec<plot::EvalPoint> = state
+    let points: Vec<plot::EvalPoint> = state
         .store
         .evaluations(id)
         .await?
@@ -226,7 +226,10 @@ async fn learning_curve(state: &AppState, id: &str) -> Result<plot::LearningCurv
         .collect();
     Ok(plot::LearningCurve {
         title: format!("job {id}"),
-        evaluations,
+        evaluations: vec![plot::EvalSeries {
+            label: "evaluation mean ± std".into(),
+            points,
+        }],
         ..plot::LearningCurve::new("", returns)
     })
 }
