@@ -178,6 +178,16 @@ mod tests {
         writer.flush().unwrap();
     }
 
+    /// A run directory whose `episodes.csv` holds episodes 0–29, episode i returning i.
+    fn run_of_30_episodes() -> tempfile::TempDir {
+        let dir = tempfile::tempdir().unwrap();
+        write_csv(
+            &dir.path().join("episodes.csv"),
+            &(0..30).map(|i| record(i, i as f64)).collect::<Vec<_>>(),
+        );
+        dir
+    }
+
     #[test]
     fn eval_specs_name_their_episode() {
         assert_eq!(
@@ -201,11 +211,7 @@ mod tests {
 
     #[test]
     fn plots_a_run_directory_with_evaluations() {
-        let dir = tempfile::tempdir().unwrap();
-        write_csv(
-            &dir.path().join("episodes.csv"),
-            &(0..30).map(|i| record(i, i as f64)).collect::<Vec<_>>(),
-        );
+        let dir = run_of_30_episodes();
         let eval = dir.path().join("eval_20.csv");
         write_csv(&eval, &[record(0, 10.0), record(1, 14.0)]);
         let out = dir.path().join("curve.png");
@@ -233,11 +239,7 @@ mod tests {
 
     #[test]
     fn the_runs_own_evaluations_are_a_series_of_their_own() {
-        let dir = tempfile::tempdir().unwrap();
-        write_csv(
-            &dir.path().join("episodes.csv"),
-            &(0..30).map(|i| record(i, i as f64)).collect::<Vec<_>>(),
-        );
+        let dir = run_of_30_episodes();
         std::fs::write(
             dir.path().join(EVALUATIONS_CSV),
             "episode,rules,count,mean,std,min,max\n\
