@@ -229,12 +229,12 @@ fn paper() -> Hyperparameters {
 /// 10; ε linear to 0.02 over 75,000 decisions; standard episodes cut by `kerb-train` rules, the
 /// env's termination honoured, and 10 points off the training reward for each tile the car
 /// passes without touching (a lap with one never finishes: seeds 0–2 scored 916.6 with it,
-/// 883.1 without; seeds 0–4 908.4 with it, docs/RESULTS.md); every 50 episodes a greedy evaluation on 100 validation tracks
-/// (seeds 2,000,000+, disjoint from the test tracks from 1,000,000) keeps the best checkpoint,
-/// and from episode 800 a run stops once 4 evaluations in a row have not beaten it (at most
-/// 1,200 episodes: the runs to 1,500 peaked between 900 and 1,150 and declined after). The seed
-/// code's input (full 96×96 frame, its gray, one frame) stays: cropped gray, 2- and 3-frame
-/// stacks and batch 64 did no better.
+/// 883.1 without; seeds 0–4 908.4 with it, docs/RESULTS.md); every 50 episodes a greedy
+/// evaluation on 100 validation tracks (seeds 2,000,000+, disjoint from the test tracks from
+/// 1,000,000) keeps the best checkpoint, and from episode 800 a run stops once 4 evaluations
+/// in a row have not beaten it (at most 1,200 episodes: the runs to 1,500 peaked between 900
+/// and 1,150 and declined after). The seed code's input (full 96×96 frame, its gray, one
+/// frame) stays: cropped gray, 2- and 3-frame stacks and batch 64 did no better.
 fn kerb() -> Hyperparameters {
     let mut h = seed();
     h.agent = AgentConfig {
