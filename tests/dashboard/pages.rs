@@ -106,10 +106,14 @@ async fn a_training_job_submitted_from_the_form_learns_on_the_page() {
         .js("document.querySelectorAll('#evaluations tbody tr').length")
         .await;
     assert_eq!(evaluations, json!(4), "an evaluation every 10 episodes");
-    let drawn_evals = browser
-        .js("document.getElementById('curve').dataset.evaluations")
+    // The chart redraws at most every 250 ms, so the last evaluation may reach it a moment
+    // after the table (which is written on each event).
+    browser
+        .wait(
+            "document.getElementById('curve').dataset.evaluations === '4'",
+            "the fourth evaluation on the chart",
+        )
         .await;
-    assert_eq!(drawn_evals, json!("4"));
     let downloads = browser
         .js("document.querySelectorAll('#side [data-download]').length")
         .await;
