@@ -6,6 +6,7 @@ use super::train_cmd::{EVALUATIONS_CSV, EvaluationCsvRow};
 use anyhow::{Context, bail};
 use kerb_agent::run::{EpisodeRecord, ReturnSummary};
 use kerb_service::plot::{EvalPoint, EvalSeries, LearningCurve};
+use serde::de::DeserializeOwned;
 use std::path::{Path, PathBuf};
 
 /// Draws the curve and writes it to `--out`.
@@ -51,35 +52,36 @@ pub fn plot(args: &PlotArgs) -> anyhow::Result<()> {
 
 /// Every row of an episodes CSV (`kerb train`'s or `kerb eval --out`'s).
 fn read_episodes(path: &Path) -> anyhow::Result<Vec<EpisodeRecord>> {
+    read_rows(path, "episodes")
+}
+
+/// Every row of a CSV of kerb's, `kind` naming the file in the error when a row does not read.
+fn read_rows<T: DeserializeOwned>(path: &Path, kind: &str) -> anyhow::Result<Vec<T>> {
     let mut reader = csv::Reader::from_path(path)
         .with_context(|| format!("Failed to open {}", path.display()))?;
     reader
         .deserialize()
-        .collect::<Result<Vec<EpisodeRecord>, _>>()
-        .with_context(|| format!("{} is not a kerb episodes file", path.display()))
+        .collect::<Result<Vec<T>, _>>()
+        .with_context(|| format!("{} is not a kerb {kind} file", path.display()))
 }
 
 /// The run's in-training evaluations as a series; empty when the run has none (a run that
 /// never evaluated writes no file).
 fn training_evaluations(run: &Path) -> anyhow::Result<EvalSeries> {
     let path = run.join(EVALUATIONS_CSV);
-    let points = if path.exists() {
-        let mut reader = csv::Reader::from_path(&path)
-            .with_context(|| format!("Failed to open {}", path.display()))?;
-        reader
-            .deserialize()
-            .map(|row| {
-                row.map(|r: EvaluationCsvRow| EvalPoint {
-                    episode: r.episode as f64,
-                    mean: r.mean,
-                    std: r.std,
-                })
-            })
-            .collect::<Result<Vec<_>, _>>()
-            .with_context(|| format!("{} is not a kerb evaluations file", path.display()))?
+    let rows: Vec<EvaluationCsvRow> = if path.exists() {
+        read_rows(&path, "evaluations")?
     } else {
         Vec::new()
     };
+    let points = rows
+        .iter()
+        .map(|r| EvalPoint {
+            episode: r.episode as f64,
+            mean: r.mean,
+            std: r.std,
+        })
+        .collect();
     Ok(EvalSeries {
         label: "in-training evaluations (mean ± std)".into(),
         points,
