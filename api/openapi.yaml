@@ -546,6 +546,13 @@ components:
             "minimum": 1,
             "type": "integer"
           },
+          "target_update_tau": {
+            "default": 1.0,
+            "description": "How far each target sync moves the target toward the online network\n(`target_update_tau`): 1 (the default, and the seed code) copies it; below 1 is a\nPolyak average, target ← target + τ·(online − target).",
+            "maximum": 1.0,
+            "minimum": 1e-6,
+            "type": "number"
+          },
           "target_update_unit": {
             "description": "Unit of the target sync period.",
             "oneOf": [

@@ -14,6 +14,10 @@ pub const MAX_BATCH: usize = 512;
 pub const MAX_UPDATE_SHARDS: usize = 8;
 
 /// serde's default for `update_shards` (configs written before it existed).
+fn full_sync() -> f64 {
+    1.0
+}
+
 fn one() -> usize {
     1
 }
@@ -144,6 +148,12 @@ pub struct AgentConfig {
     pub target_update_interval: u64,
     /// Unit of the target sync period.
     pub target_update_unit: TargetUpdateUnit,
+    /// How far each target sync moves the target toward the online network
+    /// (`target_update_tau`): 1 (the default, and the seed code) copies it; below 1 is a
+    /// Polyak average, target ← target + τ·(online − target).
+    #[serde(default = "full_sync")]
+    #[schemars(range(min = 1e-6, max = 1.0))]
+    pub target_update_tau: f64,
     /// Target network initialisation.
     pub target_init: TargetInit,
     /// Huber loss reduction.

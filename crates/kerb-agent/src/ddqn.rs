@@ -279,7 +279,7 @@ impl DdqnAgent {
         let linear = c.exploration_schedule == ExplorationSchedule::Linear;
         let loss = if ready && due {
             let loss = self.train_step()?;
-            self.after_gradient_step();
+            self.after_gradient_step()?;
             Some(loss)
         } else {
             None
@@ -382,7 +382,7 @@ impl DdqnAgent {
         Ok((loss, self.online.backward(&cache, &dq)?))
     }
 
-    fn after_gradient_step(&mut self) {
+    fn after_gradient_step(&mut self) -> Result<(), AgentError> {
         self.progress.gradient_steps += 1;
         let c = &self.config;
         if c.exploration_schedule == ExplorationSchedule::Multiplicative
@@ -396,21 +396,23 @@ impl DdqnAgent {
                 .gradient_steps
                 .is_multiple_of(c.target_update_interval)
         {
-            self.sync_target();
+            self.sync_target()?;
         }
+        Ok(())
     }
 
     /// Ends episode `episode` (0-based): flushes any n-step window still open and syncs the
     /// target if its unit is episodes and `episode` is a multiple of the interval (the seed
     /// code syncs after episodes 0, 5, 10, …).
-    pub fn end_episode(&mut self, episode: u64) {
+    pub fn end_episode(&mut self, episode: u64) -> Result<(), AgentError> {
         self.replay.end_episode();
         let c = &self.config;
         if c.target_update_unit == TargetUpdateUnit::Episodes
             && episode.is_multiple_of(c.target_update_interval)
         {
-            self.sync_target();
+            self.sync_target()?;
         }
+        Ok(())
     }
 
     /// Empties the replay buffer (and its open n-step window), as after a load.
@@ -418,9 +420,18 @@ impl DdqnAgent {
         self.replay.clear();
     }
 
-    /// Copies the online weights into the target network.
-    pub fn sync_target(&mut self) {
-        self.target.copy_from(&self.online);
+    /// Moves the target network toward the online one: a copy when `target_update_tau` is 1,
+    /// else the Polyak step target ← target + τ·(online − target).
+    pub fn sync_target(&mut self) -> Result<(), AgentError> {
+        let tau = self.config.target_update_tau;
+        if tau >= 1.0 {
+            // A copy, not the Polyak formula at τ = 1, which could differ from the online
+            // weights in the last bit.
+            self.target.copy_from(&self.online);
+        } else {
+            self.target.polyak_toward(&self.online, tau as f32)?;
+        }
+        Ok(())
     }
 
     // ---------------------------------------------------------------- checkpoints
@@ -509,6 +520,9 @@ fn validate(c: &AgentConfig) -> Result<(), AgentError> {
     }
     if !(0.0..=1.0).contains(&c.gamma) {
         return bad("gamma must be in [0, 1]");
+    }
+    if !(c.target_update_tau > 0.0 && c.target_update_tau <= 1.0) {
+        return bad("target_update_tau must be in (0, 1]");
     }
     Ok(())
 }
@@ -681,6 +695,37 @@ mod tests {
     }
 
     #[test]
+    fn a_polyak_sync_moves_the_target_tau_of_the_way_to_the_online_network() {
+        let mut c = Preset::Seed.hyperparameters().agent;
+        c.buffer_size = 64;
+        c.target_update_tau = 0.25;
+        c.target_update_unit = TargetUpdateUnit::Steps;
+        c.target_update_interval = 2;
+        let mut agent = DdqnAgent::new(&c, 3).unwrap();
+        let s = vec![100u8; 96 * 96];
+        let mut expected = agent.target().values().to_vec();
+        for i in 0..14 {
+            agent.remember(&s, i % 12, -0.1, &s, false, false).unwrap();
+            let before = agent.gradient_steps();
+            agent.learn().unwrap();
+            let steps = agent.gradient_steps();
+            if steps != before && steps.is_multiple_of(2) {
+                let online = agent.online().values();
+                for (t, o) in expected.iter_mut().zip(online) {
+                    t.iter_mut().zip(o).for_each(|(t, o)| *t += 0.25 * (o - *t));
+                }
+            }
+            assert_eq!(agent.target().values(), expected.as_slice(), "decision {i}");
+        }
+        // Four gradient steps (from the 11th decision), two syncs: the target moved, but is
+        // not the online network.
+        assert_eq!(agent.gradient_steps(), 4);
+        assert_ne!(agent.target().values(), agent.online().values());
+        c.target_update_tau = 0.0;
+        assert!(DdqnAgent::new(&c, 3).is_err());
+    }
+
+    #[test]
     fn seed_agent_decays_epsilon_per_training_step_and_syncs_per_episode() {
         let mut c = Preset::Seed.hyperparameters().agent;
         c.buffer_size = 64;
@@ -695,9 +740,9 @@ mod tests {
         }
         assert_eq!(agent.gradient_steps(), 2);
         assert!((agent.epsilon() - 0.9999f64.powi(2)).abs() < 1e-12);
-        agent.end_episode(1);
+        agent.end_episode(1).unwrap();
         assert_ne!(agent.online().values(), agent.target().values());
-        agent.end_episode(5);
+        agent.end_episode(5).unwrap();
         assert_eq!(agent.online().values(), agent.target().values());
     }
 

@@ -45,7 +45,7 @@ impl World {
                 .unwrap();
             losses.extend(agent.learn().unwrap());
             if end {
-                agent.end_episode((self.t / 9) as u64);
+                agent.end_episode((self.t / 9) as u64).unwrap();
             }
             self.state = next;
             self.t += 1;

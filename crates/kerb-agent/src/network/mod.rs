@@ -314,6 +314,18 @@ impl QNetwork {
         self.tensors.clone_from(&other.tensors);
     }
 
+    /// Moves every parameter a fraction `tau` of the way to `other`'s (a Polyak target step),
+    /// parameter by parameter in f32.
+    pub fn polyak_toward(&mut self, other: &QNetwork, tau: f32) -> Result<()> {
+        self.update(|values| {
+            for (mine, theirs) in values.iter_mut().zip(&other.values) {
+                mine.iter_mut()
+                    .zip(theirs)
+                    .for_each(|(m, t)| *m += tau * (t - *m));
+            }
+        })
+    }
+
     /// Q-values of a batch of `u8` states (each `state_len` bytes), row-major (batch, 12).
     pub fn q_values(&self, states: &[u8], batch: usize) -> Result<Vec<f32>> {
         Ok(self.forward(states, batch)?.0)

@@ -190,7 +190,7 @@ pub fn train(
         let Some(outcome) = played else {
             return Ok(stopped(&progress, true));
         };
-        agent.end_episode(episode);
+        agent.end_episode(episode)?;
         let mut next = progress.clone();
         next.global_step += outcome.frames;
         next.next_episode += 1;
