@@ -82,11 +82,23 @@ fn checkpoint_round_trip_restores_everything() {
 
 #[test]
 fn restored_agent_continues_training_identically() {
+    let mut polyak = config();
+    polyak.target_update_tau = 0.3;
+    polyak.target_update_interval = 1;
+    for config in [config(), polyak] {
+        continues_identically_after_a_round_trip(&config);
+    }
+}
+
+/// Trains, saves, loads, and checks the loaded agent trains on exactly as the original does;
+/// under a Polyak target the target differs from the online weights at every save.
+fn continues_identically_after_a_round_trip(config: &AgentConfig) {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("agent.safetensors");
-    let mut original = DdqnAgent::new(&config(), 5).unwrap();
+    let mut original = DdqnAgent::new(config, 5).unwrap();
     let mut world = Pcg64::from_seed(4);
     drive(&mut original, &mut world, 9);
+    assert_ne!(original.target().values(), original.online().values());
     original.save(&path, &BTreeMap::new()).unwrap();
     let (mut restored, _) = DdqnAgent::load(&path).unwrap();
     // The replay buffer is not part of the checkpoint: both continue from an empty one.
