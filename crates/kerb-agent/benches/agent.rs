@@ -1,5 +1,6 @@
-//! Agent micro-benchmarks: act (batch-1 forward + argmax) and one full Double DQN update
-//! (sample, two next-state forwards, forward + backward, Adam) at batch 10 and 64.
+//! Agent micro-benchmarks: act (batch-1 forward + argmax), one full Double DQN update
+//! (sample, two next-state forwards, forward + backward, Adam) at batch 10 and 64, and one
+//! Polyak target step (what `target_update_tau` below 1 adds to every sync).
 //!
 //! Run with `cargo bench --bench agent`. It pins candle to one thread (`RAYON_NUM_THREADS=1`
 //! unless already set) and prints the median with the 10th and 90th percentiles.
@@ -100,6 +101,18 @@ fn main() {
                 &name,
                 time_ms(10, runs, || {
                     agent.train_step().expect("update");
+                }),
+            );
+        }
+        let name = format!("{tag} Polyak step");
+        if selected(&name) {
+            let mut polyak = config.clone();
+            polyak.target_update_tau = 0.001;
+            let (mut agent, _) = filled_agent(polyak, 10, 256);
+            report(
+                &name,
+                time_ms(50, runs * 5, || {
+                    agent.sync_target().expect("target step");
                 }),
             );
         }
