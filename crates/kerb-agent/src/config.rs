@@ -13,11 +13,12 @@ pub const MAX_BATCH: usize = 512;
 /// The most parts a gradient step's batch may be split into ([`AgentConfig::update_shards`]).
 pub const MAX_UPDATE_SHARDS: usize = 8;
 
-/// serde's default for `update_shards` (configs written before it existed).
+/// serde's default for `target_update_tau`, a copy (configs written before it existed).
 fn full_sync() -> f64 {
     1.0
 }
 
+/// serde's default for `update_shards` (configs written before it existed).
 fn one() -> usize {
     1
 }
