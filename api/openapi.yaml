@@ -432,6 +432,13 @@ components:
             "minimum": 1e-8,
             "type": "number"
           },
+          "learning_rate_decay_start": {
+            "default": 0,
+            "description": "Gradient steps the rate holds at `learning_rate` before its decay begins (0, the\ndefault: from the first step; optax's `transition_begin`), so a run can keep its\nstarting rate through the learning and lower it late only.",
+            "maximum": 1000000000,
+            "minimum": 0,
+            "type": "integer"
+          },
           "learning_rate_decay_steps": {
             "default": 0,
             "description": "Gradient steps over which the rate decays to `learning_rate_final` (0: the final rate\nfrom the first step).",
@@ -441,7 +448,7 @@ components:
           },
           "learning_rate_final": {
             "default": null,
-            "description": "Rate reached by a linear decay over `learning_rate_decay_steps` gradient steps and kept\nafter (SB3's `learning_rate` schedule, linear); none for a constant rate.",
+            "description": "Rate reached by a linear decay over `learning_rate_decay_steps` gradient steps (from\n`learning_rate_decay_start`) and kept after (SB3's `learning_rate` schedule, linear);\nnone for a constant rate.",
             "maximum": 1.0,
             "minimum": 1e-10,
             "type": [

@@ -104,8 +104,9 @@ pub struct AgentConfig {
     /// Adam learning rate (`learning_rate`); the starting rate when it decays.
     #[schemars(range(min = 1e-8, max = 1.0))]
     pub learning_rate: f64,
-    /// Rate reached by a linear decay over `learning_rate_decay_steps` gradient steps and kept
-    /// after (SB3's `learning_rate` schedule, linear); none for a constant rate.
+    /// Rate reached by a linear decay over `learning_rate_decay_steps` gradient steps (from
+    /// `learning_rate_decay_start`) and kept after (SB3's `learning_rate` schedule, linear);
+    /// none for a constant rate.
     #[serde(default)]
     #[schemars(range(min = 1e-10, max = 1.0))]
     pub learning_rate_final: Option<f64>,
@@ -114,6 +115,12 @@ pub struct AgentConfig {
     #[serde(default)]
     #[schemars(range(min = 0, max = 1_000_000_000))]
     pub learning_rate_decay_steps: u64,
+    /// Gradient steps the rate holds at `learning_rate` before its decay begins (0, the
+    /// default: from the first step; optax's `transition_begin`), so a run can keep its
+    /// starting rate through the learning and lower it late only.
+    #[serde(default)]
+    #[schemars(range(min = 0, max = 1_000_000_000))]
+    pub learning_rate_decay_start: u64,
     /// Adam ε (Keras 1e-7, PyTorch 1e-8).
     #[schemars(range(min = 1e-12, max = 1.0))]
     pub adam_epsilon: f64,

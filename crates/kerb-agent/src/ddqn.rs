@@ -537,15 +537,16 @@ pub fn linear_epsilon(c: &AgentConfig, decisions: u64) -> f64 {
     )
 }
 
-/// Adam's rate for the gradient step after `gradient_steps` steps: constant, or linear from
-/// `learning_rate` to `learning_rate_final` over `learning_rate_decay_steps`.
+/// Adam's rate for the gradient step after `gradient_steps` steps: constant, or held at
+/// `learning_rate` for `learning_rate_decay_start` steps, then linear to `learning_rate_final`
+/// over `learning_rate_decay_steps`.
 pub fn scheduled_learning_rate(c: &AgentConfig, gradient_steps: u64) -> f64 {
     match c.learning_rate_final {
         Some(last) => linear_schedule(
             c.learning_rate,
             last,
             c.learning_rate_decay_steps,
-            gradient_steps,
+            gradient_steps.saturating_sub(c.learning_rate_decay_start),
         ),
         None => c.learning_rate,
     }
@@ -692,6 +693,13 @@ mod tests {
         assert!((scheduled_learning_rate(&c, 500) - 5.5e-4).abs() < 1e-15);
         assert_eq!(scheduled_learning_rate(&c, 1_000), 1e-4);
         assert_eq!(scheduled_learning_rate(&c, 5_000), 1e-4);
+        c.learning_rate_decay_start = 2_000;
+        assert_eq!(scheduled_learning_rate(&c, 0), 1e-3);
+        assert_eq!(scheduled_learning_rate(&c, 2_000), 1e-3);
+        assert!((scheduled_learning_rate(&c, 2_500) - 5.5e-4).abs() < 1e-15);
+        assert_eq!(scheduled_learning_rate(&c, 3_000), 1e-4);
+        c.learning_rate_final = None;
+        assert_eq!(scheduled_learning_rate(&c, 2_500), 1e-3);
     }
 
     #[test]

@@ -171,6 +171,7 @@ fn seed() -> Hyperparameters {
             learning_rate: 3e-4,
             learning_rate_final: None,
             learning_rate_decay_steps: 0,
+            learning_rate_decay_start: 0,
             adam_epsilon: 1e-7,
             gamma: 0.99,
             batch_size: 10,
@@ -245,6 +246,7 @@ fn kerb() -> Hyperparameters {
         learning_rate: 2.5e-4,
         learning_rate_final: Some(2.5e-5),
         learning_rate_decay_steps: 600_000,
+        learning_rate_decay_start: 0,
         adam_epsilon: 1e-8,
         gamma: 0.9933,
         batch_size: 32,
@@ -521,8 +523,10 @@ mod tests {
         let mut old = Preset::Kerb.hyperparameters().to_map();
         old.remove("learning_rate_final");
         old.remove("learning_rate_decay_steps");
+        old.remove("learning_rate_decay_start");
         let h: Hyperparameters = serde_json::from_value(Value::Object(old)).unwrap();
         assert_eq!(h.agent.learning_rate_final, None);
+        assert_eq!(h.agent.learning_rate_decay_start, 0);
     }
 
     #[test]
