@@ -587,7 +587,8 @@ components:
               "seed-train",
               "seed-test",
               "standard",
-              "kerb-train"
+              "kerb-train",
+              "kerb-train-terminal"
             ],
             "type": "string"
           },

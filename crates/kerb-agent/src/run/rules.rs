@@ -30,11 +30,15 @@ pub enum EpisodeRules {
     /// without a positive reward (the car is lost) is cut short (a truncation: its last state
     /// still bootstraps).
     KerbTrain,
+    /// `kerb-train` with the cut made a termination: the last decision of a lost car does not
+    /// bootstrap, so a car that stops (and sees the same view for ever) or wanders the grass is
+    /// valued as the end of its return, not within (1 − γ)·Q of driving on.
+    KerbTrainTerminal,
 }
 
-/// Decisions without a positive reward after which `kerb-train` gives up on an episode: with
-/// the `kerb` preset's 2 frames per decision that is 2 s of driving (100 frames at 50 per
-/// second) without reaching a new tile.
+/// Decisions without a positive reward after which `kerb-train` (and `kerb-train-terminal`)
+/// gives up on an episode: with the `kerb` preset's 2 frames per decision that is 2 s of
+/// driving (100 frames at 50 per second) without reaching a new tile.
 pub const KERB_TRAIN_PATIENCE: u64 = 50;
 
 /// The concrete parameters behind a rule name.
@@ -53,6 +57,9 @@ pub struct RuleParams {
     pub require_road: bool,
     /// End on the env's own termination (and cut the bootstrap there).
     pub honour_termination: bool,
+    /// A decision-counted negative streak that ends the episode is a termination (no bootstrap
+    /// from its last state) rather than a truncation.
+    pub streak_is_terminal: bool,
     /// Taken off a decision's shaped reward for each tile it passed without touching (see
     /// [`SkipTracker`]); 0 for every named rule set, a training run's `skipped_tile_penalty`
     /// sets it (evaluations keep 0).
@@ -78,7 +85,7 @@ impl EpisodeRules {
     /// standard episode, none for the seed code's loops (they end by their own rules).
     pub fn default_step_limit(self) -> Option<u32> {
         match self {
-            EpisodeRules::Standard | EpisodeRules::KerbTrain => {
+            EpisodeRules::Standard | EpisodeRules::KerbTrain | EpisodeRules::KerbTrainTerminal => {
                 Some(kerb_env::constants::MAX_EPISODE_STEPS)
             }
             EpisodeRules::SeedTrain | EpisodeRules::SeedTest => None,
@@ -95,6 +102,7 @@ impl EpisodeRules {
             stop_at_total: None,
             require_road: false,
             honour_termination: true,
+            streak_is_terminal: false,
             skipped_tile_penalty: 0.0,
         };
         match self {
@@ -117,6 +125,10 @@ impl EpisodeRules {
                 negative_streak: Some((KERB_TRAIN_PATIENCE, true)),
                 ..open
             },
+            EpisodeRules::KerbTrainTerminal => RuleParams {
+                streak_is_terminal: true,
+                ..EpisodeRules::KerbTrain.params(action_repeat, ignore_env_termination)
+            },
         }
     }
 }
@@ -132,7 +144,8 @@ pub struct Transition<'a> {
     pub reward: f64,
     /// State after the decision.
     pub next_state: &'a [u8],
-    /// The env terminated and the rules honour it: no bootstrap from `next_state`.
+    /// The env terminated and the rules honour it, or the rules end a lost car's episode as a
+    /// termination: no bootstrap from `next_state`.
     pub terminal: bool,
     /// The episode ends after this transition.
     pub episode_end: bool,
@@ -332,8 +345,10 @@ pub fn play_episode(
         } - skip_penalty(env, rules, &mut tally)?;
         tally.shaped_return += shaped;
         let next_state = preprocessor.push(env.observation())?.to_vec();
-        let terminal = step.terminated && rules.honour_termination;
-        let end_reason = end_reason(env, rules, &tally, &step, terminal, streak_end);
+        let env_terminal = step.terminated && rules.honour_termination;
+        let end_reason = end_reason(env, rules, &tally, &step, env_terminal, streak_end);
+        let terminal =
+            env_terminal || (rules.streak_is_terminal && end_reason == Some("negative-streak"));
         controller.observe(Transition {
             state: &state,
             action: decision.action,
@@ -422,7 +437,7 @@ fn end_reason(
     rules: &RuleParams,
     tally: &Tally,
     step: &DecisionStep,
-    terminal: bool,
+    env_terminal: bool,
     streak_end: bool,
 ) -> Option<&'static str> {
     let total = if rules.reward_clip.is_some() {
@@ -430,7 +445,7 @@ fn end_reason(
     } else {
         tally.raw_return
     };
-    if terminal {
+    if env_terminal {
         Some("terminated")
     } else if step.truncated {
         Some("truncated")
@@ -570,6 +585,34 @@ mod tests {
         assert_eq!(outcome.decisions, 1 + KERB_TRAIN_PATIENCE);
         assert_eq!(outcome.end_reason, "negative-streak");
         assert_eq!(stored.len() as u64, outcome.decisions);
+        // A truncation: the cut decision still bootstraps.
+        assert!(stored.iter().all(|&(_, terminal, _)| !terminal));
+        assert!(stored.last().unwrap().2);
+    }
+
+    #[test]
+    fn kerb_train_terminal_cuts_the_same_decision_as_a_termination() {
+        let (cut, cut_stored) = coast(EpisodeRules::KerbTrain, None);
+        let (outcome, stored) = coast(EpisodeRules::KerbTrainTerminal, None);
+        assert_eq!(outcome, cut);
+        let (last, rest) = stored.split_last().unwrap();
+        assert_eq!(*last, (cut_stored.last().unwrap().0, true, true));
+        assert_eq!(rest, &cut_stored[..cut_stored.len() - 1]);
+    }
+
+    #[test]
+    fn kerb_train_terminal_still_truncates_at_the_step_limit() {
+        // 20 frames: the car has not gone 50 decisions without a new tile yet.
+        let (outcome, stored) = coast(EpisodeRules::KerbTrainTerminal, Some(20));
+        assert_eq!(outcome.end_reason, "truncated");
+        assert!(!stored.last().unwrap().1 && stored.last().unwrap().2);
+        assert_eq!(
+            EpisodeRules::KerbTrainTerminal.params(2, true),
+            RuleParams {
+                streak_is_terminal: true,
+                ..EpisodeRules::KerbTrain.params(2, true)
+            }
+        );
     }
 
     #[test]
@@ -659,6 +702,7 @@ mod tests {
             EpisodeRules::SeedTest,
             EpisodeRules::Standard,
             EpisodeRules::KerbTrain,
+            EpisodeRules::KerbTrainTerminal,
         ] {
             let json = serde_json::to_string(&r).unwrap();
             assert_eq!(json, format!("\"{}\"", r.name()));
