@@ -6,9 +6,17 @@ use std::process::Command;
 use std::time::{Duration, Instant};
 
 fn kerb(args: &[&str]) -> String {
+    kerb_with_env(args, &[])
+}
+
+/// `kerb` with extra environment variables (`KERB_NO_AVX512` only where `vars` has it).
+fn kerb_with_env(args: &[&str], vars: &[(&str, &str)]) -> String {
     let out = Command::new(env!("CARGO_BIN_EXE_kerb"))
         .args(args)
         .env("RAYON_NUM_THREADS", "1")
+        // The kernels are the test's to choose, not the caller's shell's.
+        .env_remove("KERB_NO_AVX512")
+        .envs(vars.iter().copied())
         .output()
         .expect("kerb runs");
     assert!(
@@ -21,7 +29,12 @@ fn kerb(args: &[&str]) -> String {
 
 /// The episodes.csv rows without the wall-time column (the only one that is not reproducible).
 fn rows(dir: &Path) -> Vec<Vec<String>> {
-    let mut reader = csv::Reader::from_path(dir.join("episodes.csv")).unwrap();
+    csv_rows(&dir.join("episodes.csv"))
+}
+
+/// An episodes.csv file's rows without the wall-time column.
+fn csv_rows(path: &Path) -> Vec<Vec<String>> {
+    let mut reader = csv::Reader::from_path(path).unwrap();
     let headers = reader.headers().unwrap().clone();
     let wall = headers.iter().position(|h| h == "wall_time_s").unwrap();
     reader
@@ -79,6 +92,55 @@ fn a_short_run_writes_its_csv_and_checkpoint_and_is_reproducible() {
     assert!(frames > 100, "only {frames} frames");
     assert_eq!(first, rows(&b), "same seed, same episodes");
     assert!(a.join("checkpoints/latest.safetensors").exists());
+}
+
+/// `kerb train --preset kerb --seed 0` is the preset's reference run for seed 0
+/// (`docs/results/ktts0_episodes.csv`, made on an AVX2 machine): its first episodes again, row
+/// for row, about 2,200 gradient steps in, so a change to the preset or to its arithmetic fails
+/// here. `KERB_NO_AVX512` caps an AVX-512 machine's kernels at AVX2, the ones that made the
+/// reference (docs/CHECKPOINTS.md); other architectures have not been compared, so the check
+/// is x86-64's.
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn the_kerb_preset_replays_its_reference_run() {
+    replay_the_reference_run(&[("KERB_NO_AVX512", "1")]);
+}
+
+/// The same replay with every kernel the CPU has: on an AVX-512 machine this is the check that
+/// its AVX-512 kernels compute the AVX2 ones' bits through a whole run (elsewhere it repeats
+/// the test above). Run it there: `cargo test --release --test train_cli -- --ignored`.
+#[cfg(target_arch = "x86_64")]
+#[test]
+#[ignore = "a check for AVX-512 machines; elsewhere the same as the_kerb_preset_replays_its_reference_run"]
+fn the_kerb_preset_replays_its_reference_run_with_every_kernel() {
+    replay_the_reference_run(&[]);
+}
+
+/// Trains `kerb`-preset seed 0 for 8 episodes under `env` and compares them with the reference.
+#[cfg(target_arch = "x86_64")]
+fn replay_the_reference_run(env: &[(&str, &str)]) {
+    const EPISODES: usize = 8;
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("run");
+    let episodes = EPISODES.to_string();
+    kerb_with_env(
+        &[
+            "train",
+            "--preset",
+            "kerb",
+            "--seed",
+            "0",
+            "--episodes",
+            &episodes,
+            "--out",
+            dir.to_str().unwrap(),
+            "--quiet",
+        ],
+        env,
+    );
+    let reference = Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/results/ktts0_episodes.csv");
+    let expected: Vec<_> = csv_rows(&reference).into_iter().take(EPISODES).collect();
+    assert_eq!(rows(&dir), expected);
 }
 
 #[test]

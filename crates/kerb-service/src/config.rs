@@ -36,7 +36,8 @@ pub struct RunnerConfig {
     /// Threads each job uses for its updates' batch shards and its evaluations (default: the
     /// cores divided among `--workers`, at least 1). Speed only: a job's records and
     /// checkpoints are the same for any number, so a job may move between workers of
-    /// different sizes (of one CPU family: the SIMD kernels are the one thing that changes bits).
+    /// different sizes (x86-64 with AVX2, AVX-512 or not: every such CPU computes the same bits;
+    /// another architecture has not been compared, docs/CHECKPOINTS.md).
     #[arg(long, env = "KERB_JOB_THREADS", value_parser = clap::value_parser!(u16).range(1..=256))]
     pub job_threads: Option<u16>,
 

@@ -140,8 +140,10 @@ pub(super) struct ConvShape {
 ///
 /// For these layers' handful of filters this is far faster than patches + matmul, whose
 /// product is (positions × taps)·(taps × F) with F = 6 or 12. With AVX-512 the accumulators
-/// live in registers and each tap is fused multiply-adds (so the results differ from the
-/// portable loop in the last bits).
+/// live in registers. Every path rounds the product and the sum apart, in the same tap order,
+/// so every x86-64 CPU computes the same bits: a fused multiply-add would be faster on
+/// AVX-512 but would make an AVX-512 machine train a different run from an AVX2 one, and a
+/// run resumed on the other kind of machine differ from the uninterrupted run.
 pub(super) fn conv_direct<'a, const F: usize, const R: usize>(
     shape: ConvShape,
     kernels: &[f32],
@@ -250,7 +252,8 @@ pub(super) fn conv_direct_portable<'a, const F: usize, const R: usize>(
 }
 
 /// [`conv_direct`] with AVX-512: `R`·F accumulator registers (24 of the 32 for the paired
-/// first layer), `R` input loads and F broadcast weights per tap.
+/// first layer), `R` input loads and F broadcast weights per tap; a multiply then an add per
+/// accumulator, as [`multiply_add`] does (not `_mm512_fmadd_ps`: see [`conv_direct`]).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 pub(super) fn conv_direct_avx512<'a, const F: usize, const R: usize>(
@@ -260,7 +263,7 @@ pub(super) fn conv_direct_avx512<'a, const F: usize, const R: usize>(
     out: &mut [f32],
 ) {
     use std::arch::x86_64::{
-        __m512, _mm512_fmadd_ps, _mm512_loadu_ps, _mm512_set1_ps, _mm512_setzero_ps,
+        __m512, _mm512_add_ps, _mm512_loadu_ps, _mm512_mul_ps, _mm512_set1_ps, _mm512_setzero_ps,
         _mm512_storeu_ps,
     };
     let by_tap = weights_by_tap::<F>(kernels);
@@ -275,7 +278,7 @@ pub(super) fn conv_direct_avx512<'a, const F: usize, const R: usize>(
             for (registers, &w) in acc.iter_mut().zip(&by_tap[tap]) {
                 let w = _mm512_set1_ps(w);
                 for (register, &part) in registers.iter_mut().zip(&parts) {
-                    *register = _mm512_fmadd_ps(w, part, *register);
+                    *register = _mm512_add_ps(*register, _mm512_mul_ps(w, part));
                 }
             }
         });

@@ -207,8 +207,9 @@ fn batched_rows_equal_single_rows() {
 
 #[test]
 fn direct_convolution_paths_agree() {
-    // The portable loop and (where the CPU has it) the AVX-512 kernel, against the
-    // definition, on a width that needs two column blocks and on stacked channels.
+    // The portable loop against the definition, and the dispatched kernel (AVX-512 where the
+    // CPU has it) against the portable loop, to the bit: every CPU must train the same run.
+    // On a width that needs two column blocks and on stacked channels.
     for (channels, height, width) in [(1, 96, 96), (3, 40, 110)] {
         let g = Geometry::new(channels, height, width).unwrap();
         let mut rng = Pcg64::from_seed(5);
@@ -230,12 +231,14 @@ fn direct_convolution_paths_agree() {
                 let pixel = ((b * channels + c) * height + 3 * y + ky) * width + 3 * x + kx;
                 want += kernels[f * channels * 49 + tap] * input[pixel];
             });
-            assert!((got - want).abs() < 1e-4, "output {i}: {got} vs {want}");
+            assert_eq!(got.to_bits(), want.to_bits(), "output {i}: {got} vs {want}");
         }
-        assert_close(
-            "dispatch",
-            &conv1_direct::<12>(&phased, &kernels),
-            &portable,
-        );
+        let dispatched = conv1_direct::<12>(&phased, &kernels);
+        let differing = dispatched
+            .iter()
+            .zip(&portable)
+            .filter(|(a, b)| a.to_bits() != b.to_bits())
+            .count();
+        assert_eq!(differing, 0, "dispatched kernel against the portable loop");
     }
 }

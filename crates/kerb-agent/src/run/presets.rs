@@ -228,10 +228,12 @@ fn paper() -> Hyperparameters {
 /// 75,000 decisions; the taken action's loss only; a copied target synced every 1,500 updates;
 /// batch 32, its gradient computed as two shards of 16 (one per core; the same bits on one);
 /// Adam 2.5e-4 decayed linearly to 2.5e-5 over 600,000 updates (ε 1e-8) with gradient-norm clip
-/// 10; ε linear to 0.02 over 75,000 decisions; standard episodes cut by `kerb-train` rules, the
-/// env's termination honoured, and 10 points off the training reward for each tile the car
-/// passes without touching (a lap with one never finishes: seeds 0–2 scored 916.6 with it,
-/// 883.1 without; seeds 0–4 908.4 with it, docs/RESULTS.md); every 50 episodes a greedy
+/// 10; ε linear to 0.02 over 75,000 decisions; standard episodes cut by `kerb-train-terminal`
+/// rules (the 50-decision negative streak ends an episode as a termination, so the standing
+/// car's last target does not bootstrap: seeds 0–4 912.2, every seed over 900, against 908.4
+/// with the cut a truncation), the env's termination honoured, and 10 points off the training
+/// reward for each tile the car passes without touching (a lap with one never finishes: seeds
+/// 0–2 scored 916.6 with it, 883.1 without, docs/RESULTS.md); every 50 episodes a greedy
 /// evaluation on 100 validation tracks (seeds 2,000,000+, disjoint from the test tracks from
 /// 1,000,000) keeps the best checkpoint, and from episode 800 a run stops once 4 evaluations
 /// in a row have not beaten it (at most 1,200 episodes: the runs to 1,500 peaked between 900
@@ -270,7 +272,7 @@ fn kerb() -> Hyperparameters {
     };
     h.run = RunConfig {
         episodes: 1200,
-        train_rules: EpisodeRules::KerbTrain,
+        train_rules: EpisodeRules::KerbTrainTerminal,
         action_repeat: 2,
         eval_action_repeat: Some(1),
         ignore_env_termination: false,
@@ -477,7 +479,12 @@ mod tests {
             .resolve(&map(json!({"batch_size": 20000})))
             .unwrap_err();
         assert_eq!(e.field(), "batch_size");
-        for rules in ["seed-train", "kerb-train", "sideways"] {
+        for rules in [
+            "seed-train",
+            "kerb-train",
+            "kerb-train-terminal",
+            "sideways",
+        ] {
             let e = Preset::Kerb
                 .resolve(&map(json!({ "eval_rules": rules })))
                 .unwrap_err();
