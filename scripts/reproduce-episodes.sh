@@ -8,7 +8,7 @@
 # Exits 1 on the first difference, naming it. The update shards fix the arithmetic, so the
 # thread count does not matter: the check runs on whatever cores there are, and neither does
 # the CPU's vector width on x86-64, except for runs an AVX-512 machine made before the kernels
-# rounded alike (`7751a94`, 2026-12-19): those need a binary of their time (docs/CHECKPOINTS.md).
+# rounded alike (`206590f`, 2026-12-19): those need a binary of their time (docs/CHECKPOINTS.md).
 set -euo pipefail
 reference=${1:?usage: reproduce-episodes.sh REFERENCE_CSV SEED [EPISODES] [KERB_BINARY] [PRESET] [TRAIN_ARGS...]}
 seed=${2:?usage: reproduce-episodes.sh REFERENCE_CSV SEED [EPISODES] [KERB_BINARY] [PRESET] [TRAIN_ARGS...]}

@@ -236,8 +236,10 @@ fn paper() -> Hyperparameters {
 /// 0–2 scored 916.6 with it, 883.1 without, docs/RESULTS.md); every 50 episodes a greedy
 /// evaluation on 100 validation tracks (seeds 2,000,000+, disjoint from the test tracks from
 /// 1,000,000) keeps the best checkpoint, and from episode 800 a run stops once 4 evaluations
-/// in a row have not beaten it (at most 1,200 episodes: the runs to 1,500 peaked between 900
-/// and 1,150 and declined after). The seed code's input (full 96×96 frame, its gray, one
+/// in a row have not beaten it, at most 1,500 episodes (the budget decides only runs still
+/// improving: of seeds 0–6, two found a better validation checkpoint between 1,200 and 1,500,
+/// seeds 4 and 5, 918.9 → 923.3 and 907.3 → 914.6 on the test tracks, and none a worse one;
+/// seeds 0–4 913.1). The seed code's input (full 96×96 frame, its gray, one
 /// frame) stays: cropped gray, 2- and 3-frame stacks and batch 64 did no better.
 fn kerb() -> Hyperparameters {
     let mut h = seed();
@@ -271,7 +273,7 @@ fn kerb() -> Hyperparameters {
         exploration_steps: 75_000,
     };
     h.run = RunConfig {
-        episodes: 1200,
+        episodes: 1500,
         train_rules: EpisodeRules::KerbTrainTerminal,
         action_repeat: 2,
         eval_action_repeat: Some(1),
