@@ -234,8 +234,9 @@ fn paper() -> Hyperparameters {
 /// with the cut a truncation), the env's termination honoured, and 10 points off the training
 /// reward for each tile the car passes without touching (a lap with one never finishes: seeds
 /// 0–2 scored 916.6 with it, 883.1 without, docs/RESULTS.md); every 50 episodes a greedy
-/// evaluation on 100 validation tracks (seeds 2,000,000+, disjoint from the test tracks from
-/// 1,000,000) keeps the best checkpoint, and from episode 800 a run stops once 4 evaluations
+/// evaluation on 200 validation tracks (seeds 2,000,000+, disjoint from the test tracks from
+/// 1,000,000; 100 picked a checkpoint that was worse on 100 tracks neither used, seed 2 of 0–4)
+/// keeps the best checkpoint, and from episode 800 a run stops once 4 evaluations
 /// in a row have not beaten it, at most 1,500 episodes (the budget decides only runs still
 /// improving: of seeds 0–6, two found a better validation checkpoint between 1,200 and 1,500,
 /// seeds 4 and 5, 918.9 → 923.3 and 907.3 → 914.6 on the test tracks, and none a worse one;
@@ -282,7 +283,7 @@ fn kerb() -> Hyperparameters {
         lap_rule: LapRule::Reference,
         checkpoint_interval: 50,
         eval_interval: 50,
-        eval_episodes: 100,
+        eval_episodes: 200,
         eval_rules: EpisodeRules::Standard,
         eval_seed: VALIDATION_TRACK_SEED,
         early_stop_patience: Some(4),
