@@ -222,26 +222,27 @@ fn paper() -> Hyperparameters {
     h
 }
 
-/// kerb's configuration (docs/RESULTS.md). What differs from the seed code, each tried against
-/// the alternatives there: the action held 2 frames while training and 1 (every frame) when
-/// evaluating; 4-step Double-DQN targets with γ 0.9933 (0.99 per 3 frames) on uniform replay of
-/// 75,000 decisions; the taken action's loss only; a copied target synced every 1,500 updates;
-/// batch 32, its gradient computed as two shards of 16 (one per core; the same bits on one);
-/// Adam 2.5e-4 decayed linearly to 2.5e-5 over 600,000 updates (ε 1e-8) with gradient-norm clip
-/// 10; ε linear to 0.02 over 75,000 decisions; standard episodes cut by `kerb-train-terminal`
-/// rules (the 50-decision negative streak ends an episode as a termination, so the standing
-/// car's last target does not bootstrap: seeds 0–4 912.2, every seed over 900, against 908.4
-/// with the cut a truncation), the env's termination honoured, and 10 points off the training
-/// reward for each tile the car passes without touching (a lap with one never finishes: seeds
-/// 0–2 scored 916.6 with it, 883.1 without, docs/RESULTS.md); every 50 episodes a greedy
-/// evaluation on 200 validation tracks (seeds 2,000,000+, disjoint from the test tracks from
-/// 1,000,000; 100 picked a checkpoint that was worse on 100 tracks neither used, seed 2 of 0–4)
-/// keeps the best checkpoint, and from episode 800 a run stops once 4 evaluations
+/// kerb's configuration (docs/RESULTS.md). What differs from the seed code, each tried against the
+/// alternatives there: the action held 2 frames while training and 1 (every frame) when evaluating;
+/// 4-step Double-DQN targets with γ 0.9933 (0.99 per 3 frames) on uniform replay of 75,000
+/// decisions; the taken action's loss only; a copied target synced every 1,500 updates; batch 32,
+/// its gradient computed as two shards of 16 (one per core; the same bits on one); Adam 2.5e-4
+/// decayed linearly to 2.5e-5 over 600,000 updates (ε 1e-8) with gradient-norm clip 10; ε linear to
+/// 0.02 over 75,000 decisions; standard episodes cut by `kerb-train-terminal` rules (the
+/// 50-decision negative streak ends an episode as a termination, so the standing car's last target
+/// does not bootstrap: seeds 0–4 912.2, every seed over 900, against 908.4 with the cut a
+/// truncation), the env's termination honoured, and 10 points off the training reward for each tile
+/// the car passes without touching (a lap with one never finishes: seeds 0–2 scored 916.6 with it,
+/// 883.1 without, docs/RESULTS.md); every 50 episodes a greedy evaluation on 200 validation tracks
+/// (seeds 2,000,000+, disjoint from the test tracks from 1,000,000; of seeds 0–4, four keep the
+/// checkpoint 100 tracks kept, and on seed 2 the one 100 kept was worse on 100 tracks neither
+/// selection used) keeps the best checkpoint, and from episode 800 a run stops once 4 evaluations
 /// in a row have not beaten it, at most 1,500 episodes (the budget decides only runs still
-/// improving: of seeds 0–6, two found a better validation checkpoint between 1,200 and 1,500,
-/// seeds 4 and 5, 918.9 → 923.3 and 907.3 → 914.6 on the test tracks, and none a worse one;
-/// seeds 0–4 913.1). The seed code's input (full 96×96 frame, its gray, one
-/// frame) stays: cropped gray, 2- and 3-frame stacks and batch 64 did no better.
+/// improving: of seeds 0–6, two found a better validation checkpoint between 1,200 and 1,500, seeds
+/// 4 and 5, 918.9 → 923.3 and 907.3 → 914.6 on the test tracks, and none a worse one); seeds 0–4
+/// score 914.1 on the test tracks (913.1 with 100 validation tracks). The seed code's input (full
+/// 96×96 frame, its gray, one frame) stays: cropped gray, 2- and 3-frame stacks and batch 64 did no
+/// better.
 fn kerb() -> Hyperparameters {
     let mut h = seed();
     h.agent = AgentConfig {
