@@ -17,6 +17,7 @@ use super::replay::{
     Batch, ReplayBuffer, ReplayConfig, ReplayError, ReplayFileError, ReplayLog, ReplayLogError,
     ReplayMark,
 };
+use super::workers::{Workers, groups, groups_mut};
 use kerb_env::rng::Pcg64;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -91,8 +92,8 @@ pub struct DdqnAgent {
     rng: Pcg64,
     progress: AgentProgress,
     batch: Batch,
-    /// Threads a gradient step's shards may run on: speed only, never the result.
-    threads: usize,
+    /// The threads a gradient step's shards and sums may run on: speed only, never the result.
+    workers: Workers,
 }
 
 impl DdqnAgent {
@@ -143,7 +144,7 @@ impl DdqnAgent {
             rng,
             progress,
             batch: Batch::default(),
-            threads: 1,
+            workers: Workers::default(),
         })
     }
 
@@ -197,10 +198,13 @@ impl DdqnAgent {
         self.progress.gradient_steps
     }
 
-    /// Threads a gradient step may use (at least 1; more than `update_shards` go unused).
-    /// Only the speed changes: the shards and their sum are the same whoever runs them.
+    /// Threads a gradient step may use (at least 1): its shards run on up to this many (more
+    /// than `update_shards` sit out), its gradient sum and Adam step are cut into this many
+    /// parts. Only the speed changes: every part is the same whoever runs it.
     pub fn set_threads(&mut self, threads: usize) {
-        self.threads = threads.max(1);
+        if self.workers.threads() != threads.max(1) {
+            self.workers = Workers::new(threads);
+        }
     }
 
     // ---------------------------------------------------------------- acting
@@ -300,84 +304,114 @@ impl DdqnAgent {
 
     fn train_on(&mut self, batch: &mut Batch) -> Result<f32, AgentError> {
         let n = self.config.batch_size;
-        self.replay.sample_into(n, &mut self.rng, batch)?;
+        self.replay.draw_into(n, &mut self.rng, batch)?;
         let shards = shard_ranges(n, self.config.update_shards);
         let (loss, mut grads) = self.shard_gradients(batch, &shards)?;
         if let Some(max_norm) = self.config.max_grad_norm {
             clip_grad_norm(&mut grads, max_norm);
         }
-        let adam = &mut self.adam;
+        let (adam, workers) = (&mut self.adam, &self.workers);
         adam.learning_rate = scheduled_learning_rate(&self.config, self.progress.gradient_steps);
-        self.online.update(|params| adam.step(params, &grads))?;
+        self.online
+            .update(|params| adam.step_on(workers, params, &grads))?;
         Ok(loss)
     }
 
     /// The batch loss and its gradient, each shard's computed on its own and summed in shard
-    /// order; the shards run on up to `threads` threads (the caller's among them).
+    /// order; the shards run on the agent's workers (the caller's thread among them), each
+    /// copying its own transitions' states out of the replay first.
     fn shard_gradients(
         &self,
-        batch: &Batch,
+        batch: &mut Batch,
         shards: &[std::ops::Range<usize>],
     ) -> Result<LossGradient, AgentError> {
-        let parts: Vec<LossGradient> = if self.threads > 1 && shards.len() > 1 {
-            let (first, rest) = shards.split_first().expect("at least one shard");
-            std::thread::scope(|scope| {
-                let others: Vec<_> = rest
-                    .iter()
-                    .map(|r| scope.spawn(move || self.shard_gradient(batch, r.clone())))
-                    .collect();
-                let mut parts = vec![self.shard_gradient(batch, first.clone())];
-                for handle in others {
-                    parts.push(handle.join().expect("a gradient shard panicked"));
-                }
-                parts.into_iter().collect::<Result<_, _>>()
-            })?
-        } else {
-            shards
-                .iter()
-                .map(|r| self.shard_gradient(batch, r.clone()))
-                .collect::<Result<_, _>>()?
-        };
-        let mut parts = parts.into_iter();
+        let state_len = self.online.geometry().state_len();
+        let Batch {
+            len,
+            indices,
+            states,
+            actions,
+            returns,
+            discounts,
+            next_states,
+        } = batch;
+        let shares = shards
+            .iter()
+            .cloned()
+            .zip(cut(states, shards, state_len))
+            .zip(cut(next_states, shards, state_len))
+            .collect();
+        let parts = self.workers.map(shares, |((range, states), next_states)| {
+            self.replay
+                .copy_states(&indices[range.clone()], states, next_states);
+            self.shard_gradient(Shard {
+                states,
+                next_states,
+                actions: &actions[range.clone()],
+                returns: &returns[range.clone()],
+                discounts: &discounts[range],
+                batch_len: *len,
+            })
+        });
+        let mut parts = parts
+            .into_iter()
+            .collect::<Result<Vec<_>, _>>()?
+            .into_iter();
         let (mut loss, mut grads) = parts.next().expect("at least one shard");
-        for (shard_loss, shard_grads) in parts {
+        let (losses, rest): (Vec<f32>, Vec<Vec<Vec<f32>>>) = parts.unzip();
+        for shard_loss in losses {
             loss += shard_loss;
-            for (total, part) in grads.iter_mut().zip(&shard_grads) {
-                total.iter_mut().zip(part).for_each(|(t, p)| *t += p);
-            }
         }
+        self.add_in_order(&mut grads, &rest);
         Ok((loss, grads))
+    }
+
+    /// `total` += each of `parts` in turn, element by element (so every element sums in shard
+    /// order whoever adds it); the layers are cut into one group per worker.
+    fn add_in_order(&self, total: &mut [Vec<f32>], parts: &[Vec<Vec<f32>>]) {
+        if parts.is_empty() {
+            return;
+        }
+        let threads = self.workers.threads();
+        let mut part_groups: Vec<_> = parts
+            .iter()
+            .map(|p| groups(p, threads).into_iter())
+            .collect();
+        let work: Vec<_> = groups_mut(total, threads)
+            .into_iter()
+            .map(|group| {
+                let matching: Vec<_> = part_groups.iter_mut().map(|g| g.next()).collect();
+                (group, matching)
+            })
+            .collect();
+        self.workers.map(work, |(mut group, matching)| {
+            for part in matching.into_iter().flatten() {
+                for (total, piece) in group.iter_mut().zip(&part) {
+                    total.iter_mut().zip(*piece).for_each(|(t, p)| *t += p);
+                }
+            }
+        });
     }
 
     /// One shard's share of the batch loss and its gradient: Double-DQN targets for the
     /// shard's transitions, the Huber loss normalised by the whole batch, the backward pass.
-    fn shard_gradient(
-        &self,
-        batch: &Batch,
-        range: std::ops::Range<usize>,
-    ) -> Result<LossGradient, AgentError> {
-        let len = range.len();
-        let state_len = self.online.geometry().state_len();
-        let bytes = range.start * state_len..range.end * state_len;
-        let (q_online_next, q_target_next) = QNetwork::q_values_pair(
-            &self.online,
-            &self.target,
-            &batch.next_states[bytes.clone()],
-            len,
-        )?;
+    fn shard_gradient(&self, shard: Shard<'_>) -> Result<LossGradient, AgentError> {
+        let len = shard.actions.len();
+        let (q_online_next, q_target_next) =
+            QNetwork::q_values_pair(&self.online, &self.target, shard.next_states, len)?;
         let targets = td_targets(
             &q_online_next,
             &q_target_next,
-            &batch.returns[range.clone()],
-            &batch.discounts[range.clone()],
+            shard.returns,
+            shard.discounts,
         );
-        let (q, cache) = self.online.forward(&batch.states[bytes], len)?;
+        let (q, cache) = self.online.forward(shard.states, len)?;
         let (loss, dq) = huber_loss(
             &q,
-            &batch.actions[range],
+            shard.actions,
             &targets,
             self.config.loss_reduction,
-            batch.len,
+            shard.batch_len,
         );
         Ok((loss, self.online.backward(&cache, &dq)?))
     }
@@ -562,6 +596,33 @@ fn linear_schedule(start: f64, end: f64, steps: u64, t: u64) -> f64 {
 
 /// A loss and its parameter gradients, in [`crate::network::PARAM_NAMES`] order.
 type LossGradient = (f32, Vec<Vec<f32>>);
+
+/// One shard's transitions: its rows of a drawn batch.
+struct Shard<'a> {
+    states: &'a [u8],
+    next_states: &'a [u8],
+    actions: &'a [usize],
+    returns: &'a [f32],
+    discounts: &'a [f32],
+    /// The whole batch's size (the loss is normalised by it).
+    batch_len: usize,
+}
+
+/// `bytes` cut into the shards' consecutive rows of `row_len` bytes each.
+fn cut<'a>(
+    mut bytes: &'a mut [u8],
+    shards: &[std::ops::Range<usize>],
+    row_len: usize,
+) -> Vec<&'a mut [u8]> {
+    shards
+        .iter()
+        .map(|range| {
+            let (rows, rest) = std::mem::take(&mut bytes).split_at_mut(range.len() * row_len);
+            bytes = rest;
+            rows
+        })
+        .collect()
+}
 
 /// `batch` rows split into `shards` consecutive ranges, the first ones one row longer when
 /// the split is uneven; never an empty range (a batch smaller than the shard count gives
@@ -790,8 +851,12 @@ mod tests {
         let mut batch = Batch::default();
         let mut rng = Pcg64::from_seed(5);
         whole.replay.sample_into(32, &mut rng, &mut batch).unwrap();
-        let (loss, grads) = whole.shard_gradients(&batch, &shard_ranges(32, 1)).unwrap();
-        let (split_loss, split) = whole.shard_gradients(&batch, &shard_ranges(32, 2)).unwrap();
+        let (loss, grads) = whole
+            .shard_gradients(&mut batch, &shard_ranges(32, 1))
+            .unwrap();
+        let (split_loss, split) = whole
+            .shard_gradients(&mut batch, &shard_ranges(32, 2))
+            .unwrap();
         assert!(
             (loss - split_loss).abs() <= 1e-6 * loss.abs(),
             "{loss} {split_loss}"
@@ -799,14 +864,24 @@ mod tests {
         for (a, b) in grads.iter().flatten().zip(split.iter().flatten()) {
             assert!((a - b).abs() <= 1e-5 * (1.0 + a.abs()), "{a} {b}");
         }
-        // Whole training steps: the sharded agent on one thread and on two agree to the bit.
+        // Whole training steps: the sharded agent on one, two and three threads agree to the
+        // bit (with three, more threads than shards, only the sum and the Adam step use all).
         let mut alone = filled_agent(2);
-        let mut paired = filled_agent(2);
-        paired.set_threads(2);
+        let mut others = [2, 3].map(|threads| {
+            let mut agent = filled_agent(2);
+            agent.set_threads(threads);
+            agent
+        });
         for _ in 0..3 {
-            assert_eq!(alone.train_step().unwrap(), paired.train_step().unwrap());
+            let loss = alone.train_step().unwrap();
+            for other in &mut others {
+                assert_eq!(loss, other.train_step().unwrap());
+            }
         }
-        assert_eq!(alone.online().values(), paired.online().values());
+        for other in &others {
+            assert_eq!(alone.online().values(), other.online().values());
+            assert_eq!(alone.adam(), other.adam());
+        }
         assert_ne!(alone.online().values(), filled_agent(2).online().values());
     }
 

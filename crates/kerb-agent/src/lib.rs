@@ -12,6 +12,7 @@ pub mod preprocess;
 pub mod process;
 pub mod replay;
 pub mod run;
+pub mod workers;
 
 pub use config::AgentConfig;
 

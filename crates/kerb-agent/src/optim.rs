@@ -5,6 +5,7 @@
 //! θ ← θ − lr · m̂ / (√v̂ + ε) with bias-corrected moments and a configurable ε (Keras uses
 //! 1e-7, PyTorch 1e-8).
 
+use crate::workers::{Workers, groups, groups_mut};
 use kerb_env::simd;
 
 /// Adam's hyperparameters and state: first and second moments per parameter, and the step count.
@@ -69,30 +70,76 @@ impl Adam {
 
     /// One update of `params` with `grads` (same shapes as at construction).
     pub fn step(&mut self, params: &mut [Vec<f32>], grads: &[Vec<f32>]) {
+        self.step_on(&Workers::default(), params, grads);
+    }
+
+    /// [`Adam::step`] with the parameters cut into one group per worker. Each element's update
+    /// reads only its own gradient and moments, so the result is the same on any thread count.
+    pub fn step_on(&mut self, workers: &Workers, params: &mut [Vec<f32>], grads: &[Vec<f32>]) {
+        let rule = self.next_rule();
+        let threads = workers.threads();
+        let work: Vec<_> = groups_mut(params, threads)
+            .into_iter()
+            .zip(groups(grads, threads))
+            .zip(
+                groups_mut(&mut self.m, threads)
+                    .into_iter()
+                    .zip(groups_mut(&mut self.v, threads)),
+            )
+            .collect();
+        workers.map(work, |((p, g), (m, v))| {
+            for (((p, g), m), v) in p.into_iter().zip(g).zip(m).zip(v) {
+                rule.apply(p, g, m, v);
+            }
+        });
+    }
+
+    /// Counts the step and returns its coefficients.
+    fn next_rule(&mut self) -> AdamRule {
         self.step += 1;
         let t = self.step as i32;
         let correction1 = 1.0 - self.beta1.powi(t);
         let correction2 = 1.0 - self.beta2.powi(t);
-        let step_size = (self.learning_rate / correction1) as f32;
-        let inv_sqrt_c2 = (1.0 / correction2.sqrt()) as f32;
-        let (b1, b2, eps) = (self.beta1 as f32, self.beta2 as f32, self.epsilon as f32);
-        let layers = params
-            .iter_mut()
-            .zip(grads)
-            .zip(self.m.iter_mut().zip(&mut self.v));
-        for ((p, g), (m, v)) in layers {
-            simd::fast(
-                #[inline(always)]
-                || {
-                    for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut())
-                    {
-                        *m = flush_subnormal(b1 * *m + (1.0 - b1) * g);
-                        *v = flush_subnormal(b2 * *v + (1.0 - b2) * g * g);
-                        *p -= step_size * *m / (v.sqrt() * inv_sqrt_c2 + eps);
-                    }
-                },
-            );
+        AdamRule {
+            step_size: (self.learning_rate / correction1) as f32,
+            inv_sqrt_c2: (1.0 / correction2.sqrt()) as f32,
+            b1: self.beta1 as f32,
+            b2: self.beta2 as f32,
+            eps: self.epsilon as f32,
         }
+    }
+}
+
+/// One step's coefficients, in the f32 the elements are updated in.
+#[derive(Clone, Copy)]
+struct AdamRule {
+    step_size: f32,
+    inv_sqrt_c2: f32,
+    b1: f32,
+    b2: f32,
+    eps: f32,
+}
+
+impl AdamRule {
+    /// Updates a run of parameters and their moments from their gradients.
+    fn apply(self, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+        let AdamRule {
+            step_size,
+            inv_sqrt_c2,
+            b1,
+            b2,
+            eps,
+        } = self;
+        simd::fast(
+            #[inline(always)]
+            || {
+                for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+                    *m = flush_subnormal(b1 * *m + (1.0 - b1) * g);
+                    *v = flush_subnormal(b2 * *v + (1.0 - b2) * g * g);
+                    *p -= step_size * *m / (v.sqrt() * inv_sqrt_c2 + eps);
+                }
+            },
+        );
     }
 }
 
@@ -139,6 +186,28 @@ mod tests {
         assert!((p[0][0] - 0.936_610_4).abs() < 1e-6, "{}", p[0][0]);
         assert_eq!(adam.step_count(), 2);
         assert!((adam.first_moments()[0][0] + 0.055).abs() < 1e-7);
+    }
+
+    #[test]
+    fn a_step_cut_across_threads_is_the_one_thread_step() {
+        let lens = [5, 1, 300];
+        let values = |k: f32| -> Vec<Vec<f32>> {
+            lens.iter()
+                .map(|&n| (0..n).map(|i| ((i as f32 + k) * 0.37).sin()).collect())
+                .collect()
+        };
+        let run = |workers: &Workers| {
+            let mut adam = Adam::new(1e-3, 1e-8, &lens);
+            let mut params = values(0.0);
+            for k in 1..4 {
+                adam.step_on(workers, &mut params, &values(k as f32));
+            }
+            (adam, params)
+        };
+        let one = run(&Workers::default());
+        for threads in [2, 3] {
+            assert_eq!(one, run(&Workers::new(threads)));
+        }
     }
 
     #[test]

@@ -90,6 +90,8 @@ struct Pending {
 pub struct Batch {
     /// Batch size.
     pub len: usize,
+    /// Buffer positions of the drawn transitions, in batch order.
+    pub indices: Vec<usize>,
     /// `len` states.
     pub states: Vec<u8>,
     /// Actions taken.
@@ -328,7 +330,21 @@ impl ReplayBuffer {
         rng: &mut Pcg64,
         out: &mut Batch,
     ) -> Result<(), ReplayError> {
-        let indices = match self.config.sampling {
+        self.draw_into(batch, rng, out)?;
+        self.copy_states(&out.indices, &mut out.states, &mut out.next_states);
+        Ok(())
+    }
+
+    /// Draws `batch` transitions into `out`: their positions, actions, returns and discounts,
+    /// and room for their states, which [`ReplayBuffer::copy_states`] fills (a share at a
+    /// time, on any thread: the draw alone uses `rng`).
+    pub fn draw_into(
+        &self,
+        batch: usize,
+        rng: &mut Pcg64,
+        out: &mut Batch,
+    ) -> Result<(), ReplayError> {
+        out.indices = match self.config.sampling {
             ReplaySampling::Uniform => {
                 if self.is_empty() {
                     return Err(ReplayError::TooFew { batch, len: 0 });
@@ -339,26 +355,40 @@ impl ReplayBuffer {
             ReplaySampling::RecencyWeighted => recency_weighted(self.len(), batch, rng)?,
         };
         out.len = batch;
-        out.states.clear();
-        out.next_states.clear();
         out.actions.clear();
         out.returns.clear();
         out.discounts.clear();
-        for i in indices {
+        for &i in &out.indices {
             let t = &self.transitions[i];
-            self.append_state(&t.state, &mut out.states);
-            self.append_state(&t.next, &mut out.next_states);
             out.actions.push(t.action as usize);
             out.returns.push(t.ret);
             out.discounts.push(t.discount);
         }
+        let state_bytes = batch * self.config.planes * self.config.plane_len;
+        out.states.resize(state_bytes, 0);
+        out.next_states.resize(state_bytes, 0);
         Ok(())
     }
 
-    fn append_state(&self, ids: &[u64; MAX_STACK], out: &mut Vec<u8>) {
-        for &id in &ids[..self.config.planes] {
+    /// Copies the states and next states of the transitions at `indices` (positions from
+    /// [`ReplayBuffer::draw_into`]) back to back into `states` and `next_states`.
+    pub fn copy_states(&self, indices: &[usize], states: &mut [u8], next_states: &mut [u8]) {
+        let state_len = self.config.planes * self.config.plane_len;
+        let targets = states
+            .chunks_exact_mut(state_len)
+            .zip(next_states.chunks_exact_mut(state_len));
+        for (&i, (state, next)) in indices.iter().zip(targets) {
+            let t = &self.transitions[i];
+            self.copy_state(&t.state, state);
+            self.copy_state(&t.next, next);
+        }
+    }
+
+    fn copy_state(&self, ids: &[u64; MAX_STACK], out: &mut [u8]) {
+        let planes = out.chunks_exact_mut(self.config.plane_len);
+        for (&id, plane) in ids[..self.config.planes].iter().zip(planes) {
             let at = self.slot(id);
-            out.extend_from_slice(&self.frames[at..at + self.config.plane_len]);
+            plane.copy_from_slice(&self.frames[at..at + self.config.plane_len]);
         }
     }
 }
@@ -455,9 +485,9 @@ mod tests {
         (0..b.len())
             .map(|i| {
                 let t = &b.transitions[i];
-                let (mut s, mut n) = (Vec::new(), Vec::new());
-                b.append_state(&t.state, &mut s);
-                b.append_state(&t.next, &mut n);
+                let state_len = b.config.planes * b.config.plane_len;
+                let (mut s, mut n) = (vec![0; state_len], vec![0; state_len]);
+                b.copy_states(&[i], &mut s, &mut n);
                 (s, t.action as usize, t.ret, t.discount, n)
             })
             .collect()
