@@ -364,7 +364,7 @@ impl ReplayBuffer {
             out.returns.push(t.ret);
             out.discounts.push(t.discount);
         }
-        let state_bytes = batch * self.config.planes * self.config.plane_len;
+        let state_bytes = batch * self.state_len();
         out.states.resize(state_bytes, 0);
         out.next_states.resize(state_bytes, 0);
         Ok(())
@@ -373,10 +373,9 @@ impl ReplayBuffer {
     /// Copies the states and next states of the transitions at `indices` (positions from
     /// [`ReplayBuffer::draw_into`]) back to back into `states` and `next_states`.
     pub fn copy_states(&self, indices: &[usize], states: &mut [u8], next_states: &mut [u8]) {
-        let state_len = self.config.planes * self.config.plane_len;
         let targets = states
-            .chunks_exact_mut(state_len)
-            .zip(next_states.chunks_exact_mut(state_len));
+            .chunks_exact_mut(self.state_len())
+            .zip(next_states.chunks_exact_mut(self.state_len()));
         for (&i, (state, next)) in indices.iter().zip(targets) {
             let t = &self.transitions[i];
             self.copy_state(&t.state, state);
@@ -485,8 +484,7 @@ mod tests {
         (0..b.len())
             .map(|i| {
                 let t = &b.transitions[i];
-                let state_len = b.config.planes * b.config.plane_len;
-                let (mut s, mut n) = (vec![0; state_len], vec![0; state_len]);
+                let (mut s, mut n) = (vec![0; b.state_len()], vec![0; b.state_len()]);
                 b.copy_states(&[i], &mut s, &mut n);
                 (s, t.action as usize, t.ret, t.discount, n)
             })

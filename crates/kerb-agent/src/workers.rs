@@ -75,8 +75,13 @@ impl Workers {
 /// `slice` cut into at most `parts` consecutive pieces of near-equal length (none empty unless
 /// `slice` is).
 pub fn split_evenly<T>(slice: &mut [T], parts: usize) -> std::slice::ChunksMut<'_, T> {
-    let len = slice.len().div_ceil(parts.max(1)).max(1);
+    let len = piece_len(slice.len(), parts);
     slice.chunks_mut(len)
+}
+
+/// Length of the pieces [`split_evenly`] cuts `len` elements into (the last may be shorter).
+fn piece_len(len: usize, parts: usize) -> usize {
+    len.div_ceil(parts.max(1)).max(1)
 }
 
 /// Every vector of `layers` cut at the same places into up to `parts` groups: group k holds
@@ -96,8 +101,8 @@ pub fn groups_mut(layers: &mut [Vec<f32>], parts: usize) -> Vec<Vec<&mut [f32]>>
 pub fn groups(layers: &[Vec<f32>], parts: usize) -> Vec<Vec<&[f32]>> {
     let mut groups: Vec<Vec<&[f32]>> = (0..parts.max(1)).map(|_| Vec::new()).collect();
     for layer in layers {
-        let len = layer.len().div_ceil(parts.max(1)).max(1);
-        for (group, piece) in groups.iter_mut().zip(layer.chunks(len)) {
+        let pieces = layer.chunks(piece_len(layer.len(), parts));
+        for (group, piece) in groups.iter_mut().zip(pieces) {
             group.push(piece);
         }
     }
