@@ -2,12 +2,14 @@
 """Replays a run's checkpoint selection and early stop on more validation tracks, offline.
 
     scripts/reselect.py VALIDATION_CSV EXTRA_CSV [PATIENCE AFTER]
+    scripts/reselect.py VALIDATION_CSV - PATIENCE AFTER
 
 VALIDATION_CSV is a run's in-training validations (`training_evaluations.csv`, or a
 docs/results NAME_validation.csv): one row per evaluated checkpoint, `episode` and `mean` over
 `count` tracks. EXTRA_CSV has the same columns for the same checkpoints on further validation
 tracks (for the `kerb` preset's 100, those from 2,000,100: `kerb eval --checkpoint
-RUN/checkpoints/episode_E.safetensors --episodes 100 --seed 2000100` for each E). Each
+RUN/checkpoints/episode_E.safetensors --episodes 100 --seed 2000100` for each E), or is `-`
+for none: the run's own means, to try another early-stop rule on the same evaluations. Each
 checkpoint's mean over all its tracks is the count-weighted mean of the two; the run's rule is then applied to those means as
 `kerb train` applies it (`RunProgress::patience_spent`): a mean that beats the best so far
 becomes the best, and after the evaluation at episode E the run stops once E ≥ AFTER and
@@ -22,18 +24,23 @@ import csv
 import sys
 
 
+def track_count(row):
+    """Tracks behind a validation row's mean (the oldest files call the column `episodes`)."""
+    return int(row["count"] if "count" in row else row["episodes"])
+
+
 def evaluations(path):
     """{episode: (count, mean)} of a validation CSV."""
     rows = csv.DictReader(open(path, newline=""))
-    return {int(r["episode"]): (int(r["count"]), float(r["mean"])) for r in rows}
+    return {int(r["episode"]): (track_count(r), float(r["mean"])) for r in rows}
 
 
 def combined_means(validation_csv, extra_csv):
     """(episode, mean over every track) for each evaluated checkpoint, in episode order."""
-    extra = evaluations(extra_csv)
+    extra = {} if extra_csv == "-" else evaluations(extra_csv)
     means = []
     for episode, (count, mean) in sorted(evaluations(validation_csv).items()):
-        extra_count, extra_mean = extra[episode]
+        extra_count, extra_mean = extra.get(episode, (0, 0.0))
         total = count + extra_count
         means.append((episode, (mean * count + extra_mean * extra_count) / total))
     return means
