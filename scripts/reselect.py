@@ -37,10 +37,13 @@ def evaluations(path):
 
 def combined_means(validation_csv, extra_csv):
     """(episode, mean over every track) for each evaluated checkpoint, in episode order."""
-    extra = {} if extra_csv == "-" else evaluations(extra_csv)
+    own = sorted(evaluations(validation_csv).items())
+    if extra_csv == "-":
+        return [(episode, mean) for episode, (_, mean) in own]
+    extra = evaluations(extra_csv)
     means = []
-    for episode, (count, mean) in sorted(evaluations(validation_csv).items()):
-        extra_count, extra_mean = extra.get(episode, (0, 0.0))
+    for episode, (count, mean) in own:
+        extra_count, extra_mean = extra[episode]
         total = count + extra_count
         means.append((episode, (mean * count + extra_mean * extra_count) / total))
     return means
