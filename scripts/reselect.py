@@ -2,7 +2,7 @@
 """Replays a run's checkpoint selection and early stop on more validation tracks, offline.
 
     scripts/reselect.py VALIDATION_CSV EXTRA_CSV [PATIENCE AFTER]
-    scripts/reselect.py VALIDATION_CSV - PATIENCE AFTER
+    scripts/reselect.py VALIDATION_CSV - [PATIENCE AFTER]
 
 VALIDATION_CSV is a run's in-training validations (`training_evaluations.csv`, or a
 docs/results NAME_validation.csv): one row per evaluated checkpoint, `episode` and `mean` over
