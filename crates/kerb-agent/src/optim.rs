@@ -154,8 +154,23 @@ fn flush_subnormal(x: f32) -> f32 {
 }
 
 /// Scales `grads` so their global L2 norm is at most `max_norm` (PyTorch's
-/// `clip_grad_norm_`, with its 1e-6 guard); returns the norm before clipping.
-pub fn clip_grad_norm(grads: &mut [Vec<f32>], max_norm: f64) -> f64 {
+/// `clip_grad_norm_`, with its 1e-6 guard); returns the norm before clipping, or `None` where
+/// a quick bound showed it under `max_norm`, so that nothing was scaled.
+///
+/// The norm that decides is the sum of squares taken element by element in order, in f64, as
+/// every recorded run took it; that sum is a chain of dependent additions (about 0.1 ms for
+/// the `kerb` preset's 97,000 parameters, on the caller's thread between two gradient steps).
+/// Most steps are not clipped, and for those the ordered sum's value is never used, so a sum
+/// in independent vector lanes settles them first: both sums are within n·2⁻⁵³ of the exact
+/// one (relative, n terms, all positive), so a lane sum under the limit by a relative margin
+/// of 1e-6 puts the ordered one under it too. Only near or over the limit (or on a NaN) is
+/// the ordered sum taken, so the result is the same bits as the ordered sum's every time.
+pub fn clip_grad_norm(grads: &mut [Vec<f32>], max_norm: f64) -> Option<f64> {
+    const MARGIN: f64 = 1e-6;
+    let limit = max_norm * (1.0 - MARGIN);
+    if lane_sum_of_squares(grads) * (1.0 + MARGIN) < limit * limit {
+        return None;
+    }
     let norm = grads
         .iter()
         .flatten()
@@ -166,7 +181,32 @@ pub fn clip_grad_norm(grads: &mut [Vec<f32>], max_norm: f64) -> f64 {
         let scale = (max_norm / (norm + 1e-6)) as f32;
         grads.iter_mut().flatten().for_each(|g| *g *= scale);
     }
-    norm
+    Some(norm)
+}
+
+/// The sum of the squares of `grads` in f64, added in 16 independent lanes (fast, but in
+/// another order than one element after another, so not the same bits).
+fn lane_sum_of_squares(grads: &[Vec<f32>]) -> f64 {
+    const LANES: usize = 16;
+    simd::fast(
+        #[inline(always)]
+        || {
+            let mut lanes = [0.0f64; LANES];
+            for layer in grads {
+                let blocks = layer.chunks_exact(LANES);
+                let rest = blocks.remainder();
+                for block in blocks {
+                    for (lane, &g) in lanes.iter_mut().zip(block) {
+                        *lane += g as f64 * g as f64;
+                    }
+                }
+                for (lane, &g) in lanes.iter_mut().zip(rest) {
+                    *lane += g as f64 * g as f64;
+                }
+            }
+            lanes.iter().sum()
+        },
+    )
 }
 
 #[cfg(test)]
@@ -234,10 +274,74 @@ mod tests {
     #[test]
     fn clipping_scales_to_the_max_norm() {
         let mut g = vec![vec![3.0f32], vec![4.0]];
-        assert_eq!(clip_grad_norm(&mut g, 1.0), 5.0);
+        assert_eq!(clip_grad_norm(&mut g, 1.0), Some(5.0));
         assert!((g[0][0] - 0.6).abs() < 1e-6 && (g[1][0] - 0.8).abs() < 1e-6);
         let mut small = vec![vec![0.3f32]];
-        clip_grad_norm(&mut small, 1.0);
+        assert_eq!(clip_grad_norm(&mut small, 1.0), None);
         assert_eq!(small[0][0], 0.3);
+    }
+
+    /// The clip as every recorded run made it: the ordered sum decides, always.
+    fn ordered_clip(grads: &mut [Vec<f32>], max_norm: f64) {
+        let norm = grads
+            .iter()
+            .flatten()
+            .map(|&g| g as f64 * g as f64)
+            .sum::<f64>()
+            .sqrt();
+        if norm > max_norm {
+            let scale = (max_norm / (norm + 1e-6)) as f32;
+            grads.iter_mut().flatten().for_each(|g| *g *= scale);
+        }
+    }
+
+    #[test]
+    fn the_quick_bound_never_changes_a_clip() {
+        // Layers of the `kerb` preset's sizes, scaled so their norm lands below, at, just
+        // around and above the limit; the lane sum and the ordered one differ in their last
+        // bits here, and the result must not.
+        let lens = [294, 6, 1_152, 12, 93_312, 216, 2_592, 12];
+        let base: Vec<Vec<f32>> = lens
+            .iter()
+            .enumerate()
+            .map(|(k, &n)| {
+                (0..n)
+                    .map(|i| ((i * 7 + k) as f32 * 0.618).sin() * 1e-2)
+                    .collect()
+            })
+            .collect();
+        let base_norm = base
+            .iter()
+            .flatten()
+            .map(|&g| (g as f64).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        let mut quick_paths = 0;
+        for target in [
+            1.0,
+            5.0,
+            9.9999,
+            9.99999999,
+            10.0,
+            10.00000001,
+            10.0001,
+            20.0,
+        ] {
+            let scale = (target / base_norm) as f32;
+            let grads: Vec<Vec<f32>> = base
+                .iter()
+                .map(|l| l.iter().map(|g| g * scale).collect())
+                .collect();
+            let (mut quick, mut ordered) = (grads.clone(), grads);
+            quick_paths += clip_grad_norm(&mut quick, 10.0).is_none() as usize;
+            ordered_clip(&mut ordered, 10.0);
+            assert_eq!(quick, ordered, "norm {target}");
+        }
+        assert!(
+            quick_paths >= 3,
+            "the bound settled only {quick_paths} cases"
+        );
+        let mut bad = vec![vec![f32::NAN, 1.0]];
+        assert!(clip_grad_norm(&mut bad, 10.0).is_some_and(f64::is_nan));
     }
 }
