@@ -158,8 +158,9 @@ fn flush_subnormal(x: f32) -> f32 {
 /// a quick bound showed it under `max_norm`, so that nothing was scaled.
 ///
 /// The norm that decides is the sum of squares taken element by element in order, in f64, as
-/// every recorded run took it; that sum is a chain of dependent additions (about 0.1 ms for
-/// the `kerb` preset's 97,000 parameters, on the caller's thread between two gradient steps).
+/// every recorded run took it; that sum is a chain of dependent additions (97,596 for the
+/// `kerb` preset, 0.16 ms where the lane sum took 0.03 on one slow 2-vCPU sitting, on the
+/// caller's thread while the update's helpers wait).
 /// Most steps are not clipped, and for those the ordered sum's value is never used, so a sum
 /// in independent vector lanes settles them first: both sums are within n·2⁻⁵³ of the exact
 /// one (relative, n terms, all positive), so a lane sum under the limit by a relative margin
