@@ -172,6 +172,11 @@ pub fn clip_grad_norm(grads: &mut [Vec<f32>], max_norm: f64) -> Option<f64> {
     if lane_sum_of_squares(grads) * (1.0 + MARGIN) < limit * limit {
         return None;
     }
+    Some(clip_by_ordered_norm(grads, max_norm))
+}
+
+/// The clip as every recorded run made it, the ordered sum's norm deciding; returns that norm.
+fn clip_by_ordered_norm(grads: &mut [Vec<f32>], max_norm: f64) -> f64 {
     let norm = grads
         .iter()
         .flatten()
@@ -182,7 +187,7 @@ pub fn clip_grad_norm(grads: &mut [Vec<f32>], max_norm: f64) -> Option<f64> {
         let scale = (max_norm / (norm + 1e-6)) as f32;
         grads.iter_mut().flatten().for_each(|g| *g *= scale);
     }
-    Some(norm)
+    norm
 }
 
 /// The sum of the squares of `grads` in f64, added in 16 independent lanes (fast, but in
@@ -282,20 +287,6 @@ mod tests {
         assert_eq!(small[0][0], 0.3);
     }
 
-    /// The clip as every recorded run made it: the ordered sum decides, always.
-    fn ordered_clip(grads: &mut [Vec<f32>], max_norm: f64) {
-        let norm = grads
-            .iter()
-            .flatten()
-            .map(|&g| g as f64 * g as f64)
-            .sum::<f64>()
-            .sqrt();
-        if norm > max_norm {
-            let scale = (max_norm / (norm + 1e-6)) as f32;
-            grads.iter_mut().flatten().for_each(|g| *g *= scale);
-        }
-    }
-
     #[test]
     fn the_quick_bound_never_changes_a_clip() {
         // Layers of the `kerb` preset's sizes, scaled so their norm lands below, at, just
@@ -335,7 +326,7 @@ mod tests {
                 .collect();
             let (mut quick, mut ordered) = (grads.clone(), grads);
             quick_paths += clip_grad_norm(&mut quick, 10.0).is_none() as usize;
-            ordered_clip(&mut ordered, 10.0);
+            clip_by_ordered_norm(&mut ordered, 10.0);
             assert_eq!(quick, ordered, "norm {target}");
         }
         assert!(
