@@ -8,8 +8,9 @@
 # Usage: bench/run_pair.sh OUT_DIR "TRAIN_ARGS_A" "TRAIN_ARGS_B"
 #   e.g. bench/run_pair.sh /tmp/pair "--preset kerb --seed 3" \
 #          "--preset kerb --seed 3 --episodes 1500 --set update_shards=1 --set early_stop_patience=null --set skipped_tile_penalty=0 --threads 1"
-# Settings (environment): KERB (binary, default target/release/kerb), SLICE (seconds, default
-# 300), SLICE_B (run b's slice, default SLICE: make it the expected ratio of the runs times SLICE
+# Settings (environment): KERB (binary, default target/release/kerb), KERB_B (run b's binary,
+# default KERB: another commit's build, to time today's code against that day's), SLICE (seconds,
+# default 300), SLICE_B (run b's slice, default SLICE: make it the expected ratio of the runs times SLICE
 # so that both end near the same time; once one has ended the other runs on alone).
 # Writes OUT_DIR/a and OUT_DIR/b (the run directories) and OUT_DIR/{a,b}.slices ("wall user
 # system" per slice); prints each run's slices, wall (their sum), CPU time and cores busy, and
@@ -17,6 +18,7 @@
 set -euo pipefail
 
 KERB=${KERB:-target/release/kerb}
+declare -A binary=([a]=$KERB [b]=${KERB_B:-$KERB})
 SLICE=${SLICE:-300}
 declare -A slice_seconds=([a]=$SLICE [b]=${SLICE_B:-$SLICE})
 out=${1:?usage: run_pair.sh OUT_DIR TRAIN_ARGS_A TRAIN_ARGS_B}
@@ -27,7 +29,7 @@ mkdir -p "$out"
 # One slice of run NAME; sets finished[NAME]=1 when the run ended by itself.
 slice() {
   local name=$1 dir="$out/$1" rc=0
-  local command=("$KERB" train --quiet)
+  local command=("${binary[$name]}" train --quiet)
   if [ -f "$dir/run.json" ]; then
     command+=(--resume "$dir")
   else
