@@ -9,9 +9,10 @@
 #   e.g. bench/run_pair.sh /tmp/pair "--preset kerb --seed 3" \
 #          "--preset kerb --seed 3 --episodes 1500 --set update_shards=1 --set early_stop_patience=null --set skipped_tile_penalty=0 --threads 1"
 # Settings (environment): KERB (binary, default target/release/kerb), KERB_B (run b's binary,
-# default KERB: another commit's build, to time today's code against that day's), SLICE (seconds,
-# default 300), SLICE_B (run b's slice, default SLICE: make it the expected ratio of the runs times SLICE
-# so that both end near the same time; once one has ended the other runs on alone).
+# default KERB: another commit's build, to time today's code against that day's), SLICE
+# (seconds, default 300), SLICE_B (run b's slice, default SLICE: make it the expected ratio of
+# the runs times SLICE so that both end near the same time; once one has ended the other runs
+# on alone).
 # Writes OUT_DIR/a and OUT_DIR/b (the run directories) and OUT_DIR/{a,b}.slices ("wall user
 # system" per slice); prints each run's slices, wall (their sum), CPU time and cores busy, and
 # the ratio of the walls, b over a.
