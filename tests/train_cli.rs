@@ -275,6 +275,34 @@ fn eval_reports_the_papers_statistics_and_writes_csv() {
     assert_eq!(summary["max"].as_f64().unwrap(), stats.max);
 }
 
+#[test]
+fn eval_plays_an_ensemble_and_names_its_members() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("run");
+    train(&dir, "2");
+    let checkpoint = dir.join("checkpoints/latest.safetensors");
+    let path = checkpoint.to_str().unwrap();
+    let eval = |extra: &[&str]| -> serde_json::Value {
+        let mut args = vec![
+            "eval",
+            "--checkpoint",
+            path,
+            "--episodes",
+            "1",
+            "--rules",
+            "standard",
+        ];
+        args.extend_from_slice(extra);
+        serde_json::from_str(kerb(&args).trim()).unwrap()
+    };
+    let alone = eval(&[]);
+    assert_eq!(alone["ensemble"], serde_json::json!([]));
+    // One network twice averages to itself: the same episode, now reported with its member.
+    let twice = eval(&["--ensemble", path]);
+    assert_eq!(twice["ensemble"], serde_json::json!([path]));
+    assert_eq!(twice["mean"], alone["mean"]);
+}
+
 /// (frames, decisions) of each episode in an eval CSV.
 fn frames_and_decisions(csv_path: &Path) -> Vec<(u64, u64)> {
     csv::Reader::from_path(csv_path)

@@ -143,6 +143,11 @@ pub struct EvalArgs {
     /// Checkpoint file (safetensors).
     #[arg(long)]
     pub checkpoint: PathBuf,
+    /// Another checkpoint played as an ensemble with `--checkpoint`: greedy on the mean of
+    /// their Q-values (repeatable; each must preprocess and stack frames as `--checkpoint`
+    /// does; the run settings are `--checkpoint`'s).
+    #[arg(long, value_name = "CHECKPOINT")]
+    pub ensemble: Vec<PathBuf>,
     /// Episodes to run.
     #[arg(long, default_value_t = DEFAULT_EVAL_EPISODES)]
     pub episodes: u64,

@@ -282,6 +282,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     let rules = args.rules;
     let request = EvalRequest {
         checkpoint: args.checkpoint.clone(),
+        ensemble: args.ensemble.clone(),
         episodes: args.episodes,
         seed: args.seed,
         rules,
@@ -318,18 +319,21 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     };
     let outcome = kerb_agent::run::evaluate(&request, &mut observer, &cancel_on_ctrl_c()?)?;
     match outcome.summary {
-        Some(s) => print_summary(&s, rules, &args.checkpoint, outcome.trained_episodes),
+        Some(s) => print_summary(&s, rules, args, outcome.trained_episodes),
         None => eprintln!("no episode finished"),
     }
     Ok(())
 }
 
-/// One JSON line: the paper's test statistics, and which checkpoint they belong to.
-fn print_summary(s: &ReturnSummary, rules: EpisodeRules, checkpoint: &Path, trained: Option<u64>) {
+/// One JSON line: the paper's test statistics, and which checkpoint (and ensemble members,
+/// when there are any) they belong to.
+fn print_summary(s: &ReturnSummary, rules: EpisodeRules, args: &EvalArgs, trained: Option<u64>) {
+    let shown = |p: &std::path::PathBuf| p.display().to_string();
     println!(
         "{}",
         serde_json::json!({
-            "checkpoint": checkpoint.display().to_string(),
+            "checkpoint": shown(&args.checkpoint),
+            "ensemble": args.ensemble.iter().map(shown).collect::<Vec<_>>(),
             "trained_episodes": trained,
             "rules": rules.name(),
             "episodes": s.count,

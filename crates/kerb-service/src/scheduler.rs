@@ -388,6 +388,7 @@ impl Scheduler {
             JobSettings::Eval(settings) => Ok(Plan::Eval(
                 EvalRequest {
                     checkpoint: eval_checkpoint_path(&self.config.data_dir, &row.id),
+                    ensemble: Vec::new(),
                     episodes: settings.episodes,
                     seed: settings.seed,
                     rules: settings.rules,

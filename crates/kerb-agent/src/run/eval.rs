@@ -1,14 +1,16 @@
 //! The evaluation runner: greedy episodes of an agent on fixed seeds under chosen rules. Used
-//! on a checkpoint file ([`evaluate`]) and inside training ([`evaluate_agent`]).
+//! on a checkpoint file ([`evaluate`]) and inside training ([`evaluate_agent`]). An evaluation
+//! may also play an ensemble of checkpoints: greedy on the mean of their Q-values.
 
 use super::events::EpisodeRecord;
 use super::rules::{Controller, EpisodeOutcome, FrameSink, RuleParams, Transition, play_episode};
 use super::train::{env_options, meta};
 use super::{CancelToken, EpisodeRules, Hyperparameters, ReturnSummary, RunEvent, RunObserver};
 use crate::AgentConfig;
-use crate::ddqn::{DdqnAgent, Decision};
+use crate::ddqn::{DdqnAgent, Decision, argmax};
+use crate::network::N_ACTIONS;
 use crate::preprocess::Preprocessor;
-use anyhow::Context;
+use anyhow::{Context, bail};
 use kerb_env::picture::{GifRecorder, PictureError};
 use kerb_env::{CarRacing, EnvOptions, STATE_H, STATE_W};
 use std::collections::BTreeMap;
@@ -29,8 +31,12 @@ pub const DEFAULT_EVAL_EPISODES: u64 = 10;
 /// What to evaluate.
 #[derive(Clone, Debug)]
 pub struct EvalRequest {
-    /// The checkpoint file.
+    /// The checkpoint file; its run settings (action repeat, lap rule) are the evaluation's.
     pub checkpoint: PathBuf,
+    /// Further checkpoints whose Q-values are averaged with `checkpoint`'s, the greedy action
+    /// taken on the mean (empty: `checkpoint` alone). Each must read states as `checkpoint`
+    /// does (the same preprocessing and frame stack, hence the same network shape).
+    pub ensemble: Vec<PathBuf>,
     /// Number of episodes.
     pub episodes: u64,
     /// Track seed of episode 0; episode i uses `seed + i`.
@@ -111,8 +117,20 @@ pub fn evaluate(
     observer: &mut dyn RunObserver,
     cancel: &CancelToken,
 ) -> anyhow::Result<EvalOutcome> {
-    let (agent, metadata) = DdqnAgent::load(&request.checkpoint)
-        .with_context(|| format!("Failed to load {}", request.checkpoint.display()))?;
+    let (agent, metadata) = load_agent(&request.checkpoint)?;
+    let mut agents = vec![agent];
+    for path in &request.ensemble {
+        let (member, _) = load_agent(path)?;
+        if !reads_states_alike(member.config(), agents[0].config()) {
+            bail!(
+                "{} reads states otherwise than {} (preprocessing or frame stack): an ensemble's members act on one state",
+                path.display(),
+                request.checkpoint.display()
+            );
+        }
+        agents.push(member);
+    }
+    let agent = &agents[0];
     let trained: Option<Hyperparameters> = metadata
         .get(meta::HYPERPARAMETERS)
         .map(|json| serde_json::from_str(json))
@@ -141,7 +159,7 @@ pub fn evaluate(
         threads: request.threads,
     };
     let mut report = |record: EpisodeRecord| observer.on_event(&RunEvent::Episode(record));
-    let summary = evaluate_agent(&agent, &settings, &mut report, cancel)?;
+    let summary = evaluate_agent(&agents, &settings, &mut report, cancel)?;
     Ok(EvalOutcome {
         summary,
         cancelled: cancel.is_cancelled(),
@@ -149,18 +167,31 @@ pub fn evaluate(
     })
 }
 
+/// True when two agents preprocess and stack frames alike, so that they share a network shape
+/// and can act on the same state (their learning settings may differ).
+fn reads_states_alike(a: &AgentConfig, b: &AgentConfig) -> bool {
+    (a.preprocess, a.gray_crop, a.frame_stack) == (b.preprocess, b.gray_crop, b.frame_stack)
+}
+
+/// Loads a checkpoint's agent and metadata, naming the file on failure.
+fn load_agent(path: &Path) -> anyhow::Result<(DdqnAgent, BTreeMap<String, String>)> {
+    DdqnAgent::load(path).with_context(|| format!("Failed to load {}", path.display()))
+}
+
 /// Plays `settings.episodes` greedy episodes on up to `settings.threads` threads, handing
 /// each record to `on_episode` in episode order. Returns the summary of the episodes finished
-/// before the first that did not (a cancel): `None` if none finished.
+/// before the first that did not (a cancel): `None` if none finished. `agents` is one agent,
+/// or an ensemble played greedy on the mean of its Q-values (none is an error).
 ///
-/// Episodes are independent (each its own track, the agent only read), so which thread plays
+/// Episodes are independent (each its own track, the agents only read), so which thread plays
 /// one changes nothing but the wall time.
 pub fn evaluate_agent(
-    agent: &DdqnAgent,
+    agents: &[DdqnAgent],
     settings: &EvalSettings,
     on_episode: &mut dyn FnMut(EpisodeRecord) -> anyhow::Result<()>,
     cancel: &CancelToken,
 ) -> anyhow::Result<Option<ReturnSummary>> {
+    anyhow::ensure!(!agents.is_empty(), "an evaluation needs an agent to play");
     let episodes = settings.episodes;
     let threads = settings.threads.clamp(1, episodes.max(1) as usize);
     let next = AtomicU64::new(0);
@@ -171,7 +202,7 @@ pub fn evaluate_agent(
             let sender = sender.clone();
             let (next, stop) = (&next, &stop);
             scope.spawn(move || {
-                let mut player = EpisodePlayer::new(agent, settings);
+                let mut player = EpisodePlayer::new(agents, settings);
                 while !stop.load(Ordering::Relaxed) {
                     let episode = next.fetch_add(1, Ordering::Relaxed);
                     if episode >= episodes {
@@ -224,7 +255,7 @@ fn report_in_order(
 
 /// One thread's env and input pipeline, playing greedy evaluation episodes.
 struct EpisodePlayer<'a> {
-    agent: &'a DdqnAgent,
+    agents: &'a [DdqnAgent],
     settings: &'a EvalSettings,
     rules: RuleParams,
     env: CarRacing,
@@ -232,9 +263,9 @@ struct EpisodePlayer<'a> {
 }
 
 impl<'a> EpisodePlayer<'a> {
-    fn new(agent: &'a DdqnAgent, settings: &'a EvalSettings) -> Self {
+    fn new(agents: &'a [DdqnAgent], settings: &'a EvalSettings) -> Self {
         EpisodePlayer {
-            agent,
+            agents,
             settings,
             rules: settings.rule_params(),
             env: CarRacing::new(settings.env.clone()),
@@ -258,7 +289,7 @@ impl<'a> EpisodePlayer<'a> {
             &mut self.preprocessor,
             &self.rules,
             seed,
-            &mut Greedy(self.agent),
+            &mut Greedy(self.agents),
             cancel,
             frames,
         )?;
@@ -303,15 +334,37 @@ impl ReplayRecorder {
     }
 }
 
-/// The evaluation controller: greedy, learns nothing.
-struct Greedy<'a>(&'a DdqnAgent);
+/// The evaluation controller: greedy on one agent's Q-values or an ensemble's mean, learns
+/// nothing.
+struct Greedy<'a>(&'a [DdqnAgent]);
 
 impl Controller for Greedy<'_> {
     fn decide(&mut self, state: &[u8]) -> anyhow::Result<Decision> {
-        Ok(self.0.greedy(state)?)
+        match self.0 {
+            [agent] => Ok(agent.greedy(state)?),
+            agents => ensemble_greedy(agents, state),
+        }
     }
 
     fn observe(&mut self, _: Transition<'_>) -> anyhow::Result<()> {
         Ok(())
     }
+}
+
+/// The greedy decision on the mean of `agents`' Q-values. The argmax is taken on their sum,
+/// added in member order: the same action as the mean's without a division's rounding, and
+/// the same on whichever thread plays it.
+fn ensemble_greedy(agents: &[DdqnAgent], state: &[u8]) -> anyhow::Result<Decision> {
+    let mut sum = [0f32; N_ACTIONS];
+    for agent in agents {
+        for (s, q) in sum.iter_mut().zip(agent.q_values(state)?) {
+            *s += q;
+        }
+    }
+    let action = argmax(&sum);
+    Ok(Decision {
+        action,
+        max_q: sum[action] / agents.len() as f32,
+        explored: false,
+    })
 }

@@ -235,7 +235,12 @@ fn end_boundary(
     let mut measured = None;
     if run.eval_interval > 0 && done.is_multiple_of(run.eval_interval) {
         let settings = EvalSettings::for_training(&request.hyperparameters, request.threads);
-        let summary = evaluate_agent(agent, &settings, &mut |_| Ok(()), cancel)?;
+        let summary = evaluate_agent(
+            std::slice::from_ref(agent),
+            &settings,
+            &mut |_| Ok(()),
+            cancel,
+        )?;
         let Some(summary) = complete(summary, run.eval_episodes) else {
             return Ok(false);
         };
