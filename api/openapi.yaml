@@ -672,13 +672,17 @@ components:
       properties:
         kind: { type: string, const: eval }
         checkpoint:
-          type: object
-          description: The training job's checkpoint to evaluate; it must exist (else 409 checkpoint_unavailable).
-          additionalProperties: false
-          required: [job_id, which]
-          properties:
-            job_id: { type: string }
-            which: { oneOf: [{ type: string, enum: [latest, best] }, { type: integer, minimum: 0, maximum: 18446744073709551615 }] }
+          $ref: "#/components/schemas/CheckpointReference"
+          description: The training job's checkpoint to evaluate; the job must exist (else 404 not_found) and have it (else 409 checkpoint_unavailable).
+        ensemble:
+          type: array
+          maxItems: 15
+          items: { $ref: "#/components/schemas/CheckpointReference" }
+          description: >-
+            Further checkpoints played with `checkpoint` as an ensemble, greedy on the mean of
+            their Q-values (`kerb eval --ensemble`); each is checked and copied as `checkpoint`
+            is, its errors naming `ensemble[i].job_id` or `ensemble[i].which`. Members must read
+            states alike (preprocessing and frame stack), else the job fails when it starts.
         seed: { type: integer, minimum: 0, maximum: 18446744073709551615, default: 1000000, description: Track seed of the first episode (the test tracks start at 1000000). }
         episodes: { type: integer, minimum: 1, maximum: 100000, default: 10 }
         rules: { type: string, enum: [seed-test, standard], default: standard }
@@ -695,6 +699,14 @@ components:
               description: Env frames per decision; default the checkpoint's eval_action_repeat, else its action_repeat.
         submission_id: { $ref: "#/components/schemas/SubmissionId" }
         priority: { $ref: "#/components/schemas/Priority" }
+    CheckpointReference:
+      type: object
+      description: A training job's checkpoint, by slot or by the episode it was written after.
+      additionalProperties: false
+      required: [job_id, which]
+      properties:
+        job_id: { type: string }
+        which: { oneOf: [{ type: string, enum: [latest, best] }, { type: integer, minimum: 0, maximum: 18446744073709551615 }] }
     SubmissionId: { type: string, minLength: 1, maxLength: 128, description: Idempotency key (characters, not bytes). }
     Priority: { type: integer, minimum: -1000, maximum: 1000, default: 0, description: Higher runs first. }
     Job:

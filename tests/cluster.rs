@@ -385,7 +385,8 @@ async fn a_fleet_survives_a_killed_and_a_frozen_worker() {
     assert_eq!(events.last().map(|(name, _)| name.as_str()), Some("status"));
 
     // Artifacts through S3: the API (no job files of its own) serves a checkpoint a worker
-    // wrote; an evaluation of it runs on some worker and its GIF comes back the same way.
+    // wrote; an evaluation of it (with another job's checkpoint as an ensemble member, which
+    // the worker fetches too) runs on some worker and its GIF comes back the same way.
     let listed: Value = client
         .get(format!("{}/v1/jobs/{}/checkpoints", api.address, ids[0]))
         .send()
@@ -415,7 +416,8 @@ async fn a_fleet_survives_a_killed_and_a_frozen_worker() {
     assert_eq!(bytes.len() as i64, latest["size_bytes"].as_i64().unwrap());
     let eval = json!({"kind": "eval", "episodes": 1, "record": true,
                       "hyperparameters": {"max_episode_steps": 40},
-                      "checkpoint": {"job_id": ids[0], "which": "latest"}});
+                      "checkpoint": {"job_id": ids[0], "which": "latest"},
+                      "ensemble": [{"job_id": ids[1], "which": "latest"}]});
     let eval_id = submit(&client, &api.address, &eval).await;
     wait_until("the evaluation", Duration::from_secs(120), || async {
         let row = store.job(&eval_id).await.unwrap()?;

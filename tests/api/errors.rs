@@ -130,6 +130,23 @@ async fn bad_fields_are_named() {
             "invalid_field",
             "submission_id",
         ),
+        (
+            json!({"kind": "train", "ensemble": []}),
+            "invalid_field",
+            "ensemble",
+        ),
+        (
+            json!({"kind": "eval", "checkpoint": {"job_id": "x", "which": "latest"},
+                "ensemble": vec![json!({"job_id": "x", "which": "latest"}); 16]}),
+            "invalid_field",
+            "ensemble",
+        ),
+        (
+            json!({"kind": "eval", "checkpoint": {"job_id": "x", "which": "latest"},
+                "ensemble": [{"job_id": "x", "which": -1}]}),
+            "invalid_field",
+            "ensemble",
+        ),
     ];
     for (body, code, field) in cases {
         let error = assert_error(app.post_job(&body).await, 422, code).await;
@@ -180,6 +197,51 @@ async fn unknown_ids_routes_and_methods() {
     let error = assert_error(app.post_job(&eval).await, 404, "not_found").await;
     assert_eq!(error["error"]["field"], "checkpoint.job_id");
     assert_eq!(app.rows().await, [0; 4]);
+}
+
+/// A refused ensemble member names its place in the list, and the checkpoints staged before
+/// it are removed again: no job row, no files.
+#[tokio::test]
+async fn a_refused_ensemble_member_leaves_nothing() {
+    let app = spawn_app().await;
+    let id = app.submit(&short_train(1, 0)).await["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let done = app
+        .wait_for(&id, &["succeeded", "failed"], Duration::from_secs(120))
+        .await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+    let latest = json!({"job_id": id, "which": "latest"});
+    let cases = [
+        (
+            json!([latest, {"job_id": "nope", "which": "latest"}]),
+            404,
+            "not_found",
+            "ensemble[1].job_id",
+        ),
+        (
+            json!([{"job_id": id, "which": 999}]),
+            409,
+            "checkpoint_unavailable",
+            "ensemble[0].which",
+        ),
+    ];
+    for (ensemble, status, code, field) in cases {
+        let eval = json!({"kind": "eval", "checkpoint": latest, "ensemble": ensemble});
+        let error = assert_error(app.post_job(&eval).await, status, code).await;
+        assert_eq!(error["error"]["field"], field, "{ensemble}");
+    }
+    assert_eq!(app.rows().await[0], 1, "only the training job");
+    // The job's working directory and its keys in the (local) artifact store.
+    for dir in ["jobs", "artifacts/jobs"] {
+        let jobs: Vec<_> = std::fs::read_dir(app.dir.path().join(dir))
+            .unwrap()
+            .map(|entry| entry.unwrap().file_name())
+            .collect();
+        assert_eq!(jobs, [id.as_str()], "no staged checkpoint is left in {dir}");
+    }
+    app.stop().await;
 }
 
 #[tokio::test]

@@ -438,10 +438,13 @@ async fn exports_delete_and_metrics() {
     );
     assert!(metrics.contains("kerb_http_request_duration_seconds_bucket"));
 
-    let dir = app.dir.path().join("jobs").join(&id);
-    assert!(dir.exists());
+    // Its working directory and its directory in the (local) artifact store.
+    let dirs = ["jobs", "artifacts/jobs"].map(|d| app.dir.path().join(d).join(&id));
+    assert!(dirs.iter().all(|dir| dir.exists()));
     assert_eq!(app.delete(&format!("/v1/jobs/{id}")).await.status(), 204);
-    assert!(!dir.exists(), "the job's files are gone");
+    for dir in dirs {
+        assert!(!dir.exists(), "the job's files are gone: {}", dir.display());
+    }
     assert_error(app.get(&format!("/v1/jobs/{id}")).await, 404, "not_found").await;
     assert_eq!(
         app.rows().await,

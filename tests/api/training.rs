@@ -23,6 +23,23 @@ fn assert_cell(cell: &str, value: &Value, name: &str) {
     }
 }
 
+/// The CLI's per-episode CSV at `path` holds the job's episode page row for row, in every
+/// column but the wall time.
+fn assert_rows_are_the_page(path: &std::path::Path, page: &Value) {
+    let mut rows = csv::Reader::from_path(path).unwrap();
+    let headers = rows.headers().unwrap().clone();
+    let rows: Vec<csv::StringRecord> = rows.records().map(Result::unwrap).collect();
+    let episodes = page["episodes"].as_array().unwrap();
+    assert_eq!(rows.len(), episodes.len());
+    for (row, episode) in rows.iter().zip(episodes) {
+        for (name, cell) in headers.iter().zip(row) {
+            if name != "wall_time_s" {
+                assert_cell(cell, &episode[name], name);
+            }
+        }
+    }
+}
+
 #[tokio::test]
 async fn train_then_evaluate_its_checkpoint() {
     let app = spawn_app().await;
@@ -181,22 +198,81 @@ async fn a_training_job_is_the_cli_run() {
     let status = command.status().unwrap();
     assert!(status.success());
 
-    let mut rows = csv::Reader::from_path(out.join("episodes.csv")).unwrap();
-    let headers = rows.headers().unwrap().clone();
-    let rows: Vec<csv::StringRecord> = rows.records().map(Result::unwrap).collect();
-    let episodes = page["episodes"].as_array().unwrap();
-    assert_eq!(rows.len(), episodes.len());
-    for (row, episode) in rows.iter().zip(episodes) {
-        for (name, cell) in headers.iter().zip(row) {
-            if name != "wall_time_s" {
-                assert_cell(cell, &episode[name], name);
-            }
-        }
-    }
+    assert_rows_are_the_page(&out.join("episodes.csv"), &page);
     assert_eq!(
         kerb_agent::checkpoint::contents(&job_checkpoint).unwrap(),
         kerb_agent::checkpoint::contents(&out.join("checkpoints/latest.safetensors")).unwrap(),
         "the job's final checkpoint is the CLI run's"
+    );
+    app.stop().await;
+}
+
+/// An eval job with an `ensemble` is `kerb eval --ensemble` on the same checkpoint files, and
+/// not the lone checkpoint's evaluation.
+#[tokio::test]
+async fn an_ensemble_eval_job_is_the_cli_ensemble() {
+    let app = spawn_app().await;
+    let id = app.submit(&tiny_train()).await["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let done = app.wait_for(&id, &["succeeded", "failed"], WAIT).await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+    let reference = |episode: u64| json!({"job_id": id, "which": episode});
+    let eval = json!({"kind": "eval", "episodes": 2, "seed": 5, "rules": "seed-test",
+                      "checkpoint": reference(3), "ensemble": [reference(1), reference(2)]});
+    let eval_id = app.submit(&eval).await["id"].as_str().unwrap().to_string();
+    let done = app.wait_for(&eval_id, &["succeeded", "failed"], WAIT).await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+    assert_eq!(
+        done["evaluation"]["ensemble"],
+        json!([reference(1), reference(2)])
+    );
+    let page = app.get_json(&format!("/v1/jobs/{eval_id}/episodes")).await;
+
+    let checkpoints = app.dir.path().join(format!("jobs/{id}/checkpoints"));
+    let checkpoint = |episode: u64| checkpoints.join(format!("episode_{episode}.safetensors"));
+    let cli = tempfile::tempdir().unwrap();
+    let evaluate = |name: &str, ensemble: &[u64]| {
+        let out = cli.path().join(name);
+        let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_kerb"));
+        command.args([
+            "eval",
+            "--episodes",
+            "2",
+            "--seed",
+            "5",
+            "--rules",
+            "seed-test",
+        ]);
+        command
+            .arg("--checkpoint")
+            .arg(checkpoint(3))
+            .arg("--out")
+            .arg(&out);
+        for &member in ensemble {
+            command.arg("--ensemble").arg(checkpoint(member));
+        }
+        assert!(command.output().unwrap().status.success());
+        out
+    };
+    assert_rows_are_the_page(&evaluate("ensemble.csv", &[1, 2]), &page);
+    let mut lone = csv::Reader::from_path(evaluate("lone.csv", &[])).unwrap();
+    let lone: Vec<f64> = lone
+        .deserialize::<std::collections::HashMap<String, String>>()
+        .map(|row| row.unwrap()["q_values"].parse().unwrap())
+        .collect();
+    let ensemble: Vec<f64> = page["episodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["q_values"].as_f64().unwrap())
+        .collect();
+    assert!(
+        lone.iter()
+            .zip(&ensemble)
+            .all(|(a, b)| (a - b).abs() > 1e-9 * a.abs().max(1.0)),
+        "the members move every episode's mean Q-value: {lone:?} vs {ensemble:?}"
     );
     app.stop().await;
 }

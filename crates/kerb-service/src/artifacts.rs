@@ -124,11 +124,14 @@ impl Artifacts {
             path: dir.clone(),
             source,
         })?;
-        let store =
-            LocalFileSystem::new_with_prefix(&dir).map_err(|source| ArtifactError::Store {
+        // Deleting an object also removes the directories it leaves empty, so a deleted or
+        // refused job leaves no directory behind, as it leaves no key in S3.
+        let store = LocalFileSystem::new_with_prefix(&dir)
+            .map_err(|source| ArtifactError::Store {
                 store: dir.display().to_string(),
                 source,
-            })?;
+            })?
+            .with_automatic_cleanup(true);
         Ok(Artifacts {
             store: Arc::new(store),
             root: Key::default(),
@@ -358,6 +361,12 @@ pub fn epoch_of_key(key: &str) -> Option<(String, i64)> {
 /// The key of an evaluation job's own copy of the checkpoint it evaluates.
 pub fn eval_checkpoint_key(job_id: &str) -> String {
     format!("jobs/{job_id}/checkpoint.safetensors")
+}
+
+/// The key of an evaluation job's own copy of its ensemble's further checkpoint `index`
+/// (0-based, in the order of the submission's `ensemble`).
+pub fn eval_member_key(job_id: &str, index: usize) -> String {
+    format!("jobs/{job_id}/ensemble/{index}.safetensors")
 }
 
 /// The key of a recorded evaluation's GIF.

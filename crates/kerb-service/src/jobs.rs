@@ -98,6 +98,11 @@ pub struct EvalJobSettings {
     pub record: bool,
     /// The checkpoint asked for.
     pub checkpoint: CheckpointRef,
+    /// Further checkpoints played with `checkpoint` as an ensemble: greedy on the mean of
+    /// their Q-values (empty: `checkpoint` alone). Settings stored before ensembles existed
+    /// read as empty.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub ensemble: Vec<CheckpointRef>,
 }
 
 /// What a job runs with, once checked.
@@ -181,20 +186,24 @@ impl SubmissionError {
     }
 }
 
-const SUBMISSION_FIELDS: [&str; 10] = [
+const SUBMISSION_FIELDS: [&str; 11] = [
     "kind",
     "preset",
     "seed",
     "episodes",
     "hyperparameters",
     "checkpoint",
+    "ensemble",
     "submission_id",
     "priority",
     "record",
     "rules",
 ];
 const TRAIN_ONLY: [&str; 1] = ["preset"];
-const EVAL_ONLY: [&str; 3] = ["checkpoint", "record", "rules"];
+const EVAL_ONLY: [&str; 4] = ["checkpoint", "ensemble", "record", "rules"];
+/// The most further checkpoints an ensemble takes: each is a network evaluated every
+/// decision, so the cap bounds an eval job's cost per step.
+pub const MAX_ENSEMBLE_MEMBERS: usize = 15;
 /// The hyperparameters an evaluation accepts.
 const EVAL_HYPERPARAMETERS: [&str; 2] = ["max_episode_steps", "action_repeat"];
 const MAX_EVAL_EPISODES: u64 = 100_000;
@@ -374,6 +383,13 @@ fn parse_eval(
     }
     let checkpoint: CheckpointRef =
         field(map, "checkpoint")?.ok_or_else(|| invalid("checkpoint", "required for eval jobs"))?;
+    let ensemble: Vec<CheckpointRef> = field(map, "ensemble")?.unwrap_or_default();
+    if ensemble.len() > MAX_ENSEMBLE_MEMBERS {
+        return Err(invalid(
+            "ensemble",
+            format!("at most {MAX_ENSEMBLE_MEMBERS} further checkpoints"),
+        ));
+    }
     let settings = EvalJobSettings {
         episodes,
         seed: field(map, "seed")?.unwrap_or(TEST_TRACK_SEED),
@@ -382,6 +398,7 @@ fn parse_eval(
         action_repeat,
         record: field(map, "record")?.unwrap_or(false),
         checkpoint,
+        ensemble,
     };
     Ok((settings.seed, episodes, JobSettings::Eval(settings)))
 }
@@ -450,6 +467,68 @@ mod tests {
             NewJob::parse(&body).unwrap_err().field(),
             Some("checkpoint")
         );
+    }
+
+    #[test]
+    fn ensemble_members_parse_and_round_trip() {
+        let member = json!({"job_id": "k", "which": 40});
+        let body = json!({"kind": "eval", "checkpoint": {"job_id": "j", "which": "best"},
+            "ensemble": [member, {"job_id": "j", "which": "latest"}]});
+        let job = NewJob::parse(&body).unwrap();
+        let JobSettings::Eval(e) = &job.settings else {
+            panic!("eval settings")
+        };
+        assert_eq!(
+            e.ensemble,
+            [
+                CheckpointRef {
+                    job_id: "k".into(),
+                    which: CheckpointWhich::Episode(40)
+                },
+                CheckpointRef {
+                    job_id: "j".into(),
+                    which: CheckpointWhich::Slot(CheckpointSlot::Latest)
+                },
+            ]
+        );
+        let stored = job.settings.to_json();
+        assert_eq!(
+            JobSettings::from_json(JobKind::Eval, stored).unwrap(),
+            job.settings
+        );
+
+        // Settings stored before ensembles existed have no `ensemble` key, and a lone
+        // checkpoint still stores none.
+        let lone = json!({"kind": "eval", "checkpoint": {"job_id": "j", "which": "best"}});
+        let stored = NewJob::parse(&lone).unwrap().settings.to_json();
+        assert!(stored.get("ensemble").is_none(), "{stored}");
+        let JobSettings::Eval(e) = JobSettings::from_json(JobKind::Eval, stored).unwrap() else {
+            panic!("eval settings")
+        };
+        assert!(e.ensemble.is_empty());
+    }
+
+    #[test]
+    fn ensemble_refusals_name_the_field() {
+        let member = json!({"job_id": "j", "which": "latest"});
+        let too_many = vec![member.clone(); MAX_ENSEMBLE_MEMBERS + 1];
+        let at_cap = vec![member.clone(); MAX_ENSEMBLE_MEMBERS];
+        let eval =
+            |ensemble: Value| json!({"kind": "eval", "checkpoint": member, "ensemble": ensemble});
+        assert!(NewJob::parse(&eval(json!(at_cap))).is_ok());
+        for ensemble in [
+            json!(too_many),
+            json!(member),
+            json!([{"job_id": "j"}]),
+            json!([{"job_id": "j", "which": "worst"}]),
+            json!([{"job_id": "j", "which": "best", "extra": 1}]),
+            Value::Null,
+        ] {
+            let e = NewJob::parse(&eval(ensemble.clone())).unwrap_err();
+            assert_eq!(e.field(), Some("ensemble"), "{ensemble}");
+        }
+        let train = json!({"kind": "train", "ensemble": [member]});
+        assert_eq!(NewJob::parse(&train).unwrap_err().field(), Some("ensemble"));
     }
 
     #[test]

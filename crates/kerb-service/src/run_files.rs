@@ -12,9 +12,9 @@
 
 use crate::artifacts::{
     ArtifactError, Artifacts, Stored, checkpoint_key, epoch_of_key, eval_checkpoint_key,
-    replay_gif_key, segment_key,
+    eval_member_key, replay_gif_key, segment_key,
 };
-use crate::scheduler::{eval_checkpoint_path, job_dir};
+use crate::scheduler::{eval_checkpoint_path, eval_member_path, job_dir};
 use crate::store::CheckpointRow;
 use kerb_agent::run::train::{checkpoint_dir, latest_checkpoint, replay_log_dir};
 use kerb_agent::run::{CheckpointKind, CheckpointRecord};
@@ -100,13 +100,21 @@ impl RunFiles {
         Ok(Restored::FromStore)
     }
 
-    /// Fetches an evaluation job's checkpoint into its working directory.
-    pub async fn restore_evaluation(&self, data_dir: &Path) -> Result<(), ArtifactError> {
-        let local = eval_checkpoint_path(data_dir, &self.job_id);
-        self.artifacts
-            .download(&eval_checkpoint_key(&self.job_id), &local)
-            .await
-            .map(|_| ())
+    /// Fetches an evaluation job's checkpoint, and its ensemble's `members` further ones, into
+    /// its working directory.
+    pub async fn restore_evaluation(
+        &self,
+        data_dir: &Path,
+        members: usize,
+    ) -> Result<(), ArtifactError> {
+        let id = &self.job_id;
+        let primary = (eval_checkpoint_key(id), eval_checkpoint_path(data_dir, id));
+        let further =
+            (0..members).map(|i| (eval_member_key(id, i), eval_member_path(data_dir, id, i)));
+        for (key, local) in std::iter::once(primary).chain(further) {
+            self.artifacts.download(&key, &local).await?;
+        }
+        Ok(())
     }
 
     /// Uploads a checkpoint the run just wrote, and at a `latest` boundary the replay log's

@@ -187,6 +187,13 @@ pub fn eval_checkpoint_path(data_dir: &Path, job_id: &str) -> PathBuf {
     job_dir(data_dir, job_id).join("checkpoint.safetensors")
 }
 
+/// Where an eval job keeps its own copy of its ensemble's further checkpoint `index`.
+pub fn eval_member_path(data_dir: &Path, job_id: &str, index: usize) -> PathBuf {
+    job_dir(data_dir, job_id)
+        .join("ensemble")
+        .join(format!("{index}.safetensors"))
+}
+
 /// Where a recorded eval job keeps its first episode.
 pub fn replay_path(data_dir: &Path, job_id: &str) -> PathBuf {
     job_dir(data_dir, job_id).join("replay.gif")
@@ -388,7 +395,9 @@ impl Scheduler {
             JobSettings::Eval(settings) => Ok(Plan::Eval(
                 EvalRequest {
                     checkpoint: eval_checkpoint_path(&self.config.data_dir, &row.id),
-                    ensemble: Vec::new(),
+                    ensemble: (0..settings.ensemble.len())
+                        .map(|index| eval_member_path(&self.config.data_dir, &row.id, index))
+                        .collect(),
                     episodes: settings.episodes,
                     seed: settings.seed,
                     rules: settings.rules,
@@ -488,8 +497,8 @@ impl Scheduler {
                     .map_err(|e| e.to_string())?;
                 files.restore_training(row.as_ref()).await
             }
-            Plan::Eval(..) => files
-                .restore_evaluation(&self.config.data_dir)
+            Plan::Eval(request, _) => files
+                .restore_evaluation(&self.config.data_dir, request.ensemble.len())
                 .await
                 .map(|()| Restored::FromStore),
         };

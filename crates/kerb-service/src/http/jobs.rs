@@ -4,8 +4,8 @@ use super::AppState;
 use super::Route;
 use super::csv;
 use super::error::{ApiError, ApiJson};
-use crate::artifacts::{eval_checkpoint_key, job_prefix};
-use crate::jobs::{CheckpointRef, JobKind, JobSettings, JobStatus, NewJob};
+use crate::artifacts::{eval_checkpoint_key, eval_member_key, job_prefix};
+use crate::jobs::{CheckpointRef, EvalJobSettings, JobKind, JobSettings, JobStatus, NewJob};
 use crate::scheduler::job_dir;
 use crate::store::{Inserted, JobRow, RecentPace};
 use axum::Json;
@@ -158,7 +158,7 @@ async fn submit(
     let job = NewJob::parse(&body)?;
     let id = uuid::Uuid::new_v4().to_string();
     if let JobSettings::Eval(settings) = &job.settings {
-        stage_checkpoint(&state, &id, &settings.checkpoint).await?;
+        stage_checkpoints(&state, &id, settings).await?;
     }
     let inserted = state.store.insert_job(&id, &job).await;
     let (status, row) = match inserted {
@@ -193,12 +193,42 @@ async fn submit(
     Ok((status, [(header::LOCATION, location)], Json(view)).into_response())
 }
 
-/// Copies the referenced checkpoint into the new eval job's directory, so the evaluation
-/// sees a fixed file even while training overwrites its `latest`.
-async fn stage_checkpoint(
+/// Copies the checkpoints an eval job plays (its `checkpoint`, then each of its `ensemble`)
+/// into the new job's own keys, so the evaluation sees fixed files even while training
+/// overwrites its `latest`. On a refusal, what was copied is removed again.
+async fn stage_checkpoints(
     state: &AppState,
     eval_id: &str,
+    settings: &EvalJobSettings,
+) -> Result<(), ApiError> {
+    let primary = (
+        &settings.checkpoint,
+        eval_checkpoint_key(eval_id),
+        "checkpoint".to_string(),
+    );
+    let members = settings.ensemble.iter().enumerate().map(|(i, member)| {
+        (
+            member,
+            eval_member_key(eval_id, i),
+            format!("ensemble[{i}]"),
+        )
+    });
+    for (reference, target, field) in std::iter::once(primary).chain(members) {
+        if let Err(e) = stage_checkpoint(state, reference, &target, &field).await {
+            discard_files(state, eval_id).await;
+            return Err(e);
+        }
+    }
+    Ok(())
+}
+
+/// Copies the checkpoint `reference` names to the key `target`; errors name `field` (the
+/// submission's path to the reference, such as `checkpoint` or `ensemble[0]`).
+async fn stage_checkpoint(
+    state: &AppState,
     reference: &CheckpointRef,
+    target: &str,
+    field: &str,
 ) -> Result<(), ApiError> {
     let source = state
         .store
@@ -206,37 +236,25 @@ async fn stage_checkpoint(
         .await?
         .filter(|row| row.kind == JobKind::Train)
         .ok_or_else(|| {
-            ApiError::not_found("training job", &reference.job_id).with_field("checkpoint.job_id")
+            ApiError::not_found("training job", &reference.job_id)
+                .with_field(format!("{field}.job_id"))
         })?;
+    let unavailable = |message: String| {
+        ApiError::new(StatusCode::CONFLICT, "checkpoint_unavailable", message)
+            .with_field(format!("{field}.which"))
+    };
     let checkpoint = state
         .store
         .find_checkpoint(&source.id, &reference.which)
         .await?
-        .ok_or_else(|| {
-            ApiError::new(
-                StatusCode::CONFLICT,
-                "checkpoint_unavailable",
-                format!("job {} has no such checkpoint", source.id),
-            )
-            .with_field("checkpoint.which")
-        })?;
-    let target = eval_checkpoint_key(eval_id);
-    let copied = if std::path::Path::new(&checkpoint.path).is_absolute() {
-        let local = std::path::Path::new(&checkpoint.path);
-        state.artifacts.upload(local, &target).await.map(|_| ())
+        .ok_or_else(|| unavailable(format!("job {} has no such checkpoint", source.id)))?;
+    let local = std::path::Path::new(&checkpoint.path);
+    let copied = if local.is_absolute() {
+        state.artifacts.upload(local, target).await.map(|_| ())
     } else {
-        state.artifacts.copy(&checkpoint.path, &target).await
+        state.artifacts.copy(&checkpoint.path, target).await
     };
-    if let Err(e) = copied {
-        discard_files(state, eval_id).await;
-        return Err(ApiError::new(
-            StatusCode::CONFLICT,
-            "checkpoint_unavailable",
-            format!("checkpoint file could not be read: {e}"),
-        )
-        .with_field("checkpoint.which"));
-    }
-    Ok(())
+    copied.map_err(|e| unavailable(format!("checkpoint file could not be read: {e}")))
 }
 
 /// Deletes a job's artifacts and this machine's working directory of it. Other machines'
