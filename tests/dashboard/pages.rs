@@ -217,6 +217,56 @@ async fn the_apis_error_is_shown_next_to_the_field_it_names() {
     browser.close().await;
 }
 
+/// An ensemble evaluation from the form: a member that names no job is refused next to the
+/// ensemble field, then the job's own checkpoints as members are submitted and run.
+#[tokio::test]
+async fn an_ensemble_evaluation_is_submitted_from_the_form() {
+    let Some(browser) = Browser::start("dashboard::ensemble").await else {
+        return;
+    };
+    let app = spawn_app().await;
+    let train = id_of(&app.submit(&small_train(1, 8, 0.99)).await);
+    app.wait_for(&train, &["succeeded"], MINUTE).await;
+    browser
+        .open(&app.url(&format!("/#/submit?eval={train}")))
+        .await;
+    browser.element("#f-ensemble").await;
+    browser.type_into("#f-episodes", "2").await;
+    browser.type_into("#f-ensemble", "4, nope:best").await;
+    browser.click("#submit-button").await;
+    let ensemble_error =
+        "document.querySelector('.field[data-field=\"ensemble\"] .field-error').textContent";
+    let message = browser.wait(ensemble_error, "the member's error").await;
+    assert!(
+        message.as_str().unwrap().contains("(not_found)"),
+        "{message}"
+    );
+    assert_eq!(app.get_json("/v1/jobs?kind=eval").await["jobs"], json!([]));
+
+    browser
+        .js("document.getElementById('f-ensemble').value = ''")
+        .await;
+    browser.type_into("#f-ensemble", "4, 8").await;
+    browser.click("#submit-button").await;
+    browser
+        .wait(
+            "location.hash.startsWith('#/job/') || null",
+            "the new job's page",
+        )
+        .await;
+    let jobs = app.get_json("/v1/jobs?kind=eval").await;
+    let eval = id_of(&jobs["jobs"][0]);
+    let done = app.wait_for(&eval, &["succeeded", "failed"], MINUTE).await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+    let member = |which: u64| json!({"job_id": train, "which": which});
+    assert_eq!(
+        done["evaluation"]["ensemble"],
+        json!([member(4), member(8)])
+    );
+    assert_eq!(done["evaluation"]["checkpoint"]["which"], "latest");
+    browser.close().await;
+}
+
 /// Two finished training jobs, an evaluation of the first with its GIF, and one running.
 async fn a_small_sweep(app: &TestApp) -> (String, String, String) {
     let first = id_of(&app.submit(&small_train(1, 12, 0.99)).await);

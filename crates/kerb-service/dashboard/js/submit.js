@@ -35,6 +35,7 @@ function layout(trainJobs, evalOf) {
       <div class="train-only">${field("preset", "Preset", select("preset", presets, CONFIG.default_preset))}</div>
       <div class="eval-only">${field("checkpoint.job_id", "Training job", select("checkpoint.job_id", sources, evalOf))}</div>
       <div class="eval-only">${field("checkpoint.which", "Checkpoint", text("checkpoint.which", "latest"), "latest, best, or an episode number")}</div>
+      <div class="eval-only">${field("ensemble", "Ensemble", text("ensemble", "none"), "further checkpoints played with it, greedy on the mean of their Q-values: comma-separated, each as the checkpoint above (of the same job) or JOB-ID:WHICH")}</div>
       ${field("seed", "Seed", text("seed", "0"))}
       ${field("episodes", "Episodes", text("episodes"))}
       <div class="eval-only">${field("rules", "Episode rules", select("rules", rules, ""))}</div>
@@ -63,6 +64,16 @@ function overrideRow() {
   return `<div class="override field" data-override><input class="key" list="hyperparameter-keys" placeholder="name" aria-label="hyperparameter">
     <input class="value" placeholder="value" aria-label="value"><button type="button" class="quiet" data-remove>remove</button>
     <p class="field-error"></p></div>`;
+}
+
+/** The ensemble field's further checkpoints: `WHICH` of the chosen job, or `JOB-ID:WHICH`. */
+function ensembleOf(raw, jobId) {
+  return raw.split(",").map((t) => t.trim()).filter((t) => t !== "").map((t) => {
+    const colon = t.lastIndexOf(":");
+    return colon < 0
+      ? { job_id: jobId, which: parseValue(t) }
+      : { job_id: t.slice(0, colon).trim(), which: parseValue(t.slice(colon + 1)) ?? "" };
+  });
 }
 
 /** The form's state and its body. */
@@ -109,7 +120,10 @@ class SubmitForm {
     const body = { kind: this.kind(), seed: get("seed"), episodes: get("episodes"), priority: get("priority") };
     if (body.kind === "train") body.preset = this.form.elements.preset.value;
     else {
-      body.checkpoint = { job_id: this.form.elements["checkpoint.job_id"].value, which: get("checkpoint.which") ?? "latest" };
+      const jobId = this.form.elements["checkpoint.job_id"].value;
+      body.checkpoint = { job_id: jobId, which: get("checkpoint.which") ?? "latest" };
+      const ensemble = ensembleOf(this.form.elements.ensemble.value, jobId);
+      if (ensemble.length) body.ensemble = ensemble;
       body.rules = get("rules");
       body.record = this.form.elements.record.checked;
     }
@@ -128,7 +142,9 @@ class SubmitForm {
     const message = `${error.message} (${error.code})`;
     const rows = [...this.form.querySelectorAll("[data-override]")];
     const row = rows.find((r) => r.querySelector(".key").value.trim() === error.field);
-    const named = error.field && this.form.querySelector(`.field[data-field="${CSS.escape(error.field)}"]`);
+    // A list's error names its item (`ensemble[1].which`); the list has one field.
+    const fieldName = error.field?.replace(/\[\d+\].*$/, "");
+    const named = fieldName && this.form.querySelector(`.field[data-field="${CSS.escape(fieldName)}"]`);
     const hyper = error.code.endsWith("_hyperparameter");
     const target = (hyper && row) || named || row;
     const slot = target ? target.querySelector(".field-error") : this.form.querySelector("#form-error");
