@@ -36,6 +36,11 @@ async fn add_override(browser: &Browser, key: &str, value: &str) {
         .await;
 }
 
+/// The text of the error shown under the form's field `name`, as a page expression.
+fn field_error(name: &str) -> String {
+    format!("document.querySelector('.field[data-field=\"{name}\"] .field-error').textContent")
+}
+
 fn id_of(job: &Value) -> String {
     job["id"].as_str().expect("an id").to_string()
 }
@@ -185,9 +190,8 @@ async fn the_apis_error_is_shown_next_to_the_field_it_names() {
     browser.open(&app.url("/#/submit")).await;
     browser.type_into("#f-seed", "-1").await;
     browser.click("#submit-button").await;
-    let seed_error =
-        "document.querySelector('.field[data-field=\"seed\"] .field-error').textContent";
-    let message = browser.wait(seed_error, "the seed's error").await;
+    let seed_error = field_error("seed");
+    let message = browser.wait(&seed_error, "the seed's error").await;
     assert!(
         message
             .as_str()
@@ -211,7 +215,7 @@ async fn the_apis_error_is_shown_next_to_the_field_it_names() {
         message.as_str().unwrap().contains("unknown_hyperparameter"),
         "{message}"
     );
-    assert_eq!(browser.js(seed_error).await, json!(""));
+    assert_eq!(browser.js(&seed_error).await, json!(""));
     let listed = app.get_json("/v1/jobs").await;
     assert_eq!(listed["jobs"], json!([]), "nothing was stored");
     browser.close().await;
@@ -234,9 +238,9 @@ async fn an_ensemble_evaluation_is_submitted_from_the_form() {
     browser.type_into("#f-episodes", "2").await;
     browser.type_into("#f-ensemble", "4, nope:best").await;
     browser.click("#submit-button").await;
-    let ensemble_error =
-        "document.querySelector('.field[data-field=\"ensemble\"] .field-error').textContent";
-    let message = browser.wait(ensemble_error, "the member's error").await;
+    let message = browser
+        .wait(&field_error("ensemble"), "the member's error")
+        .await;
     assert!(
         message.as_str().unwrap().contains("(not_found)"),
         "{message}"
