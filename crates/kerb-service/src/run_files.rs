@@ -14,8 +14,9 @@ use crate::artifacts::{
     ArtifactError, Artifacts, Stored, checkpoint_key, epoch_of_key, eval_checkpoint_key,
     eval_member_key, replay_gif_key, segment_key,
 };
-use crate::scheduler::{eval_checkpoint_path, eval_member_path, job_dir};
+use crate::scheduler::job_dir;
 use crate::store::CheckpointRow;
+use kerb_agent::run::eval::EvalRequest;
 use kerb_agent::run::train::{checkpoint_dir, latest_checkpoint, replay_log_dir};
 use kerb_agent::run::{CheckpointKind, CheckpointRecord};
 use std::collections::BTreeSet;
@@ -100,19 +101,15 @@ impl RunFiles {
         Ok(Restored::FromStore)
     }
 
-    /// Fetches an evaluation job's checkpoint, and its ensemble's `members` further ones, into
-    /// its working directory.
-    pub async fn restore_evaluation(
-        &self,
-        data_dir: &Path,
-        members: usize,
-    ) -> Result<(), ArtifactError> {
+    /// Fetches an evaluation job's checkpoint and its ensemble's further ones to the paths its
+    /// run reads them from (`request`'s `checkpoint` and `ensemble`).
+    pub async fn restore_evaluation(&self, request: &EvalRequest) -> Result<(), ArtifactError> {
         let id = &self.job_id;
-        let primary = (eval_checkpoint_key(id), eval_checkpoint_path(data_dir, id));
+        let primary = (eval_checkpoint_key(id), &request.checkpoint);
         let further =
-            (0..members).map(|i| (eval_member_key(id, i), eval_member_path(data_dir, id, i)));
+            (request.ensemble.iter().enumerate()).map(|(i, p)| (eval_member_key(id, i), p));
         for (key, local) in std::iter::once(primary).chain(further) {
-            self.artifacts.download(&key, &local).await?;
+            self.artifacts.download(&key, local).await?;
         }
         Ok(())
     }

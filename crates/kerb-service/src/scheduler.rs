@@ -498,7 +498,7 @@ impl Scheduler {
                 files.restore_training(row.as_ref()).await
             }
             Plan::Eval(request, _) => files
-                .restore_evaluation(&self.config.data_dir, request.ensemble.len())
+                .restore_evaluation(request)
                 .await
                 .map(|()| Restored::FromStore),
         };
