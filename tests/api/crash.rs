@@ -199,6 +199,7 @@ impl JobRunner for ProbingRunner {
                 global_step: record.global_step - record.steps,
                 cancelled: true,
                 stopped_early: false,
+                policy: None,
             }),
             None => result,
         }

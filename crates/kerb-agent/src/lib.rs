@@ -6,6 +6,7 @@
 pub mod checkpoint;
 pub mod config;
 pub mod ddqn;
+pub mod experiment;
 pub mod network;
 pub mod optim;
 pub mod preprocess;
@@ -52,5 +53,10 @@ macro_rules! schema_from_names {
     )*};
 }
 
-schema_from_names!(run::EpisodeRules, config::PreprocessMode);
+schema_from_names!(
+    run::EpisodeRules,
+    config::PreprocessMode,
+    run::eval::TrackSet,
+    run::Preset,
+);
 pub use ddqn::{AgentError, DdqnAgent, Decision};

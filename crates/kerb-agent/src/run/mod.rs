@@ -3,6 +3,7 @@
 
 pub mod eval;
 pub mod events;
+pub mod policy;
 pub mod presets;
 pub mod rules;
 pub mod summary;
@@ -10,6 +11,7 @@ pub mod train;
 
 pub use eval::{EvalOutcome, EvalRequest, evaluate};
 pub use events::{CheckpointKind, CheckpointRecord, EpisodeRecord, RunEvent, RunObserver};
+pub use policy::{Policy, PolicyRule};
 pub use presets::{ConfigError, Hyperparameters, Preset};
 pub use rules::EpisodeRules;
 pub use summary::ReturnSummary;

@@ -3,6 +3,7 @@
 //! against the known keys, and every value is range-checked with its field named.
 
 use super::eval::{DEFAULT_EVAL_EPISODES, TEST_TRACK_SEED, VALIDATION_TRACK_SEED};
+use super::policy::PolicyRule;
 use super::rules::EpisodeRules;
 use crate::config::{
     AgentConfig, ExplorationSchedule, LossReduction, PreprocessMode, ReplaySampling, TargetInit,
@@ -91,6 +92,11 @@ pub struct RunConfig {
     #[serde(default)]
     #[schemars(range(min = 0.0, max = 1000.0))]
     pub skipped_tile_penalty: f64,
+    /// The checkpoints a finished run plays, chosen from its validations: `final` (the last),
+    /// `best` (the highest validation mean) or `top-K` (the K highest, greedy on the mean of
+    /// their Q-values; needs a periodic checkpoint at every validation).
+    #[serde(default)]
+    pub policy: PolicyRule,
 }
 
 /// The complete, resolved hyperparameter set of a run (flat: every key at the top level).
@@ -209,6 +215,7 @@ fn seed() -> Hyperparameters {
             early_stop_patience: None,
             early_stop_after: 0,
             skipped_tile_penalty: 0.0,
+            policy: PolicyRule::Final,
         },
     }
 }
@@ -290,6 +297,7 @@ fn kerb() -> Hyperparameters {
         early_stop_patience: Some(4),
         early_stop_after: 800,
         skipped_tile_penalty: 10.0,
+        policy: PolicyRule::TopK(3),
     };
     h
 }
@@ -342,6 +350,18 @@ impl Hyperparameters {
         }
         if self.agent.batch_size > self.agent.buffer_size {
             return Err(invalid("batch_size", "must not exceed buffer_size"));
+        }
+        let run = &self.run;
+        if run.policy.needs_periodic_checkpoints()
+            && !run.eval_interval.is_multiple_of(run.checkpoint_interval)
+        {
+            return Err(invalid(
+                "policy",
+                format!(
+                    "{} plays periodic checkpoints: eval_interval must be a multiple of checkpoint_interval",
+                    run.policy
+                ),
+            ));
         }
         Ok(())
     }

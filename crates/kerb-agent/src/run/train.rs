@@ -11,6 +11,7 @@
 
 use super::eval::{EvalSettings, evaluate_agent};
 use super::events::{CheckpointKind, CheckpointRecord, EpisodeRecord, EvaluationRecord};
+use super::policy::{Policy, Validation};
 use super::presets::RunConfig;
 use super::rules::{Controller, RuleParams, Transition, play_episode};
 use super::{CancelToken, Hyperparameters, ReturnSummary, RunEvent, RunObserver};
@@ -37,6 +38,9 @@ pub mod meta {
     pub const BEST_EVAL: &str = "run.best_eval_mean_return";
     /// Episodes completed when the best evaluation was measured (the `best` checkpoint's).
     pub const BEST_EVAL_EPISODE: &str = "run.best_eval_episode";
+    /// Every validation so far, in the order they ran (JSON list of
+    /// [`Validation`](crate::run::policy::Validation)): what the run's policy is chosen from.
+    pub const VALIDATIONS: &str = "run.validations";
     /// How far the replay log (`checkpoints/replay/`) reached when the checkpoint was written (JSON [`ReplayMark`]).
     ///
     /// [`ReplayMark`]: crate::replay::ReplayMark
@@ -75,6 +79,9 @@ pub struct TrainOutcome {
     /// True when it ended before its episode budget because `early_stop_patience`
     /// evaluations in a row did not beat the best.
     pub stopped_early: bool,
+    /// What the finished run plays, by its `policy` rule (also written to the run directory's
+    /// `policy.json`); none when it was cancelled.
+    pub policy: Option<Policy>,
 }
 
 /// The track seed of training episode `episode` of run `run_seed`: run 0 drives tracks 0, 1, 2, …
@@ -122,6 +129,8 @@ struct RunProgress {
     /// Episodes done when `best_eval` was measured (unknown for checkpoints from before it
     /// was recorded: no early stop counts from those).
     best_eval_episode: Option<u64>,
+    /// Every validation so far, oldest first.
+    validations: Vec<Validation>,
 }
 
 impl RunProgress {
@@ -168,10 +177,7 @@ pub fn train(
                 "no better evaluation for {} evaluations: stopping early",
                 h.run.early_stop_patience.unwrap_or_default()
             );
-            return Ok(TrainOutcome {
-                stopped_early: true,
-                ..stopped(&progress, false)
-            });
+            return finished(request, &progress, true);
         }
         let episode = progress.next_episode;
         let seed = track_seed(request.seed, episode);
@@ -210,7 +216,24 @@ pub fn train(
         }
         progress = next;
     }
-    Ok(stopped(&progress, false))
+    finished(request, &progress, false)
+}
+
+/// The outcome of a run that spent its budget or its patience: its policy chosen and written
+/// beside its checkpoints.
+fn finished(
+    request: &TrainRequest,
+    progress: &RunProgress,
+    stopped_early: bool,
+) -> anyhow::Result<TrainOutcome> {
+    let rule = request.hyperparameters.run.policy;
+    let policy = rule.choose(&progress.validations, progress.next_episode);
+    policy.write(&request.out_dir)?;
+    Ok(TrainOutcome {
+        stopped_early,
+        policy: Some(policy),
+        ..stopped(progress, false)
+    })
 }
 
 /// An evaluation cut short by a cancel covers fewer tracks than the others: it is not
@@ -250,6 +273,10 @@ fn end_boundary(
             summary,
         }))?;
         measured = Some(summary.mean);
+        progress.validations.push(Validation {
+            episode: done,
+            mean: summary.mean,
+        });
         if progress.best_eval.is_none_or(|best| summary.mean > best) {
             progress.best_eval = Some(summary.mean);
             progress.best_eval_episode = Some(done);
@@ -304,6 +331,7 @@ fn stopped(progress: &RunProgress, cancelled: bool) -> TrainOutcome {
         global_step: progress.global_step,
         cancelled,
         stopped_early: false,
+        policy: None,
     }
 }
 
@@ -331,6 +359,7 @@ fn start_or_resume(request: &TrainRequest) -> anyhow::Result<(DdqnAgent, RunProg
             best_eval_episode: metadata
                 .get(meta::BEST_EVAL_EPISODE)
                 .and_then(|v| v.parse().ok()),
+            validations: parse_validations(&metadata)?,
         };
         let log = resume_replay(&mut agent, &metadata, progress.next_episode, &log_dir)?;
         tracing::info!(
@@ -348,6 +377,7 @@ fn start_or_resume(request: &TrainRequest) -> anyhow::Result<(DdqnAgent, RunProg
         global_step: 0,
         best_eval: None,
         best_eval_episode: None,
+        validations: Vec::new(),
     };
     Ok((agent, progress, log))
 }
@@ -379,6 +409,14 @@ fn resume_replay(
             .with_context(|| format!("Failed to load {}", snapshot.display()))?;
     }
     ReplayLog::create(log_dir).context("Failed to start the replay log")
+}
+
+/// The validations a checkpoint records (none in one written before they were recorded).
+fn parse_validations(metadata: &BTreeMap<String, String>) -> anyhow::Result<Vec<Validation>> {
+    metadata
+        .get(meta::VALIDATIONS)
+        .map_or(Ok(Vec::new()), |json| serde_json::from_str(json))
+        .with_context(|| format!("checkpoint metadata `{}` is invalid", meta::VALIDATIONS))
 }
 
 fn parse_meta(metadata: &BTreeMap<String, String>, key: &str) -> anyhow::Result<u64> {
@@ -425,6 +463,10 @@ fn save(
     if let Some(episode) = progress.best_eval_episode {
         extra.insert(meta::BEST_EVAL_EPISODE.to_string(), episode.to_string());
     }
+    extra.insert(
+        meta::VALIDATIONS.to_string(),
+        serde_json::to_string(&progress.validations)?,
+    );
     if let Some(mark) = replay {
         extra.insert(meta::REPLAY_MARK.to_string(), serde_json::to_string(&mark)?);
     }
@@ -496,6 +538,7 @@ mod tests {
             global_step: 0,
             best_eval: Some(900.0),
             best_eval_episode: best,
+            validations: Vec::new(),
         };
         assert!(!at(1_100, Some(950)).patience_spent(&run));
         assert!(at(1_150, Some(950)).patience_spent(&run));
