@@ -501,6 +501,12 @@ components:
             "minimum": 1,
             "type": "integer"
           },
+          "policy": {
+            "default": "best",
+            "description": "The checkpoints a finished run plays, chosen from its validations: `final` (the last),\n`best` (the highest validation mean) or `top-K` (the K highest, greedy on the mean of\ntheir Q-values; needs a periodic checkpoint at every validation).",
+            "pattern": "^(final|best|top-([2-9]|1[0-6]))$",
+            "type": "string"
+          },
           "preprocess": {
             "description": "Frame preprocessing mode.",
             "enum": [

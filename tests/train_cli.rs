@@ -303,6 +303,80 @@ fn eval_plays_an_ensemble_and_names_its_members() {
     assert_eq!(twice["mean"], alone["mean"]);
 }
 
+#[test]
+fn a_finished_run_records_its_policy_and_eval_plays_it_on_named_tracks() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("run");
+    let mut args = train_args(&dir, "4");
+    args.extend_from_slice(&[
+        "--set",
+        "eval_interval=1",
+        "--set",
+        "checkpoint_interval=1",
+        "--set",
+        "eval_episodes=1",
+        "--set",
+        "policy=top-2",
+    ]);
+    kerb(&args);
+    let policy: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("policy.json")).unwrap()).unwrap();
+    assert_eq!(policy["rule"], "top-2");
+    let members = policy["members"].as_array().unwrap();
+    assert_eq!(members.len(), 2);
+    assert!(members[0]["validation_mean"].as_f64() >= members[1]["validation_mean"].as_f64());
+    let file = |m: &serde_json::Value| {
+        let slot = m["checkpoint"].as_str().unwrap();
+        dir.join(format!("checkpoints/{slot}.safetensors"))
+    };
+    let (first, second) = (file(&members[0]), file(&members[1]));
+
+    let run = dir.to_str().unwrap();
+    let by_policy: serde_json::Value = serde_json::from_str(
+        kerb(&[
+            "eval",
+            "--policy",
+            run,
+            "--tracks",
+            "heldout",
+            "--episodes",
+            "2",
+        ])
+        .trim(),
+    )
+    .unwrap();
+    assert_eq!(by_policy["seed"], 2_000_300);
+    assert_eq!(by_policy["tracks"], "heldout");
+    assert_eq!(by_policy["checkpoint"], first.to_str().unwrap());
+    assert_eq!(
+        by_policy["ensemble"],
+        serde_json::json!([second.to_str().unwrap()])
+    );
+    let by_hand: serde_json::Value = serde_json::from_str(
+        kerb(&[
+            "eval",
+            "--checkpoint",
+            first.to_str().unwrap(),
+            "--ensemble",
+            second.to_str().unwrap(),
+            "--seed",
+            "2000300",
+            "--episodes",
+            "2",
+        ])
+        .trim(),
+    )
+    .unwrap();
+    assert_eq!(by_policy["mean"], by_hand["mean"]);
+
+    let missing = Command::new(env!("CARGO_BIN_EXE_kerb"))
+        .args(["eval", "--policy", tmp.path().to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!missing.status.success());
+    assert!(String::from_utf8_lossy(&missing.stderr).contains("policy.json"));
+}
+
 /// (frames, decisions) of each episode in an eval CSV.
 fn frames_and_decisions(csv_path: &Path) -> Vec<(u64, u64)> {
     csv::Reader::from_path(csv_path)

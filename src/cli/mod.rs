@@ -1,13 +1,18 @@
-//! The command line: `kerb [serve]`, `kerb worker`, `kerb env …`, `kerb train`, `kerb eval`, `kerb plot`.
+//! The command line: `kerb [serve]`, `kerb worker`, `kerb env …`, `kerb train`, `kerb eval`,
+//! `kerb experiment …`, `kerb plot`.
 
 mod env_cmd;
 mod env_render;
+mod eval_cmd;
+mod experiment_cmd;
 mod plot_cmd;
 mod train_cmd;
 
+use anyhow::Context;
 use clap::builder::{PossibleValuesParser, TypedValueParser};
 use clap::{Args, Parser, Subcommand};
-use kerb_agent::run::eval::{DEFAULT_EVAL_EPISODES, TEST_TRACK_SEED};
+use kerb_agent::run::CancelToken;
+use kerb_agent::run::eval::TrackSet;
 use kerb_agent::run::presets::MAX_ACTION_REPEAT;
 use kerb_agent::run::{EpisodeRules, Preset};
 use std::path::PathBuf;
@@ -34,8 +39,11 @@ pub enum Command {
     Env(EnvCommand),
     /// Train an agent.
     Train(TrainArgs),
-    /// Evaluate a checkpoint.
+    /// Evaluate a checkpoint, an ensemble, or a finished run's policy.
     Eval(EvalArgs),
+    /// Run experiments: arms × seeds, each run's policy evaluated, the arms compared.
+    #[command(subcommand)]
+    Experiment(ExperimentCommand),
     /// Draw a run's learning curve (PNG, or SVG for an `.svg` path) from its `episodes.csv`.
     Plot(PlotArgs),
 }
@@ -141,19 +149,28 @@ pub struct TrainArgs {
 #[derive(Debug, Args)]
 pub struct EvalArgs {
     /// Checkpoint file (safetensors).
-    #[arg(long)]
-    pub checkpoint: PathBuf,
+    #[arg(long, required_unless_present = "policy")]
+    pub checkpoint: Option<PathBuf>,
     /// Another checkpoint played as an ensemble with `--checkpoint`: greedy on the mean of
     /// their Q-values (repeatable; each must preprocess and stack frames as `--checkpoint`
     /// does; the run settings are `--checkpoint`'s).
-    #[arg(long, value_name = "CHECKPOINT")]
+    #[arg(long, value_name = "CHECKPOINT", conflicts_with = "policy")]
     pub ensemble: Vec<PathBuf>,
-    /// Episodes to run.
-    #[arg(long, default_value_t = DEFAULT_EVAL_EPISODES)]
-    pub episodes: u64,
-    /// Track seed of the first episode (the test tracks start here).
-    #[arg(long, default_value_t = TEST_TRACK_SEED)]
-    pub seed: u64,
+    /// A finished run's directory: play the policy it recorded (`policy.json`: its rule's
+    /// checkpoints, as an ensemble when there are several).
+    #[arg(long, value_name = "RUN_DIR", conflicts_with = "checkpoint")]
+    pub policy: Option<PathBuf>,
+    /// Named tracks: `test` (100 from 1,000,000), `validation` (200 from 2,000,000) or
+    /// `heldout` (200 from 2,000,300); `--episodes` plays fewer or more of them.
+    #[arg(long, value_parser = named::<TrackSet>(), conflicts_with = "seed")]
+    pub tracks: Option<TrackSet>,
+    /// Episodes to run (default: the `--tracks` set's count, else 10).
+    #[arg(long)]
+    pub episodes: Option<u64>,
+    /// Track seed of the first episode (default: the `--tracks` set's first, else the test
+    /// tracks' first, 1,000,000).
+    #[arg(long)]
+    pub seed: Option<u64>,
     /// Episode rules (an evaluation's: `seed-test` or `standard`).
     #[arg(long, default_value_t = EpisodeRules::Standard, value_parser = evaluation_rules())]
     pub rules: EpisodeRules,
@@ -170,6 +187,52 @@ pub struct EvalArgs {
     /// Episodes played at once (default: every core); the results are the same for any number.
     #[arg(long, value_parser = clap::value_parser!(u16).range(1..=256))]
     pub threads: Option<u16>,
+}
+
+/// `kerb experiment …` subcommands.
+#[derive(Debug, Subcommand)]
+pub enum ExperimentCommand {
+    /// Run (or resume) an experiment from its spec, on this machine.
+    Run(ExperimentRunArgs),
+    /// Print an experiment directory's report (Markdown) and rewrite its summary files.
+    Report(ExperimentReportArgs),
+}
+
+/// Arguments of `kerb experiment run`.
+#[derive(Debug, Args)]
+pub struct ExperimentRunArgs {
+    /// The spec (TOML, or JSON for a `.json` name).
+    pub spec: PathBuf,
+    /// The experiment's directory: its frozen spec, every run, the summary and the report.
+    /// Running again on the same directory resumes it; another spec there is refused.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Runs trained at once.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=64))]
+    pub parallel: u16,
+    /// Threads of each run (default: the cores shared among the parallel runs). Only the speed
+    /// depends on it.
+    #[arg(long, value_parser = clap::value_parser!(u16).range(1..=256))]
+    pub threads: Option<u16>,
+}
+
+/// Arguments of `kerb experiment report`.
+#[derive(Debug, Args)]
+pub struct ExperimentReportArgs {
+    /// The experiment's directory (`kerb experiment run --out`).
+    pub dir: PathBuf,
+}
+
+/// Ctrl-C or SIGTERM sets the token: a run stops at its next step and keeps its last episode
+/// boundary (more signals change nothing; a SIGKILL would lose nothing more either).
+fn cancel_on_ctrl_c() -> anyhow::Result<CancelToken> {
+    let cancel = CancelToken::new();
+    let handle = cancel.clone();
+    match ctrlc::set_handler(move || handle.cancel()) {
+        // A process that already installed one (a test calling twice) keeps the first.
+        Ok(()) | Err(ctrlc::Error::MultipleHandlers) => Ok(cancel),
+        Err(e) => Err(e).context("Failed to install the Ctrl-C handler"),
+    }
 }
 
 /// `--threads`, or every core the process may use.
@@ -219,7 +282,9 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Some(Command::Env(EnvCommand::Bench(args))) => env_cmd::bench(&args),
         Some(Command::Env(EnvCommand::Render(args))) => env_render::render(&args),
         Some(Command::Train(args)) => train_cmd::train(&args),
-        Some(Command::Eval(args)) => train_cmd::eval(&args),
+        Some(Command::Eval(args)) => eval_cmd::eval(&args),
+        Some(Command::Experiment(ExperimentCommand::Run(args))) => experiment_cmd::run(&args),
+        Some(Command::Experiment(ExperimentCommand::Report(args))) => experiment_cmd::report(&args),
         Some(Command::Plot(args)) => plot_cmd::plot(&args),
     }
 }

@@ -1,13 +1,14 @@
-//! `kerb train` and `kerb eval`: the runners with a progress bar and CSV files.
+//! `kerb train`: the training runner with a progress bar and CSV files, in a run directory
+//! that `--resume` continues.
 
-use super::{EvalArgs, TrainArgs};
+use super::TrainArgs;
 use anyhow::{Context, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use kerb_agent::run::events::EvaluationRecord;
 use kerb_agent::run::train::{TrainRequest, completed_episodes, latest_checkpoint};
 use kerb_agent::run::{
-    CancelToken, EpisodeRecord, EpisodeRules, EvalRequest, Hyperparameters, Preset, ReturnSummary,
-    RunEvent,
+    CancelToken, EpisodeRecord, EpisodeRules, Hyperparameters, Policy, Preset, RunEvent,
+    TrainOutcome,
 };
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
@@ -18,14 +19,18 @@ use std::time::Instant;
 
 /// What `kerb train` records about a run so `--resume` can continue it.
 #[derive(Debug, Serialize, Deserialize)]
-struct RunFile {
-    preset: Preset,
-    seed: u64,
-    hyperparameters: Hyperparameters,
+pub(super) struct RunFile {
+    /// The preset the hyperparameters started from.
+    pub(super) preset: Preset,
+    /// The run seed.
+    pub(super) seed: u64,
+    /// The resolved hyperparameters.
+    pub(super) hyperparameters: Hyperparameters,
 }
 
-const RUN_FILE: &str = "run.json";
-const EPISODES_CSV: &str = "episodes.csv";
+pub(super) const RUN_FILE: &str = "run.json";
+/// The training episodes of a run directory, one row per episode.
+pub(super) const EPISODES_CSV: &str = "episodes.csv";
 /// The in-training evaluations of a run directory, one row per evaluation (`kerb plot` reads it).
 pub(super) const EVALUATIONS_CSV: &str = "training_evaluations.csv";
 
@@ -36,25 +41,88 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         None => {
             let dir = args.out.clone().context("--out is required")?;
             let run = new_run(args)?;
-            std::fs::create_dir_all(&dir)
-                .with_context(|| format!("Failed to create {}", dir.display()))?;
-            if latest_checkpoint(&dir).exists() {
-                bail!(
-                    "{} already holds a run; use --resume {0} to continue it",
-                    dir.display()
-                );
-            }
-            std::fs::write(dir.join(RUN_FILE), serde_json::to_vec_pretty(&run)?)
-                .context("Failed to write run.json")?;
+            start_run(&dir, &run)?;
             (dir, run, false)
         }
     };
+    let started = Instant::now();
+    let threads = super::threads_or_all(args.threads);
+    let cancel = super::cancel_on_ctrl_c()?;
+    let display = Display {
+        bar: !args.quiet,
+        label: String::new(),
+    };
+    let outcome = train_run(&dir, &run, resume, threads, &display, &cancel)?;
+    eprintln!(
+        "{} after {} episodes, {} env steps, {:.0} s; checkpoints in {}",
+        if outcome.cancelled { "stopped" } else { "done" },
+        outcome.episodes_done,
+        outcome.global_step,
+        started.elapsed().as_secs_f64(),
+        kerb_agent::run::train::checkpoint_dir(&dir).display()
+    );
+    if let Some(policy) = &outcome.policy {
+        eprintln!("{}", policy_line(policy, &dir));
+    }
+    Ok(())
+}
+
+/// Where a finished run's policy is and what it plays.
+pub(super) fn policy_line(policy: &Policy, dir: &Path) -> String {
+    let members: Vec<String> = policy
+        .members
+        .iter()
+        .map(|m| match m.validation_mean {
+            Some(mean) => format!("{} ({mean:.1})", m.checkpoint),
+            None => m.checkpoint.clone(),
+        })
+        .collect();
+    format!(
+        "policy {}: {}; play it with kerb eval --policy {}",
+        policy.rule,
+        members.join(", "),
+        dir.display()
+    )
+}
+
+/// Creates run directory `dir` for a new run and records the run in it (`run.json`); a
+/// directory that already holds a run is refused.
+pub(super) fn start_run(dir: &Path, run: &RunFile) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("Failed to create {}", dir.display()))?;
+    if latest_checkpoint(dir).exists() {
+        bail!(
+            "{} already holds a run; use --resume {0} to continue it",
+            dir.display()
+        );
+    }
+    std::fs::write(dir.join(RUN_FILE), serde_json::to_vec_pretty(run)?)
+        .context("Failed to write run.json")
+}
+
+/// How a training run shows its progress.
+pub(super) struct Display {
+    /// A progress bar (else only the evaluations, one line each).
+    pub(super) bar: bool,
+    /// Put before each line, to tell runs that share a terminal apart.
+    pub(super) label: String,
+}
+
+/// Trains the run of directory `dir` (new, or continued from its latest checkpoint when
+/// `resume`), writing `episodes.csv` and `training_evaluations.csv` as it goes.
+pub(super) fn train_run(
+    dir: &Path,
+    run: &RunFile,
+    resume: bool,
+    threads: usize,
+    display: &Display,
+    cancel: &CancelToken,
+) -> anyhow::Result<TrainOutcome> {
     let request = TrainRequest {
         hyperparameters: run.hyperparameters.clone(),
         seed: run.seed,
-        out_dir: dir.clone(),
+        out_dir: dir.to_path_buf(),
         resume,
-        threads: super::threads_or_all(args.threads),
+        threads,
     };
     let episodes = run.hyperparameters.run.episodes;
     // Episode rows are numbered from 0, evaluation rows by the episodes done before them.
@@ -67,8 +135,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         resume,
         |r: &EvaluationCsvRow| r.episode <= covered,
     )?;
-    let bar = progress_bar(episodes, args.quiet);
-    let started = Instant::now();
+    let bar = progress_bar(episodes, !display.bar);
     let mut observer = |event: &RunEvent| -> anyhow::Result<()> {
         match event {
             RunEvent::Episode(e) => {
@@ -84,8 +151,13 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
             RunEvent::Evaluation(ev) => {
                 evaluations.write(&EvaluationCsvRow::from(ev))?;
                 let line = format!(
-                    "evaluation after {} episodes ({}): mean {:.1} ± {:.1} over {}",
-                    ev.episode, ev.rules, ev.summary.mean, ev.summary.std, ev.summary.count
+                    "{}evaluation after {} episodes ({}): mean {:.1} ± {:.1} over {}",
+                    display.label,
+                    ev.episode,
+                    ev.rules,
+                    ev.summary.mean,
+                    ev.summary.std,
+                    ev.summary.count
                 );
                 if bar.is_hidden() {
                     eprintln!("{line}");
@@ -97,18 +169,9 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         }
         Ok(())
     };
-    let cancel = cancel_on_ctrl_c()?;
-    let outcome = kerb_agent::run::train(&request, &mut observer, &cancel)?;
+    let outcome = kerb_agent::run::train(&request, &mut observer, cancel)?;
     bar.finish_and_clear();
-    eprintln!(
-        "{} after {} episodes, {} env steps, {:.0} s; checkpoints in {}",
-        if outcome.cancelled { "stopped" } else { "done" },
-        outcome.episodes_done,
-        outcome.global_step,
-        started.elapsed().as_secs_f64(),
-        kerb_agent::run::train::checkpoint_dir(&dir).display()
-    );
-    Ok(())
+    Ok(outcome)
 }
 
 fn new_run(args: &TrainArgs) -> anyhow::Result<RunFile> {
@@ -138,7 +201,8 @@ fn resumed_run(dir: &Path, episodes: Option<u64>) -> anyhow::Result<RunFile> {
     Ok(run)
 }
 
-fn read_run_file(dir: &Path) -> anyhow::Result<RunFile> {
+/// The run file of run directory `dir`.
+pub(super) fn read_run_file(dir: &Path) -> anyhow::Result<RunFile> {
     let path = dir.join(RUN_FILE);
     let bytes =
         std::fs::read(&path).with_context(|| format!("Failed to read {}", path.display()))?;
@@ -170,18 +234,6 @@ fn progress_bar(len: u64, quiet: bool) -> ProgressBar {
             .progress_chars("=> "),
     );
     bar
-}
-
-/// Ctrl-C or SIGTERM sets the token: the run stops at its next step and keeps its last
-/// episode boundary (more signals change nothing; a SIGKILL would lose nothing more either).
-fn cancel_on_ctrl_c() -> anyhow::Result<CancelToken> {
-    let cancel = CancelToken::new();
-    let handle = cancel.clone();
-    match ctrlc::set_handler(move || handle.cancel()) {
-        // A process that already installed one (a test calling twice) keeps the first.
-        Ok(()) | Err(ctrlc::Error::MultipleHandlers) => Ok(cancel),
-        Err(e) => Err(e).context("Failed to install the Ctrl-C handler"),
-    }
 }
 
 /// A CSV file with one row per run event, appended as they come. On resume it first drops the
@@ -275,73 +327,4 @@ impl From<&EvaluationRecord> for EvaluationCsvRow {
             max: s.max,
         }
     }
-}
-
-/// Evaluates from the command line.
-pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
-    let rules = args.rules;
-    let request = EvalRequest {
-        checkpoint: args.checkpoint.clone(),
-        ensemble: args.ensemble.clone(),
-        episodes: args.episodes,
-        seed: args.seed,
-        rules,
-        action_repeat: args.action_repeat.map(usize::from),
-        max_episode_steps: None,
-        record_gif: args.gif.clone(),
-        threads: super::threads_or_all(args.threads),
-    };
-    let mut writer = args
-        .out
-        .as_ref()
-        .map(|p| {
-            csv::Writer::from_path(p).with_context(|| format!("Failed to create {}", p.display()))
-        })
-        .transpose()?;
-    let mut observer = |event: &RunEvent| -> anyhow::Result<()> {
-        if let RunEvent::Episode(e) = event {
-            eprintln!(
-                "episode {:3}  seed {}  return {:8.2}  tiles {}/{}  steps {}  ({})",
-                e.episode,
-                e.seed,
-                e.episodic_return,
-                e.tiles_visited,
-                e.total_tiles,
-                e.steps,
-                e.end_reason
-            );
-            if let Some(w) = writer.as_mut() {
-                w.serialize(e)?;
-                w.flush()?;
-            }
-        }
-        Ok(())
-    };
-    let outcome = kerb_agent::run::evaluate(&request, &mut observer, &cancel_on_ctrl_c()?)?;
-    match outcome.summary {
-        Some(s) => print_summary(&s, rules, args, outcome.trained_episodes),
-        None => eprintln!("no episode finished"),
-    }
-    Ok(())
-}
-
-/// One JSON line: the paper's test statistics, and which checkpoint (and ensemble members,
-/// when there are any) they belong to.
-fn print_summary(s: &ReturnSummary, rules: EpisodeRules, args: &EvalArgs, trained: Option<u64>) {
-    let shown = |p: &std::path::PathBuf| p.display().to_string();
-    println!(
-        "{}",
-        serde_json::json!({
-            "checkpoint": shown(&args.checkpoint),
-            "ensemble": args.ensemble.iter().map(shown).collect::<Vec<_>>(),
-            "trained_episodes": trained,
-            "rules": rules.name(),
-            "episodes": s.count,
-            "max": s.max,
-            "min": s.min,
-            "mean": s.mean,
-            "std": s.std,
-            "variance": s.variance,
-        })
-    );
 }

@@ -1,0 +1,354 @@
+//! `kerb experiment run` and `kerb experiment report`: an experiment on this machine. Every
+//! arm × seed is a `kerb train` run directory under `DIR/runs/ARM/seed-N`, its policy played on
+//! the protocol's track sets (`eval_SET.csv` beside it), and the experiment's summary, report
+//! and episode table rewritten in `DIR` after each run. Everything lives in files written at
+//! episode boundaries or renamed into place once complete, so a stopped or killed experiment
+//! resumes where it was, and its runs equal uninterrupted ones.
+
+use super::eval_cmd::{evaluate_to_csv, policy_checkpoints};
+use super::train_cmd::{
+    Display, EPISODES_CSV, RUN_FILE, RunFile, read_run_file, start_run, train_run,
+};
+use super::{ExperimentReportArgs, ExperimentRunArgs};
+use anyhow::{Context, bail};
+use kerb_agent::experiment::summary::Ending;
+use kerb_agent::experiment::{ArmSpec, ExperimentSpec, ExperimentSummary, RunResult};
+use kerb_agent::run::eval::TrackSet;
+use kerb_agent::run::policy::POLICY_FILE;
+use kerb_agent::run::{CancelToken, EpisodeRecord, EvalRequest, Policy};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Instant;
+
+/// The experiment's spec as it was frozen before its first run.
+const SPEC_FILE: &str = "spec.json";
+/// The summary (statistics, verdict) as JSON.
+const SUMMARY_FILE: &str = "summary.json";
+/// The summary as Markdown tables.
+const REPORT_FILE: &str = "report.md";
+/// Every evaluated episode of every run, one row each.
+const EPISODES_FILE: &str = "episodes.csv";
+/// A run's wall time so far, summed over the sessions that worked on it.
+const WALL_FILE: &str = "wall.json";
+
+/// Runs or resumes the experiment of `args.spec` in `args.out`.
+pub fn run(args: &ExperimentRunArgs) -> anyhow::Result<()> {
+    let spec = read_spec(&args.spec)?;
+    freeze(&args.out, &spec)?;
+    // A started experiment always has a summary, saying how many of its runs are done.
+    write_outputs(&args.out, &spec)?;
+    let parallel = usize::from(args.parallel);
+    let threads = args.threads.map_or_else(
+        || (kerb_agent::process::available_cores() / parallel).max(1),
+        usize::from,
+    );
+    let cells: Vec<(&ArmSpec, u64)> = spec
+        .seeds
+        .iter()
+        .flat_map(|&seed| spec.arms.iter().map(move |arm| (arm, seed)))
+        .collect();
+    let cancel = super::cancel_on_ctrl_c()?;
+    let next = AtomicUsize::new(0);
+    let outputs = Mutex::new(());
+    let failures = Mutex::new(Vec::new());
+    std::thread::scope(|scope| {
+        for _ in 0..parallel.min(cells.len()) {
+            scope.spawn(|| {
+                while !cancel.is_cancelled() {
+                    let Some(&(arm, seed)) = cells.get(next.fetch_add(1, Ordering::SeqCst)) else {
+                        break;
+                    };
+                    let done =
+                        run_cell(&args.out, &spec, arm, seed, threads, &cancel).and_then(|done| {
+                            let _guard = outputs.lock().expect("no writer panics");
+                            write_outputs(&args.out, &spec).map(|_| done)
+                        });
+                    if let Err(e) = done {
+                        let e = e.context(format!("arm {} seed {seed}", arm.name));
+                        failures.lock().expect("no writer panics").push(e);
+                        // The other runs stop at their next step; all of it resumes.
+                        cancel.cancel();
+                    }
+                }
+            });
+        }
+    });
+    if let Some(e) = failures
+        .into_inner()
+        .expect("no writer panics")
+        .into_iter()
+        .next()
+    {
+        return Err(e);
+    }
+    let summary = write_outputs(&args.out, &spec)?;
+    if summary.runs_done < summary.runs_total {
+        eprintln!(
+            "stopped with {} of {} runs done; run the same command again to resume",
+            summary.runs_done, summary.runs_total
+        );
+    } else {
+        print!("{}", kerb_agent::experiment::report::markdown(&summary));
+    }
+    Ok(())
+}
+
+/// Prints the report of experiment directory `args.dir`, rewriting its summary files.
+pub fn report(args: &ExperimentReportArgs) -> anyhow::Result<()> {
+    let spec: ExperimentSpec = read_json(&args.dir.join(SPEC_FILE))?;
+    let summary = write_outputs(&args.dir, &spec)?;
+    print!("{}", kerb_agent::experiment::report::markdown(&summary));
+    Ok(())
+}
+
+/// A spec file, TOML or (named `.json`) JSON, validated.
+fn read_spec(path: &Path) -> anyhow::Result<ExperimentSpec> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("Failed to read {}", path.display()))?;
+    let spec: ExperimentSpec = if path.extension().is_some_and(|e| e == "json") {
+        serde_json::from_str(&text).with_context(|| format!("{} is not a spec", path.display()))?
+    } else {
+        toml::from_str(&text).with_context(|| format!("{} is not a spec", path.display()))?
+    };
+    spec.validate()
+        .with_context(|| format!("{} cannot run", path.display()))?;
+    Ok(spec)
+}
+
+/// Records `spec` in `dir` before anything runs, or checks that `dir` holds this same spec:
+/// an experiment's spec and decision cannot change once it has started.
+fn freeze(dir: &Path, spec: &ExperimentSpec) -> anyhow::Result<()> {
+    let path = dir.join(SPEC_FILE);
+    if path.exists() {
+        let frozen: ExperimentSpec = read_json(&path)?;
+        if &frozen != spec {
+            bail!(
+                "{} holds experiment `{}` with another spec; a changed spec is a new experiment (another --out)",
+                dir.display(),
+                frozen.name
+            );
+        }
+        return Ok(());
+    }
+    std::fs::create_dir_all(dir).with_context(|| format!("Failed to create {}", dir.display()))?;
+    write_atomically(&path, &serde_json::to_vec_pretty(spec)?)
+}
+
+/// The run directory of an arm's seed.
+fn run_dir(dir: &Path, arm: &str, seed: u64) -> PathBuf {
+    dir.join("runs").join(arm).join(format!("seed-{seed}"))
+}
+
+/// A run's evaluation of its policy on one track set.
+fn eval_csv(run_dir: &Path, set: TrackSet) -> PathBuf {
+    run_dir.join(format!("eval_{set}.csv"))
+}
+
+/// Trains and evaluates one arm's seed as far as it still needs; true once all of it is done,
+/// false when a cancel stopped it (what it finished stays).
+fn run_cell(
+    dir: &Path,
+    spec: &ExperimentSpec,
+    arm: &ArmSpec,
+    seed: u64,
+    threads: usize,
+    cancel: &CancelToken,
+) -> anyhow::Result<bool> {
+    let run_dir = run_dir(dir, &arm.name, seed);
+    let started = Instant::now();
+    let done = train_and_evaluate(&run_dir, spec, arm, seed, threads, cancel);
+    add_wall_time(&run_dir, started.elapsed().as_secs_f64())?;
+    done
+}
+
+fn train_and_evaluate(
+    run_dir: &Path,
+    spec: &ExperimentSpec,
+    arm: &ArmSpec,
+    seed: u64,
+    threads: usize,
+    cancel: &CancelToken,
+) -> anyhow::Result<bool> {
+    if !run_dir.join(POLICY_FILE).exists() {
+        let resume = run_dir.join(RUN_FILE).exists();
+        if !resume {
+            let hyperparameters = spec.hyperparameters(arm)?;
+            start_run(
+                run_dir,
+                &RunFile {
+                    preset: arm.preset,
+                    seed,
+                    hyperparameters,
+                },
+            )?;
+        }
+        let run = read_run_file(run_dir)?;
+        let display = Display {
+            bar: false,
+            label: format!("{} seed {seed}: ", arm.name),
+        };
+        let outcome = train_run(run_dir, &run, resume, threads, &display, cancel)?;
+        if outcome.policy.is_none() {
+            return Ok(false);
+        }
+    }
+    let policy = Policy::read(run_dir)?;
+    for tracks in &spec.evaluation.tracks {
+        let path = eval_csv(run_dir, tracks.set);
+        if path.exists() {
+            continue;
+        }
+        let (checkpoint, ensemble) = policy_checkpoints(&policy, run_dir);
+        let request = EvalRequest {
+            checkpoint,
+            ensemble,
+            episodes: tracks.episodes(),
+            seed: tracks.set.first_seed(),
+            rules: spec.evaluation.rules,
+            action_repeat: None,
+            max_episode_steps: None,
+            record_gif: None,
+            threads,
+        };
+        let partial = path.with_extension("csv.tmp");
+        let (outcome, _) = evaluate_to_csv(&request, Some(&partial), false, cancel)?;
+        let Some(summary) = outcome.summary.filter(|s| s.count == tracks.episodes()) else {
+            return Ok(false);
+        };
+        std::fs::rename(&partial, &path)
+            .with_context(|| format!("Failed to write {}", path.display()))?;
+        eprintln!(
+            "{} seed {seed}: policy {} on {} tracks: {:.1} ± {:.1}",
+            arm.name, policy.rule, tracks.set, summary.mean, summary.std
+        );
+    }
+    Ok(true)
+}
+
+#[derive(Default, Serialize, Deserialize)]
+struct WallTime {
+    wall_s: f64,
+}
+
+fn add_wall_time(run_dir: &Path, seconds: f64) -> anyhow::Result<()> {
+    if !run_dir.exists() {
+        return Ok(());
+    }
+    let path = run_dir.join(WALL_FILE);
+    let mut wall: WallTime = if path.exists() {
+        read_json(&path)?
+    } else {
+        WallTime::default()
+    };
+    wall.wall_s += seconds;
+    write_atomically(&path, &serde_json::to_vec(&wall)?)
+}
+
+/// The finished runs' results, read from their directories.
+fn results(dir: &Path, spec: &ExperimentSpec) -> anyhow::Result<Vec<RunResult>> {
+    let mut results = Vec::new();
+    for &seed in &spec.seeds {
+        for arm in &spec.arms {
+            let run_dir = run_dir(dir, &arm.name, seed);
+            let sets: Vec<TrackSet> = spec.evaluation.tracks.iter().map(|t| t.set).collect();
+            if !sets.iter().all(|&set| eval_csv(&run_dir, set).exists()) {
+                continue;
+            }
+            let mut evaluations = BTreeMap::new();
+            for set in sets {
+                evaluations.insert(set, read_csv::<EpisodeRecord>(&eval_csv(&run_dir, set))?);
+            }
+            let training = read_csv::<EpisodeRecord>(&run_dir.join(EPISODES_CSV))?;
+            let wall: WallTime = read_json(&run_dir.join(WALL_FILE)).unwrap_or_default();
+            results.push(RunResult {
+                arm: arm.name.clone(),
+                seed,
+                policy: Policy::read(&run_dir)?,
+                episodes_trained: training.len() as u64,
+                decisions: training.iter().map(|e| e.decisions).sum(),
+                wall_s: wall.wall_s,
+                evaluations,
+            });
+        }
+    }
+    Ok(results)
+}
+
+/// One row of the experiment's `episodes.csv`: an evaluation episode of a run's policy.
+#[derive(Serialize)]
+struct EvaluatedEpisode<'a> {
+    arm: &'a str,
+    run_seed: u64,
+    tracks: TrackSet,
+    track_seed: u64,
+    episodic_return: f64,
+    steps: u64,
+    decisions: u64,
+    tiles_visited: u64,
+    total_tiles: u64,
+    end_reason: &'a str,
+    ending: &'static str,
+}
+
+/// Rewrites `summary.json`, `report.md` and `episodes.csv` from the runs finished so far.
+fn write_outputs(dir: &Path, spec: &ExperimentSpec) -> anyhow::Result<ExperimentSummary> {
+    let results = results(dir, spec)?;
+    let summary = kerb_agent::experiment::summarize(spec, &results);
+    write_atomically(
+        &dir.join(SUMMARY_FILE),
+        &serde_json::to_vec_pretty(&summary)?,
+    )?;
+    write_atomically(
+        &dir.join(REPORT_FILE),
+        kerb_agent::experiment::report::markdown(&summary).as_bytes(),
+    )?;
+    let mut table = csv::Writer::from_writer(Vec::new());
+    for result in &results {
+        for (set, records) in &result.evaluations {
+            for r in records {
+                table.serialize(EvaluatedEpisode {
+                    arm: &result.arm,
+                    run_seed: result.seed,
+                    tracks: *set,
+                    track_seed: r.seed,
+                    episodic_return: r.episodic_return,
+                    steps: r.steps,
+                    decisions: r.decisions,
+                    tiles_visited: r.tiles_visited,
+                    total_tiles: r.total_tiles,
+                    end_reason: &r.end_reason,
+                    ending: Ending::of(r).into(),
+                })?;
+            }
+        }
+    }
+    let table = table
+        .into_inner()
+        .context("Failed to write the episode table")?;
+    write_atomically(&dir.join(EPISODES_FILE), &table)?;
+    Ok(summary)
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> anyhow::Result<T> {
+    let bytes =
+        std::fs::read(path).with_context(|| format!("Failed to read {}", path.display()))?;
+    serde_json::from_slice(&bytes).with_context(|| format!("{} is not valid", path.display()))
+}
+
+fn read_csv<T: serde::de::DeserializeOwned>(path: &Path) -> anyhow::Result<Vec<T>> {
+    csv::Reader::from_path(path)
+        .with_context(|| format!("Failed to read {}", path.display()))?
+        .deserialize()
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("{} is not valid", path.display()))
+}
+
+/// Writes `path` through a temporary file and a rename: a kill leaves the old file or the new.
+fn write_atomically(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes).with_context(|| format!("Failed to write {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("Failed to replace {}", path.display()))
+}
