@@ -503,7 +503,7 @@ components:
           },
           "policy": {
             "default": "best",
-            "description": "The checkpoints a finished run plays, chosen from its validations: `final` (the last),\n`best` (the highest validation mean) or `top-K` (the K highest, greedy on the mean of\ntheir Q-values; needs a periodic checkpoint at every validation).",
+            "description": "The checkpoints a finished run plays, chosen from its validations: `final` (the last),\n`best` (the highest validation mean) or `top-K` (the K highest, greedy on the mean of\ntheir Q-values; such a run keeps a periodic checkpoint at every validation).",
             "pattern": "^(final|best|top-([2-9]|1[0-6]))$",
             "type": "string"
           },
@@ -624,7 +624,7 @@ components:
               description: Stable code.
               enum: [malformed_json, unsupported_media_type, payload_too_large, invalid_body, unknown_field, invalid_field,
                      unknown_hyperparameter, invalid_hyperparameter, invalid_query, not_found, method_not_allowed,
-                     invalid_state, submission_conflict, checkpoint_unavailable, unauthorized, request_timeout,
+                     invalid_state, submission_conflict, checkpoint_unavailable, policy_unavailable, unauthorized, request_timeout,
                      not_ready, internal, invalid_path, uri_too_long, http_error]
             message: { type: string }
             field: { type: string, description: The request field at fault. }
@@ -674,9 +674,31 @@ components:
     EvalSubmission:
       type: object
       additionalProperties: false
-      required: [kind, checkpoint]
+      required: [kind]
+      # What to play: a checkpoint (with an optional ensemble), or a train job's policy.
+      oneOf:
+        - { required: [checkpoint] }
+        - { required: [policy], not: { anyOf: [{ required: [checkpoint] }, { required: [ensemble] }] } }
+      # The first track once: a seed or a named track set, not both.
+      not: { required: [seed, tracks] }
       properties:
         kind: { type: string, const: eval }
+        policy:
+          type: object
+          additionalProperties: false
+          required: [job_id]
+          properties:
+            job_id: { type: string }
+          description: >-
+            A succeeded train job whose policy to play (its `policy` rule's checkpoints, as the
+            job view shows them): the job must exist (else 404 not_found, field `policy.job_id`)
+            and have succeeded as a train job (else 409 policy_unavailable).
+        tracks:
+          type: string
+          enum: [test, validation, heldout]
+          description: >-
+            Named tracks: `test` (100 from 1000000), `validation` (200 from 2000000) or
+            `heldout` (200 from 2000300); sets the first track and the default episode count.
         checkpoint:
           $ref: "#/components/schemas/CheckpointReference"
           description: The training job's checkpoint to evaluate; the job must exist (else 404 not_found) and have it (else 409 checkpoint_unavailable).
@@ -690,7 +712,7 @@ components:
             is, its errors naming `ensemble[i].job_id` or `ensemble[i].which`. Members must read
             states alike (preprocessing and frame stack), else the job fails when it starts.
         seed: { type: integer, minimum: 0, maximum: 18446744073709551615, default: 1000000, description: Track seed of the first episode (the test tracks start at 1000000). }
-        episodes: { type: integer, minimum: 1, maximum: 100000, default: 10 }
+        episodes: { type: integer, minimum: 1, maximum: 100000, default: 10, description: Episodes; default the `tracks` set's count, else 10. }
         rules: { type: string, enum: [seed-test, standard], default: standard }
         record: { type: boolean, default: false, description: Keep the first episode as a GIF. }
         hyperparameters:
@@ -735,6 +757,11 @@ components:
             steps: { type: integer }
             steps_per_second: { type: [number, "null"] }
             eta_seconds: { type: [number, "null"] }
+        policy:
+          description: What a succeeded train job plays (null for any other job).
+          oneOf:
+            - { type: "null" }
+            - $ref: "#/components/schemas/Policy"
         latest_return: { type: [number, "null"] }
         best_return: { type: [number, "null"] }
         attempts: { type: integer }
@@ -751,6 +778,23 @@ components:
         queued_at: { type: string }
         started_at: { type: [string, "null"] }
         finished_at: { type: [string, "null"] }
+    Policy:
+      type: object
+      description: A finished run's policy, chosen from its validations by its `policy` hyperparameter.
+      required: [rule, members]
+      properties:
+        rule: { type: string, description: "final, best or top-K" }
+        members:
+          type: array
+          minItems: 1
+          description: The checkpoints it plays, highest validation mean first (an ensemble when several).
+          items:
+            type: object
+            required: [episode, checkpoint, validation_mean]
+            properties:
+              episode: { type: integer, description: Training episodes behind the checkpoint. }
+              checkpoint: { type: string, description: "Its slot: best, latest or episode_N." }
+              validation_mean: { type: [number, "null"] }
     EpisodeRecord:
       type: object
       properties:

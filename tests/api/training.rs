@@ -276,3 +276,105 @@ async fn an_ensemble_eval_job_is_the_cli_ensemble() {
     );
     app.stop().await;
 }
+
+/// `kerb eval` of the CLI with `args`, its JSON summary line.
+fn cli_eval(args: &[&str]) -> Value {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_kerb"))
+        .arg("eval")
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[tokio::test]
+async fn a_training_job_has_the_cli_runs_policy_and_an_eval_job_plays_it() {
+    let overrides = json!({
+        "episodes": 4, "max_episode_steps": 80, "batch_size": 8, "buffer_size": 512,
+        "learning_starts": 16, "eval_interval": 1, "eval_episodes": 2
+    });
+    let app = spawn_app().await;
+    let body = json!({"kind": "train", "preset": "kerb", "seed": 3, "hyperparameters": overrides});
+    let id = app.submit(&body).await["id"].as_str().unwrap().to_string();
+    let queued = app.job(&id).await;
+    assert_eq!(
+        queued["policy"],
+        Value::Null,
+        "no policy before the run ends"
+    );
+    let done = app.wait_for(&id, &["succeeded", "failed"], WAIT).await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+    let policy = &done["policy"];
+    assert_eq!(policy["rule"], "top-3", "{done}");
+    assert_eq!(policy["members"].as_array().unwrap().len(), 3);
+
+    let cli = tempfile::tempdir().unwrap();
+    let out = cli.path().join("run");
+    let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_kerb"));
+    command.args([
+        "train",
+        "--preset",
+        "kerb",
+        "--seed",
+        "3",
+        "--threads",
+        "1",
+        "--quiet",
+    ]);
+    command.arg("--out").arg(&out);
+    for (key, value) in overrides.as_object().unwrap() {
+        command.args(["--set", &format!("{key}={value}")]);
+    }
+    assert!(command.status().unwrap().success());
+    let recorded: Value =
+        serde_json::from_slice(&std::fs::read(out.join("policy.json")).unwrap()).unwrap();
+    assert_eq!(&recorded, policy, "the job chose what the CLI run recorded");
+
+    let eval =
+        json!({"kind": "eval", "policy": {"job_id": id}, "tracks": "heldout", "episodes": 2});
+    let eval_id = app.submit(&eval).await["id"].as_str().unwrap().to_string();
+    let played = app.wait_for(&eval_id, &["succeeded", "failed"], WAIT).await;
+    assert_eq!(played["status"], "succeeded", "{played}");
+    let settings = &played["evaluation"];
+    assert_eq!(settings["seed"], 2_000_300);
+    let members = policy["members"].as_array().unwrap();
+    assert_eq!(settings["checkpoint"]["which"], members[0]["episode"]);
+    assert_eq!(settings["ensemble"].as_array().unwrap().len(), 2);
+    let page = app.get_json(&format!("/v1/jobs/{eval_id}/episodes")).await;
+    let csv = cli.path().join("policy.csv");
+    let by_cli = cli_eval(&[
+        "--policy",
+        out.to_str().unwrap(),
+        "--tracks",
+        "heldout",
+        "--episodes",
+        "2",
+        "--out",
+        csv.to_str().unwrap(),
+    ]);
+    assert_eq!(by_cli["ensemble"].as_array().unwrap().len(), 2);
+    assert_rows_are_the_page(&csv, &page);
+
+    let refused = app
+        .post_job(&json!({"kind": "eval", "policy": {"job_id": eval_id}}))
+        .await;
+    let error = assert_error(refused, 409, "policy_unavailable").await;
+    assert_eq!(error["error"]["field"], "policy.job_id");
+    let missing = app
+        .post_job(&json!({"kind": "eval", "policy": {"job_id": "nope"}}))
+        .await;
+    assert_error(missing, 404, "not_found").await;
+    let both = json!({"kind": "eval", "policy": {"job_id": id},
+                      "checkpoint": {"job_id": id, "which": "best"}});
+    let error = assert_error(app.post_job(&both).await, 422, "invalid_field").await;
+    assert_eq!(error["error"]["field"], "policy");
+    let seeded = json!({"kind": "eval", "policy": {"job_id": id}, "tracks": "test", "seed": 4});
+    let error = assert_error(app.post_job(&seeded).await, 422, "invalid_field").await;
+    assert_eq!(error["error"]["field"], "tracks");
+    app.stop().await;
+}

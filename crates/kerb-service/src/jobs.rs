@@ -1,9 +1,9 @@
 //! The job domain: kinds, states, and parsing a submission into a checked job once, so the
 //! store and scheduler never see unchecked input.
 
-use kerb_agent::run::eval::{DEFAULT_EVAL_EPISODES, TEST_TRACK_SEED};
+use kerb_agent::run::eval::{DEFAULT_EVAL_EPISODES, TEST_TRACK_SEED, TrackSet};
 use kerb_agent::run::presets::MAX_ACTION_REPEAT;
-use kerb_agent::run::{ConfigError, EpisodeRules, Hyperparameters, Preset};
+use kerb_agent::run::{ConfigError, EpisodeRules, Hyperparameters, Policy, Preset};
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 use serde_with::{DeserializeFromStr, SerializeDisplay};
@@ -103,6 +103,40 @@ pub struct EvalJobSettings {
     /// read as empty.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub ensemble: Vec<CheckpointRef>,
+    /// The training job whose policy `checkpoint` and `ensemble` are (its members, filled in
+    /// at submission by [`EvalJobSettings::play_policy`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub policy: Option<PolicyRef>,
+    /// The named track set `seed` is the first of, when the submission named one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tracks: Option<TrackSet>,
+}
+
+/// A reference to a finished training job's policy.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyRef {
+    /// The training job.
+    pub job_id: String,
+}
+
+impl EvalJobSettings {
+    /// Plays `policy`, the policy of training job `job_id`: its first member as `checkpoint`,
+    /// the others as `ensemble`.
+    pub fn play_policy(&mut self, job_id: &str, policy: &Policy) {
+        let mut members = policy.members.iter().map(|m| CheckpointRef {
+            job_id: job_id.to_string(),
+            which: match m.checkpoint.as_str() {
+                "latest" => CheckpointWhich::Slot(CheckpointSlot::Latest),
+                "best" => CheckpointWhich::Slot(CheckpointSlot::Best),
+                _ => CheckpointWhich::Episode(m.episode),
+            },
+        });
+        if let Some(first) = members.next() {
+            self.checkpoint = first;
+        }
+        self.ensemble = members.collect();
+    }
 }
 
 /// What a job runs with, once checked.
@@ -186,7 +220,7 @@ impl SubmissionError {
     }
 }
 
-const SUBMISSION_FIELDS: [&str; 11] = [
+const SUBMISSION_FIELDS: [&str; 13] = [
     "kind",
     "preset",
     "seed",
@@ -194,13 +228,22 @@ const SUBMISSION_FIELDS: [&str; 11] = [
     "hyperparameters",
     "checkpoint",
     "ensemble",
+    "policy",
+    "tracks",
     "submission_id",
     "priority",
     "record",
     "rules",
 ];
 const TRAIN_ONLY: [&str; 1] = ["preset"];
-const EVAL_ONLY: [&str; 4] = ["checkpoint", "ensemble", "record", "rules"];
+const EVAL_ONLY: [&str; 6] = [
+    "checkpoint",
+    "ensemble",
+    "policy",
+    "tracks",
+    "record",
+    "rules",
+];
 /// The most further checkpoints an ensemble takes: each is a network evaluated every
 /// decision, so the cap bounds an eval job's cost per step.
 pub const MAX_ENSEMBLE_MEMBERS: usize = 15;
@@ -370,7 +413,16 @@ fn parse_eval(
     }
     let max_episode_steps = bounded_override(&overrides, "max_episode_steps", 1..=u32::MAX)?;
     let action_repeat = bounded_override(&overrides, "action_repeat", 1..=MAX_ACTION_REPEAT)?;
-    let episodes: u64 = field(map, "episodes")?.unwrap_or(DEFAULT_EVAL_EPISODES);
+    let tracks: Option<TrackSet> = field(map, "tracks")?;
+    if tracks.is_some() && map.contains_key("seed") {
+        return Err(invalid(
+            "tracks",
+            "a track set names its first track: send no seed with it",
+        ));
+    }
+    let episodes: u64 = field(map, "episodes")?
+        .or(tracks.map(TrackSet::default_episodes))
+        .unwrap_or(DEFAULT_EVAL_EPISODES);
     if !(1..=MAX_EVAL_EPISODES).contains(&episodes) {
         return Err(invalid(
             "episodes",
@@ -381,8 +433,22 @@ fn parse_eval(
     if !rules.evaluates() {
         return Err(invalid("rules", "evaluation uses seed-test or standard"));
     }
-    let checkpoint: CheckpointRef =
-        field(map, "checkpoint")?.ok_or_else(|| invalid("checkpoint", "required for eval jobs"))?;
+    let policy: Option<PolicyRef> = field(map, "policy")?;
+    let checkpoint: CheckpointRef = match &policy {
+        Some(_) if map.contains_key("checkpoint") || map.contains_key("ensemble") => {
+            return Err(invalid(
+                "policy",
+                "a policy names its own checkpoints: send no checkpoint or ensemble with it",
+            ));
+        }
+        // A stand-in until the submission looks the policy up (`play_policy`).
+        Some(p) => CheckpointRef {
+            job_id: p.job_id.clone(),
+            which: CheckpointWhich::Slot(CheckpointSlot::Best),
+        },
+        None => field(map, "checkpoint")?
+            .ok_or_else(|| invalid("checkpoint", "required for eval jobs (or a policy)"))?,
+    };
     let ensemble: Vec<CheckpointRef> = field(map, "ensemble")?.unwrap_or_default();
     if ensemble.len() > MAX_ENSEMBLE_MEMBERS {
         return Err(invalid(
@@ -392,13 +458,17 @@ fn parse_eval(
     }
     let settings = EvalJobSettings {
         episodes,
-        seed: field(map, "seed")?.unwrap_or(TEST_TRACK_SEED),
+        seed: field(map, "seed")?
+            .or(tracks.map(TrackSet::first_seed))
+            .unwrap_or(TEST_TRACK_SEED),
         rules,
         max_episode_steps,
         action_repeat,
         record: field(map, "record")?.unwrap_or(false),
         checkpoint,
         ensemble,
+        policy,
+        tracks,
     };
     Ok((settings.seed, episodes, JobSettings::Eval(settings)))
 }

@@ -138,7 +138,7 @@ impl PolicyRule {
         }
     }
 
-    /// Whether the rule plays periodic checkpoints, which must exist at every validation.
+    /// Whether the rule plays periodic checkpoints, so a run keeps one at every validation.
     pub fn needs_periodic_checkpoints(self) -> bool {
         matches!(self, PolicyRule::TopK(_))
     }

@@ -94,7 +94,7 @@ pub struct RunConfig {
     pub skipped_tile_penalty: f64,
     /// The checkpoints a finished run plays, chosen from its validations: `final` (the last),
     /// `best` (the highest validation mean) or `top-K` (the K highest, greedy on the mean of
-    /// their Q-values; needs a periodic checkpoint at every validation).
+    /// their Q-values; such a run keeps a periodic checkpoint at every validation).
     #[serde(default)]
     pub policy: PolicyRule,
 }
@@ -350,18 +350,6 @@ impl Hyperparameters {
         }
         if self.agent.batch_size > self.agent.buffer_size {
             return Err(invalid("batch_size", "must not exceed buffer_size"));
-        }
-        let run = &self.run;
-        if run.policy.needs_periodic_checkpoints()
-            && !run.eval_interval.is_multiple_of(run.checkpoint_interval)
-        {
-            return Err(invalid(
-                "policy",
-                format!(
-                    "{} plays periodic checkpoints: eval_interval must be a multiple of checkpoint_interval",
-                    run.policy
-                ),
-            ));
         }
         Ok(())
     }

@@ -291,7 +291,9 @@ fn end_boundary(
             )?;
         }
     }
-    if done.is_multiple_of(run.checkpoint_interval) {
+    // A top-K policy may play any validated checkpoint, so each one is kept.
+    let validated = measured.is_some() && run.policy.needs_periodic_checkpoints();
+    if done.is_multiple_of(run.checkpoint_interval) || validated {
         save(
             agent,
             request,

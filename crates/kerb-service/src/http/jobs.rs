@@ -14,6 +14,8 @@ use axum::extract::{Path, Query, State};
 use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
+use kerb_agent::run::Policy;
+use kerb_agent::run::policy::Validation;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use std::collections::{BTreeSet, HashMap};
@@ -64,6 +66,8 @@ pub struct JobView {
     /// An eval job's resolved settings (null for train jobs).
     evaluation: Value,
     progress: ProgressView,
+    /// What a succeeded train job plays: its `policy` rule's checkpoints (null otherwise).
+    policy: Option<Policy>,
     latest_return: Option<f64>,
     best_return: Option<f64>,
     attempts: i64,
@@ -121,6 +125,7 @@ pub async fn job_view(state: &AppState, row: &JobRow) -> Result<JobView, ApiErro
         hyperparameters,
         evaluation,
         progress: progress(row, pace),
+        policy: job_policy(state, row).await?,
         latest_return: row.latest_return,
         best_return: row.best_return,
         attempts: row.attempts,
@@ -139,6 +144,61 @@ pub async fn job_view(state: &AppState, row: &JobRow) -> Result<JobView, ApiErro
     })
 }
 
+/// The policy of a succeeded train job, chosen by its hyperparameters' rule from its stored
+/// validations as the run itself chose it; `None` for any other job.
+pub async fn job_policy(state: &AppState, row: &JobRow) -> Result<Option<Policy>, ApiError> {
+    if (row.kind, row.status) != (JobKind::Train, JobStatus::Succeeded) {
+        return Ok(None);
+    }
+    let Ok(JobSettings::Train(h)) = JobSettings::from_json(
+        JobKind::Train,
+        serde_json::from_str(&row.settings).unwrap_or(Value::Null),
+    ) else {
+        return Ok(None);
+    };
+    let validations: Vec<Validation> = state
+        .store
+        .evaluations(&row.id)
+        .await?
+        .iter()
+        .map(|e| Validation {
+            episode: e.episode as u64,
+            mean: e.mean_return,
+        })
+        .collect();
+    Ok(Some(
+        h.run.policy.choose(&validations, row.episodes_done as u64),
+    ))
+}
+
+/// Fills in an eval submission's `policy` reference with the policy's checkpoints; a job
+/// that does not exist is 404, one without a policy (not a train job, or not succeeded) 409.
+async fn resolve_policy(state: &AppState, job: &mut NewJob) -> Result<(), ApiError> {
+    let JobSettings::Eval(settings) = &mut job.settings else {
+        return Ok(());
+    };
+    let Some(reference) = settings.policy.clone() else {
+        return Ok(());
+    };
+    let source =
+        state.store.job(&reference.job_id).await?.ok_or_else(|| {
+            ApiError::not_found("job", &reference.job_id).with_field("policy.job_id")
+        })?;
+    let policy = job_policy(state, &source).await?.ok_or_else(|| {
+        ApiError::new(
+            StatusCode::CONFLICT,
+            "policy_unavailable",
+            format!(
+                "job {} has no policy: only a succeeded train job has one (it is {} {})",
+                source.id, source.status, source.kind
+            ),
+        )
+        .with_field("policy.job_id")
+    })?;
+    settings.play_policy(&source.id, &policy);
+    Ok(())
+}
+
 fn progress(row: &JobRow, pace: RecentPace) -> ProgressView {
     let remaining = (row.total_episodes - row.episodes_done).max(0) as f64;
     ProgressView {
@@ -155,7 +215,8 @@ async fn submit(
     State(state): State<AppState>,
     ApiJson(body): ApiJson<Value>,
 ) -> Result<Response, ApiError> {
-    let job = NewJob::parse(&body)?;
+    let mut job = NewJob::parse(&body)?;
+    resolve_policy(&state, &mut job).await?;
     let id = uuid::Uuid::new_v4().to_string();
     if let JobSettings::Eval(settings) = &job.settings {
         stage_checkpoints(&state, &id, settings).await?;
