@@ -1,6 +1,7 @@
 //! `kerb experiment run` and `kerb experiment report` end to end on the committed smoke spec
-//! (`experiments/smoke.toml`: 2 arms × 2 seeds of 4 episodes): real training, real policies,
-//! real files; a run killed with SIGKILL resumes to the summary of one never interrupted.
+//! (`experiments/smoke.toml`: 3 arms × 2 seeds of 4 episodes, two arms sharing their runs):
+//! real training, real policies, real files; an experiment killed with SIGKILL resumes to the
+//! summary of one never interrupted.
 
 use serde_json::Value;
 use std::path::{Path, PathBuf};
@@ -107,7 +108,7 @@ fn a_killed_experiment_resumes_to_the_summary_of_an_uninterrupted_one() {
     let straight = tmp.path().join("straight");
     let report = succeeded(experiment(&smoke_spec(), &straight, "2"));
     assert!(
-        report.contains("## Experiment `smoke` (4 of 4 runs)"),
+        report.contains("## Experiment `smoke` (6 of 6 runs)"),
         "{report}"
     );
     assert!(
@@ -118,7 +119,7 @@ fn a_killed_experiment_resumes_to_the_summary_of_an_uninterrupted_one() {
     let killed = tmp.path().join("killed");
     start_and_kill(&killed);
     let partial = summary_without_times(&killed);
-    assert!(partial["runs_done"].as_u64().unwrap() < 4, "{partial}");
+    assert!(partial["runs_done"].as_u64().unwrap() < 6, "{partial}");
     // Resumed one run at a time: the parallelism is speed only.
     succeeded(experiment(&smoke_spec(), &killed, "1"));
 
@@ -137,17 +138,34 @@ fn a_killed_experiment_resumes_to_the_summary_of_an_uninterrupted_one() {
         }
     }
     let summary = summary_without_times(&straight);
-    assert_eq!(summary["runs_done"], 4);
+    assert_eq!(summary["runs_done"], 6);
     let verdict = &summary["verdict"];
     assert_eq!(verdict["adopt"], "gamma-099");
     assert_eq!(verdict["tracks"], "heldout");
-    let heldout = &summary["comparisons"][0]["tracks"][0];
+    let comparison = |arm: &str| -> Value {
+        let all = summary["comparisons"].as_array().unwrap();
+        all.iter().find(|c| c["arm"] == arm).unwrap().clone()
+    };
+    let heldout = &comparison("gamma-099")["tracks"][0];
     assert_eq!(heldout["set"], "heldout");
     assert_eq!(heldout["pairs"], 4);
     assert_eq!(verdict["value"], heldout["mean_difference"]);
     let policy = &summary["arms"][0]["runs"][0]["policy"];
     assert_eq!(policy["rule"], "top-2");
     assert_eq!(policy["members"].as_array().unwrap().len(), 2);
+    // `kerb-best` plays the best of `kerb`'s own runs: the top-2's first member, alone.
+    let best = &summary["arms"][1]["runs"][0];
+    assert_eq!(best["trained_by"], "kerb");
+    assert_eq!(best["policy"]["rule"], "best");
+    assert_eq!(
+        best["policy"]["members"][0]["episode"],
+        policy["members"][0]["episode"]
+    );
+    assert_eq!(
+        best["decisions"],
+        summary["arms"][0]["runs"][0]["decisions"]
+    );
+    assert!(!straight.join("runs/kerb-best/seed-0/episodes.csv").exists());
 
     // The report command reprints what the run wrote.
     let reprinted = succeeded(kerb(&["experiment", "report", straight.to_str().unwrap()]));
@@ -167,7 +185,7 @@ fn a_spec_that_cannot_run_is_refused_with_its_field_named() {
     let out = experiment(&bad, &tmp.path().join("bad"), "1");
     assert!(!out.status.success());
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(stderr.contains("arms[1].set.gamma"), "{stderr}");
+    assert!(stderr.contains("arms[2].set.gamma"), "{stderr}");
     assert!(
         !tmp.path().join("bad").exists(),
         "nothing is written for a spec that cannot run"

@@ -15,12 +15,12 @@ use kerb_agent::experiment::summary::Ending;
 use kerb_agent::experiment::{ArmSpec, ExperimentSpec, ExperimentSummary, RunResult};
 use kerb_agent::run::eval::TrackSet;
 use kerb_agent::run::policy::POLICY_FILE;
+use kerb_agent::run::train::choose_policy;
 use kerb_agent::run::{CancelToken, EpisodeRecord, EvalRequest, Policy};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Condvar, Mutex};
 use std::time::Instant;
 
 /// The experiment's spec as it was frozen before its first run.
@@ -45,33 +45,34 @@ pub fn run(args: &ExperimentRunArgs) -> anyhow::Result<()> {
         || (kerb_agent::process::available_cores() / parallel).max(1),
         usize::from,
     );
-    let cells: Vec<(&ArmSpec, u64)> = spec
-        .seeds
-        .iter()
-        .flat_map(|&seed| spec.arms.iter().map(move |arm| (arm, seed)))
-        .collect();
+    let queue = WorkQueue::new(&spec);
     let cancel = super::cancel_on_ctrl_c()?;
-    let next = AtomicUsize::new(0);
     let outputs = Mutex::new(());
     let failures = Mutex::new(Vec::new());
     std::thread::scope(|scope| {
-        for _ in 0..parallel.min(cells.len()) {
+        for _ in 0..parallel {
             scope.spawn(|| {
-                while !cancel.is_cancelled() {
-                    let Some(&(arm, seed)) = cells.get(next.fetch_add(1, Ordering::SeqCst)) else {
-                        break;
-                    };
-                    let done =
-                        run_cell(&args.out, &spec, arm, seed, threads, &cancel).and_then(|done| {
-                            let _guard = outputs.lock().expect("no writer panics");
-                            write_outputs(&args.out, &spec).map(|_| done)
+                while let Some(i) = queue.next(&cancel) {
+                    let work = queue.work[i];
+                    let done = work
+                        .run(&args.out, &spec, threads, &cancel)
+                        .and_then(|done| {
+                            if matches!(work, Work::Evaluate { .. }) {
+                                let _guard = outputs.lock().expect("no writer panics");
+                                write_outputs(&args.out, &spec)?;
+                            }
+                            Ok(done)
                         });
-                    if let Err(e) = done {
-                        let e = e.context(format!("arm {} seed {seed}", arm.name));
-                        failures.lock().expect("no writer panics").push(e);
+                    let done = done.unwrap_or_else(|e| {
+                        failures
+                            .lock()
+                            .expect("no writer panics")
+                            .push(e.context(work.name()));
                         // The other runs stop at their next step; all of it resumes.
                         cancel.cancel();
-                    }
+                        false
+                    });
+                    queue.finish(i, done);
                 }
             });
         }
@@ -94,6 +95,143 @@ pub fn run(args: &ExperimentRunArgs) -> anyhow::Result<()> {
         print!("{}", kerb_agent::experiment::report::markdown(&summary));
     }
     Ok(())
+}
+
+/// One piece of an experiment's work.
+#[derive(Clone, Copy)]
+enum Work<'a> {
+    /// Train an arm's seed (an arm that trains like no earlier arm).
+    Train { arm: &'a ArmSpec, seed: u64 },
+    /// Choose an arm's policy from its seed's run (its own, or the run it shares with
+    /// `owner`) and evaluate it.
+    Evaluate {
+        arm: &'a ArmSpec,
+        owner: &'a ArmSpec,
+        seed: u64,
+    },
+}
+
+impl Work<'_> {
+    fn name(&self) -> String {
+        match self {
+            Work::Train { arm, seed } => format!("training arm {} seed {seed}", arm.name),
+            Work::Evaluate { arm, seed, .. } => format!("evaluating arm {} seed {seed}", arm.name),
+        }
+    }
+
+    /// Does the work as far as it still needs doing; true once it is all done, false when a
+    /// cancel stopped it (what it finished stays).
+    fn run(
+        &self,
+        dir: &Path,
+        spec: &ExperimentSpec,
+        threads: usize,
+        cancel: &CancelToken,
+    ) -> anyhow::Result<bool> {
+        let (cell, started) = match self {
+            Work::Train { arm, seed } | Work::Evaluate { arm, seed, .. } => {
+                (run_dir(dir, &arm.name, *seed), Instant::now())
+            }
+        };
+        let done = match *self {
+            Work::Train { arm, seed } => train(&cell, spec, arm, seed, threads, cancel),
+            Work::Evaluate { arm, owner, seed } => {
+                let training = run_dir(dir, &owner.name, seed);
+                evaluate(&cell, &training, spec, arm, seed, threads, cancel)
+            }
+        };
+        add_wall_time(&cell, started.elapsed().as_secs_f64())?;
+        done
+    }
+}
+
+/// How far a piece of work has come.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Progress {
+    Waiting,
+    Running,
+    Done,
+    Stopped,
+}
+
+/// The experiment's work in the order it is taken: each seed's trainings, then its
+/// evaluations, each of which waits for the training it plays.
+struct WorkQueue<'a> {
+    work: Vec<Work<'a>>,
+    /// For each piece, the piece it waits for.
+    after: Vec<Option<usize>>,
+    progress: Mutex<Vec<Progress>>,
+    changed: Condvar,
+}
+
+impl<'a> WorkQueue<'a> {
+    fn new(spec: &'a ExperimentSpec) -> Self {
+        let mut work = Vec::new();
+        let mut after = Vec::new();
+        for &seed in &spec.seeds {
+            let first = work.len();
+            for arm in spec
+                .arms
+                .iter()
+                .filter(|a| spec.training_owner(a).name == a.name)
+            {
+                work.push(Work::Train { arm, seed });
+                after.push(None);
+            }
+            for arm in &spec.arms {
+                let owner = spec.training_owner(arm);
+                let training = work[first..]
+                    .iter()
+                    .position(|w| matches!(w, Work::Train { arm, .. } if arm.name == owner.name));
+                work.push(Work::Evaluate { arm, owner, seed });
+                after.push(training.map(|t| first + t));
+            }
+        }
+        let progress = Mutex::new(vec![Progress::Waiting; work.len()]);
+        WorkQueue {
+            work,
+            after,
+            progress,
+            changed: Condvar::new(),
+        }
+    }
+
+    /// The first waiting piece whose training is done, once there is one; none when nothing
+    /// is left that can run.
+    fn next(&self, cancel: &CancelToken) -> Option<usize> {
+        let mut progress = self.progress.lock().expect("no worker panics");
+        loop {
+            if cancel.is_cancelled() {
+                return None;
+            }
+            let ready = (0..self.work.len()).find(|&i| {
+                progress[i] == Progress::Waiting
+                    && self.after[i].is_none_or(|t| progress[t] == Progress::Done)
+            });
+            if let Some(i) = ready {
+                progress[i] = Progress::Running;
+                return Some(i);
+            }
+            let blocked = (0..self.work.len()).any(|i| {
+                progress[i] == Progress::Waiting
+                    && self.after[i].is_some_and(|t| progress[t] != Progress::Stopped)
+            });
+            if !blocked {
+                return None;
+            }
+            progress = self.changed.wait(progress).expect("no worker panics");
+        }
+    }
+
+    fn finish(&self, i: usize, done: bool) {
+        let mut progress = self.progress.lock().expect("no worker panics");
+        progress[i] = if done {
+            Progress::Done
+        } else {
+            Progress::Stopped
+        };
+        self.changed.notify_all();
+    }
 }
 
 /// Prints the report of experiment directory `args.dir`, rewriting its summary files.
@@ -147,24 +285,9 @@ fn eval_csv(run_dir: &Path, set: TrackSet) -> PathBuf {
     run_dir.join(format!("eval_{set}.csv"))
 }
 
-/// Trains and evaluates one arm's seed as far as it still needs; true once all of it is done,
-/// false when a cancel stopped it (what it finished stays).
-fn run_cell(
-    dir: &Path,
-    spec: &ExperimentSpec,
-    arm: &ArmSpec,
-    seed: u64,
-    threads: usize,
-    cancel: &CancelToken,
-) -> anyhow::Result<bool> {
-    let run_dir = run_dir(dir, &arm.name, seed);
-    let started = Instant::now();
-    let done = train_and_evaluate(&run_dir, spec, arm, seed, threads, cancel);
-    add_wall_time(&run_dir, started.elapsed().as_secs_f64())?;
-    done
-}
-
-fn train_and_evaluate(
+/// Trains an arm's seed in its run directory `run_dir`, new or resumed; true once it has
+/// finished (its `policy.json` written).
+fn train(
     run_dir: &Path,
     spec: &ExperimentSpec,
     arm: &ArmSpec,
@@ -172,36 +295,55 @@ fn train_and_evaluate(
     threads: usize,
     cancel: &CancelToken,
 ) -> anyhow::Result<bool> {
-    if !run_dir.join(POLICY_FILE).exists() {
-        let resume = run_dir.join(RUN_FILE).exists();
-        if !resume {
-            let hyperparameters = spec.hyperparameters(arm)?;
-            start_run(
-                run_dir,
-                &RunFile {
-                    preset: arm.preset,
-                    seed,
-                    hyperparameters,
-                },
-            )?;
-        }
-        let run = read_run_file(run_dir)?;
-        let display = Display {
-            bar: false,
-            label: format!("{} seed {seed}: ", arm.name),
-        };
-        let outcome = train_run(run_dir, &run, resume, threads, &display, cancel)?;
-        if outcome.policy.is_none() {
-            return Ok(false);
-        }
+    if run_dir.join(POLICY_FILE).exists() {
+        return Ok(true);
     }
-    let policy = Policy::read(run_dir)?;
+    let resume = run_dir.join(RUN_FILE).exists();
+    if !resume {
+        let hyperparameters = spec.hyperparameters(arm)?;
+        start_run(
+            run_dir,
+            &RunFile {
+                preset: arm.preset,
+                seed,
+                hyperparameters,
+            },
+        )?;
+    }
+    let run = read_run_file(run_dir)?;
+    let display = Display {
+        bar: false,
+        label: format!("{} seed {seed}: ", arm.name),
+    };
+    let outcome = train_run(run_dir, &run, resume, threads, &display, cancel)?;
+    Ok(outcome.policy.is_some())
+}
+
+/// Chooses arm `arm`'s policy for seed `seed` from the finished run in `training` (its own
+/// run directory `cell`, or the run it shares), records it in `cell`, and plays it on every
+/// track set of the protocol; true once every set is played.
+fn evaluate(
+    cell: &Path,
+    training: &Path,
+    spec: &ExperimentSpec,
+    arm: &ArmSpec,
+    seed: u64,
+    threads: usize,
+    cancel: &CancelToken,
+) -> anyhow::Result<bool> {
+    if !cell.join(POLICY_FILE).exists() {
+        let rule = spec.hyperparameters(arm)?.run.policy;
+        std::fs::create_dir_all(cell)
+            .with_context(|| format!("Failed to create {}", cell.display()))?;
+        choose_policy(training, rule)?.write(cell)?;
+    }
+    let policy = Policy::read(cell)?;
     for tracks in &spec.evaluation.tracks {
-        let path = eval_csv(run_dir, tracks.set);
+        let path = eval_csv(cell, tracks.set);
         if path.exists() {
             continue;
         }
-        let (checkpoint, ensemble) = policy_checkpoints(&policy, run_dir);
+        let (checkpoint, ensemble) = policy_checkpoints(&policy, training);
         let request = EvalRequest {
             checkpoint,
             ensemble,
@@ -261,11 +403,14 @@ fn results(dir: &Path, spec: &ExperimentSpec) -> anyhow::Result<Vec<RunResult>> 
             for set in sets {
                 evaluations.insert(set, read_csv::<EpisodeRecord>(&eval_csv(&run_dir, set))?);
             }
-            let training = read_csv::<EpisodeRecord>(&run_dir.join(EPISODES_CSV))?;
+            let owner = spec.training_owner(arm);
+            let training_dir = self::run_dir(dir, &owner.name, seed);
+            let training = read_csv::<EpisodeRecord>(&training_dir.join(EPISODES_CSV))?;
             let wall: WallTime = read_json(&run_dir.join(WALL_FILE)).unwrap_or_default();
             results.push(RunResult {
                 arm: arm.name.clone(),
                 seed,
+                trained_by: (owner.name != arm.name).then(|| owner.name.clone()),
                 policy: Policy::read(&run_dir)?,
                 episodes_trained: training.len() as u64,
                 decisions: training.iter().map(|e| e.decisions).sum(),

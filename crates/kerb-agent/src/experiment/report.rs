@@ -117,9 +117,13 @@ fn run_row(run: &RunSummary, sets: &[TrackSet]) -> String {
             None => row.push_str(" – | – | – |"),
         }
     }
+    let shared = run
+        .trained_by
+        .as_ref()
+        .map_or(String::new(), |owner| format!(" (`{owner}`'s run)"));
     let _ = write!(
         row,
-        " {} | {} | {:.0} s |",
+        " {}{shared} | {} | {:.0} s |",
         run.episodes_trained, run.decisions, run.wall_s
     );
     row

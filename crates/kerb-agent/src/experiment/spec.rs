@@ -292,6 +292,23 @@ impl ExperimentSpec {
         arm.preset.resolve(&overrides)
     }
 
+    /// The arm whose runs `arm` shares: the first arm that trains exactly as `arm` does, its
+    /// hyperparameters equal but for the policy rule (which only chooses among a finished
+    /// run's checkpoints). Arms that differ only in their rule are compared on the same runs.
+    pub fn training_owner<'a>(&'a self, arm: &'a ArmSpec) -> &'a ArmSpec {
+        let training = |a: &ArmSpec| {
+            self.hyperparameters(a).ok().map(|mut h| {
+                h.run.policy = crate::run::PolicyRule::Final;
+                h
+            })
+        };
+        let own = training(arm);
+        self.arms
+            .iter()
+            .find(|a| own.is_some() && training(a) == own)
+            .unwrap_or(arm)
+    }
+
     /// The arm named `name`.
     pub fn arm(&self, name: &str) -> Option<&ArmSpec> {
         self.arms.iter().find(|a| a.name == name)
@@ -336,6 +353,23 @@ mod tests {
             (TrackSet::Heldout, DecisionStatistic::MeanDifference, 0.0)
         );
         assert_eq!(s.hyperparameters(&s.arms[1]).unwrap().agent.gamma, 0.99);
+        assert_eq!(s.training_owner(&s.arms[1]).name, "B");
+    }
+
+    #[test]
+    fn arms_that_differ_only_in_their_policy_rule_share_their_runs() {
+        let mut json = two_arms();
+        json["arms"][1]["set"] = serde_json::json!({"policy": "best"});
+        json["arms"].as_array_mut().unwrap().push(serde_json::json!(
+            {"name": "C", "preset": "kerb", "set": {"policy": "best", "gamma": 0.9}}
+        ));
+        let s = spec(json);
+        let owners: Vec<&str> = s
+            .arms
+            .iter()
+            .map(|a| s.training_owner(a).name.as_str())
+            .collect();
+        assert_eq!(owners, ["A", "A", "C"]);
     }
 
     #[test]

@@ -47,13 +47,17 @@ pub struct RunResult {
     pub arm: String,
     /// The run seed.
     pub seed: u64,
+    /// The arm whose run this arm's policy was chosen from, when the two train alike (and
+    /// differ only in their policy rule); none for a run of its own.
+    pub trained_by: Option<String>,
     /// What the run plays.
     pub policy: Policy,
     /// Training episodes.
     pub episodes_trained: u64,
     /// Agent decisions in training.
     pub decisions: u64,
-    /// Wall time of training and evaluation, seconds.
+    /// Wall time of this arm's work on the seed (training, when the run is its own, and
+    /// evaluation), seconds.
     pub wall_s: f64,
     /// The policy's evaluation episodes, per track set, in track order.
     pub evaluations: BTreeMap<TrackSet, Vec<EpisodeRecord>>,
@@ -109,6 +113,8 @@ pub struct ArmSummary {
 pub struct RunSummary {
     /// Run seed.
     pub seed: u64,
+    /// The arm whose run it shares, if any.
+    pub trained_by: Option<String>,
     /// Its policy.
     pub policy: Policy,
     /// Training episodes.
@@ -284,6 +290,7 @@ fn run_summary(spec: &ExperimentSpec, result: &RunResult) -> RunSummary {
         .collect();
     RunSummary {
         seed: result.seed,
+        trained_by: result.trained_by.clone(),
         policy: result.policy.clone(),
         episodes_trained: result.episodes_trained,
         decisions: result.decisions,
@@ -431,6 +438,7 @@ mod tests {
         RunResult {
             arm: arm.into(),
             seed,
+            trained_by: None,
             policy: PolicyRule::Best.choose(&[], 3),
             episodes_trained: 3,
             decisions: 30,

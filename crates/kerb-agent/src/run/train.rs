@@ -11,7 +11,7 @@
 
 use super::eval::{EvalSettings, evaluate_agent};
 use super::events::{CheckpointKind, CheckpointRecord, EpisodeRecord, EvaluationRecord};
-use super::policy::{Policy, Validation};
+use super::policy::{Policy, PolicyRule, Validation};
 use super::presets::RunConfig;
 use super::rules::{Controller, RuleParams, Transition, play_episode};
 use super::{CancelToken, Hyperparameters, ReturnSummary, RunEvent, RunObserver};
@@ -110,6 +110,17 @@ pub fn completed_episodes(out_dir: &Path) -> anyhow::Result<u64> {
     let metadata = crate::checkpoint::read_metadata(&latest)
         .with_context(|| format!("Failed to read {}", latest.display()))?;
     parse_meta(&metadata, meta::EPISODE)
+}
+
+/// The policy `rule` chooses for the finished run in `out_dir`, from the validations and the
+/// episode count its `latest` checkpoint records: what the run would have recorded with that
+/// rule (training does not depend on the rule, only the choice at its end does).
+pub fn choose_policy(out_dir: &Path, rule: PolicyRule) -> anyhow::Result<Policy> {
+    let latest = latest_checkpoint(out_dir);
+    let metadata = crate::checkpoint::read_metadata(&latest)
+        .with_context(|| format!("Failed to read {}", latest.display()))?;
+    let episodes = parse_meta(&metadata, meta::EPISODE)?;
+    Ok(rule.choose(&parse_validations(&metadata)?, episodes))
 }
 
 /// The replay log's directory inside the checkpoint directory.
