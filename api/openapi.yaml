@@ -318,7 +318,7 @@ components:
           },
           "eval_action_repeat": {
             "default": null,
-            "description": "Env frames per decision in `standard` evaluation episodes (`None`: `action_repeat`).\nThe learnt values carry over to a shorter hold: the `kerb` preset trains at 2 frames\nand scores higher deciding every frame (docs/RESULTS.md).",
+            "description": "Env frames per decision in `standard` evaluation episodes (`None`: `action_repeat`).\nThe learnt values carry over to a shorter hold: the `kerb` preset trains at 2 frames\nand scores higher deciding every frame (docs/NOTEBOOK.md).",
             "maximum": 16,
             "minimum": 1,
             "type": [

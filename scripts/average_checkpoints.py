@@ -8,7 +8,7 @@ other tensor (target network, Adam moments) and the metadata are the last input'
 `kerb.averaged_from` added (the inputs' file names). OUT is for `kerb eval`: a run resumed
 from it would continue from the last input's state with other weights, which is not a run.
 
-A post-hoc look at weight averaging (docs/RESULTS.md): the learning curves of the kerb preset
+A post-hoc look at weight averaging (docs/NOTEBOOK.md): the learning curves of the kerb preset
 swing by 100-250 validation points between checkpoints 50 episodes apart, and an average of
 neighbouring checkpoints may sit in a flatter place than any one of them. Standard library
 only (the format is an 8-byte header length, a JSON header, raw little-endian tensors).

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Evaluates every periodic checkpoint of a `kerb train` run on fixed seeds, as docs/RESULTS.md
+# Evaluates every periodic checkpoint of a `kerb train` run on fixed seeds, as docs/NOTEBOOK.md
 # reports them.
 #   scripts/evaluate_run.sh RUN_DIR [EPISODES] [KERB_BINARY] [SPLIT] [ACTION_REPEAT]
 # SPLIT `test` (the default): the 100 test tracks from seed 1,000,000, under `standard` and

@@ -430,3 +430,55 @@ async fn a_thousand_jobs_load_and_keep_updating() {
     );
     browser.close().await;
 }
+
+/// A finished training job's page shows its policy (rule and members, best first), and its
+/// button submits an evaluation of that policy on the test tracks, then opens its page.
+#[tokio::test]
+async fn a_finished_runs_policy_is_shown_and_evaluated_from_its_page() {
+    let Some(browser) = Browser::start("dashboard::policy").await else {
+        return;
+    };
+    let app = spawn_app().await;
+    let mut body = small_train(3, 8, 0.99);
+    body["hyperparameters"]["policy"] = json!("top-2");
+    let train = id_of(&app.submit(&body).await);
+    let done = app.wait_for(&train, &["succeeded"], MINUTE).await;
+    browser.open(&app.url(&format!("/#/job/{train}"))).await;
+    browser.element("#policy").await;
+    assert_eq!(
+        browser
+            .js("document.getElementById('policy-rule').textContent")
+            .await,
+        json!("top-2")
+    );
+    let shown = browser
+        .js("[...document.querySelectorAll('#policy tbody td:first-child')].map((td) => td.textContent)")
+        .await;
+    let members = done["policy"]["members"].as_array().unwrap();
+    let slots: Vec<&Value> = members.iter().map(|m| &m["checkpoint"]).collect();
+    assert_eq!(shown, json!(slots));
+
+    browser.click("[data-action='evaluate-policy']").await;
+    let another_job = format!(
+        "location.hash.startsWith('#/job/') && !location.hash.includes('{train}') ? location.hash : null"
+    );
+    let hash = browser.wait(&another_job, "the evaluation's page").await;
+    let eval = hash
+        .as_str()
+        .unwrap()
+        .trim_start_matches("#/job/")
+        .to_string();
+    let job = app.job(&eval).await;
+    assert_eq!(job["evaluation"]["policy"], json!({"job_id": train}));
+    assert_eq!(job["evaluation"]["tracks"], "test");
+    assert_eq!(
+        job["evaluation"]["checkpoint"]["which"],
+        members[0]["episode"]
+    );
+    assert_eq!(
+        job["evaluation"]["ensemble"][0]["which"],
+        members[1]["episode"]
+    );
+    app.cancel(&eval).await;
+    browser.close().await;
+}

@@ -49,7 +49,7 @@ pub struct RunConfig {
     pub action_repeat: usize,
     /// Env frames per decision in `standard` evaluation episodes (`None`: `action_repeat`).
     /// The learnt values carry over to a shorter hold: the `kerb` preset trains at 2 frames
-    /// and scores higher deciding every frame (docs/RESULTS.md).
+    /// and scores higher deciding every frame (docs/NOTEBOOK.md).
     #[serde(default)]
     #[schemars(range(min = 1, max = MAX_ACTION_REPEAT))]
     pub eval_action_repeat: Option<usize>,
@@ -229,7 +229,7 @@ fn paper() -> Hyperparameters {
     h
 }
 
-/// kerb's configuration (docs/RESULTS.md). What differs from the seed code, each tried against the
+/// kerb's configuration (docs/NOTEBOOK.md). What differs from the seed code, each tried against the
 /// alternatives there: the action held 2 frames while training and 1 (every frame) when evaluating;
 /// 4-step Double-DQN targets with γ 0.9933 (0.99 per 3 frames) on uniform replay of 75,000
 /// decisions; the taken action's loss only; a copied target synced every 1,500 updates; batch 32,
@@ -240,7 +240,7 @@ fn paper() -> Hyperparameters {
 /// does not bootstrap: seeds 0–4 912.2, every seed over 900, against 908.4 with the cut a
 /// truncation), the env's termination honoured, and 10 points off the training reward for each tile
 /// the car passes without touching (a lap with one never finishes: seeds 0–2 scored 916.6 with it,
-/// 883.1 without, docs/RESULTS.md); every 50 episodes a greedy evaluation on 200 validation tracks
+/// 883.1 without, docs/NOTEBOOK.md); every 50 episodes a greedy evaluation on 200 validation tracks
 /// (seeds 2,000,000+, disjoint from the test tracks from 1,000,000; of seeds 0–4, four keep the
 /// checkpoint 100 tracks kept, and on seed 2 the one 100 kept was worse on 100 tracks neither
 /// selection used) keeps the best checkpoint, and from episode 800 a run stops once 4 evaluations

@@ -1,6 +1,6 @@
-// The Job page: status and progress, the learning curve growing from the event stream, the
-// evaluations, the checkpoints with downloads, an eval job's replay GIF, the hyperparameters,
-// and cancel / resume / delete.
+// The Job page: status and progress, a finished run's policy (and a button that evaluates it),
+// the learning curve growing from the event stream, the evaluations, the checkpoints with
+// downloads, an eval job's replay GIF, the hyperparameters, and cancel / resume / delete.
 
 import { ApiError, api, blobUrl, download } from "./api.js";
 import { LearningCurve } from "./chart.js";
@@ -48,8 +48,19 @@ function head(job) {
     <div class="progress-row">${progressBar(p.episodes_done, p.episodes_total)}</div>
     <dl class="facts">${facts.map(([k, v]) => `<div><dt>${k}</dt><dd>${v}</dd></div>`).join("")}</dl>
     <p class="mono small muted">${esc(job.id)}</p>
+    ${job.policy ? policyBlock(job.policy) : ""}
     ${job.error ? `<p class="field-error">${esc(job.error)}</p>` : ""}
     <p class="field-error" id="action-error"></p>`;
+}
+
+/** What a finished run plays: its rule and the checkpoints it chose, best first. */
+function policyBlock(policy) {
+  const members = policy.members.map((m) => `<tr><td class="mono">${esc(m.checkpoint)}</td>
+    <td class="num">${m.episode}</td><td class="num">${num(m.validation_mean)}</td></tr>`).join("");
+  return `<div id="policy"><div class="toolbar"><h2>Policy <span class="mono" id="policy-rule">${esc(policy.rule)}</span></h2>
+      <span class="spacer"></span><button data-action="evaluate-policy">evaluate on the test tracks</button></div>
+    <table><thead><tr><th>checkpoint</th><th class="num">episode</th><th class="num">validation mean</th></tr></thead>
+    <tbody>${members}</tbody></table></div>`;
 }
 
 function evaluationTable(evaluations) {
@@ -148,6 +159,13 @@ class JobView {
     const path = `/v1/jobs/${encodeURIComponent(this.id)}`;
     if (action === "delete" && !confirm("Delete this job, its episodes and its files?")) return;
     try {
+      if (action === "evaluate-policy") {
+        const job = await api("/v1/jobs", {
+          method: "POST", body: { kind: "eval", policy: { job_id: this.id }, tracks: "test" },
+        });
+        location.hash = `#/job/${encodeURIComponent(job.id)}`;
+        return;
+      }
       if (action === "delete") {
         await api(path, { method: "DELETE" });
         location.hash = "#/jobs";
