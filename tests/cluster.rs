@@ -615,3 +615,135 @@ fn stores_it_cannot_use_stop_a_start_with_the_cause() {
         assert_refuses(&["--artifacts", &s3.url("x")], &s3.env(), "403 Forbidden");
     }
 }
+
+/// `summary.json` (or the API's `summary`) without the wall times, which no two runs share.
+fn without_times(mut summary: Value) -> Value {
+    for arm in summary["arms"].as_array_mut().unwrap() {
+        for run in arm["runs"].as_array_mut().unwrap() {
+            run.as_object_mut().unwrap().remove("wall_s");
+        }
+    }
+    summary
+}
+
+/// The smoke experiment (`experiments/smoke.toml`: 3 arms × 2 seeds, two arms sharing their
+/// runs) on the fleet: an API and two workers on PostgreSQL and S3. The API is killed with
+/// SIGKILL once the first training has succeeded, and a worker mid-job; both come back. The
+/// experiment must finish with every run's job made once, and its summary must be the one
+/// `kerb experiment run` makes of the same spec on one machine, all but the times.
+#[tokio::test]
+async fn an_experiment_on_the_fleet_survives_kills_and_equals_the_local_run() {
+    let test = "an_experiment_on_the_fleet_survives_kills_and_equals_the_local_run";
+    let Some((_database, url)) = Scratch::postgres(test).await else {
+        return;
+    };
+    let Some(s3) = S3Server::start(test) else {
+        return;
+    };
+    let spec_path = Path::new(env!("CARGO_MANIFEST_DIR")).join("experiments/smoke.toml");
+    let spec: Value = toml::from_str(&std::fs::read_to_string(&spec_path).unwrap()).unwrap();
+    let mut api = Process::start_in_fleet("serve", &url, &s3, &["--workers", "0"]);
+    let mut workers: Vec<Process> = (0..2)
+        .map(|_| Process::start_in_fleet("worker", &url, &s3, &[]))
+        .collect();
+    let store = Store::connect(&url).await.unwrap();
+    let client = reqwest::Client::new();
+    let response = client
+        .post(format!("{}/v1/experiments", api.address))
+        .json(&spec)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), 201);
+    let id = response.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let training = |arm: &str, seed: u64| format!("experiment/{id}/train/{arm}/seed-{seed}");
+
+    // The API dies once the first training has succeeded, with its evaluations perhaps not
+    // yet made; a worker dies a few episodes into a training.
+    let first = training("kerb", 0);
+    wait_until("the first training", Duration::from_secs(120), || async {
+        let row = store.job_by_submission_id(&first).await.unwrap()?;
+        (row.status == JobStatus::Succeeded).then_some(())
+    })
+    .await;
+    api.signal(libc::SIGKILL);
+    let victim = wait_until(
+        "a training a few episodes in",
+        Duration::from_secs(120),
+        || async {
+            for key in [
+                training("gamma-099", 0),
+                training("kerb", 1),
+                training("gamma-099", 1),
+            ] {
+                let row = store.job_by_submission_id(&key).await.unwrap()?;
+                if let (Some(owner), true) = (row.lease_owner.clone(), row.episodes_done >= 1) {
+                    return Some(owner_pid(&owner));
+                }
+            }
+            None
+        },
+    )
+    .await;
+    let index = workers.iter().position(|w| w.pid() == victim).unwrap();
+    workers[index].signal(libc::SIGKILL);
+    workers[index] = Process::start_in_fleet("worker", &url, &s3, &[]);
+    api = Process::start_in_fleet("serve", &url, &s3, &["--workers", "0"]);
+
+    let path = format!("{}/v1/experiments/{id}", api.address);
+    let done = wait_until("the experiment", Duration::from_secs(300), || async {
+        let view: Value = client.get(&path).send().await.ok()?.json().await.ok()?;
+        assert_ne!(view["status"], "failed", "{view}");
+        (view["status"] == "succeeded").then_some(view)
+    })
+    .await;
+    // 4 trainings (kerb-best shares kerb's) and 6 × 2 evaluations, each made once.
+    let jobs = store.all_jobs().await.unwrap();
+    let ours = |kind: &str| {
+        jobs.iter()
+            .filter(|j| {
+                j.submission_id
+                    .as_deref()
+                    .is_some_and(|s| s.starts_with(&format!("experiment/{id}/{kind}/")))
+            })
+            .count()
+    };
+    assert_eq!((ours("train"), ours("eval"), jobs.len()), (4, 12, 16));
+    assert!(jobs.iter().all(|j| j.status == JobStatus::Succeeded));
+    let report = client
+        .get(format!("{path}/report.md"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(
+        report.contains("## Experiment `smoke` (6 of 6 runs)"),
+        "{report}"
+    );
+
+    let local = tempfile::tempdir().unwrap();
+    let out = local.path().join("smoke");
+    let status = Command::new(env!("CARGO_BIN_EXE_kerb"))
+        .args(["experiment", "run"])
+        .arg(&spec_path)
+        .arg("--out")
+        .arg(&out)
+        .args(["--parallel", "2", "--threads", "1"])
+        .env("RAYON_NUM_THREADS", "1")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let summary: Value =
+        serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(
+        without_times(done["summary"].clone()),
+        without_times(summary)
+    );
+}

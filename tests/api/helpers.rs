@@ -162,6 +162,14 @@ impl TestApp {
             .expect("request")
     }
 
+    /// POSTs `body` as JSON to `path`.
+    pub async fn post_json(&self, path: &str, body: &Value) -> reqwest::Response {
+        self.authed(self.client.post(self.url(path)).json(body))
+            .send()
+            .await
+            .expect("request")
+    }
+
     pub async fn post_job(&self, body: &Value) -> reqwest::Response {
         self.authed(self.client.post(self.url("/v1/jobs")).json(body))
             .send()

@@ -4,6 +4,7 @@
 mod connections;
 mod crash;
 mod errors;
+mod experiments;
 mod fencing;
 mod helpers;
 mod openapi;

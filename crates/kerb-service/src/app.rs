@@ -149,7 +149,14 @@ impl Application {
         let scheduler = tokio::spawn(Arc::clone(&self.state.scheduler).run(shutdown.clone()));
         let store = self.state.store.clone();
         let app = match self.role {
-            Role::Api => router(self.state),
+            Role::Api => {
+                // Experiments go on without a client watching (only the API creates jobs).
+                tokio::spawn(crate::http::experiments::keep_advancing(
+                    self.state.clone(),
+                    shutdown.clone(),
+                ));
+                router(self.state)
+            }
             Role::Worker => ops_router(self.state),
         };
         tracing::info!(address = %self.address, role = ?self.role, "kerb listening");

@@ -120,18 +120,28 @@ pub struct PolicyRef {
     pub job_id: String,
 }
 
-impl EvalJobSettings {
-    /// Plays `policy`, the policy of training job `job_id`: its first member as `checkpoint`,
-    /// the others as `ensemble`.
-    pub fn play_policy(&mut self, job_id: &str, policy: &Policy) {
-        let mut members = policy.members.iter().map(|m| CheckpointRef {
+/// References to the checkpoints `policy` plays, a policy of training job `job_id`: first
+/// member first.
+pub fn policy_references(job_id: &str, policy: &Policy) -> Vec<CheckpointRef> {
+    policy
+        .members
+        .iter()
+        .map(|m| CheckpointRef {
             job_id: job_id.to_string(),
             which: match m.checkpoint.as_str() {
                 "latest" => CheckpointWhich::Slot(CheckpointSlot::Latest),
                 "best" => CheckpointWhich::Slot(CheckpointSlot::Best),
                 _ => CheckpointWhich::Episode(m.episode),
             },
-        });
+        })
+        .collect()
+}
+
+impl EvalJobSettings {
+    /// Plays `policy`, the policy of training job `job_id`: its first member as `checkpoint`,
+    /// the others as `ensemble`.
+    pub fn play_policy(&mut self, job_id: &str, policy: &Policy) {
+        let mut members = policy_references(job_id, policy).into_iter();
         if let Some(first) = members.next() {
             self.checkpoint = first;
         }

@@ -14,8 +14,8 @@ use axum::extract::{Path, Query, State};
 use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
-use kerb_agent::run::Policy;
 use kerb_agent::run::policy::Validation;
+use kerb_agent::run::{Policy, PolicyRule};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use std::collections::{BTreeSet, HashMap};
@@ -147,6 +147,16 @@ pub async fn job_view(state: &AppState, row: &JobRow) -> Result<JobView, ApiErro
 /// The policy of a succeeded train job, chosen by its hyperparameters' rule from its stored
 /// validations as the run itself chose it; `None` for any other job.
 pub async fn job_policy(state: &AppState, row: &JobRow) -> Result<Option<Policy>, ApiError> {
+    policy_under(state, row, None).await
+}
+
+/// The policy `rule` (default: the job's own) chooses for a succeeded train job from its
+/// stored validations; `None` for any other job.
+pub async fn policy_under(
+    state: &AppState,
+    row: &JobRow,
+    rule: Option<PolicyRule>,
+) -> Result<Option<Policy>, ApiError> {
     if (row.kind, row.status) != (JobKind::Train, JobStatus::Succeeded) {
         return Ok(None);
     }
@@ -156,6 +166,7 @@ pub async fn job_policy(state: &AppState, row: &JobRow) -> Result<Option<Policy>
     ) else {
         return Ok(None);
     };
+    let rule = rule.unwrap_or(h.run.policy);
     let validations: Vec<Validation> = state
         .store
         .evaluations(&row.id)
@@ -166,9 +177,7 @@ pub async fn job_policy(state: &AppState, row: &JobRow) -> Result<Option<Policy>
             mean: e.mean_return,
         })
         .collect();
-    Ok(Some(
-        h.run.policy.choose(&validations, row.episodes_done as u64),
-    ))
+    Ok(Some(rule.choose(&validations, row.episodes_done as u64)))
 }
 
 /// Fills in an eval submission's `policy` reference with the policy's checkpoints; a job
@@ -215,21 +224,30 @@ async fn submit(
     State(state): State<AppState>,
     ApiJson(body): ApiJson<Value>,
 ) -> Result<Response, ApiError> {
-    let mut job = NewJob::parse(&body)?;
-    resolve_policy(&state, &mut job).await?;
+    let (status, row) = create_job(&state, &body).await?;
+    let location = format!("/v1/jobs/{}", row.id);
+    let view = job_view(&state, &row).await?;
+    Ok((status, [(header::LOCATION, location)], Json(view)).into_response())
+}
+
+/// Checks a submission, stages an eval job's checkpoints, and stores the job (201), or finds
+/// the job its `submission_id` already made (200), waking the scheduler for a new one.
+pub async fn create_job(state: &AppState, body: &Value) -> Result<(StatusCode, JobRow), ApiError> {
+    let mut job = NewJob::parse(body)?;
+    resolve_policy(state, &mut job).await?;
     let id = uuid::Uuid::new_v4().to_string();
     if let JobSettings::Eval(settings) = &job.settings {
-        stage_checkpoints(&state, &id, settings).await?;
+        stage_checkpoints(state, &id, settings).await?;
     }
     let inserted = state.store.insert_job(&id, &job).await;
     let (status, row) = match inserted {
         Ok(Inserted::Created(row)) => (StatusCode::CREATED, row),
         Ok(Inserted::Existing(row)) => {
-            discard_files(&state, &id).await;
+            discard_files(state, &id).await;
             (StatusCode::OK, row)
         }
         Ok(Inserted::Conflict(row)) => {
-            discard_files(&state, &id).await;
+            discard_files(state, &id).await;
             return Err(ApiError::new(
                 StatusCode::CONFLICT,
                 "submission_conflict",
@@ -241,7 +259,7 @@ async fn submit(
             .with_field("submission_id"));
         }
         Err(e) => {
-            discard_files(&state, &id).await;
+            discard_files(state, &id).await;
             return Err(e.into());
         }
     };
@@ -249,9 +267,7 @@ async fn submit(
         state.scheduler.publish_status(&row.id, JobStatus::Queued);
         state.scheduler.wake();
     }
-    let location = format!("/v1/jobs/{}", row.id);
-    let view = job_view(&state, &row).await?;
-    Ok((status, [(header::LOCATION, location)], Json(view)).into_response())
+    Ok((status, row))
 }
 
 /// Copies the checkpoints an eval job plays (its `checkpoint`, then each of its `ensemble`)
@@ -414,18 +430,27 @@ async fn cancel(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Json<JobView>, ApiError> {
-    let Some(row) = state.store.request_cancel(&id).await? else {
+    let Some(row) = cancel_job(&state, &id).await? else {
         let row = load_job(&state, &id).await?;
         return Err(ApiError::invalid_state(format!(
             "job is {}; only queued or running jobs cancel",
             row.status
         )));
     };
-    match row.status {
-        JobStatus::Running => state.scheduler.cancel_local(&id),
-        status => state.scheduler.publish_status(&id, status),
-    }
     Ok(Json(job_view(&state, &row).await?))
+}
+
+/// Cancels a queued job at once, or asks a running one to stop (here, or on whichever worker
+/// runs it); `None` when the job is finished or unknown.
+pub async fn cancel_job(state: &AppState, id: &str) -> Result<Option<JobRow>, ApiError> {
+    let Some(row) = state.store.request_cancel(id).await? else {
+        return Ok(None);
+    };
+    match row.status {
+        JobStatus::Running => state.scheduler.cancel_local(id),
+        status => state.scheduler.publish_status(id, status),
+    }
+    Ok(Some(row))
 }
 
 async fn resume(

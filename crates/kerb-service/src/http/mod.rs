@@ -6,6 +6,7 @@ pub mod csv;
 pub mod dashboard;
 pub mod error;
 pub mod events;
+pub mod experiments;
 pub mod jobs;
 pub mod ops;
 pub mod results;
@@ -135,10 +136,15 @@ fn query_problem(query: &str, allowed: &[&str]) -> Option<ApiError> {
 }
 
 fn api_routes() -> Vec<Route> {
-    [jobs::routes(), results::routes(), events::routes()]
-        .into_iter()
-        .flatten()
-        .collect()
+    [
+        jobs::routes(),
+        results::routes(),
+        events::routes(),
+        experiments::routes(),
+    ]
+    .into_iter()
+    .flatten()
+    .collect()
 }
 
 /// The routes open without a token: probes, metrics and the dashboard's page and files (the

@@ -12,6 +12,7 @@
 //! job when can be checked afterwards.
 
 mod backend;
+mod experiments;
 mod records;
 mod rows;
 #[cfg(test)]
@@ -19,7 +20,8 @@ mod tests;
 
 pub use backend::{Backend, redacted};
 pub use rows::{
-    CheckpointRow, ClaimRow, EvaluationRow, Inserted, JobRow, Lease, RecentPace, Totals,
+    CheckpointRow, ClaimRow, EvaluationRow, ExperimentRow, Inserted, JobRow, Lease, RecentPace,
+    Totals,
 };
 
 use super::jobs::{JobKind, JobStatus, NewJob};

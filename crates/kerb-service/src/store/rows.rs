@@ -227,3 +227,20 @@ pub struct ClaimRow {
     /// The status a release left, or `expired`.
     pub outcome: Option<String>,
 }
+
+/// One row of `experiments`.
+#[derive(Clone, Debug, FromRow, PartialEq)]
+pub struct ExperimentRow {
+    /// Id (UUID).
+    pub id: String,
+    /// The spec's name.
+    pub name: String,
+    /// The validated spec (JSON).
+    pub spec: String,
+    /// 1 once a cancel was asked for.
+    pub cancel_requested: i64,
+    /// Created.
+    pub created_at: String,
+    /// Last changed.
+    pub updated_at: String,
+}

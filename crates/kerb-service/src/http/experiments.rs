@@ -1,0 +1,506 @@
+//! `/v1/experiments`: an experiment run by the service and its workers. Submitting one stores
+//! its spec before anything else; then each arm's seed becomes a training job (arms that train
+//! alike share one), each finished training an eval job per track set playing the arm's policy,
+//! and the summary is computed from the stored episodes exactly as `kerb experiment run`
+//! computes it from its files. The jobs carry submission ids derived from the experiment, so
+//! advancing an experiment ([`advance`]) is idempotent: any API process may do it, any number
+//! of times, after any crash, and an experiment is its row and its jobs, nothing in memory.
+
+use super::error::{ApiError, ApiJson};
+use super::jobs::{cancel_job, create_job, policy_under};
+use super::{AppState, Route};
+use crate::jobs::{JobStatus, policy_references};
+use crate::store::{ExperimentRow, JobRow};
+use axum::Json;
+use axum::extract::{Path, State};
+use axum::http::{StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use chrono::DateTime;
+use kerb_agent::experiment::{ArmSpec, ExperimentSpec, ExperimentSummary, RunResult, summarize};
+use kerb_agent::run::Policy;
+use kerb_agent::run::eval::TrackSet;
+use serde::Serialize;
+use serde_json::{Value, json};
+use std::collections::{BTreeMap, HashMap};
+use std::time::Duration;
+use tokio_util::sync::CancellationToken;
+
+/// The most runs (arms × seeds) one experiment may have.
+pub const MAX_RUNS: usize = 256;
+/// How often the API advances running experiments.
+const ADVANCE_EVERY: Duration = Duration::from_secs(1);
+
+/// The experiment routes.
+pub fn routes() -> Vec<Route> {
+    vec![
+        Route::new("/v1/experiments", &["POST", "GET"], post(submit).get(list)),
+        Route::new("/v1/experiments/{id}", &["GET"], get(show)),
+        Route::new("/v1/experiments/{id}/report.md", &["GET"], get(report)),
+        Route::new("/v1/experiments/{id}/cancel", &["POST"], post(cancel)),
+    ]
+}
+
+/// The submission id of an arm's training job for a seed.
+fn training_id(experiment: &str, arm: &str, seed: u64) -> String {
+    format!("experiment/{experiment}/train/{arm}/seed-{seed}")
+}
+
+/// The submission id of an arm's evaluation on a track set for a seed.
+fn evaluation_id(experiment: &str, arm: &str, seed: u64, set: TrackSet) -> String {
+    format!("experiment/{experiment}/eval/{arm}/seed-{seed}/{set}")
+}
+
+/// Where an experiment stands.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ExperimentStatus {
+    /// Jobs still to run.
+    Running,
+    /// Every run trained and evaluated.
+    Succeeded,
+    /// A job of it failed or was cancelled on its own (resume it, and the experiment goes on).
+    Failed,
+    /// Cancelled: no further job is created.
+    Cancelled,
+}
+
+/// A job of an experiment, as its view names it.
+#[derive(Debug, Serialize)]
+struct JobRef {
+    id: String,
+    status: JobStatus,
+}
+
+impl From<&JobRow> for JobRef {
+    fn from(row: &JobRow) -> Self {
+        JobRef {
+            id: row.id.clone(),
+            status: row.status,
+        }
+    }
+}
+
+/// One arm's seed: its training job (or the shared one), policy and evaluation jobs.
+#[derive(Debug, Serialize)]
+struct RunView {
+    arm: String,
+    seed: u64,
+    /// The arm whose training job this run shares, when it is not its own.
+    trained_by: Option<String>,
+    training: Option<JobRef>,
+    /// The arm's policy, once the training has succeeded.
+    policy: Option<Policy>,
+    /// Per track set of the protocol, its eval job once there is one.
+    evaluations: BTreeMap<TrackSet, Option<JobRef>>,
+}
+
+/// The JSON form of an experiment.
+#[derive(Debug, Serialize)]
+pub struct ExperimentView {
+    id: String,
+    name: String,
+    status: ExperimentStatus,
+    created_at: String,
+    spec: ExperimentSpec,
+    runs: Vec<RunView>,
+    summary: ExperimentSummary,
+}
+
+/// One line of `GET /v1/experiments`.
+#[derive(Debug, Serialize)]
+struct ExperimentListing {
+    id: String,
+    name: String,
+    status: ExperimentStatus,
+    created_at: String,
+    runs_done: usize,
+    runs_total: usize,
+}
+
+/// What [`advance`] found of one arm's seed.
+struct Run<'a> {
+    arm: &'a ArmSpec,
+    owner: &'a ArmSpec,
+    seed: u64,
+    training: Option<JobRow>,
+    policy: Option<Policy>,
+    evaluations: Vec<(TrackSet, Option<JobRow>)>,
+}
+
+impl Run<'_> {
+    fn jobs(&self) -> impl Iterator<Item = &JobRow> {
+        self.training
+            .iter()
+            .chain(self.evaluations.iter().filter_map(|(_, job)| job.as_ref()))
+    }
+
+    fn evaluated(&self) -> bool {
+        self.evaluations.iter().all(|(_, job)| {
+            job.as_ref()
+                .is_some_and(|j| j.status == JobStatus::Succeeded)
+        })
+    }
+}
+
+fn stored_spec(row: &ExperimentRow) -> Result<ExperimentSpec, ApiError> {
+    serde_json::from_str(&row.spec)
+        .map_err(|e| ApiError::internal(format!("experiment {} has a bad spec: {e}", row.id)))
+}
+
+/// The prefix of every submission id of an experiment's jobs.
+fn job_prefix(experiment: &str) -> String {
+    format!("experiment/{experiment}/")
+}
+
+/// Where each of the experiment's runs stands, from its jobs (one query), creating the jobs
+/// it is ready for when `create` (a training per run that trains, an eval job per track set
+/// once its training has succeeded). Policies are looked up only where an eval job is still
+/// to be made, or when `policies` asks for every one.
+async fn advance<'a>(
+    state: &AppState,
+    row: &ExperimentRow,
+    spec: &'a ExperimentSpec,
+    create: bool,
+    policies: bool,
+) -> Result<Vec<Run<'a>>, ApiError> {
+    let mut jobs: HashMap<String, JobRow> = state
+        .store
+        .jobs_by_submission_prefix(&job_prefix(&row.id))
+        .await?
+        .into_iter()
+        .filter_map(|job| Some((job.submission_id.clone()?, job)))
+        .collect();
+    let create = create && row.cancel_requested == 0;
+    let mut runs = Vec::new();
+    for &seed in &spec.seeds {
+        for arm in &spec.arms {
+            let owner = spec.training_owner(arm);
+            let key = training_id(&row.id, &owner.name, seed);
+            if !jobs.contains_key(&key) && create && owner.name == arm.name {
+                let body = training_body(spec, arm, seed, &key);
+                jobs.insert(key.clone(), create_job(state, &body).await?.1);
+            }
+            let training = jobs.get(&key).cloned();
+            let keys: Vec<(TrackSet, u64, String)> = spec
+                .evaluation
+                .tracks
+                .iter()
+                .map(|t| {
+                    (
+                        t.set,
+                        t.episodes(),
+                        evaluation_id(&row.id, &arm.name, seed, t.set),
+                    )
+                })
+                .collect();
+            let missing = keys.iter().any(|(_, _, k)| !jobs.contains_key(k));
+            let policy = match &training {
+                Some(job) if policies || (create && missing) => {
+                    arm_policy(state, spec, arm, job).await?
+                }
+                _ => None,
+            };
+            let mut evaluations = Vec::new();
+            for (set, episodes, key) in keys {
+                if let (false, true, Some(policy), Some(trained)) =
+                    (jobs.contains_key(&key), create, &policy, &training)
+                {
+                    let references = policy_references(&trained.id, policy);
+                    let body = json!({
+                        "kind": "eval",
+                        "checkpoint": references[0],
+                        "ensemble": references[1..],
+                        "tracks": set,
+                        "episodes": episodes,
+                        "rules": spec.evaluation.rules,
+                        "submission_id": key,
+                    });
+                    jobs.insert(key.clone(), create_job(state, &body).await?.1);
+                }
+                evaluations.push((set, jobs.get(&key).cloned()));
+            }
+            runs.push(Run {
+                arm,
+                owner,
+                seed,
+                training,
+                policy,
+                evaluations,
+            });
+        }
+    }
+    Ok(runs)
+}
+
+/// The training job of an arm's seed, as a submission body.
+fn training_body(spec: &ExperimentSpec, arm: &ArmSpec, seed: u64, key: &str) -> Value {
+    let mut overrides = arm.set.clone();
+    if let Some(episodes) = spec.episodes {
+        overrides.insert("episodes".into(), Value::from(episodes));
+    }
+    json!({
+        "kind": "train",
+        "preset": arm.preset,
+        "seed": seed,
+        "hyperparameters": overrides,
+        "submission_id": key,
+    })
+}
+
+/// The policy `arm`'s rule chooses from its seed's succeeded training job (its own, or the
+/// one it shares with an arm that differs from it only in its rule).
+async fn arm_policy(
+    state: &AppState,
+    spec: &ExperimentSpec,
+    arm: &ArmSpec,
+    training: &JobRow,
+) -> Result<Option<Policy>, ApiError> {
+    let rule = spec
+        .hyperparameters(arm)
+        .map_err(ApiError::internal)?
+        .run
+        .policy;
+    policy_under(state, training, Some(rule)).await
+}
+
+fn status(row: &ExperimentRow, spec: &ExperimentSpec, runs: &[Run<'_>]) -> ExperimentStatus {
+    let stopped = |job: &JobRow| matches!(job.status, JobStatus::Failed | JobStatus::Cancelled);
+    if row.cancel_requested != 0 {
+        ExperimentStatus::Cancelled
+    } else if runs.iter().flat_map(Run::jobs).any(stopped) {
+        ExperimentStatus::Failed
+    } else if runs.len() == spec.arms.len() * spec.seeds.len() && runs.iter().all(Run::evaluated) {
+        ExperimentStatus::Succeeded
+    } else {
+        ExperimentStatus::Running
+    }
+}
+
+/// Seconds between a job's start and end, when it has both.
+fn job_seconds(job: &JobRow) -> f64 {
+    let parse = |t: &Option<String>| {
+        t.as_deref()
+            .and_then(|t| DateTime::parse_from_rfc3339(t).ok())
+    };
+    match (parse(&job.started_at), parse(&job.finished_at)) {
+        (Some(start), Some(end)) => (end - start).num_milliseconds() as f64 / 1000.0,
+        _ => 0.0,
+    }
+}
+
+/// The finished runs' results, from the stored episodes of their jobs.
+async fn results(state: &AppState, runs: &[Run<'_>]) -> Result<Vec<RunResult>, ApiError> {
+    let mut results = Vec::new();
+    for run in runs.iter().filter(|r| r.evaluated()) {
+        let (Some(training), Some(policy)) = (&run.training, &run.policy) else {
+            continue;
+        };
+        let trained = state.store.episodes(&training.id).await?;
+        let own = run.owner.name == run.arm.name;
+        let mut wall_s = if own { job_seconds(training) } else { 0.0 };
+        let mut evaluations = BTreeMap::new();
+        for (set, job) in &run.evaluations {
+            let Some(job) = job else { continue };
+            wall_s += job_seconds(job);
+            evaluations.insert(*set, state.store.episodes(&job.id).await?);
+        }
+        results.push(RunResult {
+            arm: run.arm.name.clone(),
+            seed: run.seed,
+            trained_by: (!own).then(|| run.owner.name.clone()),
+            policy: policy.clone(),
+            episodes_trained: trained.len() as u64,
+            decisions: trained.iter().map(|e| e.decisions).sum(),
+            wall_s,
+            evaluations,
+        });
+    }
+    Ok(results)
+}
+
+async fn view(state: &AppState, row: &ExperimentRow) -> Result<ExperimentView, ApiError> {
+    let spec = stored_spec(row)?;
+    let runs = advance(state, row, &spec, true, true).await?;
+    let summary = summarize(&spec, &results(state, &runs).await?);
+    let status = status(row, &spec, &runs);
+    let runs = runs
+        .iter()
+        .map(|r| RunView {
+            arm: r.arm.name.clone(),
+            seed: r.seed,
+            trained_by: (r.owner.name != r.arm.name).then(|| r.owner.name.clone()),
+            training: r.training.as_ref().map(JobRef::from),
+            policy: r.policy.clone(),
+            evaluations: r
+                .evaluations
+                .iter()
+                .map(|(set, job)| (*set, job.as_ref().map(JobRef::from)))
+                .collect(),
+        })
+        .collect();
+    Ok(ExperimentView {
+        id: row.id.clone(),
+        name: row.name.clone(),
+        status,
+        created_at: row.created_at.clone(),
+        spec: spec.clone(),
+        runs,
+        summary,
+    })
+}
+
+async fn load(state: &AppState, id: &str) -> Result<ExperimentRow, ApiError> {
+    state
+        .store
+        .experiment(id)
+        .await?
+        .ok_or_else(|| ApiError::not_found("experiment", id))
+}
+
+/// Checks a spec: the errors `kerb experiment run` gives, as 422s naming the field.
+fn parse_spec(body: Value) -> Result<ExperimentSpec, ApiError> {
+    let spec: ExperimentSpec = serde_json::from_value(body).map_err(|e| {
+        ApiError::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid_body",
+            format!("not an experiment spec: {e}"),
+        )
+    })?;
+    spec.validate().map_err(|e| {
+        ApiError::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid_field",
+            e.to_string(),
+        )
+        .with_field(e.field.clone())
+    })?;
+    if spec.arms.len() * spec.seeds.len() > MAX_RUNS {
+        return Err(ApiError::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid_field",
+            format!("at most {MAX_RUNS} runs (arms × seeds) per experiment"),
+        )
+        .with_field("seeds"));
+    }
+    Ok(spec)
+}
+
+async fn submit(
+    State(state): State<AppState>,
+    ApiJson(body): ApiJson<Value>,
+) -> Result<Response, ApiError> {
+    let spec = parse_spec(body)?;
+    let id = uuid::Uuid::new_v4().to_string();
+    let text = serde_json::to_string(&spec).map_err(|e| ApiError::internal(e.to_string()))?;
+    let row = state
+        .store
+        .insert_experiment(&id, &spec.name, &text)
+        .await?;
+    let view = view(&state, &row).await?;
+    let location = format!("/v1/experiments/{id}");
+    Ok((
+        StatusCode::CREATED,
+        [(header::LOCATION, location)],
+        Json(view),
+    )
+        .into_response())
+}
+
+async fn list(State(state): State<AppState>) -> Result<Json<Value>, ApiError> {
+    let mut listings = Vec::new();
+    for row in state.store.experiments().await? {
+        let spec = stored_spec(&row)?;
+        let runs = advance(&state, &row, &spec, false, false).await?;
+        listings.push(ExperimentListing {
+            status: status(&row, &spec, &runs),
+            runs_done: runs.iter().filter(|r| r.evaluated()).count(),
+            runs_total: runs.len(),
+            id: row.id,
+            name: row.name,
+            created_at: row.created_at,
+        });
+    }
+    Ok(Json(json!({ "experiments": listings })))
+}
+
+async fn show(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<ExperimentView>, ApiError> {
+    let row = load(&state, &id).await?;
+    Ok(Json(view(&state, &row).await?))
+}
+
+async fn report(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let row = load(&state, &id).await?;
+    let view = view(&state, &row).await?;
+    let text = kerb_agent::experiment::report::markdown(&view.summary);
+    Ok((
+        [(header::CONTENT_TYPE, "text/markdown; charset=utf-8")],
+        text,
+    )
+        .into_response())
+}
+
+/// Stops an experiment: no further job is created, and its queued and running jobs are
+/// cancelled (each resumes like any cancelled job; the experiment stays cancelled).
+async fn cancel(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<ExperimentView>, ApiError> {
+    load(&state, &id).await?;
+    let row = state
+        .store
+        .request_experiment_cancel(&id)
+        .await?
+        .ok_or_else(|| ApiError::not_found("experiment", &id))?;
+    let spec = stored_spec(&row)?;
+    for run in advance(&state, &row, &spec, false, false).await? {
+        for job in run.jobs().filter(|j| !j.status.is_finished()) {
+            cancel_job(&state, &job.id).await?;
+        }
+    }
+    Ok(Json(view(&state, &row).await?))
+}
+
+/// Advances every running experiment every second until shutdown, so that experiments go on
+/// with nobody watching. Errors are logged and tried again at the next round.
+pub async fn keep_advancing(state: AppState, shutdown: CancellationToken) {
+    loop {
+        tokio::select! {
+            _ = shutdown.cancelled() => return,
+            _ = tokio::time::sleep(ADVANCE_EVERY) => {}
+        }
+        if let Err(e) = advance_all(&state).await {
+            let cause = e.cause.as_deref().unwrap_or(&e.message);
+            tracing::warn!(error = %cause, "advancing experiments failed; trying again");
+        }
+    }
+}
+
+async fn advance_all(state: &AppState) -> Result<(), ApiError> {
+    for row in state.store.experiments().await? {
+        if row.cancel_requested == 0 {
+            advance(state, &row, &stored_spec(&row)?, true, false).await?;
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn job_keys_name_the_experiment_arm_seed_and_tracks() {
+        assert_eq!(training_id("e", "A", 3), "experiment/e/train/A/seed-3");
+        assert_eq!(
+            evaluation_id("e", "B", 3, TrackSet::Heldout),
+            "experiment/e/eval/B/seed-3/heldout"
+        );
+    }
+}

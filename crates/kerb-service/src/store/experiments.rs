@@ -1,0 +1,96 @@
+//! The `experiments` table: an experiment's spec and its cancel flag. Its jobs are ordinary
+//! jobs, found by their submission ids.
+
+use super::rows::ExperimentRow;
+use super::{Store, StoreError, now};
+
+impl Store {
+    /// Stores a new experiment's spec (JSON).
+    pub async fn insert_experiment(
+        &self,
+        id: &str,
+        name: &str,
+        spec: &str,
+    ) -> Result<ExperimentRow, StoreError> {
+        let now = now();
+        sqlx::query(
+            "INSERT INTO experiments (id, name, spec, created_at, updated_at) \
+             VALUES ($1, $2, $3, $4, $4)",
+        )
+        .bind(id)
+        .bind(name)
+        .bind(spec)
+        .bind(&now)
+        .execute(&self.pool)
+        .await?;
+        self.experiment(id)
+            .await?
+            .ok_or_else(|| StoreError::Corrupt(format!("experiment {id} vanished after insert")))
+    }
+
+    /// One experiment.
+    pub async fn experiment(&self, id: &str) -> Result<Option<ExperimentRow>, StoreError> {
+        Ok(sqlx::query_as(
+            "SELECT id, name, spec, cancel_requested, created_at, updated_at \
+             FROM experiments WHERE id = $1",
+        )
+        .bind(id)
+        .fetch_optional(&self.pool)
+        .await?)
+    }
+
+    /// Every experiment, newest first.
+    pub async fn experiments(&self) -> Result<Vec<ExperimentRow>, StoreError> {
+        Ok(sqlx::query_as(
+            "SELECT id, name, spec, cancel_requested, created_at, updated_at \
+             FROM experiments ORDER BY created_at DESC, id",
+        )
+        .fetch_all(&self.pool)
+        .await?)
+    }
+
+    /// Flags an experiment cancelled; `None` when there is no such experiment.
+    pub async fn request_experiment_cancel(
+        &self,
+        id: &str,
+    ) -> Result<Option<ExperimentRow>, StoreError> {
+        sqlx::query("UPDATE experiments SET cancel_requested = 1, updated_at = $1 WHERE id = $2")
+            .bind(now())
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
+        self.experiment(id).await
+    }
+
+    /// The job a submission id names, if it was submitted.
+    pub async fn job_by_submission_id(
+        &self,
+        submission_id: &str,
+    ) -> Result<Option<super::JobRow>, StoreError> {
+        self.job_by_submission(Some(submission_id)).await
+    }
+
+    /// Every job whose submission id starts with `prefix` (letters, digits, `/` and `-` only:
+    /// `_` and `%` would be patterns), in one query: an experiment's jobs.
+    pub async fn jobs_by_submission_prefix(
+        &self,
+        prefix: &str,
+    ) -> Result<Vec<super::JobRow>, StoreError> {
+        if !prefix
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '/' || c == '-')
+        {
+            return Err(StoreError::Corrupt(format!(
+                "`{prefix}` is not a plain submission id prefix"
+            )));
+        }
+        let q = super::sql(format!(
+            "SELECT {} FROM jobs WHERE submission_id LIKE $1 ORDER BY seq",
+            super::JOB_COLUMNS
+        ));
+        Ok(sqlx::query_as(q)
+            .bind(format!("{prefix}%"))
+            .fetch_all(&self.pool)
+            .await?)
+    }
+}
