@@ -246,11 +246,85 @@ paths:
         "404": { $ref: "#/components/responses/Error" }
         "401": { $ref: "#/components/responses/Error" }
         "503": { $ref: "#/components/responses/Error" }
+  /v1/experiments:
+    post:
+      summary: Run an experiment (arms × seeds, each run's policy evaluated, the arms compared) on the service's workers.
+      description: >-
+        The spec is stored before any job is made and never changes. Each arm's seed becomes a
+        training job (arms that differ only in their policy rule share one), each finished
+        training an eval job per track set playing the arm's policy; the jobs are ordinary jobs,
+        with submission ids `experiment/<id>/...`. The summary is the one `kerb experiment run`
+        computes from the same spec.
+      requestBody:
+        required: true
+        content: { application/json: { schema: { $ref: "#/components/schemas/ExperimentSpec" } } }
+      responses:
+        "201": { description: Created; its training jobs are queued., content: { application/json: { schema: { $ref: "#/components/schemas/Experiment" } } } }
+        "400": { $ref: "#/components/responses/Error" }
+        "401": { $ref: "#/components/responses/Error" }
+        "413": { $ref: "#/components/responses/Error" }
+        "415": { $ref: "#/components/responses/Error" }
+        "422": { $ref: "#/components/responses/Error" }
+        "503": { $ref: "#/components/responses/Error" }
+    get:
+      summary: Every experiment, newest first, with its status and how many of its runs are done.
+      responses:
+        "200":
+          description: The experiments.
+          content:
+            application/json:
+              schema:
+                type: object
+                required: [experiments]
+                properties:
+                  experiments:
+                    type: array
+                    items:
+                      type: object
+                      required: [id, name, status, created_at, runs_done, runs_total]
+                      properties:
+                        id: { type: string }
+                        name: { type: string }
+                        status: { $ref: "#/components/schemas/ExperimentStatus" }
+                        created_at: { type: string }
+                        runs_done: { type: integer }
+                        runs_total: { type: integer }
+        "400": { $ref: "#/components/responses/Error" }
+        "401": { $ref: "#/components/responses/Error" }
+        "503": { $ref: "#/components/responses/Error" }
+  /v1/experiments/{id}:
+    parameters: [{ $ref: "#/components/parameters/ExperimentId" }]
+    get:
+      summary: One experiment, its runs (jobs, policies) and its summary.
+      responses:
+        "200": { description: The experiment., content: { application/json: { schema: { $ref: "#/components/schemas/Experiment" } } } }
+        "404": { $ref: "#/components/responses/Error" }
+        "401": { $ref: "#/components/responses/Error" }
+        "503": { $ref: "#/components/responses/Error" }
+  /v1/experiments/{id}/report.md:
+    parameters: [{ $ref: "#/components/parameters/ExperimentId" }]
+    get:
+      summary: The summary as Markdown tables, as `kerb experiment report` prints them.
+      responses:
+        "200": { description: Markdown., content: { text/markdown: { schema: { type: string } } } }
+        "404": { $ref: "#/components/responses/Error" }
+        "401": { $ref: "#/components/responses/Error" }
+        "503": { $ref: "#/components/responses/Error" }
+  /v1/experiments/{id}/cancel:
+    parameters: [{ $ref: "#/components/parameters/ExperimentId" }]
+    post:
+      summary: Cancel an experiment; its queued and running jobs are cancelled and no further job is made.
+      responses:
+        "200": { description: The experiment., content: { application/json: { schema: { $ref: "#/components/schemas/Experiment" } } } }
+        "404": { $ref: "#/components/responses/Error" }
+        "401": { $ref: "#/components/responses/Error" }
+        "503": { $ref: "#/components/responses/Error" }
 components:
   securitySchemes:
     bearer: { type: http, scheme: bearer }
   parameters:
     JobId: { name: id, in: path, required: true, schema: { type: string, format: uuid } }
+    ExperimentId: { name: id, in: path, required: true, schema: { type: string, format: uuid } }
     Format: { name: format, in: query, schema: { type: string, enum: [json, csv] } }
   responses:
     Error:
@@ -629,6 +703,94 @@ components:
             message: { type: string }
             field: { type: string, description: The request field at fault. }
     JobStatus: { type: string, enum: [queued, running, succeeded, failed, cancelled] }
+    ExperimentStatus: { type: string, enum: [running, succeeded, failed, cancelled] }
+    ExperimentName: { type: string, pattern: "^[A-Za-z0-9_-]{1,64}$" }
+    ExperimentSpec:
+      type: object
+      additionalProperties: false
+      required: [name, seeds, arms]
+      description: >-
+        What `kerb experiment run` reads from a TOML file, as JSON. Rules that JSON Schema
+        cannot state are the server's, each a 422 `invalid_field` naming the field: arm names
+        are unique; the decision names two different arms and a track set the evaluation plays;
+        each track set is listed once; at most 256 runs (arms × seeds).
+      properties:
+        name: { $ref: "#/components/schemas/ExperimentName" }
+        seeds:
+          type: array
+          minItems: 1
+          maxItems: 64
+          uniqueItems: true
+          items: { type: integer, minimum: 0, maximum: 18446744073709551615 }
+          description: Run seeds; every arm trains on each.
+        episodes: { type: integer, minimum: 1, maximum: 1000000, description: Training episodes of every run (overrides each arm's preset). }
+        arms:
+          type: array
+          minItems: 1
+          maxItems: 16
+          description: The arms, the first the baseline every other is compared with.
+          items:
+            type: object
+            additionalProperties: false
+            required: [name, preset]
+            properties:
+              name: { $ref: "#/components/schemas/ExperimentName" }
+              preset: { type: string, enum: [seed, paper, kerb] }
+              set: { $ref: "#/components/schemas/Hyperparameters" }
+        evaluation:
+          type: object
+          additionalProperties: false
+          description: "How each run's policy is played; default: the heldout (200) and test (100) tracks under standard rules."
+          properties:
+            tracks:
+              type: array
+              minItems: 1
+              maxItems: 3
+              items:
+                type: object
+                additionalProperties: false
+                required: [set]
+                properties:
+                  set: { type: string, enum: [test, validation, heldout] }
+                  episodes: { type: integer, minimum: 1, maximum: 10000, description: "Tracks from the set's first; default the set's count." }
+            rules: { type: string, enum: [seed-test, standard], default: standard }
+        decision:
+          type: object
+          additionalProperties: false
+          required: [adopt, over]
+          description: Adopt arm `adopt` over arm `over` if `statistic` of their paired differences (adopt − over) on `tracks` is above `above`.
+          properties:
+            adopt: { $ref: "#/components/schemas/ExperimentName" }
+            over: { $ref: "#/components/schemas/ExperimentName" }
+            tracks: { type: string, enum: [test, validation, heldout], default: heldout }
+            statistic: { type: string, enum: [mean-difference, interval-low], default: mean-difference }
+            above: { type: number, default: 0 }
+    Experiment:
+      type: object
+      required: [id, name, status, created_at, spec, runs, summary]
+      properties:
+        id: { type: string }
+        name: { type: string }
+        status: { $ref: "#/components/schemas/ExperimentStatus" }
+        created_at: { type: string }
+        spec: { type: object, description: The spec as stored. }
+        runs:
+          type: array
+          description: Each arm's seed, in the spec's order (seeds, then arms).
+          items:
+            type: object
+            required: [arm, seed, trained_by, training, policy, evaluations]
+            properties:
+              arm: { type: string }
+              seed: { type: integer }
+              trained_by: { type: [string, "null"], description: The arm whose training job it shares. }
+              training: { oneOf: [{ type: "null" }, { type: object, required: [id, status], properties: { id: { type: string }, status: { $ref: "#/components/schemas/JobStatus" } } }] }
+              policy: { oneOf: [{ type: "null" }, { $ref: "#/components/schemas/Policy" }] }
+              evaluations: { type: object, description: "Per track set, its eval job ({id, status}) once made, else null." }
+        summary:
+          type: object
+          description: "summary.json of `kerb experiment run`: per arm its runs and statistics, the paired comparisons, the verdict."
+          required: [name, runs_done, runs_total, statistics, arms, comparisons, verdict]
     Submission:
       description: A training or an evaluation job, told apart by `kind`.
       oneOf:

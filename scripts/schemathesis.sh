@@ -63,8 +63,8 @@ start_server() {
 run() {
   local spec=$1 url=$2
   shift 2
-  timeout 600 "$venv/bin/schemathesis" run "$spec" --url "$url" --checks all \
-    --max-examples "$examples" --seed 20261216 --no-color "$@"
+  timeout 600 "$venv/bin/schemathesis" --config-file api/schemathesis.toml run "$spec" \
+    --url "$url" --checks all --max-examples "$examples" --seed 20261216 --no-color "$@"
 }
 
 failed=0

@@ -1,7 +1,8 @@
 -- Experiments: a spec (arms × seeds, the evaluation protocol, a decision) stored before any of
--- its jobs exist and never changed after. Its jobs are found by their submission ids
--- (`experiment/<id>/train/<arm>/seed-<seed>`, `experiment/<id>/eval/<arm>/seed-<seed>/<tracks>`),
--- so an experiment is this row and its jobs: nothing of it lives in a process's memory.
+-- its jobs exist and never changed after. Its jobs name it (`jobs.experiment_id`) and carry
+-- submission ids made from it (`experiment/<id>/train/<arm>/seed-<seed>`,
+-- `experiment/<id>/eval/<arm>/seed-<seed>/<tracks>`), so making them again is a no-op and an
+-- experiment is this row and its jobs: nothing of it lives in a process's memory.
 CREATE TABLE experiments (
     id                TEXT PRIMARY KEY NOT NULL,
     name              TEXT NOT NULL,
@@ -14,3 +15,7 @@ CREATE TABLE experiments (
 );
 
 CREATE INDEX experiments_created ON experiments (created_at);
+
+-- The experiment a job belongs to (none for a job submitted on its own).
+ALTER TABLE jobs ADD COLUMN experiment_id TEXT;
+CREATE INDEX jobs_experiment ON jobs (experiment_id);

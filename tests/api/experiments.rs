@@ -35,6 +35,10 @@ async fn a_spec_that_cannot_run_is_refused_with_its_field_named() {
     decision["decision"] = json!({"adopt": "a", "over": "b"});
     let error = assert_error(post(decision).await, 422, "invalid_field").await;
     assert_eq!(error["error"]["field"], "decision.over");
+    let mut null = long_spec();
+    null["decision"] = Value::Null;
+    let error = assert_error(post(null).await, 422, "invalid_field").await;
+    assert_eq!(error["error"]["field"], "decision");
     let mut unknown = long_spec();
     unknown["sedes"] = json!([1]);
     assert_error(post(unknown).await, 422, "invalid_body").await;

@@ -193,6 +193,8 @@ pub struct NewJob {
     pub request: Value,
     /// Resolved settings.
     pub settings: JobSettings,
+    /// The experiment the job belongs to, when one made it.
+    pub experiment_id: Option<String>,
 }
 
 /// Why a submission was refused, with the field named.
@@ -360,6 +362,7 @@ impl NewJob {
             submission_id,
             request: body.clone(),
             settings,
+            experiment_id: None,
         })
     }
 }

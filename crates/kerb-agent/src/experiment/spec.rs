@@ -29,7 +29,7 @@ pub struct ExperimentSpec {
     /// Run seeds, each trained by every arm.
     pub seeds: Vec<u64>,
     /// Training episodes of every run (overrides each arm's preset).
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub episodes: Option<u64>,
     /// The arms, the first the baseline every other is compared with.
     pub arms: Vec<ArmSpec>,
@@ -37,7 +37,7 @@ pub struct ExperimentSpec {
     #[serde(default)]
     pub evaluation: EvaluationProtocol,
     /// The decision the experiment takes, written down before its runs.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub decision: Option<Decision>,
 }
 
@@ -73,7 +73,7 @@ pub struct TrackCount {
     /// The set.
     pub set: TrackSet,
     /// Tracks played, from the set's first (default: the set's own count).
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub episodes: Option<u64>,
 }
 

@@ -148,12 +148,7 @@ fn stored_spec(row: &ExperimentRow) -> Result<ExperimentSpec, ApiError> {
         .map_err(|e| ApiError::internal(format!("experiment {} has a bad spec: {e}", row.id)))
 }
 
-/// The prefix of every submission id of an experiment's jobs.
-fn job_prefix(experiment: &str) -> String {
-    format!("experiment/{experiment}/")
-}
-
-/// Where each of the experiment's runs stands, from its jobs (one query), creating the jobs
+/// Where each of the experiment's runs stands, from its jobs (one indexed query), creating the jobs
 /// it is ready for when `create` (a training per run that trains, an eval job per track set
 /// once its training has succeeded). Policies are looked up only where an eval job is still
 /// to be made, or when `policies` asks for every one.
@@ -166,7 +161,7 @@ async fn advance<'a>(
 ) -> Result<Vec<Run<'a>>, ApiError> {
     let mut jobs: HashMap<String, JobRow> = state
         .store
-        .jobs_by_submission_prefix(&job_prefix(&row.id))
+        .experiment_jobs(&row.id)
         .await?
         .into_iter()
         .filter_map(|job| Some((job.submission_id.clone()?, job)))
@@ -179,7 +174,10 @@ async fn advance<'a>(
             let key = training_id(&row.id, &owner.name, seed);
             if !jobs.contains_key(&key) && create && owner.name == arm.name {
                 let body = training_body(spec, arm, seed, &key);
-                jobs.insert(key.clone(), create_job(state, &body).await?.1);
+                jobs.insert(
+                    key.clone(),
+                    create_job(state, &body, Some(&row.id)).await?.1,
+                );
             }
             let training = jobs.get(&key).cloned();
             let keys: Vec<(TrackSet, u64, String)> = spec
@@ -216,7 +214,10 @@ async fn advance<'a>(
                         "rules": spec.evaluation.rules,
                         "submission_id": key,
                     });
-                    jobs.insert(key.clone(), create_job(state, &body).await?.1);
+                    jobs.insert(
+                        key.clone(),
+                        create_job(state, &body, Some(&row.id)).await?.1,
+                    );
                 }
                 evaluations.push((set, jobs.get(&key).cloned()));
             }
@@ -358,8 +359,41 @@ async fn load(state: &AppState, id: &str) -> Result<ExperimentRow, ApiError> {
         .ok_or_else(|| ApiError::not_found("experiment", id))
 }
 
+/// The path of the first `null` in a spec body outside its arms' overrides (whose schema is
+/// the hyperparameters', where null can mean "none"): the spec's own fields have no null, and
+/// leaving one out asks for its default, as in job submissions.
+fn first_null(value: &Value, path: &str) -> Option<String> {
+    let at = |key: &str| {
+        if path.is_empty() {
+            key.to_string()
+        } else {
+            format!("{path}.{key}")
+        }
+    };
+    match value {
+        Value::Null => Some(path.to_string()),
+        Value::Object(map) => map
+            .iter()
+            .filter(|(key, _)| !(key.as_str() == "set" && path.starts_with("arms[")))
+            .find_map(|(key, v)| first_null(v, &at(key))),
+        Value::Array(items) => items
+            .iter()
+            .enumerate()
+            .find_map(|(i, v)| first_null(v, &format!("{path}[{i}]"))),
+        _ => None,
+    }
+}
+
 /// Checks a spec: the errors `kerb experiment run` gives, as 422s naming the field.
 fn parse_spec(body: Value) -> Result<ExperimentSpec, ApiError> {
+    if let Some(field) = first_null(&body, "") {
+        return Err(ApiError::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid_field",
+            "must not be null; leave it out for the default",
+        )
+        .with_field(field));
+    }
     let spec: ExperimentSpec = serde_json::from_value(body).map_err(|e| {
         ApiError::new(
             StatusCode::UNPROCESSABLE_ENTITY,
@@ -494,6 +528,24 @@ async fn advance_all(state: &AppState) -> Result<(), ApiError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_null_is_found_where_the_spec_has_no_null() {
+        let body = json!({"name": "x", "arms": [{"name": "a", "set": {"learning_rate_final": null}}],
+                          "evaluation": {"tracks": [{"set": "test", "episodes": null}]}});
+        assert_eq!(
+            first_null(&body, "").as_deref(),
+            Some("evaluation.tracks[0].episodes")
+        );
+        assert_eq!(
+            first_null(&json!({"decision": null}), "").as_deref(),
+            Some("decision")
+        );
+        assert_eq!(
+            first_null(&json!({"arms": [{"set": {"a": null}}]}), ""),
+            None
+        );
+    }
 
     #[test]
     fn job_keys_name_the_experiment_arm_seed_and_tracks() {

@@ -224,16 +224,22 @@ async fn submit(
     State(state): State<AppState>,
     ApiJson(body): ApiJson<Value>,
 ) -> Result<Response, ApiError> {
-    let (status, row) = create_job(&state, &body).await?;
+    let (status, row) = create_job(&state, &body, None).await?;
     let location = format!("/v1/jobs/{}", row.id);
     let view = job_view(&state, &row).await?;
     Ok((status, [(header::LOCATION, location)], Json(view)).into_response())
 }
 
 /// Checks a submission, stages an eval job's checkpoints, and stores the job (201), or finds
-/// the job its `submission_id` already made (200), waking the scheduler for a new one.
-pub async fn create_job(state: &AppState, body: &Value) -> Result<(StatusCode, JobRow), ApiError> {
+/// the job its `submission_id` already made (200), waking the scheduler for a new one. A job
+/// an experiment makes names it.
+pub async fn create_job(
+    state: &AppState,
+    body: &Value,
+    experiment_id: Option<&str>,
+) -> Result<(StatusCode, JobRow), ApiError> {
     let mut job = NewJob::parse(body)?;
+    job.experiment_id = experiment_id.map(str::to_string);
     resolve_policy(state, &mut job).await?;
     let id = uuid::Uuid::new_v4().to_string();
     if let JobSettings::Eval(settings) = &job.settings {

@@ -70,26 +70,17 @@ impl Store {
         self.job_by_submission(Some(submission_id)).await
     }
 
-    /// Every job whose submission id starts with `prefix` (letters, digits, `/` and `-` only:
-    /// `_` and `%` would be patterns), in one query: an experiment's jobs.
-    pub async fn jobs_by_submission_prefix(
+    /// Every job an experiment made, in submission order.
+    pub async fn experiment_jobs(
         &self,
-        prefix: &str,
+        experiment_id: &str,
     ) -> Result<Vec<super::JobRow>, StoreError> {
-        if !prefix
-            .chars()
-            .all(|c| c.is_ascii_alphanumeric() || c == '/' || c == '-')
-        {
-            return Err(StoreError::Corrupt(format!(
-                "`{prefix}` is not a plain submission id prefix"
-            )));
-        }
         let q = super::sql(format!(
-            "SELECT {} FROM jobs WHERE submission_id LIKE $1 ORDER BY seq",
+            "SELECT {} FROM jobs WHERE experiment_id = $1 ORDER BY seq",
             super::JOB_COLUMNS
         ));
         Ok(sqlx::query_as(q)
-            .bind(format!("{prefix}%"))
+            .bind(experiment_id)
             .fetch_all(&self.pool)
             .await?)
     }

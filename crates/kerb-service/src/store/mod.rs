@@ -175,8 +175,8 @@ impl Store {
         let now = now();
         let q = sql(format!(
             "INSERT INTO jobs (id, kind, status, priority, request, settings, seed, \
-             total_episodes, submission_id, queued_at, created_at, updated_at, seq) \
-             VALUES ($1, $2, 'queued', $3, $4, $5, $6, $7, $8, $9, $9, $9, {})",
+             total_episodes, submission_id, experiment_id, queued_at, created_at, updated_at, \
+             seq) VALUES ($1, $2, 'queued', $3, $4, $5, $6, $7, $8, $9, $10, $10, $10, {})",
             self.backend.next_seq()
         ));
         let result = sqlx::query(q)
@@ -188,6 +188,7 @@ impl Store {
             .bind(job.seed as i64)
             .bind(job.total_episodes as i64)
             .bind(&job.submission_id)
+            .bind(&job.experiment_id)
             .bind(&now)
             .execute(&self.pool)
             .await;
