@@ -126,7 +126,7 @@ pub(super) fn train_run(
     };
     let episodes = run.hyperparameters.run.episodes;
     // Episode rows are numbered from 0, evaluation rows by the episodes done before them.
-    let covered = completed_episodes(&dir)?;
+    let covered = completed_episodes(dir)?;
     let mut csv = CsvLog::open(&dir.join(EPISODES_CSV), resume, |r: &EpisodeRecord| {
         r.episode < covered
     })?;
