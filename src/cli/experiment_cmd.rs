@@ -11,7 +11,7 @@ use super::train_cmd::{
 };
 use super::{ExperimentReportArgs, ExperimentRunArgs};
 use anyhow::{Context, bail};
-use kerb_agent::experiment::summary::Ending;
+use kerb_agent::experiment::summary::{Ending, RunFacts};
 use kerb_agent::experiment::{ArmSpec, ExperimentSpec, ExperimentSummary, RunResult};
 use kerb_agent::run::eval::TrackSet;
 use kerb_agent::run::policy::POLICY_FILE;
@@ -409,12 +409,14 @@ fn results(dir: &Path, spec: &ExperimentSpec) -> anyhow::Result<Vec<RunResult>> 
             let wall: WallTime = read_json(&run_dir.join(WALL_FILE)).unwrap_or_default();
             results.push(RunResult {
                 arm: arm.name.clone(),
-                seed,
-                trained_by: (owner.name != arm.name).then(|| owner.name.clone()),
-                policy: Policy::read(&run_dir)?,
-                episodes_trained: training.len() as u64,
-                decisions: training.iter().map(|e| e.decisions).sum(),
-                wall_s: wall.wall_s,
+                run: RunFacts {
+                    seed,
+                    trained_by: (owner.name != arm.name).then(|| owner.name.clone()),
+                    policy: Policy::read(&run_dir)?,
+                    episodes_trained: training.len() as u64,
+                    decisions: training.iter().map(|e| e.decisions).sum(),
+                    wall_s: wall.wall_s,
+                },
                 evaluations,
             });
         }
@@ -456,7 +458,7 @@ fn write_outputs(dir: &Path, spec: &ExperimentSpec) -> anyhow::Result<Experiment
             for r in records {
                 table.serialize(EvaluatedEpisode {
                     arm: &result.arm,
-                    run_seed: result.seed,
+                    run_seed: result.run.seed,
                     tracks: *set,
                     track_seed: r.seed,
                     episodic_return: r.episodic_return,

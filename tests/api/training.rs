@@ -180,23 +180,7 @@ async fn a_training_job_is_the_cli_run() {
 
     let cli = tempfile::tempdir().unwrap();
     let out = cli.path().join("run");
-    let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_kerb"));
-    command.args([
-        "train",
-        "--preset",
-        "kerb",
-        "--seed",
-        "7",
-        "--threads",
-        "1",
-        "--quiet",
-    ]);
-    command.arg("--out").arg(&out);
-    for (key, value) in overrides.as_object().unwrap() {
-        command.args(["--set", &format!("{key}={value}")]);
-    }
-    let status = command.status().unwrap();
-    assert!(status.success());
+    cli_train_kerb(&out, 7, &overrides);
 
     assert_rows_are_the_page(&out.join("episodes.csv"), &page);
     assert_eq!(
@@ -277,6 +261,20 @@ async fn an_ensemble_eval_job_is_the_cli_ensemble() {
     app.stop().await;
 }
 
+/// `kerb train` of the CLI: the kerb preset with `overrides`, seed `seed`, into `out`.
+fn cli_train_kerb(out: &std::path::Path, seed: u64, overrides: &Value) {
+    let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_kerb"));
+    command.args(["train", "--preset", "kerb", "--threads", "1", "--quiet"]);
+    command
+        .args(["--seed", &seed.to_string()])
+        .arg("--out")
+        .arg(out);
+    for (key, value) in overrides.as_object().unwrap() {
+        command.args(["--set", &format!("{key}={value}")]);
+    }
+    assert!(command.status().unwrap().success());
+}
+
 /// `kerb eval` of the CLI with `args`, its JSON summary line.
 fn cli_eval(args: &[&str]) -> Value {
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_kerb"))
@@ -315,22 +313,7 @@ async fn a_training_job_has_the_cli_runs_policy_and_an_eval_job_plays_it() {
 
     let cli = tempfile::tempdir().unwrap();
     let out = cli.path().join("run");
-    let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_kerb"));
-    command.args([
-        "train",
-        "--preset",
-        "kerb",
-        "--seed",
-        "3",
-        "--threads",
-        "1",
-        "--quiet",
-    ]);
-    command.arg("--out").arg(&out);
-    for (key, value) in overrides.as_object().unwrap() {
-        command.args(["--set", &format!("{key}={value}")]);
-    }
-    assert!(command.status().unwrap().success());
+    cli_train_kerb(&out, 3, &overrides);
     let recorded: Value =
         serde_json::from_slice(&std::fs::read(out.join("policy.json")).unwrap()).unwrap();
     assert_eq!(&recorded, policy, "the job chose what the CLI run recorded");

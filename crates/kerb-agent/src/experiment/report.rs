@@ -92,7 +92,8 @@ fn write_arm_runs(out: &mut String, arm: &ArmSummary, sets: &[TrackSet]) {
     out.push('\n');
 }
 
-fn run_row(run: &RunSummary, sets: &[TrackSet]) -> String {
+fn run_row(summary: &RunSummary, sets: &[TrackSet]) -> String {
+    let run = &summary.run;
     let members: Vec<String> = run
         .policy
         .members
@@ -106,7 +107,7 @@ fn run_row(run: &RunSummary, sets: &[TrackSet]) -> String {
         members.join(", ")
     );
     for set in sets {
-        match run.tracks.iter().find(|t| t.set == *set) {
+        match summary.tracks.iter().find(|t| t.set == *set) {
             Some(t) => {
                 let _ = write!(
                     row,

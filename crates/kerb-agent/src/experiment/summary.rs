@@ -39,12 +39,10 @@ impl Ending {
     }
 }
 
-/// What one finished run of an experiment brought: its policy and what training cost, and the
-/// policy's evaluation episodes on each track set.
+/// What a finished run of an experiment is, apart from its scores: its seed, the policy it
+/// plays, and what it cost.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct RunResult {
-    /// The arm.
-    pub arm: String,
+pub struct RunFacts {
     /// The run seed.
     pub seed: u64,
     /// The arm whose run this arm's policy was chosen from, when the two train alike (and
@@ -59,6 +57,17 @@ pub struct RunResult {
     /// Wall time of this arm's work on the seed (training, when the run is its own, and
     /// evaluation), seconds.
     pub wall_s: f64,
+}
+
+/// What one finished run of an experiment brought: the run, and its policy's evaluation
+/// episodes on each track set.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunResult {
+    /// The arm.
+    pub arm: String,
+    /// The run.
+    #[serde(flatten)]
+    pub run: RunFacts,
     /// The policy's evaluation episodes, per track set, in track order.
     pub evaluations: BTreeMap<TrackSet, Vec<EpisodeRecord>>,
 }
@@ -111,18 +120,9 @@ pub struct ArmSummary {
 /// One run's policy and scores.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RunSummary {
-    /// Run seed.
-    pub seed: u64,
-    /// The arm whose run it shares, if any.
-    pub trained_by: Option<String>,
-    /// Its policy.
-    pub policy: Policy,
-    /// Training episodes.
-    pub episodes_trained: u64,
-    /// Agent decisions in training.
-    pub decisions: u64,
-    /// Wall time, seconds.
-    pub wall_s: f64,
+    /// The run.
+    #[serde(flatten)]
+    pub run: RunFacts,
     /// Scores per track set.
     pub tracks: Vec<RunTracks>,
 }
@@ -218,7 +218,7 @@ pub fn summarize(spec: &ExperimentSpec, results: &[RunResult]) -> ExperimentSumm
                 .filter_map(|seed| {
                     results
                         .iter()
-                        .find(|r| r.arm == arm.name && r.seed == *seed)
+                        .find(|r| r.arm == arm.name && r.run.seed == *seed)
                 })
                 .collect();
             ArmSummary {
@@ -289,12 +289,7 @@ fn run_summary(spec: &ExperimentSpec, result: &RunResult) -> RunSummary {
         })
         .collect();
     RunSummary {
-        seed: result.seed,
-        trained_by: result.trained_by.clone(),
-        policy: result.policy.clone(),
-        episodes_trained: result.episodes_trained,
-        decisions: result.decisions,
-        wall_s: result.wall_s,
+        run: result.run.clone(),
         tracks,
     }
 }
@@ -324,7 +319,7 @@ fn arm_tracks(set: TrackSet, runs: &[&RunResult]) -> Option<ArmTracks> {
 }
 
 fn compare(spec: &ExperimentSpec, results: &[RunResult], arm: &str, baseline: &str) -> Comparison {
-    let find = |name: &str, seed: u64| results.iter().find(|r| r.arm == name && r.seed == seed);
+    let find = |name: &str, seed: u64| results.iter().find(|r| r.arm == name && r.run.seed == seed);
     let tracks = spec
         .evaluation
         .tracks
@@ -437,12 +432,14 @@ mod tests {
             .collect();
         RunResult {
             arm: arm.into(),
-            seed,
-            trained_by: None,
-            policy: PolicyRule::Best.choose(&[], 3),
-            episodes_trained: 3,
-            decisions: 30,
-            wall_s: 1.0,
+            run: RunFacts {
+                seed,
+                trained_by: None,
+                policy: PolicyRule::Best.choose(&[], 3),
+                episodes_trained: 3,
+                decisions: 30,
+                wall_s: 1.0,
+            },
             evaluations: BTreeMap::from([(TrackSet::Test, records)]),
         }
     }

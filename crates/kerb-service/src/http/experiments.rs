@@ -17,6 +17,7 @@ use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use chrono::DateTime;
+use kerb_agent::experiment::summary::RunFacts;
 use kerb_agent::experiment::{ArmSpec, ExperimentSpec, ExperimentSummary, RunResult, summarize};
 use kerb_agent::run::Policy;
 use kerb_agent::run::eval::TrackSet;
@@ -308,12 +309,14 @@ async fn results(state: &AppState, runs: &[Run<'_>]) -> Result<Vec<RunResult>, A
         }
         results.push(RunResult {
             arm: run.arm.name.clone(),
-            seed: run.seed,
-            trained_by: (!own).then(|| run.owner.name.clone()),
-            policy: policy.clone(),
-            episodes_trained: trained.len() as u64,
-            decisions: trained.iter().map(|e| e.decisions).sum(),
-            wall_s,
+            run: RunFacts {
+                seed: run.seed,
+                trained_by: (!own).then(|| run.owner.name.clone()),
+                policy: policy.clone(),
+                episodes_trained: trained.len() as u64,
+                decisions: trained.iter().map(|e| e.decisions).sum(),
+                wall_s,
+            },
             evaluations,
         });
     }
