@@ -3,6 +3,10 @@
 //! real training, real policies, real files; an experiment killed with SIGKILL resumes to the
 //! summary of one never interrupted.
 
+#[path = "common/csv_rows.rs"]
+mod csv_rows;
+
+use csv_rows::rows_without_wall_time;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -53,28 +57,6 @@ fn summary_without_times(dir: &Path) -> Value {
         }
     }
     summary
-}
-
-/// A run directory's training episodes without the wall-time column.
-fn training_rows(run_dir: &Path) -> Vec<Vec<String>> {
-    let mut reader = csv::Reader::from_path(run_dir.join("episodes.csv")).unwrap();
-    let wall = reader
-        .headers()
-        .unwrap()
-        .iter()
-        .position(|h| h == "wall_time_s")
-        .unwrap();
-    reader
-        .records()
-        .map(|r| {
-            let r = r.unwrap();
-            r.iter()
-                .enumerate()
-                .filter(|(i, _)| *i != wall)
-                .map(|(_, v)| v.to_string())
-                .collect()
-        })
-        .collect()
 }
 
 /// Starts the smoke experiment in `out`, and kills it with SIGKILL once its first run has
@@ -134,7 +116,10 @@ fn a_killed_experiment_resumes_to_the_summary_of_an_uninterrupted_one() {
     for arm in ["kerb", "gamma-099"] {
         for seed in ["seed-0", "seed-1"] {
             let run = |dir: &Path| dir.join("runs").join(arm).join(seed);
-            assert_eq!(training_rows(&run(&killed)), training_rows(&run(&straight)));
+            assert_eq!(
+                rows_without_wall_time(&run(&killed).join("episodes.csv")),
+                rows_without_wall_time(&run(&straight).join("episodes.csv"))
+            );
         }
     }
     let summary = summary_without_times(&straight);

@@ -1,5 +1,9 @@
 //! The `kerb train` and `kerb eval` commands end to end: real env, real agent, real files.
 
+#[path = "common/csv_rows.rs"]
+mod csv_rows;
+
+use csv_rows::rows_without_wall_time;
 use kerb_agent::checkpoint::contents;
 use std::path::Path;
 use std::process::Command;
@@ -29,25 +33,7 @@ fn kerb_with_env(args: &[&str], vars: &[(&str, &str)]) -> String {
 
 /// The episodes.csv rows without the wall-time column (the only one that is not reproducible).
 fn rows(dir: &Path) -> Vec<Vec<String>> {
-    csv_rows(&dir.join("episodes.csv"))
-}
-
-/// An episodes.csv file's rows without the wall-time column.
-fn csv_rows(path: &Path) -> Vec<Vec<String>> {
-    let mut reader = csv::Reader::from_path(path).unwrap();
-    let headers = reader.headers().unwrap().clone();
-    let wall = headers.iter().position(|h| h == "wall_time_s").unwrap();
-    reader
-        .records()
-        .map(|r| {
-            let r = r.unwrap();
-            r.iter()
-                .enumerate()
-                .filter(|(i, _)| *i != wall)
-                .map(|(_, v)| v.to_string())
-                .collect()
-        })
-        .collect()
+    rows_without_wall_time(&dir.join("episodes.csv"))
 }
 
 const SMALL: &[&str] = &[
@@ -139,7 +125,10 @@ fn replay_the_reference_run(env: &[(&str, &str)]) {
         env,
     );
     let reference = Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/results/ktts0_episodes.csv");
-    let expected: Vec<_> = csv_rows(&reference).into_iter().take(EPISODES).collect();
+    let expected: Vec<_> = rows_without_wall_time(&reference)
+        .into_iter()
+        .take(EPISODES)
+        .collect();
     assert_eq!(rows(&dir), expected);
 }
 
