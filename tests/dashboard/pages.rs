@@ -482,3 +482,59 @@ async fn a_finished_runs_policy_is_shown_and_evaluated_from_its_page() {
     app.cancel(&eval).await;
     browser.close().await;
 }
+
+/// An experiment's page follows it to its end: each run's jobs linked, the arms' table, and
+/// the verdict the API gives; the list page links to it.
+#[tokio::test]
+async fn an_experiment_is_followed_to_its_verdict_on_its_page() {
+    let Some(browser) = Browser::start("dashboard::experiment").await else {
+        return;
+    };
+    let app = spawn_app_with(Options {
+        workers: 2,
+        ..Options::default()
+    })
+    .await;
+    let spec_path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("experiments/smoke.toml");
+    let spec: Value = toml::from_str(&std::fs::read_to_string(spec_path).unwrap()).unwrap();
+    let response = app.post_json("/v1/experiments", &spec).await;
+    assert_eq!(response.status(), 201);
+    let id = id_of(&response.json().await.unwrap());
+    browser.open(&app.url(&format!("/#/experiment/{id}"))).await;
+    browser.element("#runs").await;
+    browser
+        .wait_for(
+            &format!("{} === 'succeeded' || null", view("dataset.status")),
+            "the experiment's end",
+            Duration::from_secs(180),
+        )
+        .await;
+    let shown = browser
+        .js("document.getElementById('verdict').dataset.verdict")
+        .await;
+    let done = app.get_json(&format!("/v1/experiments/{id}")).await;
+    let adopted = done["summary"]["verdict"]["adopted"].as_bool().unwrap();
+    assert_eq!(
+        shown,
+        json!(if adopted { "adopted" } else { "not-adopted" })
+    );
+    let links = browser
+        .js("document.querySelectorAll('#runs a[href^=\"#/job/\"]').length")
+        .await;
+    // 6 runs, each a training (own or shared) and two evaluations.
+    assert_eq!(links, json!(18));
+    let arms = browser
+        .js("document.querySelectorAll('#arms tbody tr').length")
+        .await;
+    assert_eq!(arms, json!(6));
+
+    browser.open(&app.url("/#/experiments")).await;
+    let listed = browser
+        .wait(
+            "document.querySelector('#experiments a')?.getAttribute('href') || null",
+            "the list's link",
+        )
+        .await;
+    assert_eq!(listed, json!(format!("#/experiment/{id}")));
+    browser.close().await;
+}

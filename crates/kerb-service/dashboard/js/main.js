@@ -1,8 +1,10 @@
-// The dashboard's entry point: a hash router (#/jobs, #/job/<id>, #/compare/<ids>, #/submit)
+// The dashboard's entry point: a hash router (#/jobs, #/job/<id>, #/compare/<ids>, #/submit,
+// #/experiments, #/experiment/<id>)
 // that gives each page an AbortSignal, so leaving a page stops its stream and its timers.
 
 import { forgetToken, token } from "./api.js";
 import { comparePage } from "./compare.js";
+import { experimentPage, experimentsPage } from "./experiments.js";
 import { esc } from "./format.js";
 import { jobPage } from "./job.js";
 import { jobsPage } from "./jobs.js";
@@ -23,7 +25,8 @@ async function show() {
   const { signal } = current;
   const { page, arg, query } = route();
   for (const link of document.querySelectorAll("[data-nav]")) {
-    link.classList.toggle("active", link.dataset.nav === page || (page === "job" && link.dataset.nav === "jobs"));
+    const parent = { job: "jobs", experiment: "experiments" }[page];
+    link.classList.toggle("active", link.dataset.nav === page || link.dataset.nav === parent);
   }
   delete view.dataset.loaded;
   view.dataset.page = page;
@@ -31,6 +34,8 @@ async function show() {
     if (page === "job" && arg) await jobPage(view, arg, signal);
     else if (page === "compare") await comparePage(view, arg, signal);
     else if (page === "submit") await submitPage(view, query);
+    else if (page === "experiment" && arg) await experimentPage(view, arg, signal);
+    else if (page === "experiments") await experimentsPage(view);
     else await jobsPage(view, query, signal);
   } catch (error) {
     if (!signal.aborted) view.innerHTML = `<section class="card"><p class="field-error">${esc(error.message)}</p></section>`;

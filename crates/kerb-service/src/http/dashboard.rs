@@ -63,6 +63,7 @@ const ASSETS: &[Asset] = &[
     asset!("js/", "job.js", JS),
     asset!("js/", "compare.js", JS),
     asset!("js/", "submit.js", JS),
+    asset!("js/", "experiments.js", JS),
     asset!("js/", "main.js", JS),
     asset!("vendor/uplot/", "uPlot.iife.min.js", JS),
     asset!("vendor/uplot/", "uPlot.min.css", CSS),
