@@ -60,7 +60,8 @@ fn summary_without_times(dir: &Path) -> Value {
 }
 
 /// Starts the smoke experiment in `out`, and kills it with SIGKILL once its first run has
-/// recorded its policy (so the kill lands in another run's training or an evaluation).
+/// recorded its policy (so the kill lands in another run's training or an evaluation). Before
+/// the kill, a second process is refused the experiment the first is running.
 fn start_and_kill(out: &Path) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_kerb"))
         .args(["experiment", "run", smoke_spec().to_str().unwrap(), "--out"])
@@ -80,6 +81,13 @@ fn start_and_kill(out: &Path) {
         );
         std::thread::sleep(Duration::from_millis(5));
     }
+    let refused = experiment(&smoke_spec(), out, "1");
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        !refused.status.success(),
+        "a second process ran the experiment"
+    );
+    assert!(stderr.contains("another kerb is running"), "{stderr}");
     child.kill().unwrap();
     child.wait().unwrap();
 }

@@ -31,6 +31,8 @@ const SUMMARY_FILE: &str = "summary.json";
 const REPORT_FILE: &str = "report.md";
 /// Every evaluated episode of every run, one row each.
 const EPISODES_FILE: &str = "episodes.csv";
+/// Locked while a `kerb experiment run` works on the experiment.
+const LOCK_FILE: &str = "lock";
 /// A run's wall time so far, summed over the sessions that worked on it.
 const WALL_FILE: &str = "wall.json";
 
@@ -38,6 +40,7 @@ const WALL_FILE: &str = "wall.json";
 pub fn run(args: &ExperimentRunArgs) -> anyhow::Result<()> {
     let spec = read_spec(&args.spec)?;
     freeze(&args.out, &spec)?;
+    let _lock = lock(&args.out)?;
     // A started experiment always has a summary, saying how many of its runs are done.
     write_outputs(&args.out, &spec)?;
     let parallel = usize::from(args.parallel);
@@ -273,6 +276,25 @@ fn freeze(dir: &Path, spec: &ExperimentSpec) -> anyhow::Result<()> {
     }
     std::fs::create_dir_all(dir).with_context(|| format!("Failed to create {}", dir.display()))?;
     write_atomically(&path, &serde_json::to_vec_pretty(spec)?)
+}
+
+/// Holds `dir`'s lock until the returned file is dropped: two processes working on one
+/// experiment would train the same run directories at once. The operating system drops the
+/// lock of a process that dies, however it dies.
+fn lock(dir: &Path) -> anyhow::Result<std::fs::File> {
+    let path = dir.join(LOCK_FILE);
+    let file = std::fs::File::create(&path)
+        .with_context(|| format!("Failed to create {}", path.display()))?;
+    match file.try_lock() {
+        Ok(()) => Ok(file),
+        Err(std::fs::TryLockError::WouldBlock) => bail!(
+            "another kerb is running the experiment in {}; wait for it or stop it first",
+            dir.display()
+        ),
+        Err(std::fs::TryLockError::Error(e)) => {
+            Err(e).with_context(|| format!("Failed to lock {}", path.display()))
+        }
+    }
 }
 
 /// The run directory of an arm's seed.
