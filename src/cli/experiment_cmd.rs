@@ -7,16 +7,19 @@
 
 use super::eval_cmd::{evaluate_to_csv, policy_checkpoints};
 use super::train_cmd::{
-    Display, EPISODES_CSV, RUN_FILE, RunFile, read_run_file, start_run, train_run,
+    Display, EPISODES_CSV, EVALUATIONS_CSV, EvaluationCsvRow, RUN_FILE, RunFile, read_run_file,
+    start_run, train_run,
 };
 use super::{ExperimentReportArgs, ExperimentRunArgs};
 use anyhow::{Context, bail};
+use kerb_agent::experiment::stats;
 use kerb_agent::experiment::summary::{Ending, RunFacts};
 use kerb_agent::experiment::{ArmSpec, ExperimentSpec, ExperimentSummary, RunResult};
 use kerb_agent::run::eval::TrackSet;
 use kerb_agent::run::policy::POLICY_FILE;
 use kerb_agent::run::train::choose_policy;
 use kerb_agent::run::{CancelToken, EpisodeRecord, EvalRequest, Policy};
+use kerb_service::plot::experiment::{ArmCurve, BandPoint, ExperimentPlot};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -29,6 +32,8 @@ const SPEC_FILE: &str = "spec.json";
 const SUMMARY_FILE: &str = "summary.json";
 /// The summary as Markdown tables.
 const REPORT_FILE: &str = "report.md";
+/// Each arm's validation curve and each run's final score, as a picture.
+const CURVES_FILE: &str = "curves.png";
 /// Every evaluated episode of every run, one row each.
 const EPISODES_FILE: &str = "episodes.csv";
 /// Locked while a `kerb experiment run` works on the experiment.
@@ -498,7 +503,73 @@ fn write_outputs(dir: &Path, spec: &ExperimentSpec) -> anyhow::Result<Experiment
         .into_inner()
         .context("Failed to write the episode table")?;
     write_atomically(&dir.join(EPISODES_FILE), &table)?;
+    let plot = curves(dir, spec, &summary)?;
+    write_atomically(&dir.join(CURVES_FILE), &plot.to_png()?)?;
     Ok(summary)
+}
+
+/// The experiment's picture: each arm's in-training validations over its seeds (read from
+/// its runs' `training_evaluations.csv`), and each finished run's final score on the
+/// reported tracks (`test` when the protocol plays it, else its last set).
+fn curves(
+    dir: &Path,
+    spec: &ExperimentSpec,
+    summary: &ExperimentSummary,
+) -> anyhow::Result<ExperimentPlot> {
+    let reported = spec
+        .evaluation
+        .tracks
+        .iter()
+        .map(|t| t.set)
+        .find(|s| *s == TrackSet::Test)
+        .or(spec.evaluation.tracks.last().map(|t| t.set));
+    let mut arms = Vec::new();
+    for (arm, arm_summary) in spec.arms.iter().zip(&summary.arms) {
+        let owner = spec.training_owner(arm);
+        let mut by_episode: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
+        for &seed in &spec.seeds {
+            let path = run_dir(dir, &owner.name, seed).join(EVALUATIONS_CSV);
+            if path.exists() {
+                for row in read_csv::<EvaluationCsvRow>(&path)? {
+                    by_episode.entry(row.episode).or_default().push(row.mean);
+                }
+            }
+        }
+        let validations = by_episode
+            .into_iter()
+            .map(|(episode, means)| {
+                let mean = stats::mean(&means);
+                let band = stats::bootstrap_mean_interval(&means);
+                BandPoint {
+                    episode: episode as f64,
+                    mean,
+                    low: band.map_or(mean, |b| b.low),
+                    high: band.map_or(mean, |b| b.high),
+                }
+            })
+            .collect();
+        let finals = arm_summary
+            .runs
+            .iter()
+            .filter_map(|run| {
+                let score = run.tracks.iter().find(|t| Some(t.set) == reported)?;
+                Some((run.run.episodes_trained as f64, score.returns.mean))
+            })
+            .collect();
+        arms.push(ArmCurve {
+            label: arm.name.clone(),
+            validations,
+            finals,
+        });
+    }
+    let shown = reported.map_or("none".into(), |s| s.to_string());
+    Ok(ExperimentPlot {
+        title: format!(
+            "{}: validation mean over seeds (95 % band), dots: each run's {shown} score",
+            spec.name
+        ),
+        arms,
+    })
 }
 
 fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> anyhow::Result<T> {

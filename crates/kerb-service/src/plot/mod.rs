@@ -25,6 +25,8 @@
 //! # Ok::<(), kerb_service::plot::PlotError>(())
 //! ```
 
+pub mod experiment;
+
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use std::sync::Once;
@@ -44,7 +46,7 @@ pub const DEFAULT_WINDOW: usize = 20;
 const TICKS: f64 = 6.0;
 /// The one face every label is set in, registered with plotters under this family name.
 const FONT_FAMILY: &str = "sans-serif";
-const FONT: &[u8] = include_bytes!("../assets/fonts/DejaVuSans.ttf");
+const FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
 
 const GRID: RGBColor = RGBColor(232, 232, 236);
 const AXIS: RGBColor = RGBColor(90, 90, 96);
@@ -149,47 +151,10 @@ impl LearningCurve {
     }
 
     fn draw<DB: DrawingBackend>(&self, area: &DrawingArea<DB, Shift>) -> Result<(), PlotError> {
-        register_font();
         let frame = Frame::fit(self);
-        area.fill(&WHITE).map_err(drawing)?;
-        let mut chart = ChartBuilder::on(area)
-            .caption(&self.title, (FONT_FAMILY, 24).into_font().color(&TEXT))
-            .margin_top(12)
-            .margin_right(28)
-            .margin_left(12)
-            .margin_bottom(8)
-            .x_label_area_size(52)
-            .y_label_area_size(76)
-            .build_cartesian_2d(frame.x.min..frame.x.max, frame.y.min..frame.y.max)
-            .map_err(drawing)?;
-        let label_style = (FONT_FAMILY, 15).into_font().color(&TEXT);
-        chart
-            .configure_mesh()
-            .disable_x_mesh()
-            .disable_y_mesh()
-            .x_labels(frame.x.ticks().len())
-            .y_labels(frame.y.ticks().len())
-            .x_label_formatter(&|x| tick_label(*x, frame.x.step))
-            .y_label_formatter(&|y| tick_label(*y, frame.y.step))
-            .label_style(label_style.clone())
-            .axis_desc_style((FONT_FAMILY, 17).into_font().color(&TEXT))
-            .x_desc("episode")
-            .y_desc("return")
-            .axis_style(AXIS)
-            .draw()
-            .map_err(drawing)?;
-        draw_grid(&mut chart, &frame)?;
+        let mut chart = axes(area, &self.title, &frame)?;
         self.draw_series(&mut chart)?;
-        chart
-            .configure_series_labels()
-            .position(self.legend_position(&frame))
-            .label_font(label_style)
-            .background_style(WHITE)
-            .border_style(AXIS)
-            .margin(12)
-            .draw()
-            .map_err(drawing)?;
-        Ok(())
+        legend(&mut chart, self.legend_position(&frame))
     }
 
     fn draw_series<DB: DrawingBackend>(&self, chart: &mut Chart<'_, DB>) -> Result<(), PlotError> {
@@ -270,6 +235,65 @@ impl LearningCurve {
             _ => SeriesLabelPosition::UpperLeft,
         }
     }
+}
+
+/// A white picture with `title`, episode and return axes over `frame` with their ticks, and
+/// the grid: what every picture here draws its series on.
+fn axes<'a, DB: DrawingBackend>(
+    area: &'a DrawingArea<DB, Shift>,
+    title: &str,
+    frame: &Frame,
+) -> Result<Chart<'a, DB>, PlotError> {
+    register_font();
+    area.fill(&WHITE).map_err(drawing)?;
+    let mut chart = ChartBuilder::on(area)
+        .caption(title, (FONT_FAMILY, 24).into_font().color(&TEXT))
+        .margin_top(12)
+        .margin_right(28)
+        .margin_left(12)
+        .margin_bottom(8)
+        .x_label_area_size(52)
+        .y_label_area_size(76)
+        .build_cartesian_2d(frame.x.min..frame.x.max, frame.y.min..frame.y.max)
+        .map_err(drawing)?;
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .disable_y_mesh()
+        .x_labels(frame.x.ticks().len())
+        .y_labels(frame.y.ticks().len())
+        .x_label_formatter(&|x| tick_label(*x, frame.x.step))
+        .y_label_formatter(&|y| tick_label(*y, frame.y.step))
+        .label_style(label_style())
+        .axis_desc_style((FONT_FAMILY, 17).into_font().color(&TEXT))
+        .x_desc("episode")
+        .y_desc("return")
+        .axis_style(AXIS)
+        .draw()
+        .map_err(drawing)?;
+    draw_grid(&mut chart, frame)?;
+    Ok(chart)
+}
+
+/// The labels' face.
+fn label_style() -> TextStyle<'static> {
+    (FONT_FAMILY, 15).into_font().color(&TEXT)
+}
+
+/// The series' legend, boxed, in the corner `position`.
+fn legend<'a, DB: DrawingBackend + 'a>(
+    chart: &mut Chart<'a, DB>,
+    position: SeriesLabelPosition,
+) -> Result<(), PlotError> {
+    chart
+        .configure_series_labels()
+        .position(position)
+        .label_font(label_style())
+        .background_style(WHITE)
+        .border_style(AXIS)
+        .margin(12)
+        .draw()
+        .map_err(drawing)
 }
 
 /// The chart type every drawing step works on: episodes × returns.
