@@ -626,7 +626,7 @@ fn without_times(mut summary: Value) -> Value {
     summary
 }
 
-/// The smoke experiment (`experiments/smoke.toml`: 3 arms × 2 seeds, two arms sharing their
+/// The smoke experiment (`experiments/smoke.toml`: 3 arms × 3 seeds, two arms sharing their
 /// runs) on the fleet: an API and two workers on PostgreSQL and S3. The API is killed with
 /// SIGKILL once the first training has succeeded, and a worker mid-job; both come back. The
 /// experiment must finish with every run's job made once, and its summary must be the one
@@ -700,7 +700,7 @@ async fn an_experiment_on_the_fleet_survives_kills_and_equals_the_local_run() {
         (view["status"] == "succeeded").then_some(view)
     })
     .await;
-    // 4 trainings (kerb-best shares kerb's) and 6 × 2 evaluations, each made once.
+    // 6 trainings (kerb-best shares kerb's) and 9 × 2 evaluations, each made once.
     let jobs = store.all_jobs().await.unwrap();
     let ours = |kind: &str| {
         jobs.iter()
@@ -711,7 +711,7 @@ async fn an_experiment_on_the_fleet_survives_kills_and_equals_the_local_run() {
             })
             .count()
     };
-    assert_eq!((ours("train"), ours("eval"), jobs.len()), (4, 12, 16));
+    assert_eq!((ours("train"), ours("eval"), jobs.len()), (6, 18, 24));
     assert!(jobs.iter().all(|j| j.status == JobStatus::Succeeded));
     let report = client
         .get(format!("{path}/report.md"))
@@ -722,7 +722,7 @@ async fn an_experiment_on_the_fleet_survives_kills_and_equals_the_local_run() {
         .await
         .unwrap();
     assert!(
-        report.contains("## Experiment `smoke` (6 of 6 runs)"),
+        report.contains("## Experiment `smoke` (9 of 9 runs)"),
         "{report}"
     );
 

@@ -1,5 +1,5 @@
 //! `kerb experiment run` and `kerb experiment report` end to end on the committed smoke spec
-//! (`experiments/smoke.toml`: 3 arms × 2 seeds of 4 episodes, two arms sharing their runs):
+//! (`experiments/smoke.toml`: 3 arms × 3 seeds of 4 episodes, two arms sharing their runs):
 //! real training, real policies, real files; an experiment killed with SIGKILL resumes to the
 //! summary of one never interrupted.
 
@@ -98,7 +98,7 @@ fn a_killed_experiment_resumes_to_the_summary_of_an_uninterrupted_one() {
     let straight = tmp.path().join("straight");
     let report = succeeded(experiment(&smoke_spec(), &straight, "2"));
     assert!(
-        report.contains("## Experiment `smoke` (6 of 6 runs)"),
+        report.contains("## Experiment `smoke` (9 of 9 runs)"),
         "{report}"
     );
     assert!(
@@ -109,7 +109,7 @@ fn a_killed_experiment_resumes_to_the_summary_of_an_uninterrupted_one() {
     let killed = tmp.path().join("killed");
     start_and_kill(&killed);
     let partial = summary_without_times(&killed);
-    assert!(partial["runs_done"].as_u64().unwrap() < 6, "{partial}");
+    assert!(partial["runs_done"].as_u64().unwrap() < 9, "{partial}");
     // Resumed one run at a time: the parallelism is speed only.
     succeeded(experiment(&smoke_spec(), &killed, "1"));
 
@@ -122,7 +122,7 @@ fn a_killed_experiment_resumes_to_the_summary_of_an_uninterrupted_one() {
         std::fs::read(straight.join("episodes.csv")).unwrap()
     );
     for arm in ["kerb", "gamma-099"] {
-        for seed in ["seed-0", "seed-1"] {
+        for seed in ["seed-0", "seed-1", "seed-2"] {
             let run = |dir: &Path| dir.join("runs").join(arm).join(seed);
             assert_eq!(
                 rows_without_wall_time(&run(&killed).join("episodes.csv")),
@@ -131,7 +131,7 @@ fn a_killed_experiment_resumes_to_the_summary_of_an_uninterrupted_one() {
         }
     }
     let summary = summary_without_times(&straight);
-    assert_eq!(summary["runs_done"], 6);
+    assert_eq!(summary["runs_done"], 9);
     let verdict = &summary["verdict"];
     assert_eq!(verdict["adopt"], "gamma-099");
     assert_eq!(verdict["tracks"], "heldout");
@@ -141,7 +141,7 @@ fn a_killed_experiment_resumes_to_the_summary_of_an_uninterrupted_one() {
     };
     let heldout = &comparison("gamma-099")["tracks"][0];
     assert_eq!(heldout["set"], "heldout");
-    assert_eq!(heldout["pairs"], 4);
+    assert_eq!(heldout["pairs"], 6);
     assert_eq!(verdict["value"], heldout["mean_difference"]);
     let policy = &summary["arms"][0]["runs"][0]["policy"];
     assert_eq!(policy["rule"], "top-2");
@@ -204,7 +204,7 @@ fn a_started_experiment_keeps_its_spec() {
     let one_run = tmp.path().join("one.toml");
     std::fs::write(
         &one_run,
-        text.replace("seeds = [0, 1]", "seeds = [0]")
+        text.replace("seeds = [0, 1, 2]", "seeds = [0]")
             .replace("episodes = 4", "episodes = 2"),
     )
     .unwrap();

@@ -521,8 +521,8 @@ async fn an_experiment_is_followed_to_its_verdict_on_its_page() {
     let links = browser
         .js("document.querySelectorAll('#runs a[href^=\"#/job/\"]').length")
         .await;
-    // 6 runs, each a training (own or shared) and two evaluations.
-    assert_eq!(links, json!(18));
+    // 9 runs, each a training (own or shared) and two evaluations.
+    assert_eq!(links, json!(27));
     let arms = browser
         .js("document.querySelectorAll('#arms tbody tr').length")
         .await;
