@@ -161,7 +161,10 @@ fn a_killed_experiment_resumes_to_the_summary_of_an_uninterrupted_one() {
     assert!(!straight.join("runs/kerb-best/seed-0/episodes.csv").exists());
 
     let picture = std::fs::read(straight.join("curves.png")).unwrap();
-    assert!(picture.starts_with(b"\x89PNG\r\n\x1a\n"), "curves.png is a PNG");
+    assert!(
+        picture.starts_with(b"\x89PNG\r\n\x1a\n"),
+        "curves.png is a PNG"
+    );
 
     // The report command reprints what the run wrote.
     let reprinted = succeeded(kerb(&["experiment", "report", straight.to_str().unwrap()]));

@@ -96,7 +96,7 @@ pub struct ExperimentSummary {
     pub statistics: StatisticsSettings,
     /// Per arm, in the spec's order.
     pub arms: Vec<ArmSummary>,
-    /// Every other arm against the first, and the decision's pair.
+    /// Every other arm against the first, and the decision's pair (once, as adopt − over).
     pub comparisons: Vec<Comparison>,
     /// The decision's verdict, once both of its arms have every seed.
     pub verdict: Option<Verdict>,
@@ -239,10 +239,13 @@ pub fn summarize(spec: &ExperimentSpec, results: &[RunResult]) -> ExperimentSumm
         .iter()
         .map(|a| (a.name.as_str(), spec.arms[0].name.as_str()))
         .collect();
-    if let Some(d) = &spec.decision
-        && !pairs.contains(&(d.adopt.as_str(), d.over.as_str()))
-    {
-        pairs.push((&d.adopt, &d.over));
+    // The decision's pair once, the way the decision reads it (adopt − over).
+    if let Some(d) = &spec.decision {
+        let decided = (d.adopt.as_str(), d.over.as_str());
+        pairs.retain(|&(arm, baseline)| (baseline, arm) != decided);
+        if !pairs.contains(&decided) {
+            pairs.push(decided);
+        }
     }
     let comparisons: Vec<Comparison> = pairs
         .into_iter()
@@ -502,5 +505,24 @@ mod tests {
             (2, 880.0, 850.0, 800.0)
         );
         assert_eq!(summary.arms[0].runs[0].tracks[0].finished, 3);
+
+        // A decision the other way round is one comparison, read as it is written.
+        let mut reversed = spec.clone();
+        reversed.decision.as_mut().unwrap().adopt = "A".into();
+        reversed.decision.as_mut().unwrap().over = "B".into();
+        let summary = summarize(&reversed, &results);
+        assert_eq!(summary.comparisons.len(), 1);
+        assert_eq!(
+            (
+                summary.comparisons[0].arm.as_str(),
+                summary.comparisons[0].baseline.as_str()
+            ),
+            ("A", "B")
+        );
+        assert_eq!(
+            summary.comparisons[0].tracks[0].mean_difference,
+            -25.0 / 6.0
+        );
+        assert!(!summary.verdict.unwrap().adopted);
     }
 }
