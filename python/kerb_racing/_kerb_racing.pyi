@@ -10,6 +10,7 @@ STATE_H: int
 VIDEO_W: int
 VIDEO_H: int
 MAX_EPISODE_STEPS: int
+TRACK_SETS: dict[str, tuple[int, int]]
 
 class Env:
     """One CarRacing environment."""

@@ -24,5 +24,17 @@ fn _kerb_racing(module: &Bound<'_, PyModule>) -> PyResult<()> {
     module.add("VIDEO_W", kerb_env::constants::VIDEO_W)?;
     module.add("VIDEO_H", kerb_env::constants::VIDEO_H)?;
     module.add("MAX_EPISODE_STEPS", kerb_env::constants::MAX_EPISODE_STEPS)?;
+    module.add("TRACK_SETS", track_sets(module.py())?)?;
     Ok(())
+}
+
+/// kerb's named track sets, `{name: (first track seed, tracks)}`: the seeds `env.reset(seed=…)`
+/// takes to play the tracks kerb reports on (`test`), chooses on (`validation`) or judges a
+/// choice on (`heldout`).
+fn track_sets(py: Python<'_>) -> PyResult<Bound<'_, pyo3::types::PyDict>> {
+    let sets = pyo3::types::PyDict::new(py);
+    for set in kerb_env::TrackSet::ALL {
+        sets.set_item(set.name(), (set.first_seed(), set.default_episodes()))?;
+    }
+    Ok(sets)
 }

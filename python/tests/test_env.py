@@ -217,3 +217,15 @@ def test_pickling_and_deepcopy_fail_with_a_clear_error() -> None:
         pickle.dumps(env)
     with pytest.raises(TypeError, match="cannot be copied"):
         copy.deepcopy(env)
+
+
+def test_the_named_track_sets_are_kerbs() -> None:
+    assert kerb_racing.TRACK_SETS == {
+        "test": (1_000_000, 100),
+        "validation": (2_000_000, 200),
+        "heldout": (2_000_300, 200),
+    }
+    assert kerb_racing.track_seeds("heldout", 2) == range(2_000_300, 2_000_302)
+    assert len(kerb_racing.track_seeds("test")) == 100
+    with pytest.raises(ValueError, match="not a track set"):
+        kerb_racing.track_seeds("tset")

@@ -162,7 +162,7 @@ pub struct EvalArgs {
     pub policy: Option<PathBuf>,
     /// Named tracks: `test` (100 from 1,000,000), `validation` (200 from 2,000,000) or
     /// `heldout` (200 from 2,000,300); `--episodes` plays fewer or more of them.
-    #[arg(long, value_parser = named::<TrackSet>(), conflicts_with = "seed")]
+    #[arg(long, value_parser = listed::<TrackSet>(TrackSet::ALL.map(TrackSet::name)), conflicts_with = "seed")]
     pub tracks: Option<TrackSet>,
     /// Episodes to run (default: the `--tracks` set's count, else 10).
     #[arg(long)]

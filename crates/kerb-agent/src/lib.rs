@@ -53,10 +53,5 @@ macro_rules! schema_from_names {
     )*};
 }
 
-schema_from_names!(
-    run::EpisodeRules,
-    config::PreprocessMode,
-    run::eval::TrackSet,
-    run::Preset,
-);
+schema_from_names!(run::EpisodeRules, config::PreprocessMode, run::Preset,);
 pub use ddqn::{AgentError, DdqnAgent, Decision};

@@ -18,11 +18,13 @@ pub mod rng;
 pub mod simd;
 mod tiles;
 pub mod track;
+pub mod track_sets;
 
 pub use actions::{Action, ActionError, Controls, PAPER_ACTION_COUNT, PAPER_ACTIONS};
 pub use constants::{FRAME_BYTES, STATE_H, STATE_W};
 
 pub use car::WheelPlacement;
+pub use track_sets::TrackSet;
 
 use car::Car;
 use constants::{

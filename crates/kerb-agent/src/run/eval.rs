@@ -13,78 +13,17 @@ use crate::preprocess::Preprocessor;
 use anyhow::{Context, bail};
 use kerb_env::picture::{GifRecorder, PictureError};
 use kerb_env::{CarRacing, EnvOptions, STATE_H, STATE_W};
-use serde_with::{DeserializeFromStr, SerializeDisplay};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc;
 use std::time::Instant;
-use strum::{Display, EnumString, IntoStaticStr, VariantNames};
 
-/// Track seed of the first of the test tracks that results are reported on (episode `i` of an
-/// evaluation plays track `seed + i`).
-pub const TEST_TRACK_SEED: u64 = 1_000_000;
-/// Track seed of the first validation track, where checkpoints are selected: disjoint from the
-/// test tracks for any evaluation of up to 1,000,000 episodes.
-pub const VALIDATION_TRACK_SEED: u64 = 2_000_000;
+pub use kerb_env::TrackSet;
+pub use kerb_env::track_sets::{HELDOUT_TRACK_SEED, TEST_TRACK_SEED, VALIDATION_TRACK_SEED};
+
 /// Episodes of an evaluation that names no count.
 pub const DEFAULT_EVAL_EPISODES: u64 = 10;
-/// Track seed of the first held-out validation track: validation tracks that no selection
-/// reads (the kerb preset's selection reads 200 from [`VALIDATION_TRACK_SEED`], and one older
-/// check the next 100), where a rule chosen on validation tracks is judged.
-pub const HELDOUT_TRACK_SEED: u64 = 2_000_300;
-
-/// A named set of evaluation tracks: the one definition of which track seeds are for what.
-/// Episode `i` of an evaluation on a set plays track `first_seed + i`.
-#[derive(
-    Clone,
-    Copy,
-    Debug,
-    PartialEq,
-    Eq,
-    Hash,
-    PartialOrd,
-    Ord,
-    EnumString,
-    IntoStaticStr,
-    Display,
-    VariantNames,
-    SerializeDisplay,
-    DeserializeFromStr,
-)]
-#[strum(serialize_all = "kebab-case")]
-pub enum TrackSet {
-    /// Where results are reported: 100 tracks from 1,000,000, which no choice reads.
-    Test,
-    /// Where a run selects its checkpoints: 200 tracks from 2,000,000.
-    Validation,
-    /// Where rules chosen on validation are judged: 200 tracks from 2,000,300.
-    Heldout,
-}
-
-impl TrackSet {
-    /// The stable name.
-    pub fn name(self) -> &'static str {
-        self.into()
-    }
-
-    /// Track seed of the set's first track.
-    pub fn first_seed(self) -> u64 {
-        match self {
-            TrackSet::Test => TEST_TRACK_SEED,
-            TrackSet::Validation => VALIDATION_TRACK_SEED,
-            TrackSet::Heldout => HELDOUT_TRACK_SEED,
-        }
-    }
-
-    /// Tracks an evaluation on the set plays unless told otherwise.
-    pub fn default_episodes(self) -> u64 {
-        match self {
-            TrackSet::Test => 100,
-            TrackSet::Validation | TrackSet::Heldout => 200,
-        }
-    }
-}
 
 /// What to evaluate.
 #[derive(Clone, Debug)]
