@@ -5,8 +5,7 @@ use super::EvalArgs;
 use anyhow::Context;
 use kerb_agent::run::eval::{DEFAULT_EVAL_EPISODES, TEST_TRACK_SEED};
 use kerb_agent::run::{
-    CancelToken, EpisodeRecord, EpisodeRules, EvalOutcome, EvalRequest, Policy, ReturnSummary,
-    RunEvent,
+    CancelToken, EpisodeRules, EvalOutcome, EvalRequest, Policy, ReturnSummary, RunEvent,
 };
 use std::path::{Path, PathBuf};
 
@@ -39,7 +38,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         threads: super::threads_or_all(args.threads),
     };
     let cancel = super::cancel_on_ctrl_c()?;
-    let (outcome, _) = evaluate_to_csv(&request, args.out.as_deref(), true, &cancel)?;
+    let outcome = evaluate_to_csv(&request, args.out.as_deref(), true, &cancel)?;
     match outcome.summary {
         Some(s) => print_summary(&s, &request, args, outcome.trained_episodes),
         None => eprintln!("no episode finished"),
@@ -56,19 +55,18 @@ pub(super) fn policy_checkpoints(policy: &Policy, run_dir: &Path) -> (PathBuf, V
 }
 
 /// Plays `request`, writing each episode to the CSV file `out` when given (and to stderr when
-/// `echo`); the outcome and the episodes played.
+/// `echo`).
 pub(super) fn evaluate_to_csv(
     request: &EvalRequest,
     out: Option<&Path>,
     echo: bool,
     cancel: &CancelToken,
-) -> anyhow::Result<(EvalOutcome, Vec<EpisodeRecord>)> {
+) -> anyhow::Result<EvalOutcome> {
     let mut writer = out
         .map(|p| {
             csv::Writer::from_path(p).with_context(|| format!("Failed to create {}", p.display()))
         })
         .transpose()?;
-    let mut records = Vec::new();
     let mut observer = |event: &RunEvent| -> anyhow::Result<()> {
         if let RunEvent::Episode(e) = event {
             if echo {
@@ -87,12 +85,10 @@ pub(super) fn evaluate_to_csv(
                 w.serialize(e)?;
                 w.flush()?;
             }
-            records.push(e.clone());
         }
         Ok(())
     };
-    let outcome = kerb_agent::run::evaluate(request, &mut observer, cancel)?;
-    Ok((outcome, records))
+    kerb_agent::run::evaluate(request, &mut observer, cancel)
 }
 
 /// One JSON line: the paper's test statistics, and which checkpoint (and ensemble members,

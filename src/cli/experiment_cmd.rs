@@ -44,8 +44,11 @@ const WALL_FILE: &str = "wall.json";
 /// Runs or resumes the experiment of `args.spec` in `args.out`.
 pub fn run(args: &ExperimentRunArgs) -> anyhow::Result<()> {
     let spec = read_spec(&args.spec)?;
-    freeze(&args.out, &spec)?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("Failed to create {}", args.out.display()))?;
+    // Locked before the spec is frozen, so two first starts cannot both write it.
     let _lock = lock(&args.out)?;
+    freeze(&args.out, &spec)?;
     // A started experiment always has a summary, saying how many of its runs are done.
     write_outputs(&args.out, &spec)?;
     let parallel = usize::from(args.parallel);
@@ -279,7 +282,6 @@ fn freeze(dir: &Path, spec: &ExperimentSpec) -> anyhow::Result<()> {
         }
         return Ok(());
     }
-    std::fs::create_dir_all(dir).with_context(|| format!("Failed to create {}", dir.display()))?;
     write_atomically(&path, &serde_json::to_vec_pretty(spec)?)
 }
 
@@ -383,7 +385,7 @@ fn evaluate(
             threads,
         };
         let partial = path.with_extension("csv.tmp");
-        let (outcome, _) = evaluate_to_csv(&request, Some(&partial), false, cancel)?;
+        let outcome = evaluate_to_csv(&request, Some(&partial), false, cancel)?;
         let Some(summary) = outcome.summary.filter(|s| s.count == tracks.episodes()) else {
             return Ok(false);
         };
@@ -586,9 +588,8 @@ fn read_csv<T: serde::de::DeserializeOwned>(path: &Path) -> anyhow::Result<Vec<T
         .with_context(|| format!("{} is not valid", path.display()))
 }
 
-/// Writes `path` through a temporary file and a rename: a kill leaves the old file or the new.
+/// Writes `path` atomically: a kill leaves the old file or the new.
 fn write_atomically(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).with_context(|| format!("Failed to write {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("Failed to replace {}", path.display()))
+    kerb_agent::checkpoint::write_atomically(path, bytes)
+        .with_context(|| format!("Failed to write {}", path.display()))
 }

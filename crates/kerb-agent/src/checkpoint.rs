@@ -153,8 +153,9 @@ fn metadata(
     Ok(m)
 }
 
-/// Writes `bytes` to `path` through a fsynced temporary file and a rename.
-pub(crate) fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
+/// Writes `bytes` to `path` through a fsynced temporary file and a rename: a kill leaves the
+/// old file or the new one.
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
     let dir = match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
         _ => PathBuf::from("."),

@@ -167,15 +167,11 @@ impl Policy {
             .collect()
     }
 
-    /// Writes `run_dir/policy.json` (through a temporary file and a rename: a kill leaves the
-    /// old file or the new one).
+    /// Writes `run_dir/policy.json` atomically (a kill leaves the old file or the new one).
     pub fn write(&self, run_dir: &Path) -> anyhow::Result<()> {
         let path = run_dir.join(POLICY_FILE);
-        let tmp = path.with_extension("json.tmp");
-        std::fs::write(&tmp, serde_json::to_vec_pretty(self)?)
-            .with_context(|| format!("Failed to write {}", tmp.display()))?;
-        std::fs::rename(&tmp, &path)
-            .with_context(|| format!("Failed to replace {}", path.display()))
+        crate::checkpoint::write_atomically(&path, &serde_json::to_vec_pretty(self)?)
+            .with_context(|| format!("Failed to write {}", path.display()))
     }
 
     /// Reads the policy a finished run recorded in `run_dir`.

@@ -3,8 +3,7 @@
 //! or more have one) and, as dots, each run's final score (its policy's mean on the reported
 //! tracks) at the episodes the run trained.
 
-use super::{Axis, HEIGHT, WIDTH};
-use super::{EVAL, Frame, PlotError, axes, drawing, encode_png, legend, legend_mark};
+use super::{Axis, EVAL, Frame, PlotError, axes, drawing, legend, legend_mark, render_png};
 use plotters::prelude::*;
 
 /// One validation of an arm: the mean over the seeds that ran it, and the band around it.
@@ -43,13 +42,7 @@ pub struct ExperimentPlot {
 impl ExperimentPlot {
     /// The picture as PNG bytes, `WIDTH`×`HEIGHT` RGB.
     pub fn to_png(&self) -> Result<Vec<u8>, PlotError> {
-        let mut pixels = vec![0u8; (WIDTH * HEIGHT * 3) as usize];
-        {
-            let area = BitMapBackend::with_buffer(&mut pixels, (WIDTH, HEIGHT)).into_drawing_area();
-            self.draw(&area)?;
-            area.present().map_err(drawing)?;
-        }
-        encode_png(&pixels)
+        render_png(|area| self.draw(area))
     }
 
     fn frame(&self) -> Frame {
@@ -137,6 +130,9 @@ mod tests {
         let png = plot.to_png().unwrap();
         let decoder = png::Decoder::new(std::io::Cursor::new(png));
         let info = decoder.read_info().unwrap().info().clone();
-        assert_eq!((info.width, info.height), (WIDTH, HEIGHT));
+        assert_eq!(
+            (info.width, info.height),
+            (crate::plot::WIDTH, crate::plot::HEIGHT)
+        );
     }
 }

@@ -130,13 +130,7 @@ impl LearningCurve {
 
     /// The picture as PNG bytes, `WIDTH`×`HEIGHT` RGB.
     pub fn to_png(&self) -> Result<Vec<u8>, PlotError> {
-        let mut pixels = vec![0u8; (WIDTH * HEIGHT * 3) as usize];
-        {
-            let area = BitMapBackend::with_buffer(&mut pixels, (WIDTH, HEIGHT)).into_drawing_area();
-            self.draw(&area)?;
-            area.present().map_err(drawing)?;
-        }
-        encode_png(&pixels)
+        render_png(|area| self.draw(area))
     }
 
     /// The picture as an SVG document of the same size and look.
@@ -515,6 +509,19 @@ fn moving_average(values: &[f64], window: usize) -> Vec<f64> {
             }
         })
         .collect()
+}
+
+/// A `WIDTH`×`HEIGHT` picture that `draw` makes on a bitmap, as PNG bytes.
+fn render_png(
+    draw: impl FnOnce(&DrawingArea<BitMapBackend<'_>, Shift>) -> Result<(), PlotError>,
+) -> Result<Vec<u8>, PlotError> {
+    let mut pixels = vec![0u8; (WIDTH * HEIGHT * 3) as usize];
+    {
+        let area = BitMapBackend::with_buffer(&mut pixels, (WIDTH, HEIGHT)).into_drawing_area();
+        draw(&area)?;
+        area.present().map_err(drawing)?;
+    }
+    encode_png(&pixels)
 }
 
 fn encode_png(pixels: &[u8]) -> Result<Vec<u8>, PlotError> {
