@@ -2,6 +2,16 @@
 #   docker build -t kerb .
 #   docker run -p 8080:8080 -v kerb-data:/data kerb
 # The build runs the same command as .ci/run: `cargo build --locked --release`.
+#
+# Without a Docker engine or a registry (the development and CI machines), scripts/container.sh
+# makes the base images below from Debian's packages and builds this file with podman; with
+# `--binary target/release/kerb` it sets KERB_BINARY_FROM so that the runtime stage takes a kerb
+# built beforehand instead of compiling it again (see the README's container section).
+
+# The stage the runtime copies /usr/local/bin/kerb from: `builder`, which compiles it from this
+# source (the default, and what `docker build .` does), or an image holding a kerb built
+# beforehand at that path.
+ARG KERB_BINARY_FROM=builder
 
 FROM rust:1.95-slim-bookworm AS builder
 WORKDIR /src
@@ -11,8 +21,11 @@ RUN apt-get update \
  && rm -rf /var/lib/apt/lists/*
 # The whole tree (less .dockerignore): Cargo checks every target the manifest names.
 COPY . .
+# The release profile keeps line tables for backtraces; compressed, they cost a third as much.
 RUN cargo build --locked --release --bin kerb \
- && cp target/release/kerb /usr/local/bin/kerb
+ && objcopy --compress-debug-sections=zlib target/release/kerb /usr/local/bin/kerb
+
+FROM ${KERB_BINARY_FROM} AS binary
 
 FROM debian:bookworm-slim AS runtime
 # curl only for the HEALTHCHECK.
@@ -21,7 +34,7 @@ RUN apt-get update \
  && rm -rf /var/lib/apt/lists/* \
  && useradd --system --uid 10001 --home-dir /data --shell /usr/sbin/nologin kerb \
  && mkdir -p /data && chown kerb:kerb /data
-COPY --from=builder /usr/local/bin/kerb /usr/local/bin/kerb
+COPY --from=binary /usr/local/bin/kerb /usr/local/bin/kerb
 USER kerb
 ENV KERB_BIND=0.0.0.0:8080 \
     KERB_DATA_DIR=/data \
