@@ -708,21 +708,35 @@ components:
     ExperimentSpec:
       type: object
       additionalProperties: false
-      required: [name, seeds, arms]
+      required: [name, seeds]
       description: >-
         What `kerb experiment run` reads from a TOML file, as JSON. Rules that JSON Schema
-        cannot state are the server's, each a 422 `invalid_field` naming the field: arm names
-        are unique; the decision names two different arms and a track set the evaluation plays;
-        each track set is listed once; at most 256 runs (arms × seeds).
+        cannot state are the server's, each a 422 `invalid_field` naming the field: a spec of
+        its own has arms, an extension none (nor `episodes`, `evaluation` or
+        `extended_seeds`); arm names are unique; the decision names two different arms and a
+        track set the evaluation plays; each track set is listed once; an extension's seeds
+        are new; at most 64 seeds and 256 runs (arms × seeds) with the seeds extended.
       properties:
         name: { $ref: "#/components/schemas/ExperimentName" }
+        extends:
+          type: string
+          minLength: 1
+          description: >-
+            The id of an earlier experiment this one adds seeds to. The extension trains only
+            its own seeds, with the earlier experiment's arms, episodes and evaluation, takes
+            its decision unless it writes one, and reports every seed of both (the stored spec
+            lists the earlier seeds as `extended_seeds`).
+        extended_seeds:
+          type: array
+          items: { type: integer, minimum: 0, maximum: 18446744073709551615 }
+          description: Filled in by the server for an extension (the seeds of the experiments it extends); never given.
         seeds:
           type: array
           minItems: 1
           maxItems: 64
           uniqueItems: true
           items: { type: integer, minimum: 0, maximum: 18446744073709551615 }
-          description: Run seeds; every arm trains on each.
+          description: Run seeds; every arm trains on each (an extension's, the seeds it adds).
         episodes: { type: integer, minimum: 1, maximum: 1000000, description: Training episodes of every run (overrides each arm's preset). }
         arms:
           type: array

@@ -232,3 +232,83 @@ fn a_started_experiment_keeps_its_spec() {
         std::fs::read_to_string(dir.join("report.md")).unwrap()
     );
 }
+
+/// The summary without what differs between an experiment and its extension by design.
+fn summary_without_times_or_name(dir: &Path) -> Value {
+    let mut summary = summary_without_times(dir);
+    summary.as_object_mut().unwrap().remove("name");
+    summary
+}
+
+#[test]
+fn an_extension_reports_every_seed_as_one_experiment_of_them_all() {
+    let tmp = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(smoke_spec())
+        .unwrap()
+        .replace("episodes = 4", "episodes = 2");
+    let spec = |name: &str, text: String| {
+        let path = tmp.path().join(name);
+        std::fs::write(&path, text).unwrap();
+        path
+    };
+    let first = spec(
+        "first.toml",
+        text.replace("seeds = [0, 1, 2]", "seeds = [0]"),
+    );
+    let both = spec(
+        "both.toml",
+        text.replace("seeds = [0, 1, 2]", "seeds = [0, 1]"),
+    );
+    let more = spec(
+        "more.toml",
+        "name = \"more\"\nextends = \"../first\"\nseeds = [1]\n".into(),
+    );
+    succeeded(experiment(&first, &tmp.path().join("first"), "2"));
+    let report = succeeded(experiment(&more, &tmp.path().join("more"), "2"));
+    succeeded(experiment(&both, &tmp.path().join("both"), "2"));
+
+    assert!(
+        report.contains("## Experiment `more` (6 of 6 runs)"),
+        "{report}"
+    );
+    assert_eq!(
+        summary_without_times_or_name(&tmp.path().join("more")),
+        summary_without_times_or_name(&tmp.path().join("both"))
+    );
+    let more_dir = tmp.path().join("more");
+    assert!(more_dir.join("runs/kerb/seed-1/policy.json").exists());
+    assert!(
+        !more_dir.join("runs/kerb/seed-0").exists(),
+        "the extension trained a seed it extends"
+    );
+    let frozen: Value =
+        serde_json::from_slice(&std::fs::read(more_dir.join("spec.json")).unwrap()).unwrap();
+    assert_eq!(frozen["extended_seeds"], serde_json::json!([0]));
+    assert_eq!(frozen["arms"].as_array().unwrap().len(), 3);
+
+    // An extension trains as the experiment it extends: it gives no arms, and no old seed.
+    let arms = spec(
+        "arms.toml",
+        "name = \"arms\"\nextends = \"../first\"\nseeds = [1]\n\n[[arms]]\nname = \"x\"\npreset = \"kerb\"\n".into(),
+    );
+    let again = spec(
+        "again.toml",
+        "name = \"again\"\nextends = \"../first\"\nseeds = [0]\n".into(),
+    );
+    let nowhere = spec(
+        "nowhere.toml",
+        "name = \"nowhere\"\nextends = \"../none\"\nseeds = [1]\n".into(),
+    );
+    for (path, says) in [
+        (&arms, "arms: an extension has the arms"),
+        (
+            &again,
+            "seeds: seed 0 is a seed of the experiment this one extends",
+        ),
+        (&nowhere, "holds no experiment"),
+    ] {
+        let out = experiment(path, &tmp.path().join("refused"), "1");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && stderr.contains(says), "{stderr}");
+    }
+}

@@ -3,7 +3,9 @@
 //! the protocol's track sets (`eval_SET.csv` beside it), and the experiment's summary, report
 //! and episode table rewritten in `DIR` after each run. Everything lives in files written at
 //! episode boundaries or renamed into place once complete, so a stopped or killed experiment
-//! resumes where it was, and its runs equal uninterrupted ones.
+//! resumes where it was, and its runs equal uninterrupted ones. An experiment that extends an
+//! earlier one (`extends`, that experiment's directory relative to this one's) trains only its
+//! own seeds and reads the earlier seeds' runs from the earlier directory.
 
 use super::eval_cmd::{evaluate_to_csv, policy_checkpoints};
 use super::train_cmd::{
@@ -14,7 +16,9 @@ use super::{ExperimentReportArgs, ExperimentRunArgs};
 use anyhow::{Context, bail};
 use kerb_agent::experiment::stats;
 use kerb_agent::experiment::summary::{Ending, RunFacts};
-use kerb_agent::experiment::{ArmSpec, ExperimentSpec, ExperimentSummary, RunResult};
+use kerb_agent::experiment::{
+    ArmSpec, ExperimentSpec, ExperimentSummary, RunResult, check_extension_keys,
+};
 use kerb_agent::run::eval::TrackSet;
 use kerb_agent::run::policy::POLICY_FILE;
 use kerb_agent::run::train::choose_policy;
@@ -22,7 +26,7 @@ use kerb_agent::run::{CancelToken, EpisodeRecord, EvalRequest, Policy};
 use kerb_service::plot::experiment::{ArmCurve, BandPoint, ExperimentPlot};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::{Component, Path, PathBuf};
 use std::sync::{Condvar, Mutex};
 use std::time::Instant;
 
@@ -43,7 +47,7 @@ const WALL_FILE: &str = "wall.json";
 
 /// Runs or resumes the experiment of `args.spec` in `args.out`.
 pub fn run(args: &ExperimentRunArgs) -> anyhow::Result<()> {
-    let spec = read_spec(&args.spec)?;
+    let spec = read_spec(&args.spec, &args.out)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("Failed to create {}", args.out.display()))?;
     // Locked before the spec is frozen, so two first starts cannot both write it.
@@ -97,10 +101,17 @@ pub fn run(args: &ExperimentRunArgs) -> anyhow::Result<()> {
         return Err(e);
     }
     let summary = write_outputs(&args.out, &spec)?;
-    if summary.runs_done < summary.runs_total {
+    if cancel.is_cancelled() {
         eprintln!(
             "stopped with {} of {} runs done; run the same command again to resume",
             summary.runs_done, summary.runs_total
+        );
+    } else if summary.runs_done < summary.runs_total {
+        eprintln!(
+            "this experiment's runs are done, {} of {} with the experiment it extends; `kerb experiment report {}` once that one's are",
+            summary.runs_done,
+            summary.runs_total,
+            args.out.display()
         );
     } else {
         print!("{}", kerb_agent::experiment::report::markdown(&summary));
@@ -247,24 +258,84 @@ impl<'a> WorkQueue<'a> {
 
 /// Prints the report of experiment directory `args.dir`, rewriting its summary files.
 pub fn report(args: &ExperimentReportArgs) -> anyhow::Result<()> {
-    let spec: ExperimentSpec = read_json(&args.dir.join(SPEC_FILE))?;
+    let spec = read_frozen(&args.dir)?;
     let summary = write_outputs(&args.dir, &spec)?;
     print!("{}", kerb_agent::experiment::report::markdown(&summary));
     Ok(())
 }
 
-/// A spec file, TOML or (named `.json`) JSON, validated.
-fn read_spec(path: &Path) -> anyhow::Result<ExperimentSpec> {
+/// A spec file, TOML or (named `.json`) JSON, for the experiment directory `dir`: validated,
+/// and, when it extends an earlier experiment, completed from that one's frozen spec.
+fn read_spec(path: &Path, dir: &Path) -> anyhow::Result<ExperimentSpec> {
     let text = std::fs::read_to_string(path)
         .with_context(|| format!("Failed to read {}", path.display()))?;
-    let spec: ExperimentSpec = if path.extension().is_some_and(|e| e == "json") {
-        serde_json::from_str(&text).with_context(|| format!("{} is not a spec", path.display()))?
-    } else {
-        toml::from_str(&text).with_context(|| format!("{} is not a spec", path.display()))?
+    let not_a_spec = || format!("{} is not a spec", path.display());
+    let (spec, keys): (ExperimentSpec, Vec<String>) =
+        if path.extension().is_some_and(|e| e == "json") {
+            let value: serde_json::Map<String, serde_json::Value> =
+                serde_json::from_str(&text).with_context(not_a_spec)?;
+            let keys = value.keys().cloned().collect();
+            (
+                serde_json::from_value(value.into()).with_context(not_a_spec)?,
+                keys,
+            )
+        } else {
+            let table: toml::Table = toml::from_str(&text).with_context(not_a_spec)?;
+            let keys = table.keys().cloned().collect();
+            (toml::from_str(&text).with_context(not_a_spec)?, keys)
+        };
+    let cannot_run = || format!("{} cannot run", path.display());
+    check_extension_keys(keys.iter().map(String::as_str)).with_context(cannot_run)?;
+    let spec = match &spec.extends {
+        Some(earlier) => {
+            let earlier = read_frozen(&earlier_dir(dir, earlier)).with_context(cannot_run)?;
+            spec.extend(&earlier)
+        }
+        None => spec.validate().map(|()| spec),
     };
-    spec.validate()
-        .with_context(|| format!("{} cannot run", path.display()))?;
-    Ok(spec)
+    spec.with_context(cannot_run)
+}
+
+/// The directory of the experiment that the experiment in `dir` extends, `earlier` relative
+/// to `dir`. Resolved by the path's text: `dir` need not exist yet (it is made only for a
+/// spec that can run), and `..` then cannot be left to the file system.
+fn earlier_dir(dir: &Path, earlier: &str) -> PathBuf {
+    let mut path = PathBuf::new();
+    for part in dir.join(earlier).components() {
+        match part {
+            Component::ParentDir
+                if matches!(path.components().next_back(), Some(Component::Normal(_))) =>
+            {
+                path.pop();
+            }
+            Component::CurDir => {}
+            part => path.push(part),
+        }
+    }
+    path
+}
+
+/// The spec frozen in experiment directory `dir`.
+fn read_frozen(dir: &Path) -> anyhow::Result<ExperimentSpec> {
+    let path = dir.join(SPEC_FILE);
+    if !path.exists() {
+        bail!("{} holds no experiment (no {SPEC_FILE})", dir.display());
+    }
+    read_json(&path)
+}
+
+/// The directory each reported seed's runs are in: the experiment's own for its seeds, the
+/// earlier experiments' for the seeds it extends; in [`ExperimentSpec::all_seeds`] order.
+fn seed_dirs(dir: &Path, spec: &ExperimentSpec) -> anyhow::Result<Vec<(u64, PathBuf)>> {
+    let mut dirs = match &spec.extends {
+        Some(earlier) => {
+            let earlier = earlier_dir(dir, earlier);
+            seed_dirs(&earlier, &read_frozen(&earlier)?)?
+        }
+        None => Vec::new(),
+    };
+    dirs.extend(spec.seeds.iter().map(|&seed| (seed, dir.to_path_buf())));
+    Ok(dirs)
 }
 
 /// Records `spec` in `dir` before anything runs, or checks that `dir` holds this same spec:
@@ -421,7 +492,8 @@ fn add_wall_time(run_dir: &Path, seconds: f64) -> anyhow::Result<()> {
 /// The finished runs' results, read from their directories.
 fn results(dir: &Path, spec: &ExperimentSpec) -> anyhow::Result<Vec<RunResult>> {
     let mut results = Vec::new();
-    for &seed in &spec.seeds {
+    for (seed, dir) in seed_dirs(dir, spec)? {
+        let dir = dir.as_path();
         for arm in &spec.arms {
             let run_dir = run_dir(dir, &arm.name, seed);
             let sets: Vec<TrackSet> = spec.evaluation.tracks.iter().map(|t| t.set).collect();
@@ -529,8 +601,8 @@ fn curves(
     for (arm, arm_summary) in spec.arms.iter().zip(&summary.arms) {
         let owner = spec.training_owner(arm);
         let mut by_episode: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
-        for &seed in &spec.seeds {
-            let path = run_dir(dir, &owner.name, seed).join(EVALUATIONS_CSV);
+        for (seed, dir) in seed_dirs(dir, spec)? {
+            let path = run_dir(&dir, &owner.name, seed).join(EVALUATIONS_CSV);
             if path.exists() {
                 for row in read_csv::<EvaluationCsvRow>(&path)? {
                     by_episode.entry(row.episode).or_default().push(row.mean);

@@ -1,6 +1,6 @@
 //! `/v1/experiments` against a real server on SQLite: a spec that cannot run is a 422 naming
-//! its field, an unknown experiment a 404, and a cancel stops the experiment's jobs and makes
-//! no more. (The whole experiment on the fleet, killed and compared with the local run, is in
+//! its field, an unknown experiment a 404, a cancel stops the experiment's jobs and makes no
+//! more, and an extension trains only its new seeds and reports every seed. (The whole experiment on the fleet, killed and compared with the local run, is in
 //! `tests/cluster.rs`.)
 
 use crate::helpers::{assert_error, spawn_app};
@@ -14,6 +14,94 @@ fn long_spec() -> Value {
         "arms": [{"name": "a", "preset": "seed"}],
         "evaluation": {"tracks": [{"set": "test", "episodes": 2}]},
     })
+}
+
+/// One arm of short kerb-preset runs on `seeds`, played on two test tracks.
+fn short_spec(seeds: Value) -> Value {
+    json!({
+        "name": "short", "seeds": seeds, "episodes": 2,
+        "arms": [{"name": "a", "preset": "kerb", "set": {
+            "eval_interval": 2, "checkpoint_interval": 2, "eval_episodes": 2,
+            "policy": "best", "learning_starts": 50}}],
+        "evaluation": {"tracks": [{"set": "test", "episodes": 2}]},
+    })
+}
+
+impl crate::helpers::TestApp {
+    /// Submits an experiment and polls it until it has succeeded.
+    async fn run_experiment(&self, spec: &Value) -> Value {
+        let response = self.post_json("/v1/experiments", spec).await;
+        assert_eq!(response.status(), 201);
+        let created: Value = response.json().await.unwrap();
+        let path = format!("/v1/experiments/{}", created["id"].as_str().unwrap());
+        let deadline = std::time::Instant::now() + Duration::from_secs(180);
+        loop {
+            let shown = self.get_json(&path).await;
+            if shown["status"] == "succeeded" {
+                return shown;
+            }
+            assert_eq!(shown["status"], "running", "{shown}");
+            assert!(std::time::Instant::now() < deadline, "{shown}");
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    }
+}
+
+#[tokio::test]
+async fn an_extension_trains_its_new_seeds_only_and_reports_every_seed() {
+    let app = spawn_app().await;
+    let first = app.run_experiment(&short_spec(json!([0]))).await;
+    let first_id = first["id"].as_str().unwrap();
+    let refused = [
+        (
+            json!({"name": "x", "extends": "nope", "seeds": [1]}),
+            "extends",
+        ),
+        (
+            json!({"name": "x", "extends": first_id, "seeds": [0]}),
+            "seeds",
+        ),
+        (
+            json!({"name": "x", "extends": first_id, "seeds": [1], "episodes": 3}),
+            "episodes",
+        ),
+    ];
+    for (body, field) in refused {
+        let error = assert_error(
+            app.post_json("/v1/experiments", &body).await,
+            422,
+            "invalid_field",
+        )
+        .await;
+        assert_eq!(error["error"]["field"], field, "{error}");
+    }
+    let more = json!({"name": "more", "extends": first_id, "seeds": [1]});
+    let more = app.run_experiment(&more).await;
+    assert_eq!(more["spec"]["extended_seeds"], json!([0]));
+    assert_eq!(more["spec"]["arms"], first["spec"]["arms"]);
+    let seeds: Vec<&Value> = more["runs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| &r["seed"])
+        .collect();
+    assert_eq!(seeds, [0, 1]);
+    assert_eq!(
+        more["runs"][0]["training"], first["runs"][0]["training"],
+        "seed 0 is the first experiment's run"
+    );
+    assert_eq!(more["summary"]["runs_done"], 2);
+    let runs = &more["summary"]["arms"][0]["runs"];
+    assert_eq!(runs[0], first["summary"]["arms"][0]["runs"][0]);
+    assert_eq!(runs[1]["seed"], 1);
+    // Three trainings would mean seed 0 trained again.
+    let jobs = app.get_json("/v1/jobs").await["jobs"]
+        .as_array()
+        .unwrap()
+        .clone();
+    let trainings = jobs.iter().filter(|j| j["kind"] == "train").count();
+    assert_eq!((jobs.len(), trainings), (4, 2));
+    app.stop().await;
 }
 
 #[tokio::test]

@@ -10,5 +10,6 @@ pub mod summary;
 
 pub use spec::{
     ArmSpec, Decision, DecisionStatistic, EvaluationProtocol, ExperimentSpec, SpecError,
+    check_extension_keys,
 };
 pub use summary::{ExperimentSummary, RunResult, summarize};

@@ -2,6 +2,8 @@
 //! the evaluation protocol its policies are played under, and a decision written down before
 //! any run starts. The same structure is a TOML file for `kerb experiment run` and a JSON body
 //! for the service; [`ExperimentSpec::validate`] checks either once, naming the field at fault.
+//! An experiment may extend an earlier one with more seeds ([`ExperimentSpec::extend`]): it
+//! trains only its own, under the earlier one's arms and protocol, and reports every seed.
 
 use crate::run::eval::TrackSet;
 use crate::run::{EpisodeRules, Hyperparameters, Preset};
@@ -26,12 +28,23 @@ pub const MAX_TRACKS: u64 = 10_000;
 pub struct ExperimentSpec {
     /// A name of letters, digits, `-` and `_` (at most 64).
     pub name: String,
-    /// Run seeds, each trained by every arm.
+    /// The earlier experiment this one adds seeds to: its directory, relative to this
+    /// experiment's own, for `kerb experiment run`; its id, for the service. An extension
+    /// gives no arms, episodes or evaluation (it has the earlier experiment's) and may write a
+    /// decision of its own (by default it takes the earlier one's again, on every seed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub extends: Option<String>,
+    /// Run seeds, each trained by every arm (an extension's: the seeds it adds).
     pub seeds: Vec<u64>,
+    /// The seeds of the experiments an extension extends, oldest first, whose runs it reads
+    /// from them: filled in by [`ExperimentSpec::extend`], never written by hand.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub extended_seeds: Vec<u64>,
     /// Training episodes of every run (overrides each arm's preset).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub episodes: Option<u64>,
     /// The arms, the first the baseline every other is compared with.
+    #[serde(default)]
     pub arms: Vec<ArmSpec>,
     /// How each run's policy is evaluated.
     #[serde(default)]
@@ -187,7 +200,52 @@ fn check_name(field: &str, name: &str) -> Result<(), SpecError> {
     }
 }
 
+/// The keys of a spec that an extension takes from the experiment it extends.
+pub const INHERITED_KEYS: [&str; 4] = ["arms", "episodes", "evaluation", "extended_seeds"];
+
+/// Refuses a spec that extends another and yet gives one of the [`INHERITED_KEYS`]: an
+/// extension's runs must train and be played as the earlier experiment's were, or their
+/// seeds could not be pooled. `keys` are the spec's top-level keys, as written.
+pub fn check_extension_keys<'k>(keys: impl IntoIterator<Item = &'k str>) -> Result<(), SpecError> {
+    let keys: Vec<&str> = keys.into_iter().collect();
+    if !keys.contains(&"extends") {
+        return Ok(());
+    }
+    match keys.iter().find(|k| INHERITED_KEYS.contains(k)) {
+        Some(key) => Err(error(
+            *key,
+            "an extension has the arms, episodes and evaluation of the experiment it extends; leave them out",
+        )),
+        None => Ok(()),
+    }
+}
+
 impl ExperimentSpec {
+    /// This spec, which extends `earlier` (itself complete: validated, and extended where it
+    /// extends another), made complete: `earlier`'s arms, episodes and evaluation, its
+    /// decision unless this spec writes its own, and every seed `earlier` reports as the
+    /// extended seeds. Then validated: the new seeds must be new.
+    pub fn extend(mut self, earlier: &ExperimentSpec) -> Result<ExperimentSpec, SpecError> {
+        self.arms = earlier.arms.clone();
+        self.episodes = earlier.episodes;
+        self.evaluation = earlier.evaluation.clone();
+        self.extended_seeds = earlier.all_seeds();
+        if self.decision.is_none() {
+            self.decision = earlier.decision.clone();
+        }
+        self.validate()?;
+        Ok(self)
+    }
+
+    /// Every seed the experiment reports: those of the experiments it extends, then its own.
+    pub fn all_seeds(&self) -> Vec<u64> {
+        self.extended_seeds
+            .iter()
+            .chain(&self.seeds)
+            .copied()
+            .collect()
+    }
+
     /// Every check an experiment must pass before anything runs; the first failure.
     pub fn validate(&self) -> Result<(), SpecError> {
         check_name("name", &self.name)?;
@@ -196,6 +254,29 @@ impl ExperimentSpec {
         }
         if self.seeds.iter().collect::<BTreeSet<_>>().len() != self.seeds.len() {
             return Err(error("seeds", "a seed is listed twice"));
+        }
+        if let Some(seed) = self.seeds.iter().find(|s| self.extended_seeds.contains(s)) {
+            return Err(error(
+                "seeds",
+                format!("seed {seed} is a seed of the experiment this one extends"),
+            ));
+        }
+        if self.all_seeds().len() > MAX_SEEDS {
+            return Err(error(
+                "seeds",
+                format!("at most {MAX_SEEDS} seeds with those of the experiments extended"),
+            ));
+        }
+        if self.extends.is_none() && !self.extended_seeds.is_empty() {
+            return Err(error(
+                "extended_seeds",
+                "only an extension has them, taken from the experiment it extends",
+            ));
+        }
+        if let Some(extends) = &self.extends
+            && extends.is_empty()
+        {
+            return Err(error("extends", "the earlier experiment, not empty"));
         }
         if self.arms.is_empty() || self.arms.len() > MAX_ARMS {
             return Err(error("arms", format!("1 to {MAX_ARMS} arms")));
@@ -406,6 +487,52 @@ mod tests {
         json["evaluation"] = serde_json::json!({"tracks": [{"set": "test"}]});
         let err = spec(json).validate().unwrap_err();
         assert_eq!(err.field, "decision.tracks", "{err}");
+    }
+
+    #[test]
+    fn an_extension_adds_seeds_under_the_earlier_arms_and_protocol() {
+        let earlier = spec(two_arms());
+        let more =
+            spec(serde_json::json!({"name": "more", "extends": "../smoke", "seeds": [2, 3]}));
+        let more = more.extend(&earlier).unwrap();
+        assert_eq!(
+            (&more.arms, more.episodes, &more.evaluation, &more.decision),
+            (
+                &earlier.arms,
+                earlier.episodes,
+                &earlier.evaluation,
+                &earlier.decision
+            )
+        );
+        assert_eq!(more.all_seeds(), [0, 1, 2, 3]);
+        // An extension of the extension reports every seed of the chain.
+        let most = spec(
+            serde_json::json!({"name": "most", "extends": "x", "seeds": [9],
+                                           "decision": {"adopt": "A", "over": "B"}}),
+        );
+        let most = most.extend(&more).unwrap();
+        assert_eq!(most.all_seeds(), [0, 1, 2, 3, 9]);
+        assert_eq!(most.decision.unwrap().adopt, "A", "its own decision stands");
+    }
+
+    #[test]
+    fn an_extension_runs_new_seeds_only_and_changes_nothing_it_inherits() {
+        let earlier = spec(two_arms());
+        let again = spec(serde_json::json!({"name": "more", "extends": "e", "seeds": [4, 1]}));
+        assert_eq!(again.extend(&earlier).unwrap_err().field, "seeds");
+        for key in ["arms", "episodes", "evaluation", "extended_seeds"] {
+            let keys = ["name", "extends", "seeds", key];
+            assert_eq!(check_extension_keys(keys).unwrap_err().field, key);
+            // A spec of its own gives them.
+            assert_eq!(check_extension_keys(["name", "seeds", key]), Ok(()));
+        }
+        assert_eq!(
+            check_extension_keys(["name", "extends", "seeds", "decision"]),
+            Ok(())
+        );
+        let mut json = two_arms();
+        json["extended_seeds"] = serde_json::json!([7]);
+        assert_eq!(spec(json).validate().unwrap_err().field, "extended_seeds");
     }
 
     #[test]

@@ -213,7 +213,7 @@ pub fn summarize(spec: &ExperimentSpec, results: &[RunResult]) -> ExperimentSumm
         .iter()
         .map(|arm| {
             let runs: Vec<&RunResult> = spec
-                .seeds
+                .all_seeds()
                 .iter()
                 .filter_map(|seed| {
                     results
@@ -258,7 +258,7 @@ pub fn summarize(spec: &ExperimentSpec, results: &[RunResult]) -> ExperimentSumm
     ExperimentSummary {
         name: spec.name.clone(),
         runs_done: results.len(),
-        runs_total: spec.arms.len() * spec.seeds.len(),
+        runs_total: spec.arms.len() * spec.all_seeds().len(),
         statistics: StatisticsSettings {
             confidence: stats::CONFIDENCE,
             resamples: stats::RESAMPLES,
@@ -330,7 +330,7 @@ fn compare(spec: &ExperimentSpec, results: &[RunResult], arm: &str, baseline: &s
         .filter_map(|t| {
             let mut seeds = Vec::new();
             let mut differences = Vec::new();
-            for &seed in &spec.seeds {
+            for seed in spec.all_seeds() {
                 let (Some(b), Some(a)) = (find(arm, seed), find(baseline, seed)) else {
                     continue;
                 };
@@ -389,7 +389,7 @@ fn verdict(
         .tracks
         .iter()
         .find(|t| t.set == decision.tracks)?;
-    if paired.seeds.len() < spec.seeds.len() {
+    if paired.seeds.len() < spec.all_seeds().len() {
         return None;
     }
     let value = match decision.statistic {

@@ -18,7 +18,10 @@ use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use chrono::DateTime;
 use kerb_agent::experiment::summary::RunFacts;
-use kerb_agent::experiment::{ArmSpec, ExperimentSpec, ExperimentSummary, RunResult, summarize};
+use kerb_agent::experiment::{
+    ArmSpec, ExperimentSpec, ExperimentSummary, RunResult, SpecError, check_extension_keys,
+    summarize,
+};
 use kerb_agent::run::Policy;
 use kerb_agent::run::eval::TrackSet;
 use serde::Serialize;
@@ -272,7 +275,9 @@ fn status(row: &ExperimentRow, spec: &ExperimentSpec, runs: &[Run<'_>]) -> Exper
         ExperimentStatus::Cancelled
     } else if runs.iter().flat_map(Run::jobs).any(stopped) {
         ExperimentStatus::Failed
-    } else if runs.len() == spec.arms.len() * spec.seeds.len() && runs.iter().all(Run::evaluated) {
+    } else if runs.len() == spec.arms.len() * spec.all_seeds().len()
+        && runs.iter().all(Run::evaluated)
+    {
         ExperimentStatus::Succeeded
     } else {
         ExperimentStatus::Running
@@ -323,11 +328,43 @@ async fn results(state: &AppState, runs: &[Run<'_>]) -> Result<Vec<RunResult>, A
     Ok(results)
 }
 
+/// The experiments `row`'s extends, oldest first, then `row` itself, each with its spec.
+async fn lineage(
+    state: &AppState,
+    row: &ExperimentRow,
+) -> Result<Vec<(ExperimentRow, ExperimentSpec)>, ApiError> {
+    let mut lineage = vec![(row.clone(), stored_spec(row)?)];
+    while let Some(earlier) = lineage[0].1.extends.clone() {
+        let row = load(state, &earlier).await?;
+        let spec = stored_spec(&row)?;
+        lineage.insert(0, (row, spec));
+    }
+    Ok(lineage)
+}
+
+/// Where every run an experiment reports stands, in [`ExperimentSpec::all_seeds`] order: the
+/// runs of the experiments it extends (never advanced from here: each advances its own),
+/// then its own, advanced as [`advance`] does when `create`.
+async fn reported_runs<'a>(
+    state: &AppState,
+    lineage: &'a [(ExperimentRow, ExperimentSpec)],
+    create: bool,
+    policies: bool,
+) -> Result<Vec<Run<'a>>, ApiError> {
+    let mut runs = Vec::new();
+    let own = lineage.len() - 1;
+    for (i, (row, spec)) in lineage.iter().enumerate() {
+        runs.extend(advance(state, row, spec, create && i == own, policies).await?);
+    }
+    Ok(runs)
+}
+
 async fn view(state: &AppState, row: &ExperimentRow) -> Result<ExperimentView, ApiError> {
-    let spec = stored_spec(row)?;
-    let runs = advance(state, row, &spec, true, true).await?;
-    let summary = summarize(&spec, &results(state, &runs).await?);
-    let status = status(row, &spec, &runs);
+    let lineage = lineage(state, row).await?;
+    let spec = &lineage[lineage.len() - 1].1;
+    let runs = reported_runs(state, &lineage, true, true).await?;
+    let summary = summarize(spec, &results(state, &runs).await?);
+    let status = status(row, spec, &runs);
     let runs = runs
         .iter()
         .map(|r| RunView {
@@ -387,8 +424,18 @@ fn first_null(value: &Value, path: &str) -> Option<String> {
     }
 }
 
-/// Checks a spec: the errors `kerb experiment run` gives, as 422s naming the field.
-fn parse_spec(body: Value) -> Result<ExperimentSpec, ApiError> {
+fn invalid_field(e: SpecError) -> ApiError {
+    ApiError::new(
+        StatusCode::UNPROCESSABLE_ENTITY,
+        "invalid_field",
+        e.to_string(),
+    )
+    .with_field(e.field.clone())
+}
+
+/// Checks a spec: the errors `kerb experiment run` gives, as 422s naming the field. A spec
+/// that extends an earlier experiment (by id) is completed from that one's stored spec.
+async fn parse_spec(state: &AppState, body: Value) -> Result<ExperimentSpec, ApiError> {
     if let Some(field) = first_null(&body, "") {
         return Err(ApiError::new(
             StatusCode::UNPROCESSABLE_ENTITY,
@@ -397,6 +444,9 @@ fn parse_spec(body: Value) -> Result<ExperimentSpec, ApiError> {
         )
         .with_field(field));
     }
+    if let Value::Object(map) = &body {
+        check_extension_keys(map.keys().map(String::as_str)).map_err(invalid_field)?;
+    }
     let spec: ExperimentSpec = serde_json::from_value(body).map_err(|e| {
         ApiError::new(
             StatusCode::UNPROCESSABLE_ENTITY,
@@ -404,19 +454,26 @@ fn parse_spec(body: Value) -> Result<ExperimentSpec, ApiError> {
             format!("not an experiment spec: {e}"),
         )
     })?;
-    spec.validate().map_err(|e| {
-        ApiError::new(
-            StatusCode::UNPROCESSABLE_ENTITY,
-            "invalid_field",
-            e.to_string(),
-        )
-        .with_field(e.field.clone())
-    })?;
-    if spec.arms.len() * spec.seeds.len() > MAX_RUNS {
+    let spec = match &spec.extends {
+        Some(earlier) => {
+            let Some(row) = state.store.experiment(earlier).await? else {
+                return Err(invalid_field(SpecError {
+                    field: "extends".into(),
+                    message: format!("no experiment {earlier}"),
+                }));
+            };
+            spec.extend(&stored_spec(&row)?)
+        }
+        None => spec.validate().map(|()| spec),
+    }
+    .map_err(invalid_field)?;
+    if spec.arms.len() * spec.all_seeds().len() > MAX_RUNS {
         return Err(ApiError::new(
             StatusCode::UNPROCESSABLE_ENTITY,
             "invalid_field",
-            format!("at most {MAX_RUNS} runs (arms × seeds) per experiment"),
+            format!(
+                "at most {MAX_RUNS} runs (arms × seeds, with the seeds extended) per experiment"
+            ),
         )
         .with_field("seeds"));
     }
@@ -427,7 +484,7 @@ async fn submit(
     State(state): State<AppState>,
     ApiJson(body): ApiJson<Value>,
 ) -> Result<Response, ApiError> {
-    let spec = parse_spec(body)?;
+    let spec = parse_spec(&state, body).await?;
     let id = uuid::Uuid::new_v4().to_string();
     let text = serde_json::to_string(&spec).map_err(|e| ApiError::internal(e.to_string()))?;
     let row = state
@@ -447,10 +504,11 @@ async fn submit(
 async fn list(State(state): State<AppState>) -> Result<Json<Value>, ApiError> {
     let mut listings = Vec::new();
     for row in state.store.experiments().await? {
-        let spec = stored_spec(&row)?;
-        let runs = advance(&state, &row, &spec, false, false).await?;
+        let lineage = lineage(&state, &row).await?;
+        let spec = &lineage[lineage.len() - 1].1;
+        let runs = reported_runs(&state, &lineage, false, false).await?;
         listings.push(ExperimentListing {
-            status: status(&row, &spec, &runs),
+            status: status(&row, spec, &runs),
             runs_done: runs.iter().filter(|r| r.evaluated()).count(),
             runs_total: runs.len(),
             id: row.id,
