@@ -484,7 +484,7 @@ async fn a_finished_runs_policy_is_shown_and_evaluated_from_its_page() {
 }
 
 /// An experiment's page follows it to its end: each run's jobs linked, the arms' table, and
-/// the verdict the API gives; the list page links to it.
+/// the verdict the API gives; the list page links to it; an extension's page links to it.
 #[tokio::test]
 async fn an_experiment_is_followed_to_its_verdict_on_its_page() {
     let Some(browser) = Browser::start("dashboard::experiment").await else {
@@ -536,5 +536,31 @@ async fn an_experiment_is_followed_to_its_verdict_on_its_page() {
         )
         .await;
     assert_eq!(listed, json!(format!("#/experiment/{id}")));
+
+    // An extension's page links to the experiment it extends and lists every seed's runs.
+    let more = json!({"name": "smoke-more", "extends": id, "seeds": [3]});
+    let response = app.post_json("/v1/experiments", &more).await;
+    assert_eq!(response.status(), 201);
+    let more_id = id_of(&response.json().await.unwrap());
+    browser
+        .open(&app.url(&format!("/#/experiment/{more_id}")))
+        .await;
+    // The view's status is the last page's until the extension's first render.
+    browser.element("#extends").await;
+    browser
+        .wait_for(
+            &format!("{} === 'succeeded' || null", view("dataset.status")),
+            "the extension's end",
+            Duration::from_secs(180),
+        )
+        .await;
+    let earlier = browser
+        .js("document.querySelector('#extends a').getAttribute('href')")
+        .await;
+    assert_eq!(earlier, json!(format!("#/experiment/{id}")));
+    let links = browser
+        .js("document.querySelectorAll('#runs a[href^=\"#/job/\"]').length")
+        .await;
+    assert_eq!(links, json!(36), "12 runs: the 9 extended and 3 of its own");
     browser.close().await;
 }

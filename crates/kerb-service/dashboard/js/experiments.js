@@ -1,6 +1,7 @@
 // The Experiments pages: the list (#/experiments), and one experiment (#/experiment/<id>) with
-// its progress, each run's jobs and policy (linked to the job pages), the arms' statistics,
-// the paired comparisons and the decision's verdict, refreshed until the experiment ends.
+// its progress, the experiment it extends (if it does), each run's jobs and policy (linked to
+// the job pages), the arms' statistics, the paired comparisons and the decision's verdict,
+// refreshed until the experiment ends.
 
 import { api } from "./api.js";
 import { badge, esc, num, progressBar, shortId } from "./format.js";
@@ -61,11 +62,20 @@ function verdict(experiment) {
     <b>${v.adopted ? "adopted" : "not adopted"}</b>.</p>`;
 }
 
+/** An extension's line: the experiment it adds seeds to, and which seeds are whose. */
+function extension(spec) {
+  if (!spec.extends) return "";
+  return `<p id="extends">Adds seeds ${spec.seeds.join(", ")} to
+    <a href="#/experiment/${encodeURIComponent(spec.extends)}" class="mono">${esc(shortId(spec.extends))}</a>
+    (its seeds ${spec.extended_seeds.join(", ")}, whose runs are listed here as they are).</p>`;
+}
+
 function experimentHtml(e) {
   const s = e.summary;
   return `<section class="card"><div class="toolbar"><h1>Experiment ${esc(e.name)}</h1>${badge(e.status)}<span class="spacer"></span>
       <span class="mono small muted">${esc(e.id)}</span></div>
     <div class="progress-row">${progressBar(s.runs_done, s.runs_total)}</div>
+    ${extension(e.spec)}
     ${verdict(e)}</section>
   <section class="card"><h2>Runs</h2>${runsTable(e)}</section>
   <section class="card"><h2>Arms</h2>${armsTable(s)}${comparisons(s)}
