@@ -13,6 +13,7 @@
 #                                         compiles from source, offline, from this machine's cargo
 #                                         registry
 #   scripts/container.sh all [--binary PATH]  setup, base, build
+#   scripts/container.sh moto             an image of moto's S3 server (for the fleet test)
 #
 # With Docker and a registry none of this is needed: `docker build -t kerb .` means the same
 # thing (the builder stage compiles from source). Each step prints how long it took to stderr;
@@ -212,6 +213,37 @@ binary_image() {
   echo "$tag"
 }
 
+# An S3-compatible server in a container, for the fleet test: moto's server, the version
+# scripts/moto.sh pins, on Debian's Python. Its wheels are fetched here, by this machine's pip
+# (PyPI over TLS fails from inside a container), and installed there with no index.
+moto_image() {
+  local version work tag
+  version="$(sed -n 's/^version=//p' scripts/moto.sh)"
+  tag="localhost/kerb-moto:$version"
+  base
+  if ! podman image exists "$tag"; then
+    scratch_dir kerb-moto
+    work=$REPLY
+    python3 -m pip download --quiet --only-binary=:all: --dest "$work/wheels" "moto[server]==$version" >&2
+    cat >"$work/Containerfile" <<EOF
+FROM $slim
+RUN apt-get update \\
+ && apt-get install -y --no-install-recommends python3 python3-venv \\
+ && rm -rf /var/lib/apt/lists/*
+COPY wheels /wheels
+RUN python3 -m venv /opt/moto \\
+ && /opt/moto/bin/pip install --quiet --no-index --find-links /wheels "moto[server]==$version" \\
+ && rm -rf /wheels
+USER nobody
+ENTRYPOINT ["/opt/moto/bin/moto_server"]
+CMD ["-H", "0.0.0.0", "-p", "5000"]
+EOF
+    podman build --pull=never --format docker --tag "$tag" "$work" >&2
+    rm -rf "$work"
+  fi
+  echo "$tag"
+}
+
 build() {
   local binary="" tag=kerb:latest
   while [ $# -gt 0 ]; do
@@ -257,5 +289,6 @@ case "${1:-}" in
   base) shift; setup; base "$@" ;;
   build) shift; build "$@" ;;
   all) shift; setup; build "$@" ;;
-  *) sed -n '2,18p' "$0" >&2; exit 2 ;;
+  moto) moto_image ;;
+  *) sed -n '2,19p' "$0" >&2; exit 2 ;;
 esac
