@@ -14,6 +14,8 @@
 #                                         registry
 #   scripts/container.sh all [--binary PATH]  setup, base, build
 #   scripts/container.sh moto             an image of moto's S3 server (for the fleet test)
+#   scripts/container.sh prepare          setup, the runtime's base image and moto's image: what
+#                                         tests/container.rs needs (.ci/run runs it)
 #
 # With Docker and a registry none of this is needed: `docker build -t kerb .` means the same
 # thing (the builder stage compiles from source). Each step prints how long it took to stderr;
@@ -290,5 +292,6 @@ case "${1:-}" in
   build) shift; build "$@" ;;
   all) shift; setup; build "$@" ;;
   moto) moto_image ;;
-  *) sed -n '2,19p' "$0" >&2; exit 2 ;;
+  prepare) setup; base; moto_image >/dev/null ;;
+  *) sed -n '2,21p' "$0" >&2; exit 2 ;;
 esac

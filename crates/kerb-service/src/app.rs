@@ -32,6 +32,7 @@ pub struct Application {
     limits: ConnectionLimits,
     state: AppState,
     role: Role,
+    signals: StopSignals,
 }
 
 impl Application {
@@ -119,6 +120,9 @@ impl Application {
             limits,
             state,
             role,
+            // Listened for from here on: a SIGTERM that comes before `run_until_stopped` (a
+            // container stopped as it starts) drains it too, instead of killing it.
+            signals: StopSignals::listen(),
         })
     }
 
@@ -145,7 +149,7 @@ impl Application {
     /// Serves until Ctrl-C, SIGTERM or the shutdown token, then drains.
     pub async fn run_until_stopped(self) -> anyhow::Result<()> {
         let shutdown = self.state.shutdown.clone();
-        tokio::spawn(cancel_on_signal(shutdown.clone()));
+        tokio::spawn(cancel_on_signal(self.signals, shutdown.clone()));
         let scheduler = tokio::spawn(Arc::clone(&self.state.scheduler).run(shutdown.clone()));
         let store = self.state.store.clone();
         let app = match self.role {
@@ -169,23 +173,55 @@ impl Application {
     }
 }
 
-async fn cancel_on_signal(shutdown: CancellationToken) {
-    let ctrl_c = async {
-        if tokio::signal::ctrl_c().await.is_err() {
-            std::future::pending::<()>().await;
-        }
-    };
+/// SIGINT (Ctrl-C) and SIGTERM, caught from the moment this is made (the OS's default action,
+/// to end the process at once, no longer applies).
+struct StopSignals {
     #[cfg(unix)]
-    let terminate = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut signal) => {
-                signal.recv().await;
+    interrupt: Option<tokio::signal::unix::Signal>,
+    #[cfg(unix)]
+    terminate: Option<tokio::signal::unix::Signal>,
+}
+
+impl StopSignals {
+    /// Starts listening (inside the runtime); a signal that cannot be listened for is waited
+    /// for never.
+    fn listen() -> StopSignals {
+        #[cfg(unix)]
+        {
+            use tokio::signal::unix::{SignalKind, signal};
+            StopSignals {
+                interrupt: signal(SignalKind::interrupt()).ok(),
+                terminate: signal(SignalKind::terminate()).ok(),
             }
-            Err(_) => std::future::pending::<()>().await,
         }
+        #[cfg(not(unix))]
+        StopSignals {}
+    }
+}
+
+async fn cancel_on_signal(signals: StopSignals, shutdown: CancellationToken) {
+    #[cfg(unix)]
+    let (ctrl_c, terminate) = {
+        let wait = |signal: Option<tokio::signal::unix::Signal>| async move {
+            match signal {
+                Some(mut signal) => {
+                    signal.recv().await;
+                }
+                None => std::future::pending::<()>().await,
+            }
+        };
+        (wait(signals.interrupt), wait(signals.terminate))
     };
     #[cfg(not(unix))]
-    let terminate = std::future::pending::<()>();
+    let (ctrl_c, terminate) = {
+        let _ = signals;
+        let ctrl_c = async {
+            if tokio::signal::ctrl_c().await.is_err() {
+                std::future::pending::<()>().await;
+            }
+        };
+        (ctrl_c, std::future::pending::<()>())
+    };
     tokio::select! {
         _ = ctrl_c => tracing::info!("Ctrl-C: shutting down"),
         _ = terminate => tracing::info!("SIGTERM: shutting down"),
