@@ -301,6 +301,17 @@ paths:
         "404": { $ref: "#/components/responses/Error" }
         "401": { $ref: "#/components/responses/Error" }
         "503": { $ref: "#/components/responses/Error" }
+    delete:
+      summary: Delete an experiment, its jobs and their files.
+      description: >-
+        Refused with 409 `invalid_state` while a job of it has not finished (cancel the
+        experiment first) and while another experiment extends it (its runs are that one's too).
+      responses:
+        "204": { description: Deleted. }
+        "404": { $ref: "#/components/responses/Error" }
+        "409": { $ref: "#/components/responses/Error" }
+        "401": { $ref: "#/components/responses/Error" }
+        "503": { $ref: "#/components/responses/Error" }
   /v1/experiments/{id}/report.md:
     parameters: [{ $ref: "#/components/parameters/ExperimentId" }]
     get:
@@ -314,6 +325,15 @@ paths:
     parameters: [{ $ref: "#/components/parameters/ExperimentId" }]
     post:
       summary: Cancel an experiment; its queued and running jobs are cancelled and no further job is made.
+      responses:
+        "200": { description: The experiment., content: { application/json: { schema: { $ref: "#/components/schemas/Experiment" } } } }
+        "404": { $ref: "#/components/responses/Error" }
+        "401": { $ref: "#/components/responses/Error" }
+        "503": { $ref: "#/components/responses/Error" }
+  /v1/experiments/{id}/resume:
+    parameters: [{ $ref: "#/components/parameters/ExperimentId" }]
+    post:
+      summary: Resume an experiment; it makes jobs again, its cancelled and failed trainings resume from their checkpoints, its cancelled and failed evaluations are made again.
       responses:
         "200": { description: The experiment., content: { application/json: { schema: { $ref: "#/components/schemas/Experiment" } } } }
         "404": { $ref: "#/components/responses/Error" }

@@ -1,6 +1,7 @@
 //! `/v1/experiments` against a real server on SQLite: a spec that cannot run is a 422 naming
 //! its field, an unknown experiment a 404, a cancel stops the experiment's jobs and makes no
-//! more, and an extension trains only its new seeds and reports every seed. (The whole experiment on the fleet, killed and compared with the local run, is in
+//! more, a resume resumes them, a delete leaves nothing, and an extension trains only its new
+//! seeds and reports every seed. (The whole experiment on the fleet, killed and compared with the local run, is in
 //! `tests/cluster.rs`.)
 
 use crate::helpers::{assert_error, spawn_app};
@@ -101,6 +102,26 @@ async fn an_extension_trains_its_new_seeds_only_and_reports_every_seed() {
         .clone();
     let trainings = jobs.iter().filter(|j| j["kind"] == "train").count();
     assert_eq!((jobs.len(), trainings), (4, 2));
+
+    // The earlier experiment's runs are the extension's too: it goes only after it.
+    let first_path = format!("/v1/experiments/{first_id}");
+    let error = assert_error(app.delete(&first_path).await, 409, "invalid_state").await;
+    assert!(
+        error["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("extends it"),
+        "{error}"
+    );
+    let more_path = format!("/v1/experiments/{}", more["id"].as_str().unwrap());
+    assert_eq!(app.delete(&more_path).await.status(), 204);
+    let left = app.get_json("/v1/jobs").await["jobs"]
+        .as_array()
+        .unwrap()
+        .len();
+    assert_eq!(left, 2, "the earlier experiment's jobs stay");
+    assert_eq!(app.delete(&first_path).await.status(), 204);
+    assert_eq!(app.get_json("/v1/jobs").await["jobs"], json!([]));
     app.stop().await;
 }
 
@@ -144,7 +165,7 @@ async fn a_spec_that_cannot_run_is_refused_with_its_field_named() {
 }
 
 #[tokio::test]
-async fn a_cancelled_experiment_stops_its_jobs_and_makes_no_more() {
+async fn a_cancelled_experiment_stops_its_jobs_resumes_them_and_is_deleted_whole() {
     let app = spawn_app().await;
     let response = app.post_json("/v1/experiments", &long_spec()).await;
     assert_eq!(response.status(), 201);
@@ -185,5 +206,26 @@ async fn a_cancelled_experiment_stops_its_jobs_and_makes_no_more() {
     let listed = app.get_json("/v1/experiments").await;
     assert_eq!(listed["experiments"][0]["id"], id.as_str());
     assert_eq!(listed["experiments"][0]["runs_total"], 2);
+
+    // Resumed, its trainings go on from their checkpoints; deleted, it leaves nothing.
+    let resumed: Value = app
+        .post(&format!("/v1/experiments/{id}/resume"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(resumed["status"], "running", "{resumed}");
+    app.wait_for(&trainings[0], &["running"], Duration::from_secs(60))
+        .await;
+    let path = format!("/v1/experiments/{id}");
+    assert_error(app.delete(&path).await, 409, "invalid_state").await;
+    app.post(&format!("{path}/cancel")).await;
+    for training in &trainings {
+        app.wait_for(training, &["cancelled"], Duration::from_secs(60))
+            .await;
+    }
+    assert_eq!(app.delete(&path).await.status(), 204);
+    assert_error(app.get(&path).await, 404, "not_found").await;
+    assert_eq!(app.get_json("/v1/jobs").await["jobs"], json!([]));
     app.stop().await;
 }

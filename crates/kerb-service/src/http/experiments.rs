@@ -7,9 +7,9 @@
 //! of times, after any crash, and an experiment is its row and its jobs, nothing in memory.
 
 use super::error::{ApiError, ApiJson};
-use super::jobs::{cancel_job, create_job, policy_under};
+use super::jobs::{cancel_job, create_job, delete_job, policy_under, resume_job};
 use super::{AppState, Route};
-use crate::jobs::{JobStatus, policy_references};
+use crate::jobs::{JobKind, JobStatus, policy_references};
 use crate::store::{ExperimentRow, JobRow};
 use axum::Json;
 use axum::extract::{Path, State};
@@ -39,9 +39,14 @@ const ADVANCE_EVERY: Duration = Duration::from_secs(1);
 pub fn routes() -> Vec<Route> {
     vec![
         Route::new("/v1/experiments", &["POST", "GET"], post(submit).get(list)),
-        Route::new("/v1/experiments/{id}", &["GET"], get(show)),
+        Route::new(
+            "/v1/experiments/{id}",
+            &["GET", "DELETE"],
+            get(show).delete(remove),
+        ),
         Route::new("/v1/experiments/{id}/report.md", &["GET"], get(report)),
         Route::new("/v1/experiments/{id}/cancel", &["POST"], post(cancel)),
+        Route::new("/v1/experiments/{id}/resume", &["POST"], post(resume)),
     ]
 }
 
@@ -269,8 +274,12 @@ async fn arm_policy(
     policy_under(state, training, Some(rule)).await
 }
 
+/// A job that ended without succeeding: failed, or cancelled.
+fn stopped(job: &JobRow) -> bool {
+    matches!(job.status, JobStatus::Failed | JobStatus::Cancelled)
+}
+
 fn status(row: &ExperimentRow, spec: &ExperimentSpec, runs: &[Run<'_>]) -> ExperimentStatus {
-    let stopped = |job: &JobRow| matches!(job.status, JobStatus::Failed | JobStatus::Cancelled);
     if row.cancel_requested != 0 {
         ExperimentStatus::Cancelled
     } else if runs.iter().flat_map(Run::jobs).any(stopped) {
@@ -560,6 +569,74 @@ async fn cancel(
         }
     }
     Ok(Json(view(&state, &row).await?))
+}
+
+/// Resumes an experiment: it makes jobs again, its cancelled and failed trainings resume from
+/// their last checkpoints, and its cancelled and failed evaluations are deleted, to be made
+/// again (an evaluation keeps nothing to resume from).
+async fn resume(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<ExperimentView>, ApiError> {
+    load(&state, &id).await?;
+    let row = state
+        .store
+        .clear_experiment_cancel(&id)
+        .await?
+        .ok_or_else(|| ApiError::not_found("experiment", &id))?;
+    for job in state.store.experiment_jobs(&id).await? {
+        if !stopped(&job) {
+            continue;
+        }
+        if job.kind == JobKind::Train {
+            resume_job(&state, &job.id).await?;
+        } else {
+            delete_job(&state, &job.id).await?;
+        }
+    }
+    Ok(Json(view(&state, &row).await?))
+}
+
+/// Deletes an experiment, its jobs and their files. Refused (409 `invalid_state`) while a job
+/// of it has not finished (cancel it first) and while another experiment extends it (its runs
+/// are that one's too).
+async fn remove(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<StatusCode, ApiError> {
+    load(&state, &id).await?;
+    for other in state.store.experiments().await? {
+        if stored_spec(&other)?.extends.as_deref() == Some(id.as_str()) {
+            return Err(ApiError::invalid_state(format!(
+                "experiment {} extends it; delete that one first",
+                other.id
+            )));
+        }
+    }
+    let unfinished = |jobs: &[JobRow]| jobs.iter().any(|j| !j.status.is_finished());
+    if unfinished(&state.store.experiment_jobs(&id).await?) {
+        return Err(ApiError::invalid_state(
+            "a job of it has not finished; cancel the experiment first",
+        ));
+    }
+    // Flagged first, so that no API makes a job of it while its jobs are deleted.
+    state.store.request_experiment_cancel(&id).await?;
+    let jobs = state.store.experiment_jobs(&id).await?;
+    for job in &jobs {
+        if !job.status.is_finished() {
+            cancel_job(&state, &job.id).await?;
+        }
+    }
+    for job in &jobs {
+        if !delete_job(&state, &job.id).await? {
+            return Err(ApiError::invalid_state(format!(
+                "job {} of it started before the experiment was stopped; cancel it and try again",
+                job.id
+            )));
+        }
+    }
+    state.store.delete_experiment(&id).await?;
+    Ok(StatusCode::NO_CONTENT)
 }
 
 /// Advances every running experiment every second until shutdown, so that experiments go on

@@ -459,19 +459,37 @@ pub async fn cancel_job(state: &AppState, id: &str) -> Result<Option<JobRow>, Ap
     Ok(Some(row))
 }
 
+/// Puts a cancelled or failed training job back in the queue, to resume from its last
+/// checkpoint; `None` when the job is not one.
+pub async fn resume_job(state: &AppState, id: &str) -> Result<Option<JobRow>, ApiError> {
+    let Some(row) = state.store.resume(id).await? else {
+        return Ok(None);
+    };
+    state.scheduler.publish_status(id, JobStatus::Queued);
+    state.scheduler.wake();
+    Ok(Some(row))
+}
+
+/// Deletes a finished job with its files; false when the job has not finished (or is gone).
+pub async fn delete_job(state: &AppState, id: &str) -> Result<bool, ApiError> {
+    if !state.store.delete_finished(id).await? {
+        return Ok(false);
+    }
+    discard_files(state, id).await;
+    Ok(true)
+}
+
 async fn resume(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Json<JobView>, ApiError> {
-    let Some(row) = state.store.resume(&id).await? else {
+    let Some(row) = resume_job(&state, &id).await? else {
         let row = load_job(&state, &id).await?;
         return Err(ApiError::invalid_state(format!(
             "job is a {} job in state {}; only cancelled or failed training jobs resume",
             row.kind, row.status
         )));
     };
-    state.scheduler.publish_status(&id, JobStatus::Queued);
-    state.scheduler.wake();
     Ok(Json(job_view(&state, &row).await?))
 }
 
@@ -479,14 +497,13 @@ async fn remove(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<StatusCode, ApiError> {
-    if !state.store.delete_finished(&id).await? {
+    if !delete_job(&state, &id).await? {
         let row = load_job(&state, &id).await?;
         return Err(ApiError::invalid_state(format!(
             "job is {}; only finished jobs can be deleted",
             row.status
         )));
     }
-    discard_files(&state, &id).await;
     Ok(StatusCode::NO_CONTENT)
 }
 

@@ -1,5 +1,5 @@
 //! The `experiments` table: an experiment's spec and its cancel flag. Its jobs are ordinary
-//! jobs, found by their submission ids.
+//! jobs, found by their submission ids or their `experiment_id`.
 
 use super::rows::ExperimentRow;
 use super::{Store, StoreError, now};
@@ -60,6 +60,30 @@ impl Store {
             .execute(&self.pool)
             .await?;
         self.experiment(id).await
+    }
+
+    /// Clears an experiment's cancel flag, so that it makes jobs again; `None` when there is
+    /// no such experiment.
+    pub async fn clear_experiment_cancel(
+        &self,
+        id: &str,
+    ) -> Result<Option<ExperimentRow>, StoreError> {
+        sqlx::query("UPDATE experiments SET cancel_requested = 0, updated_at = $1 WHERE id = $2")
+            .bind(now())
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
+        self.experiment(id).await
+    }
+
+    /// Deletes an experiment's row (its jobs are deleted one by one before); false when there
+    /// was none.
+    pub async fn delete_experiment(&self, id: &str) -> Result<bool, StoreError> {
+        let done = sqlx::query("DELETE FROM experiments WHERE id = $1")
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
+        Ok(done.rows_affected() == 1)
     }
 
     /// The job a submission id names, if it was submitted.
