@@ -76,7 +76,8 @@ services:
     environment:
       <<: *kerb-env
       KERB_HEALTH_BIND: 0.0.0.0:8081
-    deploy: { replicas: 3 }
+    # `mode` is compose's default; podman-compose scales only when it is said.
+    deploy: { mode: replicated, replicas: 3 }
     healthcheck:
       test: ["CMD", "curl", "-fsS", "http://127.0.0.1:8081/healthz"]
       interval: 15s

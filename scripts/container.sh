@@ -14,6 +14,7 @@
 #                                         registry
 #   scripts/container.sh all [--binary PATH]  setup, base, build
 #   scripts/container.sh moto             an image of moto's S3 server (for the fleet test)
+#   scripts/container.sh postgres         an image of Debian's PostgreSQL (for compose.podman.yaml)
 #   scripts/container.sh prepare          setup, the runtime's base image and moto's image: what
 #                                         tests/container.rs needs (.ci/run runs it)
 #
@@ -246,6 +247,62 @@ EOF
   echo "$tag"
 }
 
+# PostgreSQL in a container, from Debian's package, for deploy/compose.podman.yaml: it takes
+# the official image's POSTGRES_USER, POSTGRES_PASSWORD and POSTGRES_DB on its first start,
+# keeps its cluster in /var/lib/postgresql/data, and answers pg_isready.
+postgres_image() {
+  local work tag=localhost/kerb-postgres:15
+  base
+  if ! podman image exists "$tag"; then
+    scratch_dir kerb-postgres
+    work=$REPLY
+    cat >"$work/entrypoint.sh" <<'EOF'
+#!/bin/sh
+# First start: a cluster with the official image's variables; then the server, as pid 1.
+set -eu
+bin=/usr/lib/postgresql/15/bin
+data=/var/lib/postgresql/data
+user=${POSTGRES_USER:-postgres}
+if [ ! -s "$data/PG_VERSION" ]; then
+  password=$(mktemp)
+  printf '%s' "${POSTGRES_PASSWORD:?POSTGRES_PASSWORD must be set}" >"$password"
+  "$bin/initdb" -D "$data" -U "$user" --pwfile="$password" --auth-local=trust \
+    --auth-host=scram-sha-256 --encoding=UTF8
+  rm -f "$password"
+  echo "host all all all scram-sha-256" >>"$data/pg_hba.conf"
+  # As the official image: the database POSTGRES_DB (default: the user's name) made too.
+  if [ "${POSTGRES_DB:-$user}" != postgres ]; then
+    "$bin/pg_ctl" -D "$data" -o "-c listen_addresses=''" -w start
+    "$bin/createdb" -U "$user" "${POSTGRES_DB:-$user}"
+    "$bin/pg_ctl" -D "$data" -m fast -w stop
+  fi
+fi
+exec "$bin/postgres" -D "$data" -c listen_addresses='*'
+EOF
+    cat >"$work/Containerfile" <<EOF
+FROM $slim
+# Debian's package makes a cluster of its own at install time unless told not to.
+RUN mkdir -p /etc/postgresql-common \\
+ && echo "create_main_cluster = false" >/etc/postgresql-common/createcluster.conf \\
+ && apt-get update \\
+ && apt-get install -y --no-install-recommends postgresql-15 \\
+ && rm -rf /var/lib/apt/lists/* \\
+ && mkdir -p /var/lib/postgresql/data /var/run/postgresql \\
+ && chown postgres:postgres /var/lib/postgresql/data /var/run/postgresql \\
+ && chmod 0700 /var/lib/postgresql/data
+COPY entrypoint.sh /usr/local/bin/postgres-entrypoint
+USER postgres
+VOLUME ["/var/lib/postgresql/data"]
+EXPOSE 5432
+STOPSIGNAL SIGINT
+ENTRYPOINT ["sh", "/usr/local/bin/postgres-entrypoint"]
+EOF
+    podman build --pull=never --format docker --tag "$tag" "$work" >&2
+    rm -rf "$work"
+  fi
+  echo "$tag"
+}
+
 build() {
   local binary="" tag=kerb:latest
   while [ $# -gt 0 ]; do
@@ -292,6 +349,7 @@ case "${1:-}" in
   build) shift; build "$@" ;;
   all) shift; setup; build "$@" ;;
   moto) moto_image ;;
+  postgres) postgres_image ;;
   prepare) setup; base; moto_image >/dev/null ;;
-  *) sed -n '2,21p' "$0" >&2; exit 2 ;;
+  *) sed -n '2,22p' "$0" >&2; exit 2 ;;
 esac
