@@ -17,7 +17,7 @@
 //! an unreachable S3 endpoint, a missing bucket, credentials the server refuses), with the cause.
 
 use kerb_service::jobs::JobStatus;
-use kerb_service::store::{ClaimRow, Store};
+use kerb_service::store::{Backend, ClaimRow, Store};
 use kerb_service::testing::{S3Server, Scratch, TEST_BUCKET, ThrowawayPostgres, listening_address};
 use serde_json::{Value, json};
 use sqlx::Row;
@@ -195,11 +195,12 @@ async fn collect_events(
 
 /// The (episode, epoch, written at) of each stored episode of a job.
 async fn episode_writes(pool: &sqlx::AnyPool, job: &str) -> Vec<(i64, i64, String)> {
-    sqlx::query(
-        "SELECT episode, lease_epoch, updated_at FROM episodes WHERE job_id = $1 \
-         UNION ALL SELECT episode, lease_epoch, updated_at FROM checkpoints WHERE job_id = $1 \
-         UNION ALL SELECT episode, lease_epoch, updated_at FROM evaluations WHERE job_id = $1",
-    )
+    let columns = Backend::Postgres.columns("episode, lease_epoch, updated_at");
+    sqlx::query(sqlx::AssertSqlSafe(format!(
+        "SELECT {columns} FROM episodes WHERE job_id = $1 \
+         UNION ALL SELECT {columns} FROM checkpoints WHERE job_id = $1 \
+         UNION ALL SELECT {columns} FROM evaluations WHERE job_id = $1"
+    )))
     .bind(job)
     .fetch_all(pool)
     .await

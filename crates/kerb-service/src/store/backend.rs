@@ -1,6 +1,13 @@
 //! The two databases kerb keeps its state in, and the few places their SQL differs. Every
 //! other statement is written once, in SQL both accept (`$1`-style parameters, which sqlx
 //! binds by number on SQLite too).
+//!
+//! Time is one of those places. Every timestamp is set, and every lease compared, by the
+//! database in the statement itself ([`Backend::now`]), never by the process that sends it: a
+//! fleet's machines need not agree on the time, only on the database. PostgreSQL keeps them
+//! as `timestamptz` on its own clock; SQLite, one file used by processes on one machine, keeps
+//! fixed-width UTC text (`YYYY-MM-DDTHH:MM:SS.mmmZ`) from that machine's clock. Either way the
+//! store reads them back as that text ([`Backend::columns`]), so callers see one format.
 
 use super::StoreError;
 use sqlx::migrate::Migrator;
@@ -59,6 +66,46 @@ impl Backend {
             Backend::Sqlite => "",
             Backend::Postgres => "FOR UPDATE SKIP LOCKED",
         }
+    }
+
+    /// The database's current time, as the timestamp columns hold it. PostgreSQL's `now()` is
+    /// the transaction's start, so every timestamp one transaction writes is the same instant;
+    /// SQLite's `'now'` is fixed for the length of one statement.
+    pub fn now(self) -> &'static str {
+        match self {
+            Backend::Sqlite => "strftime('%Y-%m-%dT%H:%M:%fZ', 'now')",
+            Backend::Postgres => "now()",
+        }
+    }
+
+    /// The database's time `millis` milliseconds after [`Backend::now`]; `millis` is an SQL
+    /// expression (a parameter such as `$2`, bound as an integer).
+    pub fn later(self, millis: &str) -> String {
+        match self {
+            Backend::Sqlite => {
+                format!("strftime('%Y-%m-%dT%H:%M:%fZ', 'now', ({millis} / 1000.0) || ' seconds')")
+            }
+            Backend::Postgres => format!("(now() + {millis} * interval '1 millisecond')"),
+        }
+    }
+
+    /// A column list (`a, b, c`) for a `SELECT` or `RETURNING`, with every timestamp column
+    /// read as the store's text format. Timestamp columns are the ones named `*_at`, and only
+    /// they are (a test holds the schema to it). sqlx's `Any` driver decodes no `timestamptz`,
+    /// so PostgreSQL formats them itself, in UTC whatever the session's time zone;
+    /// milliseconds are truncated, which keeps text order the order in time.
+    pub fn columns(self, list: &str) -> String {
+        list.split(',')
+            .map(str::trim)
+            .map(|column| match self {
+                Backend::Postgres if column.ends_with("_at") => format!(
+                    "to_char({column} AT TIME ZONE 'UTC', 'YYYY-MM-DD\"T\"HH24:MI:SS.MS\"Z\"') \
+                     AS {column}"
+                ),
+                _ => column.to_string(),
+            })
+            .collect::<Vec<_>>()
+            .join(", ")
     }
 
     /// How a write transaction starts: SQLite takes the write lock at once (a deferred

@@ -2,7 +2,10 @@
 //! jobs, found by their submission ids or their `experiment_id`.
 
 use super::rows::ExperimentRow;
-use super::{Store, StoreError, now};
+use super::{Store, StoreError, sql};
+
+/// The columns of [`ExperimentRow`], as [`super::Backend::columns`] reads them.
+const EXPERIMENT_COLUMNS: &str = "id, name, spec, cancel_requested, created_at, updated_at";
 
 impl Store {
     /// Stores a new experiment's spec (JSON).
@@ -12,15 +15,14 @@ impl Store {
         name: &str,
         spec: &str,
     ) -> Result<ExperimentRow, StoreError> {
-        let now = now();
-        sqlx::query(
+        let now = self.backend.now();
+        sqlx::query(sql(format!(
             "INSERT INTO experiments (id, name, spec, created_at, updated_at) \
-             VALUES ($1, $2, $3, $4, $4)",
-        )
+             VALUES ($1, $2, $3, {now}, {now})"
+        )))
         .bind(id)
         .bind(name)
         .bind(spec)
-        .bind(&now)
         .execute(&self.pool)
         .await?;
         self.experiment(id)
@@ -30,10 +32,10 @@ impl Store {
 
     /// One experiment.
     pub async fn experiment(&self, id: &str) -> Result<Option<ExperimentRow>, StoreError> {
-        Ok(sqlx::query_as(
-            "SELECT id, name, spec, cancel_requested, created_at, updated_at \
-             FROM experiments WHERE id = $1",
-        )
+        Ok(sqlx::query_as(sql(format!(
+            "SELECT {} FROM experiments WHERE id = $1",
+            self.backend.columns(EXPERIMENT_COLUMNS)
+        )))
         .bind(id)
         .fetch_optional(&self.pool)
         .await?)
@@ -41,10 +43,10 @@ impl Store {
 
     /// Every experiment, newest first.
     pub async fn experiments(&self) -> Result<Vec<ExperimentRow>, StoreError> {
-        Ok(sqlx::query_as(
-            "SELECT id, name, spec, cancel_requested, created_at, updated_at \
-             FROM experiments ORDER BY created_at DESC, id",
-        )
+        Ok(sqlx::query_as(sql(format!(
+            "SELECT {} FROM experiments ORDER BY created_at DESC, id",
+            self.backend.columns(EXPERIMENT_COLUMNS)
+        )))
         .fetch_all(&self.pool)
         .await?)
     }
@@ -54,12 +56,7 @@ impl Store {
         &self,
         id: &str,
     ) -> Result<Option<ExperimentRow>, StoreError> {
-        sqlx::query("UPDATE experiments SET cancel_requested = 1, updated_at = $1 WHERE id = $2")
-            .bind(now())
-            .bind(id)
-            .execute(&self.pool)
-            .await?;
-        self.experiment(id).await
+        self.set_experiment_cancel(id, true).await
     }
 
     /// Clears an experiment's cancel flag, so that it makes jobs again; `None` when there is
@@ -68,11 +65,22 @@ impl Store {
         &self,
         id: &str,
     ) -> Result<Option<ExperimentRow>, StoreError> {
-        sqlx::query("UPDATE experiments SET cancel_requested = 0, updated_at = $1 WHERE id = $2")
-            .bind(now())
-            .bind(id)
-            .execute(&self.pool)
-            .await?;
+        self.set_experiment_cancel(id, false).await
+    }
+
+    async fn set_experiment_cancel(
+        &self,
+        id: &str,
+        cancel: bool,
+    ) -> Result<Option<ExperimentRow>, StoreError> {
+        sqlx::query(sql(format!(
+            "UPDATE experiments SET cancel_requested = $1, updated_at = {} WHERE id = $2",
+            self.backend.now()
+        )))
+        .bind(i64::from(cancel))
+        .bind(id)
+        .execute(&self.pool)
+        .await?;
         self.experiment(id).await
     }
 
@@ -99,9 +107,9 @@ impl Store {
         &self,
         experiment_id: &str,
     ) -> Result<Vec<super::JobRow>, StoreError> {
-        let q = super::sql(format!(
+        let q = sql(format!(
             "SELECT {} FROM jobs WHERE experiment_id = $1 ORDER BY seq",
-            super::JOB_COLUMNS
+            self.job_columns()
         ));
         Ok(sqlx::query_as(q)
             .bind(experiment_id)

@@ -10,6 +10,10 @@
 //! lost its lease, because it froze past the expiry or another worker took the job over,
 //! writes nothing more, whatever it still believes. Claims are kept in `claims`, so who held a
 //! job when can be checked afterwards.
+//!
+//! Every time in those statements is the database's ([`Backend::now`]): a worker's own clock
+//! sets no lease, heartbeat or expiry, so a machine whose clock is wrong neither takes live
+//! jobs over nor holds its own past their end.
 
 mod backend;
 mod experiments;
@@ -25,7 +29,6 @@ pub use rows::{
 };
 
 use super::jobs::{JobKind, JobStatus, NewJob};
-use chrono::{DateTime, Duration as ChronoDuration, SecondsFormat, Utc};
 use sqlx::any::AnyPoolOptions;
 use sqlx::{AnyConnection, AnyPool, Executor};
 use std::path::Path;
@@ -80,18 +83,9 @@ impl StoreError {
     }
 }
 
-/// The current time in the stored timestamp format.
-pub fn now() -> String {
-    timestamp(Utc::now())
-}
-
-/// Formats a time as stored: fixed-width UTC with milliseconds, so text order is time order.
-pub fn timestamp(t: DateTime<Utc>) -> String {
-    t.to_rfc3339_opts(SecondsFormat::Millis, true)
-}
-
-fn later(by: Duration) -> String {
-    timestamp(Utc::now() + ChronoDuration::milliseconds(by.as_millis() as i64))
+/// A lease length as the milliseconds [`Backend::later`] adds.
+fn millis(length: Duration) -> i64 {
+    i64::try_from(length.as_millis()).unwrap_or(i64::MAX)
 }
 
 /// How long opening a connection may take before the store reports the database
@@ -105,6 +99,7 @@ pub struct Store {
     backend: Backend,
 }
 
+/// The columns of [`JobRow`], as [`Backend::columns`] reads them.
 const JOB_COLUMNS: &str = "id, kind, status, priority, request, settings, seed, total_episodes, \
     submission_id, lease_owner, lease_expires_at, heartbeat_at, attempts, lease_epoch, \
     cancel_requested, episodes_done, global_step, latest_return, best_return, error, queued_at, \
@@ -161,6 +156,11 @@ impl Store {
         self.pool.close().await;
     }
 
+    /// The columns of [`JobRow`] for this backend's `SELECT` or `RETURNING`.
+    fn job_columns(&self) -> String {
+        self.backend.columns(JOB_COLUMNS)
+    }
+
     async fn begin_write(&self) -> Result<sqlx::Transaction<'static, sqlx::Any>, StoreError> {
         Ok(self.pool.begin_with(self.backend.begin_write()).await?)
     }
@@ -172,12 +172,12 @@ impl Store {
         if let Some(existing) = self.job_by_submission(job.submission_id.as_deref()).await? {
             return Ok(same_submission(existing, &job.request));
         }
-        let now = now();
+        let (now, seq) = (self.backend.now(), self.backend.next_seq());
         let q = sql(format!(
             "INSERT INTO jobs (id, kind, status, priority, request, settings, seed, \
              total_episodes, submission_id, experiment_id, queued_at, created_at, updated_at, \
-             seq) VALUES ($1, $2, 'queued', $3, $4, $5, $6, $7, $8, $9, $10, $10, $10, {})",
-            self.backend.next_seq()
+             seq) VALUES ($1, $2, 'queued', $3, $4, $5, $6, $7, $8, $9, {now}, {now}, {now}, \
+             {seq})"
         ));
         let result = sqlx::query(q)
             .bind(id)
@@ -189,7 +189,6 @@ impl Store {
             .bind(job.total_episodes as i64)
             .bind(&job.submission_id)
             .bind(&job.experiment_id)
-            .bind(&now)
             .execute(&self.pool)
             .await;
         match result {
@@ -217,7 +216,8 @@ impl Store {
             return Ok(None);
         };
         let q = sql(format!(
-            "SELECT {JOB_COLUMNS} FROM jobs WHERE submission_id = $1"
+            "SELECT {} FROM jobs WHERE submission_id = $1",
+            self.job_columns()
         ));
         Ok(sqlx::query_as(q)
             .bind(sid)
@@ -227,7 +227,10 @@ impl Store {
 
     /// One job.
     pub async fn job(&self, id: &str) -> Result<Option<JobRow>, StoreError> {
-        let q = sql(format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = $1"));
+        let q = sql(format!(
+            "SELECT {} FROM jobs WHERE id = $1",
+            self.job_columns()
+        ));
         Ok(sqlx::query_as(q)
             .bind(id)
             .fetch_optional(&self.pool)
@@ -251,10 +254,11 @@ impl Store {
             None => None,
         };
         let q = sql(format!(
-            "SELECT {JOB_COLUMNS} FROM jobs \
+            "SELECT {} FROM jobs \
              WHERE ($1 IS NULL OR status = $1) AND ($2 IS NULL OR kind = $2) \
                AND ($3 IS NULL OR seq < $3) \
-             ORDER BY seq DESC LIMIT $4"
+             ORDER BY seq DESC LIMIT $4",
+            self.job_columns()
         ));
         let rows = sqlx::query_as(q)
             .bind(status.map(<&str>::from))
@@ -275,7 +279,10 @@ impl Store {
 
     /// Every job, oldest first (for the CSV export).
     pub async fn all_jobs(&self) -> Result<Vec<JobRow>, StoreError> {
-        let q = sql(format!("SELECT {JOB_COLUMNS} FROM jobs ORDER BY seq"));
+        let q = sql(format!(
+            "SELECT {} FROM jobs ORDER BY seq",
+            self.job_columns()
+        ));
         Ok(sqlx::query_as(q).fetch_all(&self.pool).await?)
     }
 
@@ -290,32 +297,31 @@ impl Store {
         owner: &str,
         lease: Duration,
     ) -> Result<Option<JobRow>, StoreError> {
-        let now = now();
+        let (now, expiry) = (self.backend.now(), self.backend.later("$2"));
         let mut tx = self.begin_write().await?;
         let q = sql(format!(
-            "UPDATE jobs SET status = 'running', lease_owner = $1, lease_expires_at = $2, \
-               heartbeat_at = $3, attempts = attempts + 1, lease_epoch = lease_epoch + 1, \
-               started_at = COALESCE(started_at, $3), updated_at = $3 \
+            "UPDATE jobs SET status = 'running', lease_owner = $1, lease_expires_at = {expiry}, \
+               heartbeat_at = {now}, attempts = attempts + 1, lease_epoch = lease_epoch + 1, \
+               started_at = COALESCE(started_at, {now}), updated_at = {now} \
              WHERE id = (SELECT id FROM jobs WHERE status = 'queued' \
                          ORDER BY priority DESC, queued_at, seq LIMIT 1 {}) \
                AND status = 'queued' \
-             RETURNING {JOB_COLUMNS}",
-            self.backend.skip_locked()
+             RETURNING {}",
+            self.backend.skip_locked(),
+            self.job_columns()
         ));
         let claimed: Option<JobRow> = sqlx::query_as(q)
             .bind(owner)
-            .bind(later(lease))
-            .bind(&now)
+            .bind(millis(lease))
             .fetch_optional(&mut *tx)
             .await?;
         if let Some(row) = &claimed {
-            sqlx::query(
-                "INSERT INTO claims (job_id, epoch, owner, claimed_at) VALUES ($1, $2, $3, $4)",
-            )
+            sqlx::query(sql(format!(
+                "INSERT INTO claims (job_id, epoch, owner, claimed_at) VALUES ($1, $2, $3, {now})"
+            )))
             .bind(&row.id)
             .bind(row.lease_epoch)
             .bind(owner)
-            .bind(&now)
             .execute(&mut *tx)
             .await?;
         }
@@ -331,14 +337,14 @@ impl Store {
         lease: &Lease,
         length: Duration,
     ) -> Result<bool, StoreError> {
-        let now = now();
-        let done = sqlx::query(
-            "UPDATE jobs SET lease_expires_at = $1, heartbeat_at = $2, updated_at = $2 \
-             WHERE id = $3 AND lease_owner = $4 AND lease_epoch = $5 AND status = 'running' \
-               AND lease_expires_at > $2",
-        )
-        .bind(later(length))
-        .bind(&now)
+        let (now, expiry) = (self.backend.now(), self.backend.later("$1"));
+        let done = sqlx::query(sql(format!(
+            "UPDATE jobs SET lease_expires_at = {expiry}, heartbeat_at = {now}, \
+               updated_at = {now} \
+             WHERE id = $2 AND lease_owner = $3 AND lease_epoch = $4 AND status = 'running' \
+               AND lease_expires_at > {now}"
+        )))
+        .bind(millis(length))
         .bind(id)
         .bind(&lease.owner)
         .bind(lease.epoch)
@@ -350,17 +356,16 @@ impl Store {
     /// Puts running jobs whose lease ran out back in the queue, ending their claims at the
     /// moment the lease expired; returns their ids.
     pub async fn reclaim_expired(&self) -> Result<Vec<String>, StoreError> {
-        let now = now();
+        let now = self.backend.now();
         let mut tx = self.begin_write().await?;
         // A row another connection holds locked is left for a later round: its writer may be
         // a frozen process in the middle of a transaction, and waiting on it would stall this
         // one's every tick (the server ends such a transaction after
         // IDLE_IN_TRANSACTION_TIMEOUT).
         let expired: Vec<String> = sqlx::query_scalar(sql(format!(
-            "SELECT id FROM jobs WHERE status = 'running' AND lease_expires_at < $1 {}",
+            "SELECT id FROM jobs WHERE status = 'running' AND lease_expires_at < {now} {}",
             self.backend.skip_locked()
         )))
-        .bind(&now)
         .fetch_all(&mut *tx)
         .await?;
         for id in &expired {
@@ -373,12 +378,11 @@ impl Store {
             .bind(id)
             .execute(&mut *tx)
             .await?;
-            sqlx::query(
+            sqlx::query(sql(format!(
                 "UPDATE jobs SET status = 'queued', lease_owner = NULL, \
-                   lease_expires_at = NULL, updated_at = $2 WHERE id = $1",
-            )
+                   lease_expires_at = NULL, updated_at = {now} WHERE id = $1"
+            )))
             .bind(id)
-            .bind(&now)
             .execute(&mut *tx)
             .await?;
         }
@@ -406,27 +410,25 @@ impl Store {
         status: JobStatus,
         error: Option<&str>,
     ) -> Result<bool, StoreError> {
-        let now = now();
-        let finished_at = status.is_finished().then(|| now.clone());
+        let now = self.backend.now();
         let mut tx = self.begin_write().await?;
-        if !Self::fence(&mut tx, id, lease, &now).await? {
+        if !self.fence(&mut tx, id, lease).await? {
             return Ok(false);
         }
-        sqlx::query(
+        sqlx::query(sql(format!(
             "UPDATE jobs SET status = $1, error = $2, lease_owner = NULL, \
-               lease_expires_at = NULL, finished_at = $3, updated_at = $4 WHERE id = $5",
-        )
+               lease_expires_at = NULL, finished_at = CASE WHEN $3 THEN {now} END, \
+               updated_at = {now} WHERE id = $4"
+        )))
         .bind(<&str>::from(status))
         .bind(error)
-        .bind(finished_at)
-        .bind(&now)
+        .bind(status.is_finished())
         .bind(id)
         .execute(&mut *tx)
         .await?;
-        sqlx::query(
-            "UPDATE claims SET ended_at = $1, outcome = $2 WHERE job_id = $3 AND epoch = $4",
-        )
-        .bind(&now)
+        sqlx::query(sql(format!(
+            "UPDATE claims SET ended_at = {now}, outcome = $1 WHERE job_id = $2 AND epoch = $3"
+        )))
         .bind(<&str>::from(status))
         .bind(id)
         .bind(lease.epoch)
@@ -441,16 +443,16 @@ impl Store {
     /// row, so on PostgreSQL the row stays locked until the transaction ends and a claim of
     /// the job waits for it: no claim can slip between this check and the write it guards.
     async fn fence(
+        &self,
         tx: &mut sqlx::Transaction<'static, sqlx::Any>,
         id: &str,
         lease: &Lease,
-        now: &str,
     ) -> Result<bool, StoreError> {
-        let held = sqlx::query(
-            "UPDATE jobs SET updated_at = $1 WHERE id = $2 AND lease_owner = $3 \
-               AND lease_epoch = $4 AND status = 'running' AND lease_expires_at > $1",
-        )
-        .bind(now)
+        let now = self.backend.now();
+        let held = sqlx::query(sql(format!(
+            "UPDATE jobs SET updated_at = {now} WHERE id = $1 AND lease_owner = $2 \
+               AND lease_epoch = $3 AND status = 'running' AND lease_expires_at > {now}"
+        )))
         .bind(id)
         .bind(&lease.owner)
         .bind(lease.epoch)
@@ -461,12 +463,12 @@ impl Store {
 
     /// As [`Store::fence`], refusing with [`StoreError::LeaseLost`].
     async fn require_lease(
+        &self,
         tx: &mut sqlx::Transaction<'static, sqlx::Any>,
         id: &str,
         lease: &Lease,
-        now: &str,
     ) -> Result<(), StoreError> {
-        if Self::fence(tx, id, lease, now).await? {
+        if self.fence(tx, id, lease).await? {
             Ok(())
         } else {
             Err(StoreError::LeaseLost {
@@ -478,10 +480,11 @@ impl Store {
 
     /// A job's claims, oldest first.
     pub async fn claims(&self, id: &str) -> Result<Vec<ClaimRow>, StoreError> {
-        Ok(sqlx::query_as(
-            "SELECT epoch, owner, claimed_at, ended_at, outcome FROM claims \
-             WHERE job_id = $1 ORDER BY epoch",
-        )
+        Ok(sqlx::query_as(sql(format!(
+            "SELECT {} FROM claims WHERE job_id = $1 ORDER BY epoch",
+            self.backend
+                .columns("epoch, owner, claimed_at, ended_at, outcome")
+        )))
         .bind(id)
         .fetch_all(&self.pool)
         .await?)
@@ -490,15 +493,16 @@ impl Store {
     /// Cancels a queued job at once, or flags a running one. `None` when the job is finished
     /// or unknown.
     pub async fn request_cancel(&self, id: &str) -> Result<Option<JobRow>, StoreError> {
+        let now = self.backend.now();
         let q = sql(format!(
             "UPDATE jobs SET \
                status = CASE WHEN status = 'queued' THEN 'cancelled' ELSE status END, \
-               finished_at = CASE WHEN status = 'queued' THEN $1 ELSE finished_at END, \
-               cancel_requested = 1, updated_at = $1 \
-             WHERE id = $2 AND status IN ('queued', 'running') RETURNING {JOB_COLUMNS}"
+               finished_at = CASE WHEN status = 'queued' THEN {now} ELSE finished_at END, \
+               cancel_requested = 1, updated_at = {now} \
+             WHERE id = $1 AND status IN ('queued', 'running') RETURNING {}",
+            self.job_columns()
         ));
         Ok(sqlx::query_as(q)
-            .bind(now())
             .bind(id)
             .fetch_optional(&self.pool)
             .await?)
@@ -506,14 +510,15 @@ impl Store {
 
     /// Re-queues a cancelled or failed training job. `None` when it is not one.
     pub async fn resume(&self, id: &str) -> Result<Option<JobRow>, StoreError> {
+        let now = self.backend.now();
         let q = sql(format!(
             "UPDATE jobs SET status = 'queued', cancel_requested = 0, error = NULL, \
-               finished_at = NULL, queued_at = $1, updated_at = $1 \
-             WHERE id = $2 AND kind = 'train' AND status IN ('cancelled', 'failed') \
-             RETURNING {JOB_COLUMNS}"
+               finished_at = NULL, queued_at = {now}, updated_at = {now} \
+             WHERE id = $1 AND kind = 'train' AND status IN ('cancelled', 'failed') \
+             RETURNING {}",
+            self.job_columns()
         ));
         Ok(sqlx::query_as(q)
-            .bind(now())
             .bind(id)
             .fetch_optional(&self.pool)
             .await?)

@@ -2,13 +2,14 @@
 //! job's [`Lease`] and refused once it is lost; reads are free.
 
 use super::rows::EpisodeRow;
+use super::sql;
 use super::{CheckpointRow, EvaluationRow, Lease, RecentPace, Store, StoreError, Totals};
-use super::{now, sql};
 use crate::artifacts::Stored;
 use crate::jobs::{CheckpointSlot, CheckpointWhich, JobStatus};
 use kerb_agent::run::events::EvaluationRecord;
 use kerb_agent::run::{CheckpointKind, CheckpointRecord, EpisodeRecord};
 
+/// The columns of [`CheckpointRow`], as [`super::Backend::columns`] reads them.
 const CHECKPOINT_COLUMNS: &str =
     "id, job_id, kind, episode, global_step, path, size_bytes, eval_mean_return, created_at";
 
@@ -24,15 +25,15 @@ impl Store {
         lease: &Lease,
         e: &EpisodeRecord,
     ) -> Result<(), StoreError> {
-        let now = now();
+        let now = self.backend.now();
         let mut tx = self.begin_write().await?;
-        Self::require_lease(&mut tx, job_id, lease, &now).await?;
-        sqlx::query(
+        self.require_lease(&mut tx, job_id, lease).await?;
+        sqlx::query(sql(format!(
             "INSERT INTO episodes (job_id, episode, seed, steps, decisions, episodic_return, \
                clipped_return, tiles_visited, total_tiles, exploration_rate, td_loss, q_values, \
                global_step, wall_time_s, end_reason, created_at, updated_at, lease_epoch) \
-             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $16, \
-                     $17) \
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, {now}, \
+                     {now}, $16) \
              ON CONFLICT (job_id, episode) DO UPDATE SET seed = excluded.seed, \
                steps = excluded.steps, decisions = excluded.decisions, \
                episodic_return = excluded.episodic_return, \
@@ -41,8 +42,8 @@ impl Store {
                td_loss = excluded.td_loss, q_values = excluded.q_values, \
                global_step = excluded.global_step, wall_time_s = excluded.wall_time_s, \
                end_reason = excluded.end_reason, updated_at = excluded.updated_at, \
-               lease_epoch = excluded.lease_epoch",
-        )
+               lease_epoch = excluded.lease_epoch"
+        )))
         .bind(job_id)
         .bind(e.episode as i64)
         .bind(e.seed as i64)
@@ -58,22 +59,20 @@ impl Store {
         .bind(e.global_step as i64)
         .bind(e.wall_time_s)
         .bind(&e.end_reason)
-        .bind(&now)
         .bind(lease.epoch)
         .execute(&mut *tx)
         .await?;
-        sqlx::query(
+        sqlx::query(sql(format!(
             "UPDATE jobs SET \
                episodes_done = (SELECT COUNT(*) FROM episodes WHERE job_id = $1), \
                global_step = $2, latest_return = $3, \
                best_return = (SELECT MAX(episodic_return) FROM episodes WHERE job_id = $1), \
-               updated_at = $4 \
-             WHERE id = $1",
-        )
+               updated_at = {now} \
+             WHERE id = $1"
+        )))
         .bind(job_id)
         .bind(e.global_step as i64)
         .bind(e.episodic_return)
-        .bind(&now)
         .execute(&mut *tx)
         .await?;
         tx.commit().await?;
@@ -90,11 +89,11 @@ impl Store {
         c: &CheckpointRecord,
         stored: &Stored,
     ) -> Result<(CheckpointRow, Vec<String>), StoreError> {
-        let now = now();
+        let now = self.backend.now();
         let kind = <&str>::from(c.kind);
         let id = uuid::Uuid::new_v4().to_string();
         let mut tx = self.begin_write().await?;
-        Self::require_lease(&mut tx, job_id, lease, &now).await?;
+        self.require_lease(&mut tx, job_id, lease).await?;
         let mut replaced = Vec::new();
         if c.kind != CheckpointKind::Periodic {
             replaced = sqlx::query_scalar(
@@ -108,12 +107,13 @@ impl Store {
         let q = sql(format!(
             "INSERT INTO checkpoints (id, job_id, kind, episode, global_step, path, size_bytes, \
                eval_mean_return, created_at, updated_at, lease_epoch) \
-             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $9, $10) \
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, {now}, {now}, $9) \
              ON CONFLICT (job_id, kind, episode) DO UPDATE SET global_step = excluded.global_step, \
                path = excluded.path, size_bytes = excluded.size_bytes, \
                eval_mean_return = excluded.eval_mean_return, updated_at = excluded.updated_at, \
                lease_epoch = excluded.lease_epoch \
-             RETURNING {CHECKPOINT_COLUMNS}"
+             RETURNING {}",
+            self.backend.columns(CHECKPOINT_COLUMNS)
         ));
         let row = sqlx::query_as(q)
             .bind(&id)
@@ -124,7 +124,6 @@ impl Store {
             .bind(&stored.key)
             .bind(stored.size as i64)
             .bind(c.eval_mean_return)
-            .bind(&now)
             .bind(lease.epoch)
             .fetch_one(&mut *tx)
             .await?;
@@ -139,20 +138,20 @@ impl Store {
         lease: &Lease,
         e: &EvaluationRecord,
     ) -> Result<(), StoreError> {
-        let now = now();
+        let now = self.backend.now();
         let s = &e.summary;
         let mut tx = self.begin_write().await?;
-        Self::require_lease(&mut tx, job_id, lease, &now).await?;
-        sqlx::query(
+        self.require_lease(&mut tx, job_id, lease).await?;
+        sqlx::query(sql(format!(
             "INSERT INTO evaluations (job_id, episode, rules, count, max_return, min_return, \
                mean_return, std_return, variance_return, created_at, updated_at, lease_epoch) \
-             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $10, $11) \
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, {now}, {now}, $10) \
              ON CONFLICT (job_id, episode, rules) DO UPDATE SET count = excluded.count, \
                max_return = excluded.max_return, min_return = excluded.min_return, \
                mean_return = excluded.mean_return, std_return = excluded.std_return, \
                variance_return = excluded.variance_return, updated_at = excluded.updated_at, \
-               lease_epoch = excluded.lease_epoch",
-        )
+               lease_epoch = excluded.lease_epoch"
+        )))
         .bind(job_id)
         .bind(e.episode as i64)
         .bind(<&str>::from(e.rules))
@@ -162,7 +161,6 @@ impl Store {
         .bind(s.mean)
         .bind(s.std)
         .bind(s.variance)
-        .bind(&now)
         .bind(lease.epoch)
         .execute(&mut *tx)
         .await?;
@@ -216,8 +214,9 @@ impl Store {
 
     /// A job's checkpoints, oldest first.
     pub async fn checkpoints(&self, job_id: &str) -> Result<Vec<CheckpointRow>, StoreError> {
+        let columns = self.backend.columns(CHECKPOINT_COLUMNS);
         let q = sql(format!(
-            "SELECT {CHECKPOINT_COLUMNS} FROM checkpoints WHERE job_id = $1 \
+            "SELECT {columns} FROM checkpoints WHERE job_id = $1 \
              ORDER BY episode, kind"
         ));
         Ok(sqlx::query_as(q).bind(job_id).fetch_all(&self.pool).await?)
@@ -225,9 +224,8 @@ impl Store {
 
     /// One checkpoint.
     pub async fn checkpoint(&self, id: &str) -> Result<Option<CheckpointRow>, StoreError> {
-        let q = sql(format!(
-            "SELECT {CHECKPOINT_COLUMNS} FROM checkpoints WHERE id = $1"
-        ));
+        let columns = self.backend.columns(CHECKPOINT_COLUMNS);
+        let q = sql(format!("SELECT {columns} FROM checkpoints WHERE id = $1"));
         Ok(sqlx::query_as(q)
             .bind(id)
             .fetch_optional(&self.pool)
@@ -245,8 +243,9 @@ impl Store {
             CheckpointWhich::Slot(CheckpointSlot::Best) => (Some("best"), None),
             CheckpointWhich::Episode(n) => (None, Some(*n as i64)),
         };
+        let columns = self.backend.columns(CHECKPOINT_COLUMNS);
         let q = sql(format!(
-            "SELECT {CHECKPOINT_COLUMNS} FROM checkpoints WHERE job_id = $1 \
+            "SELECT {columns} FROM checkpoints WHERE job_id = $1 \
                AND ($2 IS NULL OR kind = $2) AND ($3 IS NULL OR episode = $3) \
              ORDER BY episode DESC, kind LIMIT 1"
         ));

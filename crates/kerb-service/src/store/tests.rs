@@ -385,3 +385,208 @@ async fn a_transaction_left_open_stalls_nobody() {
         "the server ended the frozen session"
     );
 }
+
+/// Whether a stored time reads in the one format callers see: fixed-width UTC with
+/// milliseconds (`2026-12-24T06:33:47.123Z`).
+fn is_stored_time(t: &str) -> bool {
+    let shape = t.len() == 24
+        && t.char_indices().all(|(i, c)| match i {
+            4 | 7 => c == '-',
+            10 => c == 'T',
+            13 | 16 => c == ':',
+            19 => c == '.',
+            23 => c == 'Z',
+            _ => c.is_ascii_digit(),
+        });
+    shape && chrono::DateTime::parse_from_rfc3339(t).is_ok()
+}
+
+/// Times come from the database, in one format on both backends, and a lease is the
+/// database's now plus its length, to the millisecond.
+#[tokio::test]
+async fn times_are_the_databases_in_one_format() {
+    for (_db, store) in stores("times_are_the_databases_in_one_format").await {
+        let lease = claimed(&store, "a", "w", LEASE).await;
+        assert!(store.heartbeat("a", &lease, LEASE).await.unwrap());
+        store
+            .upsert_episode("a", &lease, &episode(0, 1.0))
+            .await
+            .unwrap();
+        let row = store.job("a").await.unwrap().unwrap();
+        let claim = &store.claims("a").await.unwrap()[0];
+        let times = [
+            Some(&row.created_at),
+            Some(&row.updated_at),
+            Some(&row.queued_at),
+            row.started_at.as_ref(),
+            row.heartbeat_at.as_ref(),
+            row.lease_expires_at.as_ref(),
+            Some(&claim.claimed_at),
+        ];
+        for t in times {
+            let t = t.expect("set");
+            assert!(is_stored_time(t), "{:?}: {t}", store.backend());
+        }
+        let at = |t: &Option<String>| chrono::DateTime::parse_from_rfc3339(t.as_deref().unwrap());
+        let length = at(&row.lease_expires_at).unwrap() - at(&row.heartbeat_at).unwrap();
+        assert_eq!(
+            length.num_milliseconds(),
+            LEASE.as_millis() as i64,
+            "{:?}",
+            store.backend()
+        );
+        assert!(row.created_at <= claim.claimed_at && claim.claimed_at <= row.updated_at);
+    }
+}
+
+/// Every timestamp column is named `*_at`, and every `*_at` column is a timestamp: what
+/// [`Backend::columns`] relies on to read them. On PostgreSQL they are `timestamptz`.
+#[tokio::test]
+async fn timestamp_columns_are_the_ones_named_at() {
+    let test = "timestamp_columns_are_the_ones_named_at";
+    let Some((_db, url)) = Scratch::postgres(test).await else {
+        return;
+    };
+    let store = Store::connect(&url).await.unwrap();
+    let columns: Vec<(String, String, String)> = sqlx::query_as(
+        "SELECT table_name::text, column_name::text, data_type::text \
+         FROM information_schema.columns WHERE table_schema = 'public' \
+           AND table_name <> '_sqlx_migrations'",
+    )
+    .fetch_all(&store.pool)
+    .await
+    .unwrap();
+    let mismatched: Vec<_> = columns
+        .iter()
+        .filter(|(_, column, kind)| column.ends_with("_at") != (kind == "timestamp with time zone"))
+        .collect();
+    assert!(mismatched.is_empty(), "{mismatched:?}");
+    assert!(
+        columns
+            .iter()
+            .any(|(t, c, _)| t == "claims" && c == "ended_at")
+    );
+}
+
+/// The migration to `timestamptz` keeps every row of the schema before it: a database holding
+/// a job mid-lease, its claim, an episode, a checkpoint, an evaluation and an experiment, all
+/// with text times, reads the same times after it, and its leases compare as times.
+#[tokio::test]
+async fn the_timestamptz_migration_keeps_existing_rows() {
+    let test = "the_timestamptz_migration_keeps_existing_rows";
+    let Some((_db, url)) = Scratch::postgres(test).await else {
+        return;
+    };
+    let migrator = Backend::Postgres.migrator();
+    let (before, last) = {
+        let versions: Vec<i64> = migrator.iter().map(|m| m.version).collect();
+        (versions[versions.len() - 2], versions[versions.len() - 1])
+    };
+    assert_eq!(
+        last, 20261224120000,
+        "the migration under test is the last one"
+    );
+    sqlx::any::install_default_drivers();
+    let pool = sqlx::AnyPool::connect(&url).await.unwrap();
+    migrator.run_to(before, &pool).await.unwrap();
+    // Rows as the previous release wrote them. Job `held` has a lease that runs out in 2100;
+    // job `lapsed` one that ran out in 2020.
+    let (past, future) = ("2020-01-02T03:04:05.678Z", "2100-01-02T03:04:05.006Z");
+    for (id, seq, expires) in [("held", 1, future), ("lapsed", 2, past)] {
+        sqlx::query(
+            "INSERT INTO jobs (id, seq, kind, status, request, settings, seed, total_episodes, \
+               lease_owner, lease_expires_at, heartbeat_at, attempts, lease_epoch, queued_at, \
+               started_at, created_at, updated_at, experiment_id) \
+             VALUES ($1, $2, 'train', 'running', '{}', '{}', 0, 2, 'w', $3, $4, 1, 1, $4, $4, \
+               $4, $4, 'e')",
+        )
+        .bind(id)
+        .bind(seq)
+        .bind(expires)
+        .bind(past)
+        .execute(&pool)
+        .await
+        .unwrap();
+        sqlx::query(
+            "INSERT INTO claims (job_id, epoch, owner, claimed_at) VALUES ($1, 1, 'w', $2)",
+        )
+        .bind(id)
+        .bind(past)
+        .execute(&pool)
+        .await
+        .unwrap();
+    }
+    sqlx::query(
+        "INSERT INTO episodes (job_id, episode, seed, steps, decisions, episodic_return, \
+           tiles_visited, total_tiles, exploration_rate, global_step, wall_time_s, end_reason, \
+           lease_epoch, created_at, updated_at) \
+         VALUES ('held', 0, 0, 10, 5, 1.5, 1, 300, 0.5, 10, 0.5, 'truncated', 1, $1, $1)",
+    )
+    .bind(past)
+    .execute(&pool)
+    .await
+    .unwrap();
+    sqlx::query(
+        "INSERT INTO checkpoints (id, job_id, kind, episode, global_step, path, size_bytes, \
+           lease_epoch, created_at, updated_at) \
+         VALUES ('c', 'held', 'latest', 1, 10, 'k', 5, 1, $1, $1)",
+    )
+    .bind(past)
+    .execute(&pool)
+    .await
+    .unwrap();
+    sqlx::query(
+        "INSERT INTO evaluations (job_id, episode, rules, count, max_return, min_return, \
+           mean_return, std_return, variance_return, lease_epoch, created_at, updated_at) \
+         VALUES ('held', 1, 'standard', 1, 1, 1, 1, 0, 0, 1, $1, $1)",
+    )
+    .bind(past)
+    .execute(&pool)
+    .await
+    .unwrap();
+    sqlx::query(
+        "INSERT INTO experiments (id, name, spec, created_at, updated_at) \
+         VALUES ('e', 'x', '{}', $1, $1)",
+    )
+    .bind(past)
+    .execute(&pool)
+    .await
+    .unwrap();
+    pool.close().await;
+
+    let store = Store::connect(&url).await.unwrap();
+    let held = store.job("held").await.unwrap().unwrap();
+    assert_eq!(held.lease_expires_at.as_deref(), Some(future));
+    assert_eq!(
+        (held.heartbeat_at.as_deref(), held.started_at.as_deref()),
+        (Some(past), Some(past))
+    );
+    assert_eq!(
+        [&held.queued_at, &held.created_at, &held.updated_at],
+        [past; 3]
+    );
+    assert_eq!(store.claims("held").await.unwrap()[0].claimed_at, past);
+    assert_eq!(store.checkpoints("held").await.unwrap()[0].created_at, past);
+    assert_eq!(
+        store.experiment("e").await.unwrap().unwrap().created_at,
+        past
+    );
+    assert_eq!(store.episodes("held").await.unwrap().len(), 1);
+    assert_eq!(store.evaluations("held").await.unwrap().len(), 1);
+    // The old leases are times now: the lapsed one is reclaimed, ending its claim when it
+    // expired; the held one is still held, and its holder's heartbeat extends it.
+    assert_eq!(store.reclaim_expired().await.unwrap(), ["lapsed"]);
+    let lapsed = &store.claims("lapsed").await.unwrap()[0];
+    assert_eq!(
+        (lapsed.outcome.as_deref(), lapsed.ended_at.as_deref()),
+        (Some("expired"), Some(past))
+    );
+    let holder = Lease {
+        owner: "w".into(),
+        epoch: 1,
+    };
+    assert!(store.heartbeat("held", &holder, LEASE).await.unwrap());
+    let beaten = store.job("held").await.unwrap().unwrap();
+    assert!(beaten.heartbeat_at.as_deref() > Some(past));
+    assert!(beaten.lease_expires_at.as_deref() < Some(future));
+}
