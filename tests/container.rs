@@ -334,7 +334,7 @@ async fn one_container_serves_trains_drains_and_resumes_on_its_volume() {
     );
 
     // A job runs to its end; a second, the same, is stopped part-way by `podman stop`.
-    let episodes = 40;
+    let episodes = 120;
     let whole = submit(&client, &base, &job(0, episodes)).await;
     let started = Instant::now();
     wait_until("the first job", Duration::from_secs(240), || async {
@@ -363,6 +363,9 @@ async fn one_container_serves_trains_drains_and_resumes_on_its_volume() {
         },
     )
     .await;
+    // The episodes stored so far, wall times and all: the next container must keep them,
+    // going on from where this one stopped, not train them again.
+    let (before_stop, _) = episode_rows(&client, &base, &stopped).await;
     let stop = Instant::now();
     podman(&["stop", "--time", &GRACE_SECS.to_string(), &first]);
     let drained = stop.elapsed();
@@ -412,8 +415,14 @@ async fn one_container_serves_trains_drains_and_resumes_on_its_volume() {
     // The first job is still there, as it was; the resumed one equals it, row for row.
     let (kept_csv, _) = episode_rows(&client, &base, &whole).await;
     assert_eq!(kept_csv, whole_csv);
-    let (_, resumed_rows) = episode_rows(&client, &base, &stopped).await;
+    let (resumed_csv, resumed_rows) = episode_rows(&client, &base, &stopped).await;
     assert_eq!(resumed_rows, whole_rows, "the resumed job differs");
+    let kept = before_stop.lines().count() - 1;
+    assert!(kept >= 10, "{before_stop}");
+    assert!(
+        resumed_csv.starts_with(&before_stop),
+        "the {kept} episodes done before the stop were not kept as they were"
+    );
 
     let (_, stderr) = logs(&second);
     let lines: Vec<&str> = stderr.lines().collect();
