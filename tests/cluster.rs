@@ -12,13 +12,20 @@
 //! meanwhile, the worker waits with its run's state in hand, and the job finishes with
 //! every episode once.
 //!
-//! Needs PostgreSQL and moto (see `kerb_service::testing`): skipped, and said so, without.
+//! Then clocks: workers whose wall clocks are 10 minutes ahead and 10 minutes behind (Debian's
+//! libfaketime) join a healthy worker's fleet. Leases are the database's, so they take no live
+//! job over, nobody takes theirs, and once killed their leases end when the database says so.
+//!
+//! Needs PostgreSQL and moto (see `kerb_service::testing`), the clock test libfaketime too:
+//! skipped, and said so, without.
 //! Also: a process refuses to start on a store it cannot use (a wrong or unreachable database,
 //! an unreachable S3 endpoint, a missing bucket, credentials the server refuses), with the cause.
 
 use kerb_service::jobs::JobStatus;
 use kerb_service::store::{Backend, ClaimRow, Store};
-use kerb_service::testing::{S3Server, Scratch, TEST_BUCKET, ThrowawayPostgres, listening_address};
+use kerb_service::testing::{
+    FakeTime, S3Server, Scratch, TEST_BUCKET, ThrowawayPostgres, listening_address,
+};
 use serde_json::{Value, json};
 use sqlx::Row;
 use std::collections::HashMap;
@@ -27,6 +34,9 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 const EPISODES: u64 = 60;
+
+/// The lease of the fleet's processes, in seconds: short, so that lost leases end soon.
+const FLEET_LEASE_SECS: u64 = 2;
 
 /// A training job of a few seconds: the seed preset on episodes of up to 150 frames.
 fn job(seed: u64) -> Value {
@@ -59,12 +69,30 @@ struct Process {
 impl Process {
     /// A process of the fleet: its own data directory, the shared database and S3 store.
     fn start_in_fleet(role: &str, database_url: &str, s3: &S3Server, extra: &[&str]) -> Process {
+        Self::start_in_fleet_with_env(role, database_url, s3, extra, Vec::new())
+    }
+
+    /// As [`Process::start_in_fleet`], with more environment (`env`).
+    fn start_in_fleet_with_env(
+        role: &str,
+        database_url: &str,
+        s3: &S3Server,
+        extra: &[&str],
+        mut env: Vec<(&str, String)>,
+    ) -> Process {
         let data = tempfile::tempdir().unwrap();
         let mut args = vec!["--artifacts".to_string(), s3.url("fleet")];
         args.extend(extra.iter().map(|a| a.to_string()));
         let args: Vec<&str> = args.iter().map(String::as_str).collect();
-        let mut process =
-            Self::start_with_lease(role, database_url, data.path(), 2, &args, &s3.env());
+        env.extend(s3.env());
+        let mut process = Self::start_with_lease(
+            role,
+            database_url,
+            data.path(),
+            FLEET_LEASE_SECS,
+            &args,
+            &env,
+        );
         process.data = Some(data);
         process
     }
@@ -747,4 +775,206 @@ async fn an_experiment_on_the_fleet_survives_kills_and_equals_the_local_run() {
         without_times(done["summary"].clone()),
         without_times(summary)
     );
+}
+
+/// Seconds on the database's clock, as a number (`sql` is an expression of `timestamptz`).
+async fn database_seconds(pool: &sqlx::AnyPool, sql: &str, job: &str) -> f64 {
+    sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
+        "SELECT CAST(EXTRACT(EPOCH FROM {sql}) AS DOUBLE PRECISION) FROM jobs WHERE id = $1"
+    )))
+    .bind(job)
+    .fetch_one(pool)
+    .await
+    .unwrap()
+}
+
+/// How far a process's wall clock is from the database's, in seconds: the `Date` header of
+/// its health endpoint's answer (its own clock, to the second) against the server's `now()`.
+async fn clock_offset(client: &reqwest::Client, pool: &sqlx::AnyPool, process: &Process) -> f64 {
+    let response = client
+        .get(format!("{}/healthz", process.address))
+        .send()
+        .await
+        .unwrap();
+    let date = response.headers()["date"].to_str().unwrap().to_string();
+    sqlx::query_scalar(
+        "SELECT CAST(EXTRACT(EPOCH FROM (CAST($1 AS TIMESTAMPTZ) - now())) AS DOUBLE PRECISION)",
+    )
+    .bind(date)
+    .fetch_one(pool)
+    .await
+    .unwrap()
+}
+
+/// Issue 37: a worker whose clock ran 120 s ahead took a healthy worker's job 1.3 s after
+/// joining, since leases were written and compared on each worker's clock. Here a healthy
+/// worker holds two jobs; a worker 10 minutes ahead and one 10 minutes behind join and take a
+/// queued job each. For several leases' time every job stays with its one claim (no steal
+/// either way); then both skewed workers are SIGKILLed, and each one's lease must end, on the
+/// database's clock, one lease length after its last heartbeat, no later, and its job come
+/// back to the queue at once.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn workers_with_clocks_10_minutes_off_steal_nothing_and_expire_on_time() {
+    let test = "workers_with_clocks_10_minutes_off_steal_nothing_and_expire_on_time";
+    let Some(faketime) = FakeTime::find(test) else {
+        return;
+    };
+    let Some((_database, url)) = Scratch::postgres(test).await else {
+        return;
+    };
+    let Some(s3) = S3Server::start(test) else {
+        return;
+    };
+    let started = Instant::now();
+    let lease = FLEET_LEASE_SECS as f64;
+    let api = Process::start_in_fleet("serve", &url, &s3, &["--workers", "0"]);
+    let healthy = Process::start_in_fleet("worker", &url, &s3, &["--workers", "2"]);
+    let store = Store::connect(&url).await.unwrap();
+    let pool = sqlx::AnyPool::connect(&url).await.unwrap();
+    let client = reqwest::Client::new();
+    let holder = |id: String| {
+        let store = store.clone();
+        async move {
+            let row = store.job(&id).await.unwrap()?;
+            let owner = row.lease_owner.as_deref().map(owner_pid)?;
+            (row.episodes_done >= 1).then_some((owner, row.lease_epoch))
+        }
+    };
+
+    let mut jobs = Vec::new();
+    for _ in 0..2 {
+        jobs.push(submit(&client, &api.address, &job_lasting(1_000_000)).await);
+    }
+    for id in &jobs {
+        let held = wait_until("the healthy worker's jobs", Duration::from_secs(60), || {
+            holder(id.clone())
+        })
+        .await;
+        assert_eq!(held, (healthy.pid(), 1));
+    }
+
+    let skewed: Vec<(&str, Process)> = [("ahead", 600), ("behind", -600)]
+        .into_iter()
+        .map(|(name, seconds)| {
+            let env = faketime.env(seconds);
+            let process =
+                Process::start_in_fleet_with_env("worker", &url, &s3, &["--workers", "1"], env);
+            (name, process)
+        })
+        .collect();
+    for ((name, process), expected) in skewed.iter().zip([600.0, -600.0]) {
+        let offset = clock_offset(&client, &pool, process).await;
+        eprintln!("{name}: its clock is {offset:+.1} s from the database's");
+        assert!((offset - expected).abs() < 5.0, "{name}: {offset:+.1} s");
+    }
+    // Each skewed worker takes a queued job of its own, and runs it under its lease.
+    for _ in 0..2 {
+        jobs.push(submit(&client, &api.address, &job_lasting(1_000_000)).await);
+    }
+    let mut holders = HashMap::new();
+    for id in &jobs {
+        let held = wait_until("every job running", Duration::from_secs(60), || {
+            holder(id.clone())
+        })
+        .await;
+        holders.insert(id.clone(), held);
+    }
+    let pids = |of: &[u32]| {
+        jobs.iter()
+            .filter(|id| of.contains(&holders[*id].0))
+            .count()
+    };
+    assert_eq!(pids(&[healthy.pid()]), 2, "{holders:?}");
+    for (name, process) in &skewed {
+        assert_eq!(pids(&[process.pid()]), 1, "{name}: {holders:?}");
+    }
+    // Three leases' time, every job watched: no claim but the first, no owner changed.
+    let watch = Instant::now();
+    while watch.elapsed() < Duration::from_secs_f64(3.0 * lease) {
+        for id in &jobs {
+            let claims = store.claims(id).await.unwrap();
+            let row = store.job(id).await.unwrap().unwrap();
+            assert_eq!(claims.len(), 1, "job {id} was taken over: {claims:?}");
+            assert_eq!(
+                (row.lease_owner.as_deref().map(owner_pid), row.lease_epoch),
+                (Some(holders[id].0), 1),
+                "job {id}"
+            );
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    eprintln!(
+        "4 jobs, 4 claims, none taken over in {:.1} s of skewed workers beside the healthy one",
+        watch.elapsed().as_secs_f64()
+    );
+
+    // Killed, the skewed workers' leases end one lease after their last heartbeat, on the
+    // database's clock.
+    for (name, process) in &skewed {
+        let id = jobs
+            .iter()
+            .find(|id| holders[*id].0 == process.pid())
+            .unwrap()
+            .clone();
+        process.signal(libc::SIGKILL);
+        let killed: f64 =
+            sqlx::query_scalar("SELECT CAST(EXTRACT(EPOCH FROM now()) AS DOUBLE PRECISION)")
+                .fetch_one(&pool)
+                .await
+                .unwrap();
+        let claim = wait_until(
+            "the killed worker's lease to end",
+            Duration::from_secs(30),
+            || async {
+                let claims = store.claims(&id).await.unwrap();
+                claims[0].ended_at.is_some().then(|| claims[0].clone())
+            },
+        )
+        .await;
+        assert_eq!(
+            claim.outcome.as_deref(),
+            Some("expired"),
+            "{name}: {claim:?}"
+        );
+        let row = store.job(&id).await.unwrap().unwrap();
+        assert_eq!(row.status, JobStatus::Queued, "{name}: {row:?}");
+        let beat = database_seconds(&pool, "heartbeat_at", &id).await;
+        let ended: f64 = sqlx::query_scalar(
+            "SELECT CAST(EXTRACT(EPOCH FROM ended_at) AS DOUBLE PRECISION) FROM claims \
+             WHERE job_id = $1 AND epoch = 1",
+        )
+        .bind(&id)
+        .fetch_one(&pool)
+        .await
+        .unwrap();
+        let requeued = database_seconds(&pool, "updated_at", &id).await;
+        eprintln!(
+            "{name}: killed at database time {killed:.3}; last heartbeat {:+.3} s, lease ended \
+             {:+.3} s (lease {lease} s), job re-queued {:+.3} s",
+            beat - killed,
+            ended - killed,
+            requeued - killed
+        );
+        assert!(
+            (ended - beat - lease).abs() < 0.002,
+            "{name}: the lease ran {:.3} s from the last heartbeat",
+            ended - beat
+        );
+        assert!(
+            ended <= killed + lease + 0.25 && ended >= killed + lease - 1.0,
+            "{name}: the lease ended {:+.3} s after the kill",
+            ended - killed
+        );
+        assert!(
+            requeued >= ended && requeued <= ended + 1.0,
+            "{name}: re-queued {:+.3} s after its lease ended",
+            requeued - ended
+        );
+    }
+    // The healthy worker kept its jobs throughout.
+    for id in jobs.iter().filter(|id| holders[*id].0 == healthy.pid()) {
+        assert_eq!(store.claims(id).await.unwrap().len(), 1, "job {id}");
+    }
+    eprintln!("{test}: {:.1} s", started.elapsed().as_secs_f64());
+    drop(api);
 }

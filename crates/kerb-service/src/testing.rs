@@ -304,6 +304,47 @@ fn is_root() -> bool {
     unsafe { libc::geteuid() == 0 }
 }
 
+/// Debian's libfaketime (package `faketime`; `.ci/run` installs it), for running a process
+/// with its wall clock moved: preloaded into the process, it shifts what the C library's
+/// clock functions answer for `CLOCK_REALTIME`, while the monotonic clock (timers, tokio) is
+/// left alone, as on a machine whose clock is simply set wrong.
+pub struct FakeTime {
+    library: std::path::PathBuf,
+}
+
+impl FakeTime {
+    /// Finds the library; `None` (said on stderr) when it is not installed, unless services
+    /// are required.
+    pub fn find(test: &str) -> Option<FakeTime> {
+        needed(test, Self::try_find())
+    }
+
+    fn try_find() -> Result<FakeTime, String> {
+        // Debian installs it under the architecture's library directory.
+        std::fs::read_dir("/usr/lib")
+            .map_err(|e| e.to_string())?
+            .filter_map(|e| e.ok())
+            .map(|e| e.path().join("faketime/libfaketime.so.1"))
+            .find(|library| library.exists())
+            .map(|library| FakeTime { library })
+            .ok_or_else(|| {
+                "no libfaketime (/usr/lib/<arch>/faketime/libfaketime.so.1; Debian package \
+                 `faketime`)"
+                    .to_string()
+            })
+    }
+
+    /// The environment that starts a process with its wall clock `seconds` ahead (behind
+    /// when negative).
+    pub fn env(&self, seconds: i64) -> Vec<(&'static str, String)> {
+        vec![
+            ("LD_PRELOAD", self.library.display().to_string()),
+            ("FAKETIME", format!("{seconds:+}")),
+            ("FAKETIME_DONT_FAKE_MONOTONIC", "1".into()),
+        ]
+    }
+}
+
 /// A real S3-compatible server on loopback for a test: moto's `moto_server` (PyPI
 /// `moto[server]`), from `KERB_TEST_MOTO_SERVER` (its path; `.ci/run` installs it into
 /// `target/moto-venv`) or `PATH`, on a free port, with a bucket `kerb` made. Killed on drop.
