@@ -22,7 +22,10 @@ RUN apt-get update \
 # The whole tree (less .dockerignore): Cargo checks every target the manifest names.
 COPY . .
 # The release profile keeps line tables for backtraces; compressed, they cost a third as much.
-RUN cargo build --locked --release --bin kerb \
+# A cache mount keeps target/ between builds (BuildKit and buildah), so a changed source file
+# recompiles its crate, not the dependencies.
+RUN --mount=type=cache,target=/src/target,id=kerb-target \
+    cargo build --locked --release --bin kerb \
  && objcopy --compress-debug-sections=zlib target/release/kerb /usr/local/bin/kerb
 
 FROM ${KERB_BINARY_FROM} AS binary
