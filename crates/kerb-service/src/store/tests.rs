@@ -516,42 +516,27 @@ async fn the_timestamptz_migration_keeps_existing_rows() {
         .await
         .unwrap();
     }
-    sqlx::query(
+    // The rows a job leaves, each written at `past`.
+    for statement in [
         "INSERT INTO episodes (job_id, episode, seed, steps, decisions, episodic_return, \
            tiles_visited, total_tiles, exploration_rate, global_step, wall_time_s, end_reason, \
            lease_epoch, created_at, updated_at) \
          VALUES ('held', 0, 0, 10, 5, 1.5, 1, 300, 0.5, 10, 0.5, 'truncated', 1, $1, $1)",
-    )
-    .bind(past)
-    .execute(&pool)
-    .await
-    .unwrap();
-    sqlx::query(
         "INSERT INTO checkpoints (id, job_id, kind, episode, global_step, path, size_bytes, \
            lease_epoch, created_at, updated_at) \
          VALUES ('c', 'held', 'latest', 1, 10, 'k', 5, 1, $1, $1)",
-    )
-    .bind(past)
-    .execute(&pool)
-    .await
-    .unwrap();
-    sqlx::query(
         "INSERT INTO evaluations (job_id, episode, rules, count, max_return, min_return, \
            mean_return, std_return, variance_return, lease_epoch, created_at, updated_at) \
          VALUES ('held', 1, 'standard', 1, 1, 1, 1, 0, 0, 1, $1, $1)",
-    )
-    .bind(past)
-    .execute(&pool)
-    .await
-    .unwrap();
-    sqlx::query(
         "INSERT INTO experiments (id, name, spec, created_at, updated_at) \
          VALUES ('e', 'x', '{}', $1, $1)",
-    )
-    .bind(past)
-    .execute(&pool)
-    .await
-    .unwrap();
+    ] {
+        sqlx::query(statement)
+            .bind(past)
+            .execute(&pool)
+            .await
+            .unwrap();
+    }
     pool.close().await;
 
     let store = Store::connect(&url).await.unwrap();
