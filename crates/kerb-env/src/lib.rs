@@ -11,6 +11,7 @@
 
 pub mod actions;
 pub mod car;
+pub mod colours;
 pub mod constants;
 pub mod picture;
 pub mod render;
@@ -24,15 +25,16 @@ pub use actions::{Action, ActionError, Controls, PAPER_ACTION_COUNT, PAPER_ACTIO
 pub use constants::{FRAME_BYTES, STATE_H, STATE_W};
 
 pub use car::WheelPlacement;
+pub use colours::SceneColours;
 pub use track_sets::TrackSet;
 
 use car::Car;
 use constants::{
-    BACKGROUND_COLOUR, FRICTION_LIMIT, GRASS_COLOUR, GRASS_FRICTION_FACTOR, OFF_PLAYFIELD_REWARD,
-    PLAYFIELD, ROAD_COLOUR, STEP_PENALTY, TRACK_REWARD,
+    FRICTION_LIMIT, GRASS_FRICTION_FACTOR, OFF_PLAYFIELD_REWARD, PLAYFIELD, STEP_PENALTY,
+    TRACK_REWARD,
 };
 use render::{CarView, RoadPolygon, Scene};
-use rng::Pcg64;
+use rng::{NumpyIntegers, Pcg64};
 use thiserror::Error;
 use tiles::TileField;
 use track::Track;
@@ -66,6 +68,10 @@ pub struct EnvOptions {
     pub render_observation: bool,
     /// Where the wheels start (the reference's unrotated placement by default).
     pub wheel_placement: WheelPlacement,
+    /// Gymnasium's `domain_randomize`: each reset draws new road, background and grass
+    /// colours from the env's generator before the track ([`SceneColours::draw`]), unless the
+    /// reset keeps them ([`CarRacing::reset_with`]).
+    pub domain_randomize: bool,
 }
 
 impl Default for EnvOptions {
@@ -76,6 +82,7 @@ impl Default for EnvOptions {
             lap_complete_percent: constants::LAP_COMPLETE_PERCENT,
             render_observation: true,
             wheel_placement: WheelPlacement::Reference,
+            domain_randomize: false,
         }
     }
 }
@@ -163,15 +170,16 @@ struct Episode {
     lap_complete_percent: f64,
     /// Scratch buffer for overlap queries.
     touched: Vec<u32>,
+    colours: SceneColours,
 }
 
 impl Episode {
-    fn new(track: Track, options: &EnvOptions) -> Episode {
+    fn new(track: Track, options: &EnvOptions, colours: SceneColours) -> Episode {
         let mut road = Vec::with_capacity(track.tile_count() + track.curb_count());
         let mut tile_draw_index = Vec::with_capacity(track.tile_count());
         for tile in &track.tiles {
             tile_draw_index.push(road.len());
-            road.push(RoadPolygon::new(tile.quad, tile.colour));
+            road.push(RoadPolygon::new(tile.quad, tile.colour(colours.road)));
             if let Some(curb) = tile.curb {
                 road.push(RoadPolygon::new(curb, tile.curb_colour));
             }
@@ -196,6 +204,7 @@ impl Episode {
             lap_rule: options.lap_rule,
             lap_complete_percent: options.lap_complete_percent,
             touched: Vec::with_capacity(16),
+            colours,
         }
     }
 
@@ -212,7 +221,7 @@ impl Episode {
     /// Any begin or end contact with a car part strips the tile's stripe (spec §5.3). A tile
     /// can only end a contact it began, so recolouring on every overlap is the same.
     fn recolour(&mut self, tile: usize) {
-        self.road[self.tile_draw_index[tile]].colour = ROAD_COLOUR;
+        self.road[self.tile_draw_index[tile]].colour = self.colours.road;
     }
 
     /// A wheel began touching `tile` (spec §5.2 and the lap rules of §5.6).
@@ -278,8 +287,8 @@ impl Episode {
     fn scene(&self) -> Scene<'_> {
         Scene {
             road: &self.road,
-            background: BACKGROUND_COLOUR,
-            grass: GRASS_COLOUR,
+            background: self.colours.background,
+            grass: self.colours.grass,
             car: self.car.view(),
             time: self.time,
             score: self.reward,
@@ -306,7 +315,10 @@ impl Episode {
 /// The CarRacing environment. Cheap to create and `Send`, so each worker thread can own one.
 pub struct CarRacing {
     options: EnvOptions,
-    rng: Pcg64,
+    /// The env's `np_random`: doubles for the tracks, integers for the colours.
+    rng: NumpyIntegers,
+    /// The colours of the next episode, kept between resets that do not draw new ones.
+    colours: SceneColours,
     episode: Option<Episode>,
     frame: Vec<u8>,
     /// Whether `frame` shows the current state (false after an [`CarRacing::advance`]).
@@ -318,7 +330,8 @@ impl CarRacing {
     pub fn new(options: EnvOptions) -> Self {
         CarRacing {
             options,
-            rng: Pcg64::from_seed(0),
+            rng: NumpyIntegers::new(Pcg64::from_seed(0)),
+            colours: SceneColours::DEFAULT,
             episode: None,
             frame: vec![0; FRAME_BYTES],
             frame_current: false,
@@ -330,18 +343,37 @@ impl CarRacing {
         &self.options
     }
 
+    /// The colours of the current episode (of the next one, before the first reset).
+    pub fn colours(&self) -> SceneColours {
+        self.colours
+    }
+
     /// Starts an episode on the track of `seed` (the same track as Gymnasium's
     /// `reset(seed=seed)`) and returns the first observation.
     pub fn reset(&mut self, seed: u64) -> &[u8] {
-        self.rng = Pcg64::from_seed(seed);
-        self.reset_continue()
+        self.reset_with(Some(seed), true)
     }
 
     /// Starts an episode on the next track of the current random stream, as Gymnasium's
     /// `reset()` without a seed (the stream of a fresh env is that of seed 0).
     pub fn reset_continue(&mut self) -> &[u8] {
-        let track = Track::generate(&mut self.rng);
-        let mut episode = Episode::new(track, &self.options);
+        self.reset_with(None, true)
+    }
+
+    /// Gymnasium's `reset(seed=seed, options={"randomize": randomize})`: the stream of `seed`
+    /// (or the current one), and under `domain_randomize` new colours drawn from it first
+    /// when `randomize`, else the colours of the last episode (Gymnasium's defaults before
+    /// any were drawn: Gymnasium's own first colours come from an unseeded generator, which
+    /// no seed reproduces). Without `domain_randomize`, `randomize` changes nothing.
+    pub fn reset_with(&mut self, seed: Option<u64>, randomize: bool) -> &[u8] {
+        if let Some(seed) = seed {
+            self.rng = NumpyIntegers::new(Pcg64::from_seed(seed));
+        }
+        if self.options.domain_randomize && randomize {
+            self.colours = SceneColours::draw(&mut self.rng);
+        }
+        let track = Track::generate(self.rng.stream());
+        let mut episode = Episode::new(track, &self.options, self.colours);
         // The reset step (spec §6.1): physics without controls, no reward paid, no checks.
         episode.physics_step();
         self.episode = Some(episode);
@@ -502,7 +534,11 @@ mod tests {
     }
 
     fn episode(seed: u64, options: &EnvOptions) -> Episode {
-        Episode::new(Track::generate(&mut Pcg64::from_seed(seed)), options)
+        Episode::new(
+            Track::generate(&mut Pcg64::from_seed(seed)),
+            options,
+            SceneColours::DEFAULT,
+        )
     }
 
     #[test]
@@ -545,8 +581,8 @@ mod tests {
             e.track.tiles[with_curb].curb.unwrap()
         );
         e.recolour(2);
-        assert_eq!(e.road[e.tile_draw_index[2]].colour, ROAD_COLOUR);
-        assert_ne!(e.road[e.tile_draw_index[1]].colour, ROAD_COLOUR);
+        assert_eq!(e.road[e.tile_draw_index[2]].colour, constants::ROAD_COLOUR);
+        assert_ne!(e.road[e.tile_draw_index[1]].colour, constants::ROAD_COLOUR);
     }
 
     #[test]

@@ -25,6 +25,54 @@ pub struct Pcg64 {
     increment: u128,
 }
 
+/// NumPy's `Generator.integers(0, n)` on PCG64, exactly: Lemire's method on 32-bit draws, and
+/// NumPy's bit generator keeps the high half of a 64-bit output for its next 32-bit draw,
+/// however many doubles are drawn between (a double takes a whole 64-bit output and leaves the
+/// kept half alone). [`Pcg64::below`] discards that half, so a second `integers` call on the
+/// same stream needs this. Doubles come from [`NumpyIntegers::stream`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct NumpyIntegers {
+    rng: Pcg64,
+    high_half: Option<u32>,
+}
+
+impl NumpyIntegers {
+    /// Integer draws on `rng`, with no half kept (a freshly seeded bit generator).
+    pub fn new(rng: Pcg64) -> Self {
+        NumpyIntegers {
+            rng,
+            high_half: None,
+        }
+    }
+
+    /// The stream, for doubles.
+    pub fn stream(&mut self) -> &mut Pcg64 {
+        &mut self.rng
+    }
+
+    fn next_u32(&mut self) -> u32 {
+        if let Some(half) = self.high_half.take() {
+            return half;
+        }
+        let word = self.rng.next_u64();
+        self.high_half = Some((word >> 32) as u32);
+        word as u32
+    }
+
+    /// `integers(0, n)`, 0 < n ≤ 2^32.
+    pub fn integers(&mut self, n: u64) -> u64 {
+        assert!(n > 0 && n <= 1 << 32, "integers(0, {n}) is out of range");
+        let mut m = self.next_u32() as u64 * n;
+        if (m as u32 as u64) < n {
+            let threshold = (u32::MAX as u64 - (n - 1)) % n;
+            while (m as u32 as u64) < threshold {
+                m = self.next_u32() as u64 * n;
+            }
+        }
+        m >> 32
+    }
+}
+
 /// The complete state of a [`Pcg64`], for checkpoints: restoring it continues the stream exactly.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct Pcg64State {

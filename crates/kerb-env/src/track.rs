@@ -5,8 +5,8 @@
 //! Gymnasium (checked against golden data to 1e-9 in `tests/env_track.rs`).
 
 use super::constants::{
-    BORDER, BORDER_MIN_COUNT, CHECKPOINTS, CURB_RED, CURB_WHITE, Colour, ROAD_COLOUR, SCALE,
-    START_ALPHA, TRACK_DETAIL_STEP, TRACK_RAD, TRACK_TURN_RATE, TRACK_WIDTH,
+    BORDER, BORDER_MIN_COUNT, CHECKPOINTS, CURB_RED, CURB_WHITE, Colour, SCALE, START_ALPHA,
+    TRACK_DETAIL_STEP, TRACK_RAD, TRACK_TURN_RATE, TRACK_WIDTH,
 };
 use super::rng::Pcg64;
 use std::f64::consts::PI;
@@ -42,8 +42,8 @@ pub struct Tile {
     pub curb: Option<[[f64; 2]; 4]>,
     /// Curb colour (white on even tiles, red on odd), meaningful when `curb` is set.
     pub curb_colour: Colour,
-    /// The tile's colour before any car part touches it: road + (i mod 3)·2.55.
-    pub colour: Colour,
+    /// What the tile adds to the road colour before any car part touches it: (i mod 3)·2.55.
+    pub stripe: f64,
 }
 
 /// A generated track.
@@ -322,13 +322,21 @@ fn build_tile(points: &[TrackPoint], i: usize, curb: bool) -> Tile {
         } else {
             CURB_RED
         },
-        colour: ROAD_COLOUR.map(|c| c + stripe),
+        stripe,
+    }
+}
+
+impl Tile {
+    /// The tile's colour before any car part touches it, on a road of colour `road`.
+    pub fn colour(&self, road: Colour) -> Colour {
+        road.map(|c| c + self.stripe)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::constants::ROAD_COLOUR;
 
     fn seeded(seed: u64) -> Track {
         Track::generate(&mut Pcg64::from_seed(seed))
@@ -383,7 +391,10 @@ mod tests {
     #[test]
     fn stripes_and_curb_colours_follow_the_index() {
         let track = seeded(0);
-        let drawn: Vec<u8> = track.tiles[..3].iter().map(|t| t.colour[0] as u8).collect();
+        let drawn: Vec<u8> = track.tiles[..3]
+            .iter()
+            .map(|t| t.colour(ROAD_COLOUR)[0] as u8)
+            .collect();
         assert_eq!(drawn, [102, 104, 107]);
         assert_eq!(track.tiles[4].curb_colour, CURB_WHITE);
         assert_eq!(track.tiles[5].curb_colour, CURB_RED);

@@ -6,7 +6,7 @@
 //! `rng.integers(0, n, size=n)`, so a reviewer can recompute any interval with NumPy alone
 //! (`tests/data/experiment_stats.py` does, and the unit tests hold this module to its output).
 
-use kerb_env::rng::Pcg64;
+use kerb_env::rng::{NumpyIntegers, Pcg64};
 
 /// The confidence of every interval.
 pub const CONFIDENCE: f64 = 0.95;
@@ -76,41 +76,17 @@ fn percentile_interval(mut statistics: Vec<f64>) -> Interval {
     }
 }
 
-/// NumPy's `Generator.integers(0, n)` on PCG64: Lemire's method on 32-bit draws, each 64-bit
-/// output giving its low half first and its high half on the next draw.
-struct NumpyIntegers {
-    rng: Pcg64,
-    high_half: Option<u32>,
-}
+/// NumPy's integer draws for the bootstraps: [`NumpyIntegers`] with `integers(0, n, size=n)`.
+struct Resampler(NumpyIntegers);
 
-impl NumpyIntegers {
+impl Resampler {
     fn new(seed: u64) -> Self {
-        NumpyIntegers {
-            rng: Pcg64::from_seed(seed),
-            high_half: None,
-        }
-    }
-
-    fn next_u32(&mut self) -> u32 {
-        if let Some(half) = self.high_half.take() {
-            return half;
-        }
-        let word = self.rng.next_u64();
-        self.high_half = Some((word >> 32) as u32);
-        word as u32
+        Resampler(NumpyIntegers::new(Pcg64::from_seed(seed)))
     }
 
     /// A uniform index in [0, n), 0 < n ≤ 2^32.
     fn below(&mut self, n: usize) -> usize {
-        let n = n as u64;
-        let mut m = self.next_u32() as u64 * n;
-        if (m as u32 as u64) < n {
-            let threshold = (u32::MAX as u64 - (n - 1)) % n;
-            while (m as u32 as u64) < threshold {
-                m = self.next_u32() as u64 * n;
-            }
-        }
-        (m >> 32) as usize
+        self.0.integers(n as u64) as usize
     }
 
     /// `rng.integers(0, n, size=n)` (which draws nothing when n is 1).
@@ -128,7 +104,7 @@ pub fn bootstrap_mean_interval(values: &[f64]) -> Option<Interval> {
     if values.len() < 2 {
         return None;
     }
-    let mut rng = NumpyIntegers::new(BOOTSTRAP_SEED);
+    let mut rng = Resampler::new(BOOTSTRAP_SEED);
     let means = (0..RESAMPLES)
         .map(|_| {
             let drawn: Vec<f64> = rng
@@ -150,7 +126,7 @@ pub fn paired_bootstrap_interval(differences: &[Vec<f64>]) -> Option<Interval> {
     if differences.len() < 2 || differences.iter().any(Vec::is_empty) {
         return None;
     }
-    let mut rng = NumpyIntegers::new(BOOTSTRAP_SEED);
+    let mut rng = Resampler::new(BOOTSTRAP_SEED);
     let means = (0..RESAMPLES)
         .map(|_| {
             let seeds = rng.resample(differences.len());
@@ -211,7 +187,7 @@ mod tests {
     #[test]
     fn integer_draws_are_numpys() {
         let g = golden().numpy_integers;
-        let mut rng = NumpyIntegers::new(g.seed);
+        let mut rng = Resampler::new(g.seed);
         let drawn: Vec<usize> = (0..g.values.len()).map(|_| rng.below(g.n)).collect();
         assert_eq!(drawn, g.values);
     }
