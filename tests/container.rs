@@ -525,13 +525,14 @@ async fn a_fleet_of_containers_survives_a_killed_worker() {
     }
     let store = Store::connect(&url).await.unwrap();
 
-    let episodes = 30;
+    let episodes = 60;
     let seeds = [0, 1, 0, 1];
     let mut ids = Vec::new();
     for seed in seeds {
         ids.push(submit(&client, &api, &job(seed, episodes)).await);
     }
-    // Once both workers are a few episodes into a job, one worker's container is killed.
+    // Once both workers are a few episodes into a job, with most of it still to run, one
+    // worker's container is killed.
     let held = wait_until(
         "two jobs a few episodes in",
         Duration::from_secs(120),
@@ -539,7 +540,8 @@ async fn a_fleet_of_containers_survives_a_killed_worker() {
             let mut owners = HashMap::new();
             for id in &ids {
                 let row = store.job(id).await.unwrap()?;
-                if let (Some(owner), true) = (row.lease_owner.clone(), row.episodes_done >= 3) {
+                let part_way = (3..=episodes as i64 / 2).contains(&row.episodes_done);
+                if let (Some(owner), true) = (row.lease_owner.clone(), part_way) {
                     owners.insert(owner, id.clone());
                 }
             }
