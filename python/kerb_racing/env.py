@@ -37,21 +37,23 @@ def action_space(continuous: bool) -> spaces.Space[Any]:
     return spaces.Discrete(5)
 
 
-def check_options(
-    render_mode: str | None, domain_randomize: bool, lap_rule: str
-) -> None:
+def check_options(render_mode: str | None, lap_rule: str) -> None:
     """Refuses, with the reason, the options kerb cannot honour."""
     if render_mode is not None and render_mode not in RENDER_MODES:
         raise ValueError(
             f"render_mode must be None or one of {RENDER_MODES}, got {render_mode!r}"
             " (kerb opens no window: record rgb_array frames instead of 'human')"
         )
-    if domain_randomize:
-        raise ValueError(
-            "domain_randomize=True is not supported: kerb draws Gymnasium's default colours only"
-        )
     if lap_rule not in LAP_RULES:
         raise ValueError(f"lap_rule must be one of {LAP_RULES}, got {lap_rule!r}")
+
+
+def randomize_option(options: dict[str, Any] | None) -> bool:
+    """Gymnasium's ``options["randomize"]``: new colours at this reset (the default) or the
+    last episode's; only read under ``domain_randomize``."""
+    if isinstance(options, dict) and "randomize" in options:
+        return bool(options["randomize"])
+    return True
 
 
 def checked_seed(seed: int | None) -> int | None:
@@ -71,7 +73,10 @@ class CarRacing(gym.Env[np.ndarray, Any]):
             drawn) or "state_pixels" (the 96x96 observation).
         verbose: accepted for Gymnasium's signature; kerb prints nothing.
         lap_complete_percent: visited fraction the fixed lap rule needs (0.95).
-        domain_randomize: must be False (kerb has no colour randomisation).
+        domain_randomize: draw the road, background and grass colours from the env's
+            generator at each reset, before the track, as Gymnasium does (so a seed's track
+            differs from its plain one); ``reset(options={"randomize": False})`` keeps the
+            last episode's colours (Gymnasium's defaults before any are drawn).
         continuous: ``Box(3)`` actions if True (the default), ``Discrete(5)`` if False.
         lap_rule: "reference" (Gymnasium's: an episode ends when every tile is visited) or
             "fixed" (touching tile 0 with more than ``lap_complete_percent`` visited ends it).
@@ -91,16 +96,20 @@ class CarRacing(gym.Env[np.ndarray, Any]):
         continuous: bool = True,
         lap_rule: str = "reference",
     ) -> None:
-        check_options(render_mode, domain_randomize, lap_rule)
+        check_options(render_mode, lap_rule)
         self._core = _kerb_racing.Env(
-            bool(continuous), lap_rule, float(lap_complete_percent), None
+            bool(continuous),
+            lap_rule,
+            float(lap_complete_percent),
+            None,
+            bool(domain_randomize),
         )
         self._stream_started = False
         self.render_mode = render_mode
         self.continuous = bool(continuous)
         self.lap_complete_percent = float(lap_complete_percent)
         self.lap_rule = lap_rule
-        self.domain_randomize = False
+        self.domain_randomize = bool(domain_randomize)
         self.verbose = verbose
         self.observation_space = observation_space()
         self.action_space = action_space(self.continuous)
@@ -110,13 +119,29 @@ class CarRacing(gym.Env[np.ndarray, Any]):
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Starts an episode: on the track of ``seed``, or without one on the next track of
         the env's random stream (a fresh env's stream starts from a random seed, as
-        Gymnasium's). ``options`` is accepted and ignored, as Gymnasium's env does without
-        domain randomisation. Returns the first observation and an empty info dict."""
+        Gymnasium's). ``options["randomize"]`` (default True) chooses new colours under
+        ``domain_randomize``; other options are ignored, as by Gymnasium's env. Returns the
+        first observation and an empty info dict."""
         super().reset(seed=checked_seed(seed))
         if seed is None and not self._stream_started:
             seed = int(self.np_random.integers(SEED_LIMIT, dtype=np.uint64))
         self._stream_started = True
-        return self._core.reset(seed), {}
+        return self._core.reset(seed, randomize_option(options)), {}
+
+    @property
+    def road_color(self) -> np.ndarray:
+        """The road's colour this episode (each tile adds its stripe until touched)."""
+        return np.array(self._core.colours()[0])
+
+    @property
+    def bg_color(self) -> np.ndarray:
+        """The background's colour this episode."""
+        return np.array(self._core.colours()[1])
+
+    @property
+    def grass_color(self) -> np.ndarray:
+        """The grass squares' colour this episode."""
+        return np.array(self._core.colours()[2])
 
     def step(
         self, action: Any

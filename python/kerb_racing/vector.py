@@ -17,6 +17,7 @@ from kerb_racing.env import (
     check_options,
     checked_seed,
     observation_space,
+    randomize_option,
 )
 
 #: The autoreset modes supported, by the name the Rust core knows them.
@@ -98,7 +99,7 @@ class CarRacingVec(VectorEnv):
     ) -> None:
         if render_mode is not None:
             raise ValueError("CarRacingVec does not render; use kerb_racing.CarRacing")
-        check_options(None, domain_randomize, lap_rule)
+        check_options(None, lap_rule)
         mode = AutoresetMode(autoreset_mode)
         if mode not in AUTORESET_MODES:
             raise ValueError(
@@ -116,6 +117,7 @@ class CarRacingVec(VectorEnv):
             max_episode_steps,
             int(self.num_threads),
             AUTORESET_MODES[mode],
+            bool(domain_randomize),
         )
         self._streams_started = np.zeros(self.num_envs, dtype=bool)
         self.metadata = {"autoreset_mode": mode}
@@ -142,7 +144,7 @@ class CarRacingVec(VectorEnv):
         super().reset(seed=seed if isinstance(seed, int) else None)
         seeds = self._seeds(seed)
         self._streams_started[:] = True
-        return self._core.reset(seeds), {}
+        return self._core.reset(seeds, randomize_option(options)), {}
 
     def _seeds(self, seed: int | list[int | None] | None) -> list[int | None]:
         """One seed per env, ``SyncVectorEnv``'s way; an env whose stream has not started and

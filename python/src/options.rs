@@ -12,6 +12,7 @@ pub fn env_options(
     lap_rule: &str,
     lap_complete_percent: f64,
     max_episode_steps: Option<u32>,
+    domain_randomize: bool,
 ) -> Result<EnvOptions, BindingError> {
     let lap_rule = match lap_rule {
         "reference" => LapRule::Reference,
@@ -37,6 +38,7 @@ pub fn env_options(
         lap_rule,
         lap_complete_percent,
         render_observation: false,
+        domain_randomize,
         ..EnvOptions::default()
     })
 }

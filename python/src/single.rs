@@ -33,14 +33,20 @@ pub struct Env {
 impl Env {
     /// Builds an env; `max_episode_steps=None` leaves truncation to Gymnasium's `TimeLimit`.
     #[new]
-    #[pyo3(signature = (continuous, lap_rule, lap_complete_percent, max_episode_steps))]
+    #[pyo3(signature = (continuous, lap_rule, lap_complete_percent, max_episode_steps, domain_randomize))]
     fn new(
         continuous: bool,
         lap_rule: &str,
         lap_complete_percent: f64,
         max_episode_steps: Option<u32>,
+        domain_randomize: bool,
     ) -> Result<Self, BindingError> {
-        let options = env_options(lap_rule, lap_complete_percent, max_episode_steps)?;
+        let options = env_options(
+            lap_rule,
+            lap_complete_percent,
+            max_episode_steps,
+            domain_randomize,
+        )?;
         Ok(Env {
             env: CarRacing::new(options),
             kind: ActionKind::from_continuous(continuous),
@@ -49,18 +55,24 @@ impl Env {
     }
 
     /// Starts an episode on the track of `seed`, or on the next track of the current random
-    /// stream when `seed` is None; returns the first observation.
-    #[pyo3(signature = (seed))]
+    /// stream when `seed` is None, under domain randomisation with new colours unless
+    /// `randomize` is false; returns the first observation.
+    #[pyo3(signature = (seed, randomize))]
     fn reset<'py>(
         &mut self,
         py: Python<'py>,
         seed: Option<u64>,
+        randomize: bool,
     ) -> Result<Bound<'py, PyArray3<u8>>, BindingError> {
-        match seed {
-            Some(seed) => self.env.reset(seed),
-            None => self.env.reset_continue(),
-        };
+        self.env.reset_with(seed, randomize);
         Ok(frames::observation(py, &self.env)?)
+    }
+
+    /// The colours of the current episode: `(road, background, grass)`, each `[r, g, b]` as
+    /// floats (Gymnasium's `road_color`, `bg_color`, `grass_color`).
+    fn colours(&self) -> ([f64; 3], [f64; 3], [f64; 3]) {
+        let c = self.env.colours();
+        (c.road, c.background, c.grass)
     }
 
     /// One agent step: `(observation, reward, terminated, truncated, info)`.

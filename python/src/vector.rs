@@ -66,7 +66,8 @@ impl VecEnv {
     /// Builds `num_envs` envs stepped on `num_threads` threads; `autoreset` is
     /// `"next_step"` or `"same_step"`.
     #[new]
-    #[pyo3(signature = (num_envs, continuous, lap_rule, lap_complete_percent, max_episode_steps, num_threads, autoreset))]
+    #[pyo3(signature = (num_envs, continuous, lap_rule, lap_complete_percent, max_episode_steps, num_threads, autoreset, domain_randomize))]
+    #[allow(clippy::too_many_arguments)] // Python's keyword arguments, passed one to one.
     fn new(
         num_envs: usize,
         continuous: bool,
@@ -75,8 +76,14 @@ impl VecEnv {
         max_episode_steps: Option<u32>,
         num_threads: usize,
         autoreset: &str,
+        domain_randomize: bool,
     ) -> Result<Self, BindingError> {
-        let options = env_options(lap_rule, lap_complete_percent, max_episode_steps)?;
+        let options = env_options(
+            lap_rule,
+            lap_complete_percent,
+            max_episode_steps,
+            domain_randomize,
+        )?;
         if num_envs == 0 {
             return Err(BindingError::Option("num_envs must be at least 1".into()));
         }
@@ -103,12 +110,14 @@ impl VecEnv {
         })
     }
 
-    /// Resets every env, env i with `seeds[i]` (None: the next track of its own stream), and
-    /// returns the (N, 96, 96, 3) observations.
+    /// Resets every env, env i with `seeds[i]` (None: the next track of its own stream; under
+    /// domain randomisation with new colours unless `randomize` is false), and returns the
+    /// (N, 96, 96, 3) observations.
     fn reset<'py>(
         &mut self,
         py: Python<'py>,
         seeds: Vec<Option<u64>>,
+        randomize: bool,
     ) -> Result<Bound<'py, PyArray4<u8>>, BindingError> {
         if seeds.len() != self.slots.len() {
             return Err(BindingError::Option(format!(
@@ -125,10 +134,7 @@ impl VecEnv {
             let (slots, pool) = (&mut self.slots, &self.pool);
             py.detach(|| {
                 for_each_env(pool, slots, frames, &mut outcomes, |i, slot, frame, _| {
-                    match seeds[i] {
-                        Some(seed) => slot.env.reset(seed),
-                        None => slot.env.reset_continue(),
-                    };
+                    slot.env.reset_with(seeds[i], randomize);
                     slot.ended = false;
                     draw(&slot.env, frame);
                 })

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import hashlib
+import json
 import pickle
 import warnings
 from typing import Any
@@ -33,6 +34,36 @@ def test_gymnasium_env_checker_passes_without_warnings(
         warnings.simplefilter("error")
         env = gym.make(kerb_racing.ENV_ID, continuous=continuous, render_mode=render_mode)
         check_env(env.unwrapped)
+
+
+def test_gymnasium_env_checker_passes_with_domain_randomize() -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        env = gym.make(kerb_racing.ENV_ID, domain_randomize=True)
+        check_env(env.unwrapped)
+
+
+def test_domain_randomize_draws_gymnasiums_colours_and_tracks() -> None:
+    """Gymnasium 1.4.0's colours and tracks over one env's resets (the golden file the Rust
+    tests read: crates/kerb-env/tests/data/domain_randomize.json)."""
+    golden = json.loads((DATA / "domain_randomize.json").read_text())["resets"]
+    env = CarRacing(domain_randomize=True)
+    for reset in golden:
+        options = None if reset["randomize"] else {"randomize": False}
+        env.reset(seed=reset["seed"], options=options)
+        assert env.road_color.tolist() == reset["road"]
+        assert env.bg_color.tolist() == reset["background"]
+        assert env.grass_color.tolist() == reset["grass"]
+        _, _, _, _, info = env.step(np.zeros(3, dtype=np.float32))
+        assert info["total_tiles"] == reset["tiles"]
+
+
+def test_without_domain_randomize_the_colours_are_gymnasiums_defaults() -> None:
+    env = CarRacing()
+    env.reset(seed=3, options={"randomize": True})
+    assert env.road_color.tolist() == [102, 102, 102]
+    assert env.bg_color.tolist() == [102, 204, 102]
+    assert env.grass_color.tolist() == [102, 230, 102]
 
 
 def test_the_registered_env_truncates_at_1000_steps() -> None:
@@ -191,7 +222,6 @@ def test_stepping_or_rendering_before_reset_raises_reset_needed() -> None:
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
-        ({"domain_randomize": True}, "domain_randomize"),
         ({"render_mode": "human"}, "render_mode"),
         ({"lap_rule": "lenient"}, "lap_rule"),
         ({"lap_complete_percent": 1.5}, "lap_complete_percent"),

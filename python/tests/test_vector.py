@@ -155,8 +155,6 @@ def test_misuse_is_refused_with_clear_errors() -> None:
         CarRacingVec(2, num_threads=0)
     with pytest.raises(ValueError, match="not supported"):
         CarRacingVec(2, autoreset_mode=AutoresetMode.DISABLED)
-    with pytest.raises(ValueError, match="domain_randomize"):
-        CarRacingVec(2, domain_randomize=True)
     envs = CarRacingVec(2)
     with pytest.raises(ValueError, match="2 envs"):
         envs.reset(seed=[1, 2, 3])
@@ -192,3 +190,14 @@ def test_steps_release_the_gil() -> None:
     finally:
         stop.set()
         counter.join()
+
+
+def test_domain_randomize_in_the_vector_env_is_each_envs() -> None:
+    envs = CarRacingVec(2, domain_randomize=True)
+    singles = [CarRacing(domain_randomize=True) for _ in range(2)]
+    for options in [None, {"randomize": False}, {"randomize": True}]:
+        seeds = [11, 12] if options is None else None
+        observations, _ = envs.reset(seed=seeds, options=options)
+        for i, single in enumerate(singles):
+            expected, _ = single.reset(seed=None if seeds is None else seeds[i], options=options)
+            np.testing.assert_array_equal(observations[i], expected)
