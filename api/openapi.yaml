@@ -387,6 +387,11 @@ components:
             "minimum": 1,
             "type": "integer"
           },
+          "domain_randomize": {
+            "default": false,
+            "description": "Train on Gymnasium's domain-randomised colours: every training episode's road,\nbackground and grass colours drawn at its reset, before its track (so its tracks are\nother than a plain run's). Validations play the default colours, as the test tracks\ndo; an evaluation plays random ones when it asks (`kerb eval --domain-randomize`, an\neval job's `domain_randomize`).",
+            "type": "boolean"
+          },
           "early_stop_after": {
             "default": 0,
             "description": "Episodes before which no early stop is made, however long the best has stood: early\nin training the validation mean can sit still while the agent is still exploring.",
@@ -921,6 +926,7 @@ components:
               minimum: 1
               maximum: 16
               description: Env frames per decision; default the checkpoint's eval_action_repeat, else its action_repeat.
+            domain_randomize: { type: boolean, default: false, description: "Play Gymnasium's domain-randomised colours (drawn at each episode's reset, before its track, so the tracks are other than the plain seeds')." }
         submission_id: { $ref: "#/components/schemas/SubmissionId" }
         priority: { $ref: "#/components/schemas/Priority" }
     CheckpointReference:

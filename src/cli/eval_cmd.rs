@@ -36,6 +36,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         max_episode_steps: None,
         record_gif: args.gif.clone(),
         threads: super::threads_or_all(args.threads),
+        domain_randomize: args.domain_randomize,
     };
     let cancel = super::cancel_on_ctrl_c()?;
     let outcome = evaluate_to_csv(&request, args.out.as_deref(), true, &cancel)?;

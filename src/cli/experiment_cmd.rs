@@ -454,6 +454,7 @@ fn evaluate(
             max_episode_steps: None,
             record_gif: None,
             threads,
+            domain_randomize: false,
         };
         let partial = path.with_extension("csv.tmp");
         let outcome = evaluate_to_csv(&request, Some(&partial), false, cancel)?;

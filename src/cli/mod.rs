@@ -187,6 +187,10 @@ pub struct EvalArgs {
     /// Episodes played at once (default: every core); the results are the same for any number.
     #[arg(long, value_parser = clap::value_parser!(u16).range(1..=256))]
     pub threads: Option<u16>,
+    /// Play Gymnasium's domain-randomised colours (drawn at each episode's reset, before its
+    /// track, so the tracks are other than the plain seeds').
+    #[arg(long)]
+    pub domain_randomize: bool,
 }
 
 /// `kerb experiment …` subcommands.

@@ -1,6 +1,7 @@
 //! Ensemble evaluation (`EvalRequest::ensemble`) through the real runner on saved checkpoints:
 //! a checkpoint paired with itself plays exactly as alone, a second member changes what is
-//! played, and a member that reads states otherwise is refused with a clear error.
+//! played, and a member that reads states otherwise is refused with a clear error; on
+//! domain-randomised colours, the same seeds play other tracks, the same each time.
 
 use kerb_agent::run::{CancelToken, EpisodeRecord, EpisodeRules, EvalRequest, Preset, RunEvent};
 use kerb_agent::{AgentConfig, DdqnAgent};
@@ -23,6 +24,15 @@ fn checkpoint(dir: &Path, name: &str, config: &AgentConfig, seed: u64) -> PathBu
 /// Two short `standard` episodes of `checkpoint` with `ensemble`, their records without wall
 /// times.
 fn play(checkpoint: &Path, ensemble: &[PathBuf]) -> anyhow::Result<Vec<EpisodeRecord>> {
+    play_colours(checkpoint, ensemble, false)
+}
+
+/// [`play`], on domain-randomised colours when `domain_randomize`.
+fn play_colours(
+    checkpoint: &Path,
+    ensemble: &[PathBuf],
+    domain_randomize: bool,
+) -> anyhow::Result<Vec<EpisodeRecord>> {
     let request = EvalRequest {
         checkpoint: checkpoint.to_path_buf(),
         ensemble: ensemble.to_vec(),
@@ -33,6 +43,7 @@ fn play(checkpoint: &Path, ensemble: &[PathBuf]) -> anyhow::Result<Vec<EpisodeRe
         max_episode_steps: Some(60),
         record_gif: None,
         threads: 2,
+        domain_randomize,
     };
     let mut records = Vec::new();
     let mut observer = |event: &RunEvent| {
@@ -85,4 +96,22 @@ fn a_member_reading_states_otherwise_is_refused() {
     let missing = dir.path().join("missing.safetensors");
     let error = format!("{:#}", play(&a, &[missing]).unwrap_err());
     assert!(error.contains("Failed to load"), "{error}");
+}
+
+#[test]
+fn domain_randomised_colours_play_other_tracks() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = checkpoint(dir.path(), "a.safetensors", &config(), 1);
+    let plain = play_colours(&a, &[], false).unwrap();
+    let randomised = play_colours(&a, &[], true).unwrap();
+    assert_eq!(plain.len(), randomised.len());
+    // The colours are drawn before each track, so the same seeds give other tracks.
+    let tiles =
+        |records: &[EpisodeRecord]| -> Vec<u64> { records.iter().map(|r| r.total_tiles).collect() };
+    assert_ne!(tiles(&plain), tiles(&randomised));
+    assert_eq!(
+        randomised,
+        play_colours(&a, &[], true).unwrap(),
+        "and the same each time"
+    );
 }

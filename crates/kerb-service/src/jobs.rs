@@ -94,6 +94,9 @@ pub struct EvalJobSettings {
     /// Env frames per decision (`None`: the checkpoint's own).
     #[serde(default)]
     pub action_repeat: Option<usize>,
+    /// Play Gymnasium's domain-randomised colours.
+    #[serde(default)]
+    pub domain_randomize: bool,
     /// Keep the first episode as a GIF.
     pub record: bool,
     /// The checkpoint asked for.
@@ -260,7 +263,7 @@ const EVAL_ONLY: [&str; 6] = [
 /// decision, so the cap bounds an eval job's cost per step.
 pub const MAX_ENSEMBLE_MEMBERS: usize = 15;
 /// The hyperparameters an evaluation accepts.
-const EVAL_HYPERPARAMETERS: [&str; 2] = ["max_episode_steps", "action_repeat"];
+const EVAL_HYPERPARAMETERS: [&str; 3] = ["max_episode_steps", "action_repeat", "domain_randomize"];
 const MAX_EVAL_EPISODES: u64 = 100_000;
 const PRIORITY_RANGE: std::ops::RangeInclusive<i64> = -1000..=1000;
 
@@ -426,6 +429,12 @@ fn parse_eval(
     }
     let max_episode_steps = bounded_override(&overrides, "max_episode_steps", 1..=u32::MAX)?;
     let action_repeat = bounded_override(&overrides, "action_repeat", 1..=MAX_ACTION_REPEAT)?;
+    let domain_randomize: bool = field(&overrides, "domain_randomize")
+        .map_err(|_| ConfigError::InvalidValue {
+            field: "domain_randomize".into(),
+            message: "must be true or false".into(),
+        })?
+        .unwrap_or(false);
     let tracks: Option<TrackSet> = field(map, "tracks")?;
     if tracks.is_some() && map.contains_key("seed") {
         return Err(invalid(
@@ -477,6 +486,7 @@ fn parse_eval(
         rules,
         max_episode_steps,
         action_repeat,
+        domain_randomize,
         record: field(map, "record")?.unwrap_or(false),
         checkpoint,
         ensemble,
@@ -539,6 +549,19 @@ mod tests {
             panic!("eval settings")
         };
         assert_eq!((e.action_repeat, e.max_episode_steps), (Some(2), Some(500)));
+        assert!(!e.domain_randomize, "plain colours unless asked");
+        let body = json!({"kind": "eval", "checkpoint": {"job_id": "j", "which": "latest"},
+            "hyperparameters": {"domain_randomize": true}});
+        let JobSettings::Eval(e) = NewJob::parse(&body).unwrap().settings else {
+            panic!("eval settings")
+        };
+        assert!(e.domain_randomize);
+        let body = json!({"kind": "eval", "checkpoint": {"job_id": "j", "which": "latest"},
+            "hyperparameters": {"domain_randomize": 1}});
+        assert_eq!(
+            NewJob::parse(&body).unwrap_err().field(),
+            Some("domain_randomize")
+        );
         let body = json!({"kind": "eval", "checkpoint": {"job_id": "j", "which": "latest"},
             "hyperparameters": {"action_repeat": 17}});
         assert_eq!(

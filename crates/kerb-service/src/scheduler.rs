@@ -403,6 +403,7 @@ impl Scheduler {
                     rules: settings.rules,
                     action_repeat: settings.action_repeat,
                     max_episode_steps: settings.max_episode_steps,
+                    domain_randomize: settings.domain_randomize,
                     record_gif: settings
                         .record
                         .then(|| replay_path(&self.config.data_dir, &row.id)),

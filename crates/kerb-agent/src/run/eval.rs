@@ -51,6 +51,9 @@ pub struct EvalRequest {
     pub record_gif: Option<PathBuf>,
     /// Threads that play episodes at once (speed only: the records are the same).
     pub threads: usize,
+    /// Play Gymnasium's domain-randomised colours (each episode's drawn at its reset, before
+    /// its track, so the tracks are other than the plain seeds').
+    pub domain_randomize: bool,
 }
 
 /// How an evaluation ended.
@@ -94,6 +97,8 @@ impl EvalSettings {
             rules: h.run.eval_rules,
             env: EnvOptions {
                 max_episode_steps: h.run.eval_rules.default_step_limit(),
+                // A run's choices are made on the colours it is tested on.
+                domain_randomize: false,
                 ..env_options(h)
             },
             episodes: h.run.eval_episodes,
@@ -148,6 +153,7 @@ pub fn evaluate(
             lap_rule: trained
                 .as_ref()
                 .map_or(Default::default(), |h| h.run.lap_rule),
+            domain_randomize: request.domain_randomize,
             ..EnvOptions::default()
         },
         episodes: request.episodes,

@@ -97,6 +97,13 @@ pub struct RunConfig {
     /// their Q-values; such a run keeps a periodic checkpoint at every validation).
     #[serde(default)]
     pub policy: PolicyRule,
+    /// Train on Gymnasium's domain-randomised colours: every training episode's road,
+    /// background and grass colours drawn at its reset, before its track (so its tracks are
+    /// other than a plain run's). Validations play the default colours, as the test tracks
+    /// do; an evaluation plays random ones when it asks (`kerb eval --domain-randomize`, an
+    /// eval job's `domain_randomize`).
+    #[serde(default)]
+    pub domain_randomize: bool,
 }
 
 /// The complete, resolved hyperparameter set of a run (flat: every key at the top level).
@@ -216,6 +223,7 @@ fn seed() -> Hyperparameters {
             early_stop_after: 0,
             skipped_tile_penalty: 0.0,
             policy: PolicyRule::Final,
+            domain_randomize: false,
         },
     }
 }
@@ -298,6 +306,7 @@ fn kerb() -> Hyperparameters {
         early_stop_after: 800,
         skipped_tile_penalty: 10.0,
         policy: PolicyRule::TopK(3),
+        domain_randomize: false,
     };
     h
 }

@@ -353,6 +353,7 @@ pub fn env_options(h: &Hyperparameters) -> EnvOptions {
     EnvOptions {
         max_episode_steps: h.run.max_episode_steps,
         lap_rule: h.run.lap_rule,
+        domain_randomize: h.run.domain_randomize,
         ..EnvOptions::default()
     }
 }
@@ -537,6 +538,16 @@ impl Controller for Learner<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_domain_randomised_run_trains_on_random_colours_and_validates_on_the_plain_ones() {
+        let mut h = crate::run::Preset::Kerb.hyperparameters();
+        assert!(!env_options(&h).domain_randomize);
+        h.run.domain_randomize = true;
+        assert!(env_options(&h).domain_randomize);
+        let validation = crate::run::eval::EvalSettings::for_training(&h, 1);
+        assert!(!validation.env.domain_randomize);
+    }
 
     #[test]
     fn patience_counts_evaluations_since_the_best_from_the_first_allowed_episode() {
