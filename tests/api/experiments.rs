@@ -161,6 +161,11 @@ async fn a_spec_that_cannot_run_is_refused_with_its_field_named() {
         "no job was made"
     );
     assert_error(app.get("/v1/experiments/nope").await, 404, "not_found").await;
+    for action in ["cancel", "resume"] {
+        let path = format!("/v1/experiments/nope/{action}");
+        assert_error(app.post(&path).await, 404, "not_found").await;
+    }
+    assert_error(app.delete("/v1/experiments/nope").await, 404, "not_found").await;
     app.stop().await;
 }
 

@@ -556,7 +556,6 @@ async fn cancel(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Json<ExperimentView>, ApiError> {
-    load(&state, &id).await?;
     let row = state
         .store
         .request_experiment_cancel(&id)
@@ -578,7 +577,6 @@ async fn resume(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Json<ExperimentView>, ApiError> {
-    load(&state, &id).await?;
     let row = state
         .store
         .clear_experiment_cancel(&id)
