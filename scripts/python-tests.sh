@@ -41,5 +41,12 @@ if "${without_rust[@]}" sh -c 'command -v cargo || command -v rustc' >/dev/null;
   echo "a Rust toolchain is still on the PATH the wheel is tested with" >&2
   exit 1
 fi
-"${without_rust[@]}" "$fresh/bin/pip" install --quiet "${pins[@]}" "$wheel"
-"${without_rust[@]}" "$fresh/bin/pytest" python/tests -q -p no:cacheprovider
+# pygame for render_mode="human" (the package's optional extra, as Gymnasium's box2d one).
+"${without_rust[@]}" "$fresh/bin/pip" install --quiet "${pins[@]}" "pygame-ce==2.5.8" "$wheel"
+# The window test (python/tests/test_human.py) on a real X server, Debian's Xvfb, captured with
+# xwd (x11-apps).
+if ! command -v xvfb-run >/dev/null || ! command -v xwd >/dev/null; then
+  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq xvfb x11-apps >/dev/null
+fi
+"${without_rust[@]}" xvfb-run -a -s "-screen 0 1280x1024x24" \
+  "$fresh/bin/pytest" python/tests -q -p no:cacheprovider

@@ -12,7 +12,9 @@ from gymnasium import spaces
 from kerb_racing import _kerb_racing
 
 #: The render modes kerb can draw ("human" needs a window, which kerb does not open).
-RENDER_MODES = ["rgb_array", "state_pixels"]
+RENDER_MODES = ["human", "rgb_array", "state_pixels"]
+#: The window of ``render_mode="human"`` (height, width), Gymnasium's WINDOW_H x WINDOW_W.
+WINDOW_SIZE = (800, 1000)
 #: The lap rules: Gymnasium's (the lap check never fires) and the fixed one (PR #1670).
 LAP_RULES = ("reference", "fixed")
 #: Seeds kerb's NumPy-exact PCG64 seeding takes (Gymnasium takes any int >= 0).
@@ -42,7 +44,6 @@ def check_options(render_mode: str | None, lap_rule: str) -> None:
     if render_mode is not None and render_mode not in RENDER_MODES:
         raise ValueError(
             f"render_mode must be None or one of {RENDER_MODES}, got {render_mode!r}"
-            " (kerb opens no window: record rgb_array frames instead of 'human')"
         )
     if lap_rule not in LAP_RULES:
         raise ValueError(f"lap_rule must be one of {LAP_RULES}, got {lap_rule!r}")
@@ -69,8 +70,10 @@ class CarRacing(gym.Env[np.ndarray, Any]):
     pixels that differ from pygame's by a level or two at polygon edges).
 
     Args:
-        render_mode: None, "rgb_array" (the 600x400 frame with the HUD; skid marks are not
-            drawn) or "state_pixels" (the 96x96 observation).
+        render_mode: None, "human" (a 1000x800 pygame window at ``render_fps``, drawn at
+            every reset and step, as Gymnasium's; needs pygame: ``pip install pygame-ce``),
+            "rgb_array" (the 600x400 frame with the HUD; skid marks are not drawn) or
+            "state_pixels" (the 96x96 observation).
         verbose: accepted for Gymnasium's signature; kerb prints nothing.
         lap_complete_percent: visited fraction the fixed lap rule needs (0.95).
         domain_randomize: draw the road, background and grass colours from the env's
@@ -105,6 +108,7 @@ class CarRacing(gym.Env[np.ndarray, Any]):
             bool(domain_randomize),
         )
         self._stream_started = False
+        self._human: Window | None = None
         self.render_mode = render_mode
         self.continuous = bool(continuous)
         self.lap_complete_percent = float(lap_complete_percent)
@@ -126,7 +130,10 @@ class CarRacing(gym.Env[np.ndarray, Any]):
         if seed is None and not self._stream_started:
             seed = int(self.np_random.integers(SEED_LIMIT, dtype=np.uint64))
         self._stream_started = True
-        return self._core.reset(seed, randomize_option(options)), {}
+        observation = self._core.reset(seed, randomize_option(options))
+        if self.render_mode == "human":
+            self.render()
+        return observation, {}
 
     @property
     def road_color(self) -> np.ndarray:
@@ -152,11 +159,15 @@ class CarRacing(gym.Env[np.ndarray, Any]):
         Raises ``TypeError`` for an action of the wrong kind, ``ValueError`` for one outside
         the action space (NaN included), and ``gymnasium.error.ResetNeeded`` before ``reset``.
         """
-        return self._core.step(action)
+        result = self._core.step(action)
+        if self.render_mode == "human":
+            self.render()
+        return result
 
     def render(self) -> np.ndarray | None:
         """The current frame in ``render_mode``: 400x600x3 for "rgb_array", 96x96x3 for
-        "state_pixels"; None (with Gymnasium's warning) when no render mode was given."""
+        "state_pixels"; for "human" None, the 1000x800 surface shown in the window; None
+        (with Gymnasium's warning) when no render mode was given."""
         if self.render_mode is None:
             gym.logger.warn(
                 "You are calling render method without specifying any render mode. "
@@ -165,7 +176,22 @@ class CarRacing(gym.Env[np.ndarray, Any]):
             return None
         if self.render_mode == "rgb_array":
             return self._core.render_video()
+        if self.render_mode == "human":
+            self._window().show(self._core.render_window(), self.metadata["render_fps"])
+            return None
         return self._core.render_observation()
+
+    def _window(self) -> "Window":
+        if self._human is None:
+            self._human = Window()
+        return self._human
+
+    def close(self) -> None:
+        """Closes the window of ``render_mode="human"``, if one is open."""
+        if self._human is not None:
+            self._human.close()
+            self._human = None
+        super().close()
 
     @property
     def track(self) -> np.ndarray:
@@ -184,3 +210,36 @@ class CarRacing(gym.Env[np.ndarray, Any]):
             "kerb_racing.CarRacing cannot be copied: its physics state lives in Rust; make a "
             "new env with the same arguments and reset it with the same seed instead"
         )
+
+
+class Window:
+    """The pygame window of ``render_mode="human"``: Gymnasium's 1000x800 surface, shown at
+    the env's frame rate. pygame is imported only here, so the package needs it only for
+    this mode (as Gymnasium's ``box2d`` extra brings it for its own env)."""
+
+    def __init__(self) -> None:
+        try:
+            import pygame
+        except ImportError as e:
+            raise gym.error.DependencyNotInstalled(
+                'render_mode="human" needs pygame: pip install pygame-ce'
+            ) from e
+        self._pygame = pygame
+        # The display only: a window needs no sound (and a server often has no sound card).
+        pygame.display.init()
+        self._screen = pygame.display.set_mode((WINDOW_SIZE[1], WINDOW_SIZE[0]))
+        pygame.display.set_caption("kerb_racing CarRacing-v3")
+        self._clock = pygame.time.Clock()
+
+    def show(self, frame: np.ndarray, fps: int) -> None:
+        """Draws ``frame`` (height x width x 3) and waits for the next frame's time."""
+        pygame = self._pygame
+        pygame.event.pump()
+        self._clock.tick(fps)
+        surface = pygame.surfarray.make_surface(np.ascontiguousarray(frame.swapaxes(0, 1)))
+        self._screen.blit(surface, (0, 0))
+        pygame.display.flip()
+
+    def close(self) -> None:
+        """Closes the window."""
+        self._pygame.display.quit()

@@ -5,6 +5,7 @@ use crate::action::ActionKind;
 use crate::error::BindingError;
 use crate::frames;
 use crate::options::env_options;
+use kerb_env::constants::{WINDOW_H, WINDOW_W};
 use kerb_env::render::Renderer;
 use kerb_env::{CarRacing, StepInfo};
 use numpy::{PyArray2, PyArray3};
@@ -27,6 +28,9 @@ pub struct Env {
     kind: ActionKind,
     /// The 600×400 `rgb_array` renderer, made on the first `render_video`.
     video: Option<Renderer>,
+    /// The 1000×800 window renderer (`render_mode="human"`), made on the first
+    /// `render_window`.
+    window: Option<Renderer>,
 }
 
 #[pymethods]
@@ -51,6 +55,7 @@ impl Env {
             env: CarRacing::new(options),
             kind: ActionKind::from_continuous(continuous),
             video: None,
+            window: None,
         })
     }
 
@@ -109,6 +114,18 @@ impl Env {
         py: Python<'py>,
     ) -> Result<Bound<'py, PyArray3<u8>>, BindingError> {
         let renderer = self.video.get_or_insert_with(Renderer::video);
+        Ok(frames::video(py, &self.env, renderer)?)
+    }
+
+    /// The whole 1000×800 surface, as Gymnasium's `render_mode="human"` window shows it.
+    fn render_window<'py>(
+        &mut self,
+        py: Python<'py>,
+    ) -> Result<Bound<'py, PyArray3<u8>>, BindingError> {
+        let renderer = self.window.get_or_insert_with(|| {
+            Renderer::new(WINDOW_W as usize, WINDOW_H as usize)
+                .expect("1000x800 is a valid frame size")
+        });
         Ok(frames::video(py, &self.env, renderer)?)
     }
 

@@ -222,7 +222,7 @@ def test_stepping_or_rendering_before_reset_raises_reset_needed() -> None:
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
-        ({"render_mode": "human"}, "render_mode"),
+        ({"render_mode": "window"}, "render_mode"),
         ({"lap_rule": "lenient"}, "lap_rule"),
         ({"lap_complete_percent": 1.5}, "lap_complete_percent"),
     ],
