@@ -55,6 +55,22 @@ for _ in $(seq 1 60); do
   sleep 1
 done
 
+# Each worker reaches the S3 server before a job is sent. Without this step 3 runs of 6 here
+# failed, the job's first uploads from a worker that had just started timing out for 20 s
+# (object_store's 3 retries); with it, 7 of 7 passed, and no worker ever needed a second try.
+# The cause was not found (podman 4.3's bridge as a container starts is the suspect); kerb's
+# own wait-and-retry through an S3 outage is another matter (issue 37).
+for worker in kerb_worker_1 kerb_worker_2 kerb_worker_3; do
+  for attempt in $(seq 1 60); do
+    if podman exec "$worker" curl -s -o /dev/null --max-time 2 http://minio:9000/; then
+      [ "$attempt" = 1 ] || echo "compose-check: $worker reached the S3 server at try $attempt"
+      break
+    fi
+    [ "$attempt" = 60 ] && { echo "FATAL: $worker cannot reach the S3 server" >&2; exit 1; }
+    sleep 1
+  done
+done
+
 auth=(-H "Authorization: Bearer $token")
 job="$(curl -fsS "${auth[@]}" -H 'content-type: application/json' "$api/v1/jobs" -d '{
   "kind": "train", "preset": "seed", "seed": 0, "episodes": 20,
