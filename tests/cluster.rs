@@ -21,6 +21,10 @@
 //! Also: a process refuses to start on a store it cannot use (a wrong or unreachable database,
 //! an unreachable S3 endpoint, a missing bucket, credentials the server refuses), with the cause.
 
+#[path = "common/fleet_http.rs"]
+mod fleet_http;
+
+use fleet_http::{submit, wait_until};
 use kerb_service::jobs::JobStatus;
 use kerb_service::store::{Backend, ClaimRow, Store};
 use kerb_service::testing::{
@@ -154,35 +158,6 @@ fn owner_pid(owner: &str) -> u32 {
         .nth(1)
         .and_then(|p| p.parse().ok())
         .expect("worker-<pid>-<id>")
-}
-
-/// Submits a job to the API at `base`; its id.
-async fn submit(client: &reqwest::Client, base: &str, body: &Value) -> String {
-    let response = client
-        .post(format!("{base}/v1/jobs"))
-        .json(body)
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(response.status(), 201);
-    let job: Value = response.json().await.unwrap();
-    job["id"].as_str().unwrap().to_string()
-}
-
-/// Polls until `check` gives a value, or panics with `what` after `limit`.
-async fn wait_until<T, F, Fut>(what: &str, limit: Duration, mut check: F) -> T
-where
-    F: FnMut() -> Fut,
-    Fut: std::future::Future<Output = Option<T>>,
-{
-    let start = Instant::now();
-    loop {
-        if let Some(value) = check().await {
-            return value;
-        }
-        assert!(start.elapsed() < limit, "timed out waiting for {what}");
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
 }
 
 /// Collects one job's SSE stream, from `Last-Event-ID: resume` if given, until its final

@@ -18,6 +18,10 @@
 //! Needs podman (`scripts/container.sh setup`, as `.ci/run` runs it): skipped, and said so,
 //! without, unless `KERB_REQUIRE_SERVICES` is set: then it fails.
 
+#[path = "common/fleet_http.rs"]
+mod fleet_http;
+
+use fleet_http::{submit, wait_until};
 use kerb_service::jobs::JobStatus;
 use kerb_service::store::Store;
 use kerb_service::testing::{Scratch, TEST_BUCKET, needed};
@@ -181,22 +185,6 @@ fn listening_address(container: &str) -> String {
     }
 }
 
-/// Polls until `check` gives a value, or panics with `what` after `limit`.
-async fn wait_until<T, F, Fut>(what: &str, limit: Duration, mut check: F) -> T
-where
-    F: FnMut() -> Fut,
-    Fut: std::future::Future<Output = Option<T>>,
-{
-    let start = Instant::now();
-    loop {
-        if let Some(value) = check().await {
-            return value;
-        }
-        assert!(start.elapsed() < limit, "timed out waiting for {what}");
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
-}
-
 /// A training job of some seconds: the seed preset, short episodes, small updates.
 fn job(seed: u64, episodes: u64) -> Value {
     json!({
@@ -208,18 +196,6 @@ fn job(seed: u64, episodes: u64) -> Value {
             "max_episode_steps": 200, "batch_size": 16, "buffer_size": 2048, "learning_starts": 32
         }
     })
-}
-
-async fn submit(client: &reqwest::Client, base: &str, body: &Value) -> String {
-    let response = client
-        .post(format!("{base}/v1/jobs"))
-        .json(body)
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(response.status(), 201);
-    let job: Value = response.json().await.unwrap();
-    job["id"].as_str().unwrap().to_string()
 }
 
 async fn get_json(client: &reqwest::Client, url: &str) -> Option<Value> {

@@ -490,11 +490,12 @@ fn add_wall_time(run_dir: &Path, seconds: f64) -> anyhow::Result<()> {
     write_atomically(&path, &serde_json::to_vec(&wall)?)
 }
 
-/// The finished runs' results, read from their directories.
-fn results(dir: &Path, spec: &ExperimentSpec) -> anyhow::Result<Vec<RunResult>> {
+/// The finished runs' results, read from their directories (`seed_dirs`: where each seed's
+/// runs are).
+fn results(seed_dirs: &[(u64, PathBuf)], spec: &ExperimentSpec) -> anyhow::Result<Vec<RunResult>> {
     let mut results = Vec::new();
-    for (seed, dir) in seed_dirs(dir, spec)? {
-        let dir = dir.as_path();
+    for (seed, dir) in seed_dirs {
+        let (seed, dir) = (*seed, dir.as_path());
         for arm in &spec.arms {
             let run_dir = run_dir(dir, &arm.name, seed);
             let sets: Vec<TrackSet> = spec.evaluation.tracks.iter().map(|t| t.set).collect();
@@ -544,7 +545,8 @@ struct EvaluatedEpisode<'a> {
 
 /// Rewrites `summary.json`, `report.md` and `episodes.csv` from the runs finished so far.
 fn write_outputs(dir: &Path, spec: &ExperimentSpec) -> anyhow::Result<ExperimentSummary> {
-    let results = results(dir, spec)?;
+    let seed_dirs = seed_dirs(dir, spec)?;
+    let results = results(&seed_dirs, spec)?;
     let summary = kerb_agent::experiment::summarize(spec, &results);
     write_atomically(
         &dir.join(SUMMARY_FILE),
@@ -578,7 +580,7 @@ fn write_outputs(dir: &Path, spec: &ExperimentSpec) -> anyhow::Result<Experiment
         .into_inner()
         .context("Failed to write the episode table")?;
     write_atomically(&dir.join(EPISODES_FILE), &table)?;
-    let plot = curves(dir, spec, &summary)?;
+    let plot = curves(&seed_dirs, spec, &summary)?;
     write_atomically(&dir.join(CURVES_FILE), &plot.to_png()?)?;
     Ok(summary)
 }
@@ -587,7 +589,7 @@ fn write_outputs(dir: &Path, spec: &ExperimentSpec) -> anyhow::Result<Experiment
 /// its runs' `training_evaluations.csv`), and each finished run's final score on the
 /// reported tracks (`test` when the protocol plays it, else its last set).
 fn curves(
-    dir: &Path,
+    seed_dirs: &[(u64, PathBuf)],
     spec: &ExperimentSpec,
     summary: &ExperimentSummary,
 ) -> anyhow::Result<ExperimentPlot> {
@@ -602,8 +604,8 @@ fn curves(
     for (arm, arm_summary) in spec.arms.iter().zip(&summary.arms) {
         let owner = spec.training_owner(arm);
         let mut by_episode: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
-        for (seed, dir) in seed_dirs(dir, spec)? {
-            let path = run_dir(&dir, &owner.name, seed).join(EVALUATIONS_CSV);
+        for (seed, dir) in seed_dirs {
+            let path = run_dir(dir, &owner.name, *seed).join(EVALUATIONS_CSV);
             if path.exists() {
                 for row in read_csv::<EvaluationCsvRow>(&path)? {
                     by_episode.entry(row.episode).or_default().push(row.mean);

@@ -3,9 +3,7 @@
 //! randomised reset of a seed has another track than a plain one, as in Gymnasium).
 
 use crate::constants::{BACKGROUND_COLOUR, Colour, GRASS_COLOUR, ROAD_COLOUR};
-use crate::rng::NumpyIntegers;
-#[cfg(test)]
-use crate::rng::Pcg64;
+use crate::rng::{NumpyIntegers, Pcg64};
 
 /// The colours an episode is drawn in.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -49,7 +47,7 @@ impl Default for SceneColours {
 }
 
 /// NumPy's `uniform(0, 210, size=3)`.
-fn three_channels(rng: &mut crate::rng::Pcg64) -> Colour {
+fn three_channels(rng: &mut Pcg64) -> Colour {
     [0; 3].map(|_| rng.uniform(0.0, 210.0))
 }
 
