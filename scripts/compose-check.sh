@@ -57,9 +57,10 @@ done
 
 # Each worker reaches the S3 server before a job is sent. Without this step 3 runs of 6 here
 # failed, the job's first uploads from a worker that had just started timing out for 20 s
-# (object_store's 3 retries); with it, 7 of 7 passed, and no worker ever needed a second try.
-# The cause was not found (podman 4.3's bridge as a container starts is the suspect); kerb's
-# own wait-and-retry through an S3 outage is another matter (issue 37).
+# (object_store's 3 retries); with it, 8 of 8 passed, and in one of them a worker reached the
+# server only at its 16th try: a just-started container on podman 4.3's bridge can be cut
+# off from the others for some seconds. kerb's own wait-and-retry through an S3 outage is
+# another matter (issue 37).
 for worker in kerb_worker_1 kerb_worker_2 kerb_worker_3; do
   for attempt in $(seq 1 60); do
     if podman exec "$worker" curl -s -o /dev/null --max-time 2 http://minio:9000/; then
