@@ -13,6 +13,9 @@ pub const MAX_BATCH: usize = 512;
 /// The most parts a gradient step's batch may be split into ([`AgentConfig::update_shards`]).
 pub const MAX_UPDATE_SHARDS: usize = 8;
 
+/// The largest `augment_shift`: the offsets are drawn as bytes.
+pub const MAX_AUGMENT_SHIFT: usize = 16;
+
 /// serde's default for `target_update_tau`, a copy (configs written before it existed).
 fn full_sync() -> f64 {
     1.0
@@ -148,6 +151,13 @@ pub struct AgentConfig {
     /// Decisions between gradient steps (`train_frequency`).
     #[schemars(range(min = 1, max = 10_000))]
     pub train_frequency: usize,
+    /// Pixels a replayed state may move on each axis (`augment_shift`): each state and next
+    /// state of a drawn batch is padded by this many pixels repeating its edge and cropped
+    /// back at a random offset (DrQ's random shift). 0 (the default, and the seed code): the
+    /// states as stored.
+    #[serde(default)]
+    #[schemars(range(max = MAX_AUGMENT_SHIFT))]
+    pub augment_shift: usize,
     /// Multi-step return length (1 = one-step TD).
     #[schemars(range(min = 1, max = 20))]
     pub n_step: usize,

@@ -18,6 +18,7 @@ use super::replay::{
     ReplayMark,
 };
 use super::workers::{Workers, groups, groups_mut};
+use crate::augment::{Planes, Shift, draw_shifts, shift_states};
 use kerb_env::rng::Pcg64;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -305,8 +306,10 @@ impl DdqnAgent {
     fn train_on(&mut self, batch: &mut Batch) -> Result<f32, AgentError> {
         let n = self.config.batch_size;
         self.replay.draw_into(n, &mut self.rng, batch)?;
+        let mut shifts = Vec::new();
+        draw_shifts(self.config.augment_shift, n, &mut self.rng, &mut shifts);
         let shards = shard_ranges(n, self.config.update_shards);
-        let (loss, mut grads) = self.shard_gradients(batch, &shards)?;
+        let (loss, mut grads) = self.shard_gradients(batch, &shifts, &shards)?;
         if let Some(max_norm) = self.config.max_grad_norm {
             clip_grad_norm(&mut grads, max_norm);
         }
@@ -319,10 +322,12 @@ impl DdqnAgent {
 
     /// The batch loss and its gradient, each shard's computed on its own and summed in shard
     /// order; the shards run on the agent's workers (the caller's thread among them), each
-    /// copying its own transitions' states out of the replay first.
+    /// copying its own transitions' states out of the replay first (and shifting them by
+    /// `shifts`, when the batch drew any).
     fn shard_gradients(
         &self,
         batch: &mut Batch,
+        shifts: &[[Shift; 2]],
         shards: &[std::ops::Range<usize>],
     ) -> Result<LossGradient, AgentError> {
         let state_len = self.online.geometry().state_len();
@@ -344,6 +349,9 @@ impl DdqnAgent {
         let parts = self.workers.map(shares, |((range, states), next_states)| {
             self.replay
                 .copy_states(&indices[range.clone()], states, next_states);
+            if !shifts.is_empty() {
+                self.shift_states(states, next_states, &shifts[range.clone()]);
+            }
             self.shard_gradient(Shard {
                 states,
                 next_states,
@@ -364,6 +372,22 @@ impl DdqnAgent {
         }
         self.add_in_order(&mut grads, &rest);
         Ok((loss, grads))
+    }
+
+    /// Shifts a shard's states and next states by their drawn offsets ([`crate::augment`]).
+    fn shift_states(&self, states: &mut [u8], next_states: &mut [u8], shifts: &[[Shift; 2]]) {
+        let geometry = self.online.geometry();
+        let planes = Planes {
+            channels: geometry.channels,
+            height: geometry.height,
+            width: geometry.width,
+        };
+        let pad = self.config.augment_shift;
+        let mut scratch = Vec::new();
+        let state_shifts = shifts.iter().map(|pair| pair[0]);
+        shift_states(states, planes, pad, state_shifts, &mut scratch);
+        let next_shifts = shifts.iter().map(|pair| pair[1]);
+        shift_states(next_states, planes, pad, next_shifts, &mut scratch);
     }
 
     /// `total` += each of `parts` in turn, element by element (so every element sums in shard
@@ -557,6 +581,9 @@ fn validate(c: &AgentConfig) -> Result<(), AgentError> {
     }
     if !(c.target_update_tau > 0.0 && c.target_update_tau <= 1.0) {
         return bad("target_update_tau must be in (0, 1]");
+    }
+    if c.augment_shift > crate::config::MAX_AUGMENT_SHIFT {
+        return bad("augment_shift must be at most 16");
     }
     Ok(())
 }
@@ -825,8 +852,14 @@ mod tests {
 
     /// An agent with `shards`, its buffer filled with 40 distinct transitions.
     fn filled_agent(shards: usize) -> DdqnAgent {
+        shifting_agent(shards, 0)
+    }
+
+    /// [`filled_agent`] whose replayed states move up to `shift` pixels.
+    fn shifting_agent(shards: usize, shift: usize) -> DdqnAgent {
         let mut c = Preset::Kerb.hyperparameters().agent;
         c.update_shards = shards;
+        c.augment_shift = shift;
         c.n_step = 1;
         let mut agent = DdqnAgent::new(&c, 3).unwrap();
         let mut rng = Pcg64::from_seed(9);
@@ -852,10 +885,10 @@ mod tests {
         let mut rng = Pcg64::from_seed(5);
         whole.replay.sample_into(32, &mut rng, &mut batch).unwrap();
         let (loss, grads) = whole
-            .shard_gradients(&mut batch, &shard_ranges(32, 1))
+            .shard_gradients(&mut batch, &[], &shard_ranges(32, 1))
             .unwrap();
         let (split_loss, split) = whole
-            .shard_gradients(&mut batch, &shard_ranges(32, 2))
+            .shard_gradients(&mut batch, &[], &shard_ranges(32, 2))
             .unwrap();
         assert!(
             (loss - split_loss).abs() <= 1e-6 * loss.abs(),
@@ -883,6 +916,21 @@ mod tests {
             assert_eq!(alone.adam(), other.adam());
         }
         assert_ne!(alone.online().values(), filled_agent(2).online().values());
+    }
+
+    #[test]
+    fn shifted_states_train_to_the_same_bits_on_any_thread_count() {
+        let mut alone = shifting_agent(2, 4);
+        let mut other = shifting_agent(2, 4);
+        other.set_threads(2);
+        let mut plain = filled_agent(2);
+        for _ in 0..3 {
+            let loss = alone.train_step().unwrap();
+            assert_eq!(loss, other.train_step().unwrap());
+            assert_ne!(loss, plain.train_step().unwrap(), "the shifts change the batch");
+        }
+        assert_eq!(alone.online().values(), other.online().values());
+        assert_eq!(alone.rng(), other.rng());
     }
 
     #[test]

@@ -3,6 +3,7 @@
 //! rules, presets, and the training and evaluation runners that the CLI and the service share.
 //! Nothing here knows HTTP, SQL or async; only `kerb-env` lies below.
 
+pub mod augment;
 pub mod checkpoint;
 pub mod config;
 pub mod ddqn;
