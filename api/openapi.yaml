@@ -369,6 +369,13 @@ components:
             "minimum": 1e-12,
             "type": "number"
           },
+          "augment_shift": {
+            "default": 0,
+            "description": "Pixels a replayed state may move on each axis (`augment_shift`): each state and next\nstate of a drawn batch is padded by this many pixels repeating its edge and cropped\nback at a random offset (DrQ's random shift). 0 (the default, and the seed code): the\nstates as stored.",
+            "maximum": 16,
+            "minimum": 0,
+            "type": "integer"
+          },
           "batch_size": {
             "description": "Transitions per gradient step (`batch_size`), at most [`MAX_BATCH`].",
             "maximum": 512,
