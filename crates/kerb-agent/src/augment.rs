@@ -143,7 +143,7 @@ mod tests {
     #[test]
     fn offsets_span_the_padding_and_none_are_drawn_without_it() {
         let mut rng = Pcg64::from_seed(7);
-        let untouched = rng.clone();
+        let untouched = rng;
         let mut shifts = Vec::new();
         draw_shifts(0, 32, &mut rng, &mut shifts);
         assert!(shifts.is_empty());
@@ -157,6 +157,9 @@ mod tests {
             .collect();
         assert_eq!(all.iter().max(), Some(&8));
         assert_eq!(all.iter().min(), Some(&0));
-        assert_ne!(shifts[0][0], shifts[0][1], "a next state draws its own offset");
+        assert_ne!(
+            shifts[0][0], shifts[0][1],
+            "a next state draws its own offset"
+        );
     }
 }

@@ -927,7 +927,11 @@ mod tests {
         for _ in 0..3 {
             let loss = alone.train_step().unwrap();
             assert_eq!(loss, other.train_step().unwrap());
-            assert_ne!(loss, plain.train_step().unwrap(), "the shifts change the batch");
+            assert_ne!(
+                loss,
+                plain.train_step().unwrap(),
+                "the shifts change the batch"
+            );
         }
         assert_eq!(alone.online().values(), other.online().values());
         assert_eq!(alone.rng(), other.rng());
