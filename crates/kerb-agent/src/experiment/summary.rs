@@ -6,7 +6,7 @@
 use super::spec::{Decision, DecisionStatistic, ExperimentSpec};
 use super::stats::{self, Interval};
 use crate::run::eval::TrackSet;
-use crate::run::{EpisodeRecord, Policy, Preset, ReturnSummary};
+use crate::run::{EndReason, EpisodeRecord, Policy, Preset, ReturnSummary};
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 use std::collections::BTreeMap;
@@ -31,9 +31,9 @@ impl Ending {
     /// How `record` ended.
     pub fn of(record: &EpisodeRecord) -> Ending {
         let share = record.tiles_visited as f64 / record.total_tiles.max(1) as f64;
-        match record.end_reason.as_str() {
-            "truncated" => Ending::Limit,
-            "terminated" if share >= FINISHED_TILE_SHARE => Ending::Finished,
+        match record.end_reason.parse() {
+            Ok(EndReason::Truncated) => Ending::Limit,
+            Ok(EndReason::Terminated) if share >= FINISHED_TILE_SHARE => Ending::Finished,
             _ => Ending::Lost,
         }
     }

@@ -13,7 +13,7 @@ pub use eval::{EvalOutcome, EvalRequest, evaluate};
 pub use events::{CheckpointKind, CheckpointRecord, EpisodeRecord, RunEvent, RunObserver};
 pub use policy::{Policy, PolicyRule};
 pub use presets::{ConfigError, Hyperparameters, Preset};
-pub use rules::EpisodeRules;
+pub use rules::{EndReason, EpisodeRules};
 pub use summary::ReturnSummary;
 pub use train::{TrainOutcome, TrainRequest, train};
 

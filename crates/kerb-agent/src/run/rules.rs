@@ -41,14 +41,61 @@ pub enum EpisodeRules {
 /// driving (100 frames at 50 per second) without reaching a new tile.
 pub const KERB_TRAIN_PATIENCE: u64 = 50;
 
+/// What a negative streak counts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StreakUnit {
+    /// Decisions whose summed reward is negative.
+    Decisions,
+    /// Env frames with a negative reward.
+    Frames,
+}
+
+/// What becomes of the decision that completes a negative streak.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StreakEnding {
+    /// The episode ends before it is stored (the seed code's loops break first).
+    Unstored,
+    /// Stored as a truncation: the state after it still bootstraps.
+    Truncation,
+    /// Stored as a termination: no bootstrap from the state after it.
+    Termination,
+}
+
+/// Consecutive negative rewards that end an episode.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct NegativeStreak {
+    /// How many in a row.
+    pub limit: u64,
+    /// What is counted.
+    pub unit: StreakUnit,
+    /// What the decision that reaches the limit becomes.
+    pub ending: StreakEnding,
+}
+
+/// Why an episode ended; the names are the `end_reason` of episode records.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, EnumString, IntoStaticStr, Display)]
+#[strum(serialize_all = "kebab-case")]
+pub enum EndReason {
+    /// The env terminated (the lap finished or the car left the playfield) and the rules
+    /// honour it.
+    Terminated,
+    /// The env's step limit.
+    Truncated,
+    /// The rules' [`NegativeStreak`] ran out.
+    NegativeStreak,
+    /// The total fell to the rules' floor.
+    TotalFloor,
+    /// The view showed no road.
+    RoadNotVisible,
+}
+
 /// The concrete parameters behind a rule name.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RuleParams {
     /// Env frames per decision.
     pub action_repeat: usize,
-    /// Consecutive negative rewards that end the episode, and whether they count decisions
-    /// (`true`) or frames.
-    pub negative_streak: Option<(u64, bool)>,
+    /// Consecutive negative rewards that end the episode.
+    pub negative_streak: Option<NegativeStreak>,
     /// Clip each decision reward into this range before learning and totalling.
     pub reward_clip: Option<(f64, f64)>,
     /// End when the (clipped, if clipping) total falls to this value or below.
@@ -57,9 +104,6 @@ pub struct RuleParams {
     pub require_road: bool,
     /// End on the env's own termination (and cut the bootstrap there).
     pub honour_termination: bool,
-    /// A decision-counted negative streak that ends the episode is a termination (no bootstrap
-    /// from its last state) rather than a truncation.
-    pub streak_is_terminal: bool,
     /// Taken off a decision's shaped reward for each tile it passed without touching (see
     /// [`SkipTracker`]); 0 for every named rule set, a training run's `skipped_tile_penalty`
     /// sets it (evaluations keep 0).
@@ -102,12 +146,15 @@ impl EpisodeRules {
             stop_at_total: None,
             require_road: false,
             honour_termination: true,
-            streak_is_terminal: false,
             skipped_tile_penalty: 0.0,
         };
         match self {
             EpisodeRules::SeedTrain => RuleParams {
-                negative_streak: Some((100, true)),
+                negative_streak: Some(NegativeStreak {
+                    limit: 100,
+                    unit: StreakUnit::Decisions,
+                    ending: StreakEnding::Unstored,
+                }),
                 reward_clip: Some((-10.0, 1.0)),
                 stop_at_total: Some(-5.0),
                 require_road: true,
@@ -116,20 +163,40 @@ impl EpisodeRules {
             },
             EpisodeRules::SeedTest => RuleParams {
                 action_repeat: 1,
-                negative_streak: Some((300, false)),
+                negative_streak: Some(NegativeStreak {
+                    limit: 300,
+                    unit: StreakUnit::Frames,
+                    ending: StreakEnding::Unstored,
+                }),
                 stop_at_total: Some(-5.0),
                 ..open
             },
             EpisodeRules::Standard => open,
             EpisodeRules::KerbTrain => RuleParams {
-                negative_streak: Some((KERB_TRAIN_PATIENCE, true)),
+                negative_streak: Some(kerb_train_streak(StreakEnding::Truncation)),
                 ..open
             },
             EpisodeRules::KerbTrainTerminal => RuleParams {
-                streak_is_terminal: true,
-                ..EpisodeRules::KerbTrain.params(action_repeat, ignore_env_termination)
+                negative_streak: Some(kerb_train_streak(StreakEnding::Termination)),
+                ..open
             },
         }
+    }
+}
+
+/// `kerb-train`'s streak: [`KERB_TRAIN_PATIENCE`] decisions, ending as `ending`.
+fn kerb_train_streak(ending: StreakEnding) -> NegativeStreak {
+    NegativeStreak {
+        limit: KERB_TRAIN_PATIENCE,
+        unit: StreakUnit::Decisions,
+        ending,
+    }
+}
+
+impl NegativeStreak {
+    /// The limit, when it counts `unit`.
+    fn counting(streak: Option<NegativeStreak>, unit: StreakUnit) -> Option<NegativeStreak> {
+        streak.filter(|s| s.unit == unit)
     }
 }
 
@@ -177,7 +244,7 @@ pub struct EpisodeOutcome {
     /// Mean of the chosen decisions' max Q.
     pub mean_max_q: Option<f64>,
     /// Why it ended.
-    pub end_reason: &'static str,
+    pub end_reason: EndReason,
 }
 
 impl EpisodeOutcome {
@@ -321,23 +388,21 @@ pub fn play_episode(
         tally.frames += step.frames;
         tally.decisions += 1;
         if step.negative_frame_streak_hit {
-            return finish(env, &tally, rules, "negative-streak").map(Some);
+            return finish(env, &tally, rules, EndReason::NegativeStreak).map(Some);
         }
         tally.raw_return += step.raw_reward;
-        let streak_end = match rules.negative_streak {
-            Some((limit, true)) => {
-                tally.negative_decisions = if step.raw_reward < 0.0 {
-                    tally.negative_decisions + 1
-                } else {
-                    0
-                };
-                tally.negative_decisions >= limit
-            }
-            _ => false,
-        };
-        if streak_end && rules.reward_clip.is_some() {
-            // The seed code breaks before storing this decision.
-            return finish(env, &tally, rules, "negative-streak").map(Some);
+        let streak = NegativeStreak::counting(rules.negative_streak, StreakUnit::Decisions);
+        let streak_end = streak.is_some_and(|streak| {
+            tally.negative_decisions = if step.raw_reward < 0.0 {
+                tally.negative_decisions + 1
+            } else {
+                0
+            };
+            tally.negative_decisions >= streak.limit
+        });
+        let streak_ending = streak.map(|s| s.ending);
+        if streak_end && streak_ending == Some(StreakEnding::Unstored) {
+            return finish(env, &tally, rules, EndReason::NegativeStreak).map(Some);
         }
         let shaped = match rules.reward_clip {
             Some((low, high)) => step.raw_reward.clamp(low, high),
@@ -347,8 +412,9 @@ pub fn play_episode(
         let next_state = preprocessor.push(env.observation())?.to_vec();
         let env_terminal = step.terminated && rules.honour_termination;
         let end_reason = end_reason(env, rules, &tally, &step, env_terminal, streak_end);
-        let terminal =
-            env_terminal || (rules.streak_is_terminal && end_reason == Some("negative-streak"));
+        let terminal = env_terminal
+            || (streak_ending == Some(StreakEnding::Termination)
+                && end_reason == Some(EndReason::NegativeStreak));
         controller.observe(Transition {
             state: &state,
             action: decision.action,
@@ -410,13 +476,13 @@ fn hold_action(
         if let Some(sink) = frames.as_deref_mut() {
             sink(env.observe());
         }
-        if let Some((limit, false)) = rules.negative_streak {
+        if let Some(streak) = NegativeStreak::counting(rules.negative_streak, StreakUnit::Frames) {
             tally.negative_frames = if reward < 0.0 {
                 tally.negative_frames + 1
             } else {
                 0
             };
-            if tally.negative_frames >= limit {
+            if tally.negative_frames >= streak.limit {
                 out.negative_frame_streak_hit = true;
                 return Ok(out);
             }
@@ -439,22 +505,22 @@ fn end_reason(
     step: &DecisionStep,
     env_terminal: bool,
     streak_end: bool,
-) -> Option<&'static str> {
+) -> Option<EndReason> {
     let total = if rules.reward_clip.is_some() {
         tally.shaped_return
     } else {
         tally.raw_return
     };
     if env_terminal {
-        Some("terminated")
+        Some(EndReason::Terminated)
     } else if step.truncated {
-        Some("truncated")
+        Some(EndReason::Truncated)
     } else if streak_end {
-        Some("negative-streak")
+        Some(EndReason::NegativeStreak)
     } else if rules.stop_at_total.is_some_and(|floor| total <= floor) {
-        Some("total-floor")
+        Some(EndReason::TotalFloor)
     } else if rules.require_road && !road_visible(env.observation()) {
-        Some("road-not-visible")
+        Some(EndReason::RoadNotVisible)
     } else {
         None
     }
@@ -464,7 +530,7 @@ fn finish(
     env: &CarRacing,
     tally: &Tally,
     rules: &RuleParams,
-    reason: &'static str,
+    reason: EndReason,
 ) -> anyhow::Result<EpisodeOutcome> {
     let info = env.info()?;
     Ok(EpisodeOutcome {
@@ -545,7 +611,7 @@ mod tests {
         // First decision: 2000/319 − 0.3 clipped to +1; then −0.3 each, so the floor is met
         // after about 20 more decisions (exactly where depends on float rounding, as in Python).
         let (outcome, stored) = coast(EpisodeRules::SeedTrain, None);
-        assert_eq!(outcome.end_reason, "total-floor");
+        assert_eq!(outcome.end_reason, EndReason::TotalFloor);
         assert_eq!(stored.len() as u64, outcome.decisions);
         assert_eq!(outcome.frames, 3 * outcome.decisions);
         assert!((21..=22).contains(&outcome.decisions));
@@ -565,7 +631,7 @@ mod tests {
         let (outcome, _) = coast(EpisodeRules::SeedTest, None);
         assert_eq!(outcome.frames, 113);
         assert_eq!(outcome.decisions, 113);
-        assert_eq!(outcome.end_reason, "total-floor");
+        assert_eq!(outcome.end_reason, EndReason::TotalFloor);
         assert_eq!(outcome.clipped_return, None);
     }
 
@@ -574,7 +640,7 @@ mod tests {
         let (outcome, stored) = coast(EpisodeRules::Standard, Some(50));
         assert_eq!(outcome.frames, 50);
         assert_eq!(outcome.decisions, 17);
-        assert_eq!(outcome.end_reason, "truncated");
+        assert_eq!(outcome.end_reason, EndReason::Truncated);
         // A truncation still bootstraps.
         assert!(!stored.last().unwrap().1 && stored.last().unwrap().2);
     }
@@ -583,7 +649,7 @@ mod tests {
     fn kerb_train_gives_up_on_a_lost_car() {
         let (outcome, stored) = coast(EpisodeRules::KerbTrain, None);
         assert_eq!(outcome.decisions, 1 + KERB_TRAIN_PATIENCE);
-        assert_eq!(outcome.end_reason, "negative-streak");
+        assert_eq!(outcome.end_reason, EndReason::NegativeStreak);
         assert_eq!(stored.len() as u64, outcome.decisions);
         // A truncation: the cut decision still bootstraps.
         assert!(stored.iter().all(|&(_, terminal, _)| !terminal));
@@ -604,12 +670,12 @@ mod tests {
     fn kerb_train_terminal_still_truncates_at_the_step_limit() {
         // 20 frames: the car has not gone 50 decisions without a new tile yet.
         let (outcome, stored) = coast(EpisodeRules::KerbTrainTerminal, Some(20));
-        assert_eq!(outcome.end_reason, "truncated");
+        assert_eq!(outcome.end_reason, EndReason::Truncated);
         assert!(!stored.last().unwrap().1 && stored.last().unwrap().2);
         assert_eq!(
             EpisodeRules::KerbTrainTerminal.params(2, true),
             RuleParams {
-                streak_is_terminal: true,
+                negative_streak: Some(kerb_train_streak(StreakEnding::Termination)),
                 ..EpisodeRules::KerbTrain.params(2, true)
             }
         );
@@ -619,7 +685,8 @@ mod tests {
     fn seed_test_decides_every_frame_whatever_the_training_repeat() {
         let p = EpisodeRules::SeedTest.params(3, true);
         assert_eq!(p.action_repeat, 1);
-        assert_eq!(p.negative_streak, Some((300, false)));
+        let streak = p.negative_streak.unwrap();
+        assert_eq!((streak.limit, streak.unit), (300, StreakUnit::Frames));
         assert!(p.honour_termination);
     }
 
