@@ -1,5 +1,7 @@
 //! The Double DQN agent: ε-greedy acting, the replay buffer, the TD target, the train step and
-//! target syncs, in one readable place (`act`, `td_targets`, `train_step`).
+//! target syncs, in one readable place (`act`, `remember`, `learn`, then `train_on` and
+//! `loss_gradient` for the update). How a batch's gradient is cut into fixed shards so that its
+//! bits never depend on the thread count lives apart, in [`crate::sharded`].
 //!
 //! Target (van Hasselt's Double DQN): the online network picks a* = argmax Q_online(s′) and the
 //! target network values it, y = R + γ^m · Q_target(s′, a*), with γ^m = 0 after a terminal step.
@@ -17,8 +19,9 @@ use super::replay::{
     Batch, ReplayBuffer, ReplayConfig, ReplayError, ReplayFileError, ReplayLog, ReplayLogError,
     ReplayMark,
 };
-use super::workers::{Workers, groups, groups_mut};
 use crate::augment::{Planes, Shift, draw_shifts, shift_states};
+use crate::sharded::{self, LossGradient, Shard, shard_ranges};
+use crate::threads::UpdateThreads;
 use kerb_env::rng::Pcg64;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -93,8 +96,10 @@ pub struct DdqnAgent {
     rng: Pcg64,
     progress: AgentProgress,
     batch: Batch,
+    /// The offsets of the last drawn batch's states, when the config shifts them.
+    shifts: Vec<[Shift; 2]>,
     /// The threads a gradient step's shards and sums may run on: speed only, never the result.
-    workers: Workers,
+    threads: UpdateThreads,
 }
 
 impl DdqnAgent {
@@ -145,7 +150,8 @@ impl DdqnAgent {
             rng,
             progress,
             batch: Batch::default(),
-            workers: Workers::default(),
+            shifts: Vec::new(),
+            threads: UpdateThreads::default(),
         })
     }
 
@@ -203,8 +209,8 @@ impl DdqnAgent {
     /// than `update_shards` sit out), its gradient sum and Adam step are cut into this many
     /// parts. Only the speed changes: every part is the same whoever runs it.
     pub fn set_threads(&mut self, threads: usize) {
-        if self.workers.threads() != threads.max(1) {
-            self.workers = Workers::new(threads);
+        if self.threads.threads() != threads.max(1) {
+            self.threads = UpdateThreads::new(threads);
         }
     }
 
@@ -303,123 +309,43 @@ impl DdqnAgent {
         result
     }
 
+    /// Double DQN's update on one sampled batch: the TD targets, the Huber loss and its
+    /// gradient, the clipped Adam step. The gradient is computed in the config's fixed shards
+    /// ([`crate::sharded`]), so its bits do not depend on the thread count.
     fn train_on(&mut self, batch: &mut Batch) -> Result<f32, AgentError> {
         let n = self.config.batch_size;
         self.replay.draw_into(n, &mut self.rng, batch)?;
-        let mut shifts = Vec::new();
-        draw_shifts(self.config.augment_shift, n, &mut self.rng, &mut shifts);
-        let shards = shard_ranges(n, self.config.update_shards);
-        let (loss, mut grads) = self.shard_gradients(batch, &shifts, &shards)?;
+        draw_shifts(
+            self.config.augment_shift,
+            n,
+            &mut self.rng,
+            &mut self.shifts,
+        );
+        let (loss, mut grads) = self.batch_loss_gradient(batch)?;
         if let Some(max_norm) = self.config.max_grad_norm {
             clip_grad_norm(&mut grads, max_norm);
         }
-        let (adam, workers) = (&mut self.adam, &self.workers);
+        let (adam, threads) = (&mut self.adam, &self.threads);
         adam.learning_rate = scheduled_learning_rate(&self.config, self.progress.gradient_steps);
         self.online
-            .update(|params| adam.step_on(workers, params, &grads))?;
+            .update(|params| adam.step_on(threads, params, &grads))?;
         Ok(loss)
     }
 
-    /// The batch loss and its gradient, each shard's computed on its own and summed in shard
-    /// order; the shards run on the agent's workers (the caller's thread among them), each
-    /// copying its own transitions' states out of the replay first (and shifting them by
-    /// `shifts`, when the batch drew any).
-    fn shard_gradients(
-        &self,
-        batch: &mut Batch,
-        shifts: &[[Shift; 2]],
-        shards: &[std::ops::Range<usize>],
-    ) -> Result<LossGradient, AgentError> {
-        let state_len = self.online.geometry().state_len();
-        let Batch {
-            len,
-            indices,
-            states,
-            actions,
-            returns,
-            discounts,
-            next_states,
-        } = batch;
-        let shares = shards
-            .iter()
-            .cloned()
-            .zip(cut(states, shards, state_len))
-            .zip(cut(next_states, shards, state_len))
-            .collect();
-        let parts = self.workers.map(shares, |((range, states), next_states)| {
-            self.replay
-                .copy_states(&indices[range.clone()], states, next_states);
-            if !shifts.is_empty() {
-                self.shift_states(states, next_states, &shifts[range.clone()]);
-            }
-            self.shard_gradient(Shard {
-                states,
-                next_states,
-                actions: &actions[range.clone()],
-                returns: &returns[range.clone()],
-                discounts: &discounts[range],
-                batch_len: *len,
-            })
-        });
-        let mut parts = parts
-            .into_iter()
-            .collect::<Result<Vec<_>, _>>()?
-            .into_iter();
-        let (mut loss, mut grads) = parts.next().expect("at least one shard");
-        let (losses, rest): (Vec<f32>, Vec<Vec<Vec<f32>>>) = parts.unzip();
-        for shard_loss in losses {
-            loss += shard_loss;
-        }
-        self.add_in_order(&mut grads, &rest);
-        Ok((loss, grads))
+    /// The loss of a drawn batch and its gradient, shard by shard.
+    fn batch_loss_gradient(&self, batch: &mut Batch) -> Result<LossGradient, AgentError> {
+        let ranges = shard_ranges(batch.len, self.config.update_shards);
+        let shards = sharded::split(batch, &ranges, self.online.geometry().state_len());
+        sharded::loss_gradient(&self.threads, shards, |mut shard| {
+            self.fill_states(&mut shard);
+            self.loss_gradient(&shard)
+        })
     }
 
-    /// Shifts a shard's states and next states by their drawn offsets ([`crate::augment`]).
-    fn shift_states(&self, states: &mut [u8], next_states: &mut [u8], shifts: &[[Shift; 2]]) {
-        let geometry = self.online.geometry();
-        let planes = Planes {
-            channels: geometry.channels,
-            height: geometry.height,
-            width: geometry.width,
-        };
-        let pad = self.config.augment_shift;
-        let mut scratch = Vec::new();
-        let state_shifts = shifts.iter().map(|pair| pair[0]);
-        shift_states(states, planes, pad, state_shifts, &mut scratch);
-        let next_shifts = shifts.iter().map(|pair| pair[1]);
-        shift_states(next_states, planes, pad, next_shifts, &mut scratch);
-    }
-
-    /// `total` += each of `parts` in turn, element by element (so every element sums in shard
-    /// order whoever adds it); the layers are cut into one group per worker.
-    fn add_in_order(&self, total: &mut [Vec<f32>], parts: &[Vec<Vec<f32>>]) {
-        if parts.is_empty() {
-            return;
-        }
-        let threads = self.workers.threads();
-        let mut part_groups: Vec<_> = parts
-            .iter()
-            .map(|p| groups(p, threads).into_iter())
-            .collect();
-        let work: Vec<_> = groups_mut(total, threads)
-            .into_iter()
-            .map(|group| {
-                let matching: Vec<_> = part_groups.iter_mut().map(|g| g.next()).collect();
-                (group, matching)
-            })
-            .collect();
-        self.workers.map(work, |(mut group, matching)| {
-            for part in matching.into_iter().flatten() {
-                for (total, piece) in group.iter_mut().zip(&part) {
-                    total.iter_mut().zip(*piece).for_each(|(t, p)| *t += p);
-                }
-            }
-        });
-    }
-
-    /// One shard's share of the batch loss and its gradient: Double-DQN targets for the
-    /// shard's transitions, the Huber loss normalised by the whole batch, the backward pass.
-    fn shard_gradient(&self, shard: Shard<'_>) -> Result<LossGradient, AgentError> {
+    /// The Double DQN loss of a shard's transitions and its gradient: a* = argmax Q_online(s′),
+    /// y = R + γ^m · Q_target(s′, a*), the Huber loss of Q_online(s, a) against y (normalised by
+    /// the whole batch), and its backward pass.
+    fn loss_gradient(&self, shard: &Shard<'_>) -> Result<LossGradient, AgentError> {
         let len = shard.actions.len();
         let (q_online_next, q_target_next) =
             QNetwork::q_values_pair(&self.online, &self.target, shard.next_states, len)?;
@@ -438,6 +364,28 @@ impl DdqnAgent {
             shard.batch_len,
         );
         Ok((loss, self.online.backward(&cache, &dq)?))
+    }
+
+    /// Copies a shard's states out of the replay and, when the batch drew shifts, moves each
+    /// by its own ([`crate::augment`]).
+    fn fill_states(&self, shard: &mut Shard<'_>) {
+        self.replay
+            .copy_states(shard.indices, shard.states, shard.next_states);
+        if self.shifts.is_empty() {
+            return;
+        }
+        let geometry = self.online.geometry();
+        let planes = Planes {
+            channels: geometry.channels,
+            height: geometry.height,
+            width: geometry.width,
+        };
+        let (pad, shifts) = (self.config.augment_shift, &self.shifts[shard.rows.clone()]);
+        let mut scratch = Vec::new();
+        let state_shifts = shifts.iter().map(|pair| pair[0]);
+        shift_states(shard.states, planes, pad, state_shifts, &mut scratch);
+        let next_shifts = shifts.iter().map(|pair| pair[1]);
+        shift_states(shard.next_states, planes, pad, next_shifts, &mut scratch);
     }
 
     fn after_gradient_step(&mut self) -> Result<(), AgentError> {
@@ -621,53 +569,6 @@ fn linear_schedule(start: f64, end: f64, steps: u64, t: u64) -> f64 {
     start + (t as f64 / steps as f64) * (end - start)
 }
 
-/// A loss and its parameter gradients, in [`crate::network::PARAM_NAMES`] order.
-type LossGradient = (f32, Vec<Vec<f32>>);
-
-/// One shard's transitions: its rows of a drawn batch.
-struct Shard<'a> {
-    states: &'a [u8],
-    next_states: &'a [u8],
-    actions: &'a [usize],
-    returns: &'a [f32],
-    discounts: &'a [f32],
-    /// The whole batch's size (the loss is normalised by it).
-    batch_len: usize,
-}
-
-/// `bytes` cut into the shards' consecutive rows of `row_len` bytes each.
-fn cut<'a>(
-    mut bytes: &'a mut [u8],
-    shards: &[std::ops::Range<usize>],
-    row_len: usize,
-) -> Vec<&'a mut [u8]> {
-    shards
-        .iter()
-        .map(|range| {
-            let (rows, rest) = std::mem::take(&mut bytes).split_at_mut(range.len() * row_len);
-            bytes = rest;
-            rows
-        })
-        .collect()
-}
-
-/// `batch` rows split into `shards` consecutive ranges, the first ones one row longer when
-/// the split is uneven; never an empty range (a batch smaller than the shard count gives
-/// one row per shard).
-pub fn shard_ranges(batch: usize, shards: usize) -> Vec<std::ops::Range<usize>> {
-    let shards = shards.clamp(1, batch.max(1));
-    let (base, extra) = (batch / shards, batch % shards);
-    let mut start = 0;
-    (0..shards)
-        .map(|i| {
-            let len = base + usize::from(i < extra);
-            let range = start..start + len;
-            start += len;
-            range
-        })
-        .collect()
-}
-
 /// Index of the largest value; the first one on ties (NumPy's `argmax`).
 pub fn argmax(q: &[f32]) -> usize {
     let mut best = 0;
@@ -842,14 +743,6 @@ mod tests {
         assert_eq!(agent.online().values(), agent.target().values());
     }
 
-    #[test]
-    fn shards_split_the_batch_in_order() {
-        assert_eq!(shard_ranges(32, 2), vec![0..16, 16..32]);
-        assert_eq!(shard_ranges(5, 2), vec![0..3, 3..5]);
-        assert_eq!(shard_ranges(7, 1), vec![0..7]);
-        assert_eq!(shard_ranges(2, 4), vec![0..1, 1..2]);
-    }
-
     /// An agent with `shards`, its buffer filled with 40 distinct transitions.
     fn filled_agent(shards: usize) -> DdqnAgent {
         shifting_agent(shards, 0)
@@ -880,16 +773,12 @@ mod tests {
 
     #[test]
     fn a_sharded_gradient_is_the_whole_batch_s_and_any_thread_count_gives_the_same_bits() {
-        let whole = filled_agent(1);
+        let (whole, halves) = (filled_agent(1), filled_agent(2));
         let mut batch = Batch::default();
         let mut rng = Pcg64::from_seed(5);
-        whole.replay.sample_into(32, &mut rng, &mut batch).unwrap();
-        let (loss, grads) = whole
-            .shard_gradients(&mut batch, &[], &shard_ranges(32, 1))
-            .unwrap();
-        let (split_loss, split) = whole
-            .shard_gradients(&mut batch, &[], &shard_ranges(32, 2))
-            .unwrap();
+        whole.replay.draw_into(32, &mut rng, &mut batch).unwrap();
+        let (loss, grads) = whole.batch_loss_gradient(&mut batch).unwrap();
+        let (split_loss, split) = halves.batch_loss_gradient(&mut batch).unwrap();
         assert!(
             (loss - split_loss).abs() <= 1e-6 * loss.abs(),
             "{loss} {split_loss}"

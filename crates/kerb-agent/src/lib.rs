@@ -14,7 +14,8 @@ pub mod preprocess;
 pub mod process;
 pub mod replay;
 pub mod run;
-pub mod workers;
+pub mod sharded;
+pub mod threads;
 
 pub use config::AgentConfig;
 

@@ -5,7 +5,7 @@
 //! θ ← θ − lr · m̂ / (√v̂ + ε) with bias-corrected moments and a configurable ε (Keras uses
 //! 1e-7, PyTorch 1e-8).
 
-use crate::workers::{Workers, groups, groups_mut};
+use crate::threads::{UpdateThreads, groups, groups_mut};
 use kerb_env::simd;
 
 /// Adam's hyperparameters and state: first and second moments per parameter, and the step count.
@@ -70,14 +70,15 @@ impl Adam {
 
     /// One update of `params` with `grads` (same shapes as at construction).
     pub fn step(&mut self, params: &mut [Vec<f32>], grads: &[Vec<f32>]) {
-        self.step_on(&Workers::default(), params, grads);
+        self.step_on(&UpdateThreads::default(), params, grads);
     }
 
-    /// [`Adam::step`] with the parameters cut into one group per worker. Each element's update
-    /// reads only its own gradient and moments, so the result is the same on any thread count.
-    pub fn step_on(&mut self, workers: &Workers, params: &mut [Vec<f32>], grads: &[Vec<f32>]) {
+    /// [`Adam::step`] with the parameters cut into one group per thread of `pool`. Each
+    /// element's update reads only its own gradient and moments, so the result is the same on
+    /// any thread count.
+    pub fn step_on(&mut self, pool: &UpdateThreads, params: &mut [Vec<f32>], grads: &[Vec<f32>]) {
         let rule = self.next_rule();
-        let threads = workers.threads();
+        let threads = pool.threads();
         let work: Vec<_> = groups_mut(params, threads)
             .into_iter()
             .zip(groups(grads, threads))
@@ -87,7 +88,7 @@ impl Adam {
                     .zip(groups_mut(&mut self.v, threads)),
             )
             .collect();
-        workers.map(work, |((p, g), (m, v))| {
+        pool.map(work, |((p, g), (m, v))| {
             for (((p, g), m), v) in p.into_iter().zip(g).zip(m).zip(v) {
                 rule.apply(p, g, m, v);
             }
@@ -242,17 +243,17 @@ mod tests {
                 .map(|&n| (0..n).map(|i| ((i as f32 + k) * 0.37).sin()).collect())
                 .collect()
         };
-        let run = |workers: &Workers| {
+        let run = |pool: &UpdateThreads| {
             let mut adam = Adam::new(1e-3, 1e-8, &lens);
             let mut params = values(0.0);
             for k in 1..4 {
-                adam.step_on(workers, &mut params, &values(k as f32));
+                adam.step_on(pool, &mut params, &values(k as f32));
             }
             (adam, params)
         };
-        let one = run(&Workers::default());
+        let one = run(&UpdateThreads::default());
         for threads in [2, 3] {
-            assert_eq!(one, run(&Workers::new(threads)));
+            assert_eq!(one, run(&UpdateThreads::new(threads)));
         }
     }
 

@@ -10,29 +10,29 @@ use std::sync::Arc;
 
 /// The calling thread plus a pool of `threads − 1` kept helpers (none for one thread).
 #[derive(Clone, Debug, Default)]
-pub struct Workers {
+pub struct UpdateThreads {
     pool: Option<Arc<rayon::ThreadPool>>,
 }
 
-impl Workers {
-    /// Workers for `threads` threads in all, the caller's among them. Falls back to the caller
+impl UpdateThreads {
+    /// UpdateThreads for `threads` threads in all, the caller's among them. Falls back to the caller
     /// alone if the system refuses to start the helpers (speed only, never the result).
     pub fn new(threads: usize) -> Self {
         let helpers = threads.saturating_sub(1);
         if helpers == 0 {
-            return Workers::default();
+            return UpdateThreads::default();
         }
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(helpers)
             .thread_name(|i| format!("kerb-update-{}", i + 1))
             .build();
         match pool {
-            Ok(pool) => Workers {
+            Ok(pool) => UpdateThreads {
                 pool: Some(Arc::new(pool)),
             },
             Err(e) => {
                 tracing::warn!(error = %e, "could not start update helper threads; using one");
-                Workers::default()
+                UpdateThreads::default()
             }
         }
     }
@@ -116,18 +116,18 @@ mod tests {
     #[test]
     fn results_come_back_in_order_on_any_thread_count() {
         for threads in 1..=4 {
-            let workers = Workers::new(threads);
-            assert_eq!(workers.threads(), threads);
-            let squares = workers.map((0..10u64).collect(), |i| i * i);
+            let pool = UpdateThreads::new(threads);
+            assert_eq!(pool.threads(), threads);
+            let squares = pool.map((0..10u64).collect(), |i| i * i);
             assert_eq!(squares, (0..10u64).map(|i| i * i).collect::<Vec<_>>());
         }
     }
 
     #[test]
     fn tasks_may_write_what_they_are_handed() {
-        let workers = Workers::new(2);
+        let pool = UpdateThreads::new(2);
         let mut data = vec![1.0f32; 7];
-        workers.map(split_evenly(&mut data, 2).collect(), |piece| {
+        pool.map(split_evenly(&mut data, 2).collect(), |piece| {
             piece.iter_mut().for_each(|x| *x *= 3.0)
         });
         assert_eq!(data, vec![3.0; 7]);
