@@ -81,7 +81,8 @@ fn a_short_run_writes_its_csv_and_checkpoint_and_is_reproducible() {
 }
 
 /// `kerb train --preset kerb --seed 0` is the preset's reference run for seed 0
-/// (`docs/results/ktts0_episodes.csv`, made on an AVX2 machine): its first episodes again, row
+/// (`tests/data/kerb_seed0_reference_episodes.csv`: the first 50 of the 1,150 episodes of
+/// `docs/results/ktts0_episodes.csv`, made on an AVX2 machine): its first episodes again, row
 /// for row, about 2,200 gradient steps in, so a change to the preset or to its arithmetic fails
 /// here. `KERB_NO_AVX512` caps an AVX-512 machine's kernels at AVX2, the ones that made the
 /// reference (docs/CHECKPOINTS.md); other architectures have not been compared, so the check
@@ -124,7 +125,8 @@ fn replay_the_reference_run(env: &[(&str, &str)]) {
         ],
         env,
     );
-    let reference = Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/results/ktts0_episodes.csv");
+    let reference =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/kerb_seed0_reference_episodes.csv");
     let expected: Vec<_> = rows_without_wall_time(&reference)
         .into_iter()
         .take(EPISODES)

@@ -410,26 +410,42 @@ async fn a_thousand_jobs_load_and_keep_updating() {
         json!(1000)
     );
 
-    // Updates: the running job's row changes, with no long task while the page polls.
+    // Updates: the running job's row changes, poll after poll, and no task of the page's
+    // blocks it for long meanwhile. Chromium reports every task over 50 ms; the bound is
+    // generous for a loaded CI machine, and a page that redrew all 1000 rows at each poll
+    // would pass it only on a fast one.
     browser
         .js("(window.longTasks = [], new PerformanceObserver(l => window.longTasks.push(...l.getEntries().map(e => e.duration))).observe({type: 'longtask'}))")
         .await;
     let progress =
         format!("document.querySelector(\"tr[data-id='{running}'] .progress-text\").textContent");
-    let before = browser.js(&progress).await;
-    browser
-        .wait(
-            &format!("{progress} !== {before}"),
-            "the running row to update",
-        )
-        .await;
-    tokio::time::sleep(Duration::from_secs(5)).await;
-    let longest = browser.js("Math.max(0, ...window.longTasks)").await;
+    const UPDATES: usize = 3;
+    for _ in 0..UPDATES {
+        let before = browser.js(&progress).await;
+        browser
+            .wait(
+                &format!("{progress} !== {before}"),
+                "the running row to update",
+            )
+            .await;
+    }
+    let longest = browser
+        .js("Math.max(0, ...window.longTasks)")
+        .await
+        .as_f64()
+        .expect("a duration");
     eprintln!(
-        "dashboard: 1000 jobs loaded and drawn in {load_ms} ms; longest task in 5 s of updates {longest} ms"
+        "dashboard: 1000 jobs loaded and drawn in {load_ms} ms; longest task over {UPDATES} updates {longest} ms"
+    );
+    assert!(
+        longest < LONGEST_TASK_MS,
+        "a task of {longest} ms while the page updated (bound {LONGEST_TASK_MS} ms)"
     );
     browser.close().await;
 }
+
+/// The longest task the dashboard of a thousand jobs may run while it updates.
+const LONGEST_TASK_MS: f64 = 750.0;
 
 /// A finished training job's page shows its policy (rule and members, best first), and its
 /// button submits an evaluation of that policy on the test tracks, then opens its page.

@@ -1,7 +1,8 @@
-//! Writes the example frames of `docs/FRAMES.md` into `docs/frames/`. Ignored by default (it
-//! writes into the source tree); run it with
-//! `cargo test -p kerb-env --test render_docs -- --ignored`.
+//! Writes the example frames of `docs/FRAMES.md` into `docs/frames/` (or the directory given
+//! as its argument): `cargo run --release -p kerb-env --example doc_frames`. The scenes are
+//! the renderer tests' own, built from Gymnasium's seed-0 track.
 
+#[path = "../tests/render_common/mod.rs"]
 mod render_common;
 
 use std::path::PathBuf;
@@ -11,16 +12,23 @@ use kerb_env::render::{Renderer, Scene};
 use kerb_env::{STATE_H, STATE_W};
 use render_common::*;
 
+/// The directory the frames go to: the argument, else the workspace's `docs/frames`.
 fn out_dir() -> PathBuf {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../docs/frames");
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+    std::env::args_os()
+        .nth(1)
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../docs/frames"))
 }
 
 fn save(name: &str, width: usize, height: usize, rgb: Vec<u8>, scale: usize) {
-    let image = RgbImage::new(width, height, rgb).unwrap().upscaled(scale);
-    let path = out_dir().join(name);
-    write_png(&path, image.width(), image.height(), image.pixels()).unwrap();
+    let image = RgbImage::new(width, height, rgb)
+        .expect("a frame of its size")
+        .upscaled(scale);
+    let dir = out_dir();
+    std::fs::create_dir_all(&dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
+    let path = dir.join(name);
+    write_png(&path, image.width(), image.height(), image.pixels())
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     println!("wrote {}", path.display());
 }
 
@@ -28,9 +36,7 @@ fn observation(scene: &Scene<'_>) -> Vec<u8> {
     Renderer::observation().render_to_vec(scene)
 }
 
-#[test]
-#[ignore = "writes docs/frames; run on purpose"]
-fn write_doc_frames() {
+fn main() {
     let points = seed0_track();
     let start_road = road(&points, &[0, 1]);
     let scene = seed0_step60(&start_road, &points);
