@@ -16,8 +16,7 @@ use super::network::{Geometry, N_ACTIONS, NetworkError, QNetwork};
 use super::optim::{Adam, clip_grad_norm};
 use super::preprocess::Preprocessor;
 use super::replay::{
-    Batch, ReplayBuffer, ReplayConfig, ReplayError, ReplayFileError, ReplayLog, ReplayLogError,
-    ReplayMark,
+    Batch, ReplayBuffer, ReplayConfig, ReplayError, ReplayLog, ReplayLogError, ReplayMark,
 };
 use crate::augment::{Planes, Shift, draw_shifts, shift_states};
 use crate::sharded::{self, LossGradient, Shard, shard_ranges};
@@ -50,14 +49,6 @@ pub enum AgentError {
     /// A checkpoint could not be written or read.
     #[error(transparent)]
     Checkpoint(#[from] checkpoint::CheckpointError),
-    /// A replay file is damaged or belongs to another layout.
-    #[error("{path}: {source}")]
-    ReplayFile {
-        /// The file.
-        path: std::path::PathBuf,
-        /// What is wrong with it.
-        source: ReplayFileError,
-    },
     /// The replay log could not be written or does not rebuild the buffer.
     #[error(transparent)]
     ReplayLog(#[from] ReplayLogError),
@@ -451,26 +442,6 @@ impl DdqnAgent {
     /// Restores an agent saved by [`DdqnAgent::save`] and returns the caller's metadata with it.
     pub fn load(path: &Path) -> Result<(DdqnAgent, BTreeMap<String, String>), AgentError> {
         checkpoint::load(path)
-    }
-
-    /// Writes the replay buffer (frames, transitions and the open n-step window) to its own
-    /// file, atomically; with [`DdqnAgent::save`] and [`DdqnAgent::load_replay`] a resumed run
-    /// trains on exactly what the uninterrupted run would have. See `docs/CHECKPOINTS.md`.
-    pub fn save_replay(&self, path: &Path) -> Result<(), AgentError> {
-        Ok(checkpoint::write_atomically(path, &self.replay.to_bytes())?)
-    }
-
-    /// Replaces the replay buffer with one written by [`DdqnAgent::save_replay`] for the same
-    /// buffer layout. A damaged, truncated or foreign file is an error and leaves the buffer
-    /// as it was.
-    pub fn load_replay(&mut self, path: &Path) -> Result<(), AgentError> {
-        let bytes = std::fs::read(path).map_err(checkpoint::io("read", path))?;
-        self.replay
-            .restore_from_bytes(&bytes, N_ACTIONS)
-            .map_err(|source| AgentError::ReplayFile {
-                path: path.to_path_buf(),
-                source,
-            })
     }
 
     /// Rebuilds the replay buffer as it was after `episodes` episodes from the log in `dir`

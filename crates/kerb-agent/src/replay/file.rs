@@ -1,19 +1,16 @@
-//! The replay buffer's own binary file, so that a resumed run trains on exactly the
-//! transitions (and the open n-step window) the uninterrupted run would have.
-//!
-//! Layout, little-endian: the magic `KERBRPLY`, a `u32` version, the body's length (`u64`) and
-//! its FNV-1a checksum (`u64`), then the body: the layout (capacity, planes, plane bytes,
-//! n-step, γ, sampling), the frame ring (next id, bytes), the transitions (plane ids, action,
-//! return, discount), the previous next-state ids, the waiting n-step steps and their next
-//! state. Every count and id is checked against the layout before anything is indexed, so a
-//! damaged file is an error, never a panic or a buffer that reads the wrong frames.
+//! The binary plumbing of the replay log's segments ([`super::log`]): little-endian fields
+//! written and read, a sealed header (magic, version, the body's length and its FNV-1a
+//! checksum), and the checks of a layout, a frame id and an action against the buffer, so
+//! that a damaged segment is an error, never a panic or a buffer that reads the wrong frames.
 
-use super::{MAX_STACK, Pending, ReplayBuffer, StoredTransition};
+use super::{MAX_STACK, ReplayBuffer};
 use crate::config::ReplaySampling;
-use std::collections::VecDeque;
 use thiserror::Error;
 
+/// The magic and version of [`ReplayBuffer::to_bytes`]'s image.
+#[cfg(test)]
 const MAGIC: &[u8; 8] = b"KERBRPLY";
+#[cfg(test)]
 const VERSION: u32 = 1;
 pub(super) const HEADER_LEN: usize = 8 + 4 + 8 + 8;
 
@@ -150,20 +147,6 @@ impl<'a> Reader<'a> {
         Ok(f64::from_le_bytes(self.array()?))
     }
 
-    /// A count of items of `item_len` bytes each, refused if the rest cannot hold them (so a
-    /// damaged count cannot make the reader allocate wildly).
-    pub(super) fn count(&mut self, item_len: usize, max: usize) -> Result<usize, ReplayFileError> {
-        let n = self.u64()?;
-        if n > max as u64 {
-            return Err(corrupt(format!("count {n} exceeds {max}")));
-        }
-        let n = n as usize;
-        if n.saturating_mul(item_len) > self.rest.len() {
-            return Err(ReplayFileError::Truncated);
-        }
-        Ok(n)
-    }
-
     pub(super) fn ids(&mut self, planes: usize) -> Result<[u64; MAX_STACK], ReplayFileError> {
         let mut ids = [0u64; MAX_STACK];
         for id in &mut ids[..planes] {
@@ -174,9 +157,10 @@ impl<'a> Reader<'a> {
 }
 
 impl ReplayBuffer {
-    /// The whole buffer as a replay file: layout, frames, transitions and the open n-step
-    /// window.
-    pub fn to_bytes(&self) -> Vec<u8> {
+    /// The whole buffer as bytes: layout, frames, transitions and the open n-step window. The
+    /// log's tests compare buffers by it.
+    #[cfg(test)]
+    pub(crate) fn to_bytes(&self) -> Vec<u8> {
         let k = self.config.planes;
         let mut w = Writer {
             out: Vec::with_capacity(self.frames.len() + self.transitions.len() * (16 * k + 9)),
@@ -219,75 +203,6 @@ impl ReplayBuffer {
         w.u64(c.n_step as u64);
         w.f64(c.gamma);
         w.u8(sampling_code(c.sampling));
-    }
-
-    /// Replaces this buffer's contents with a replay file's. The file must have been written
-    /// by a buffer of the same layout, and every stored action must be below `action_count`.
-    /// On error the buffer is unchanged.
-    pub fn restore_from_bytes(
-        &mut self,
-        bytes: &[u8],
-        action_count: usize,
-    ) -> Result<(), ReplayFileError> {
-        let body = open_body(bytes, MAGIC, VERSION)?;
-        let mut fresh = self.empty_like();
-        fresh.read_body(&mut Reader { rest: body }, action_count)?;
-        // A snapshot does not say how many transitions came before it; numbering restarts.
-        fresh.stored_total = fresh.transitions.len() as u64;
-        *self = fresh;
-        Ok(())
-    }
-
-    fn read_body(&mut self, r: &mut Reader, action_count: usize) -> Result<(), ReplayFileError> {
-        self.check_layout(r)?;
-        let k = self.config.planes;
-        self.next_frame = r.u64()?;
-        let frames_len = r.count(1, usize::MAX)?;
-        let stored = self.next_frame.min(self.frame_capacity as u64) as usize;
-        if stored.checked_mul(self.config.plane_len) != Some(frames_len) {
-            return Err(corrupt(format!(
-                "{frames_len} frame bytes for {stored} frames"
-            )));
-        }
-        self.frames = r.take(frames_len)?.to_vec();
-
-        let n = r.count(16 * k + 9, self.config.capacity)?;
-        self.transitions = VecDeque::with_capacity(n);
-        for _ in 0..n {
-            let t = StoredTransition {
-                state: self.live_ids(r.ids(k)?)?,
-                next: self.live_ids(r.ids(k)?)?,
-                action: checked_action(r.u8()?, action_count)?,
-                ret: r.f32()?,
-                discount: r.f32()?,
-            };
-            self.transitions.push_back(t);
-        }
-        self.previous_next = match r.u8()? {
-            0 => None,
-            1 => Some(r.ids(k)?),
-            flag => return Err(corrupt(format!("flag {flag}"))),
-        };
-        let waiting = r.count(8 * k + 9, self.config.n_step - 1)?;
-        for _ in 0..waiting {
-            let p = Pending {
-                state: self.live_ids(r.ids(k)?)?,
-                action: checked_action(r.u8()?, action_count)?,
-                reward: r.f64()?,
-            };
-            self.pending.push_back(p);
-        }
-        let pending_next = r.ids(k)?;
-        // Only read while steps wait; after a flush it may name long-evicted frames.
-        self.pending_next = if self.pending.is_empty() {
-            pending_next
-        } else {
-            self.live_ids(pending_next)?
-        };
-        if !r.rest.is_empty() {
-            return Err(corrupt(format!("{} trailing bytes", r.rest.len())));
-        }
-        Ok(())
     }
 
     pub(super) fn check_layout(&self, r: &mut Reader) -> Result<(), ReplayFileError> {
@@ -409,124 +324,4 @@ pub(super) fn split_header<'a>(
         checksum: h.u64()?,
     };
     Ok((header, r.rest))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::replay::{Batch, ReplayConfig};
-    use kerb_env::rng::Pcg64;
-
-    fn config(sampling: ReplaySampling) -> ReplayConfig {
-        ReplayConfig {
-            capacity: 6,
-            planes: 2,
-            plane_len: 3,
-            n_step: 3,
-            gamma: 0.9,
-            sampling,
-        }
-    }
-
-    /// Pushes steps `from..to` of a stream with an episode end every 7 steps, so the frame
-    /// ring wraps and the n-step window is open at most cut points.
-    fn push_steps(b: &mut ReplayBuffer, from: u8, to: u8) {
-        let state = |t: u8| vec![t, t ^ 1, 7, t.wrapping_add(1), t ^ 3, 9];
-        for t in from..to {
-            let end = t % 7 == 6;
-            b.push(
-                &state(t),
-                usize::from(t % 5),
-                f64::from(t) * 0.5,
-                &state(t + 1),
-                end && t % 2 == 0,
-                end,
-            )
-            .unwrap();
-        }
-    }
-
-    fn draws(b: &ReplayBuffer, seed: u64) -> Vec<Batch> {
-        let mut rng = Pcg64::from_seed(seed);
-        (0..5)
-            .map(|_| {
-                let mut out = Batch::default();
-                b.sample_into(3, &mut rng, &mut out).unwrap();
-                out
-            })
-            .collect()
-    }
-
-    #[test]
-    fn a_restored_buffer_continues_exactly_like_the_original() {
-        for sampling in [ReplaySampling::Uniform, ReplaySampling::RecencyWeighted] {
-            for cut in [2, 5, 19, 30] {
-                let mut original = ReplayBuffer::new(config(sampling)).unwrap();
-                push_steps(&mut original, 0, cut);
-                let bytes = original.to_bytes();
-                let mut restored = ReplayBuffer::new(config(sampling)).unwrap();
-                restored.restore_from_bytes(&bytes, 5).unwrap();
-                assert_eq!(restored.to_bytes(), bytes);
-                push_steps(&mut original, cut, 45);
-                push_steps(&mut restored, cut, 45);
-                assert_eq!(restored.to_bytes(), original.to_bytes(), "cut {cut}");
-                assert_eq!(draws(&restored, 4), draws(&original, 4));
-            }
-        }
-    }
-
-    #[test]
-    fn damaged_files_are_errors_and_leave_the_buffer_alone() {
-        let mut b = ReplayBuffer::new(config(ReplaySampling::Uniform)).unwrap();
-        push_steps(&mut b, 0, 12);
-        let good = b.to_bytes();
-        let mut target = ReplayBuffer::new(config(ReplaySampling::Uniform)).unwrap();
-        push_steps(&mut target, 0, 3);
-        let before = target.to_bytes();
-
-        let mut flipped = good.clone();
-        flipped[HEADER_LEN + 60] ^= 0x10;
-        let mut version = good.clone();
-        version[8] = 9;
-        let cases = [
-            (good[..good.len() - 1].to_vec(), "truncated"),
-            (good[..10].to_vec(), "header"),
-            (flipped, "flipped"),
-            (version, "version"),
-            (b"not a replay".to_vec(), "magic"),
-        ];
-        for (bytes, name) in cases {
-            assert!(target.restore_from_bytes(&bytes, 5).is_err(), "{name}");
-            assert_eq!(target.to_bytes(), before, "{name}");
-        }
-        // A consistent header over an inconsistent body (here a too-small action table).
-        assert!(matches!(
-            target.restore_from_bytes(&good, 2),
-            Err(ReplayFileError::Corrupt(_))
-        ));
-        let mut other = config(ReplaySampling::Uniform);
-        other.n_step = 2;
-        let mut wrong = ReplayBuffer::new(other).unwrap();
-        assert!(matches!(
-            wrong.restore_from_bytes(&good, 5),
-            Err(ReplayFileError::Layout { .. })
-        ));
-    }
-
-    #[test]
-    fn forged_ids_and_counts_are_caught_by_validation() {
-        let mut b = ReplayBuffer::new(config(ReplaySampling::Uniform)).unwrap();
-        push_steps(&mut b, 0, 4);
-        // Re-sign a body whose first transition names a frame that was never stored.
-        let mut body = b.to_bytes()[HEADER_LEN..].to_vec();
-        let frames_at = 5 * 8 + 1 + 8;
-        let frames_len = u64::from_le_bytes(body[frames_at..frames_at + 8].try_into().unwrap());
-        let first_id = frames_at + 8 + frames_len as usize + 8;
-        body[first_id..first_id + 8].copy_from_slice(&999u64.to_le_bytes());
-        let mut file = b.to_bytes()[..HEADER_LEN].to_vec();
-        file[20..28].copy_from_slice(&checksum(&body).to_le_bytes());
-        file.extend_from_slice(&body);
-        let err = b.clone().restore_from_bytes(&file, 5).unwrap_err();
-        assert_eq!(err, corrupt("frame id 999 is not stored"));
-    }
 }

@@ -45,9 +45,6 @@ pub mod meta {
     ///
     /// [`ReplayMark`]: crate::replay::ReplayMark
     pub const REPLAY_MARK: &str = "run.replay_mark";
-    /// File name of a whole-buffer replay snapshot, which kerb wrote beside the `latest`
-    /// checkpoint of a stopped run before the replay log; still read on resume.
-    pub const REPLAY: &str = "run.replay";
 }
 
 /// What to train and where its files go.
@@ -396,8 +393,8 @@ fn start_or_resume(request: &TrainRequest) -> anyhow::Result<(DdqnAgent, RunProg
     Ok((agent, progress, log))
 }
 
-/// The replay buffer a checkpoint names, rebuilt into `agent`: from the log, or from a
-/// whole-buffer snapshot of an older kerb (whose log then starts with that snapshot).
+/// The replay buffer a checkpoint names, rebuilt into `agent` from the log (a fresh log for
+/// a checkpoint that names none).
 fn resume_replay(
     agent: &mut DdqnAgent,
     metadata: &BTreeMap<String, String>,
@@ -415,12 +412,6 @@ fn resume_replay(
                     log_dir.display()
                 )
             });
-    }
-    if let Some(name) = metadata.get(meta::REPLAY) {
-        let snapshot = log_dir.with_file_name(name);
-        agent
-            .load_replay(&snapshot)
-            .with_context(|| format!("Failed to load {}", snapshot.display()))?;
     }
     ReplayLog::create(log_dir).context("Failed to start the replay log")
 }
