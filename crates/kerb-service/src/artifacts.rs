@@ -374,6 +374,101 @@ pub fn replay_gif_key(job_id: &str) -> String {
     format!("jobs/{job_id}/replay.gif")
 }
 
+// ----- housekeeping: the objects of abandoned epochs ----------------------------------------
+//
+// A job resumes only from the epoch that wrote its `latest` checkpoint, so the objects of
+// earlier epochs are kept only while a row names them (`scheduler::housekeeping` decides when
+// to call these).
+
+/// What a removal took away.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Removed {
+    /// Objects deleted.
+    pub objects: u64,
+    /// Their bytes.
+    pub bytes: u64,
+}
+
+/// The objects among `objects` (a listing of job `job_id`'s keys) that only abandoned epochs
+/// own: written under an epoch before `newest` (the epoch of the job's `latest` checkpoint)
+/// and named by no row (`referenced`). Keys outside an epoch (an evaluation's own copies, its
+/// GIF) and other jobs' keys are never chosen.
+pub fn abandoned_objects<'a>(
+    objects: &'a [Stored],
+    job_id: &str,
+    newest: i64,
+    referenced: &std::collections::BTreeSet<String>,
+) -> Vec<&'a Stored> {
+    objects
+        .iter()
+        .filter(|object| {
+            epoch_of_key(&object.key).is_some_and(|(job, epoch)| job == job_id && epoch < newest)
+        })
+        .filter(|object| !referenced.contains(&object.key))
+        .collect()
+}
+
+/// Deletions in flight at once during a removal.
+const DELETES_IN_FLIGHT: usize = 8;
+
+impl Artifacts {
+    /// Deletes `objects` (a few at a time), counting them and their bytes; one already gone
+    /// counts too, as its bytes are gone either way.
+    pub async fn remove_all(&self, objects: &[&Stored]) -> Result<Removed, ArtifactError> {
+        // Owned keys: a closure over borrowed ones is not general enough for `tokio::spawn`.
+        let owned: Vec<(String, u64)> = objects.iter().map(|o| (o.key.clone(), o.size)).collect();
+        let deleted: Vec<u64> = futures::stream::iter(owned)
+            .map(|(key, size)| async move { self.delete(&key).await.map(|()| size) })
+            .buffer_unordered(DELETES_IN_FLIGHT)
+            .try_collect()
+            .await?;
+        Ok(Removed {
+            objects: deleted.len() as u64,
+            bytes: deleted.iter().sum(),
+        })
+    }
+}
+
+#[cfg(test)]
+mod housekeeping_tests {
+    use super::*;
+
+    #[test]
+    fn only_unreferenced_objects_of_older_epochs_are_abandoned() {
+        let stored = |key: &str| Stored {
+            key: key.to_string(),
+            size: key.len() as u64,
+        };
+        let objects: Vec<Stored> = [
+            "jobs/j/e1/replay/episode_00000001.seg",
+            "jobs/j/e1/checkpoints/best-2.safetensors",
+            "jobs/j/e2/checkpoints/latest-3.safetensors",
+            "jobs/j/e3/checkpoints/latest-5.safetensors",
+            "jobs/j/e4/replay/episode_00000005.seg",
+            "jobs/j/checkpoint.safetensors",
+            "jobs/other/e1/replay/episode_00000001.seg",
+        ]
+        .into_iter()
+        .map(stored)
+        .collect();
+        let referenced = ["jobs/j/e1/checkpoints/best-2.safetensors"]
+            .map(String::from)
+            .into();
+        let chosen: Vec<&str> = abandoned_objects(&objects, "j", 3, &referenced)
+            .into_iter()
+            .map(|o| o.key.as_str())
+            .collect();
+        assert_eq!(
+            chosen,
+            [
+                "jobs/j/e1/replay/episode_00000001.seg",
+                "jobs/j/e2/checkpoints/latest-3.safetensors"
+            ]
+        );
+        assert!(abandoned_objects(&objects, "j", 1, &referenced).is_empty());
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -445,3 +445,133 @@ fn http_status(address: &str, method: &str, path: &str) -> std::io::Result<u16> 
         .parse()
         .map_err(|_| std::io::Error::other("not an HTTP answer"))
 }
+
+/// Where a [`GatedRunner`] holds a run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Hold {
+    /// Before every run starts.
+    AtStart,
+    /// Before reporting training episode `n`, the first time any run reaches it (a resumed
+    /// run that starts past it is not held again).
+    AtEpisode(u64),
+}
+
+/// kerb's real training and evaluation loops ([`CoreRunner`]), held at a gate: a held run
+/// says so (with its job's id) and waits until the test opens the gate for it. A test so
+/// knows that a job is running at a known point, acts (a tick, a cancel, a stolen lease), and
+/// only then lets it go on: exact under any load, with no sleeps.
+///
+/// [`CoreRunner`]: crate::CoreRunner
+pub struct GatedRunner {
+    hold: Hold,
+    reached: tokio::sync::mpsc::UnboundedSender<String>,
+    gate: std::sync::Mutex<std::sync::mpsc::Receiver<()>>,
+    held_episode: std::sync::atomic::AtomicBool,
+}
+
+/// The test's side of a [`GatedRunner`].
+pub struct Gate {
+    reached: tokio::sync::mpsc::UnboundedReceiver<String>,
+    open: std::sync::mpsc::Sender<()>,
+}
+
+/// How long a [`Gate`] waits for a run before calling the test stuck.
+const GATE_PATIENCE: Duration = Duration::from_secs(120);
+
+impl GatedRunner {
+    /// A runner holding runs at `hold`, and the gate that releases them.
+    pub fn new(hold: Hold) -> (std::sync::Arc<GatedRunner>, Gate) {
+        let (reached, reached_rx) = tokio::sync::mpsc::unbounded_channel();
+        let (open, gate) = std::sync::mpsc::channel();
+        let runner = GatedRunner {
+            hold,
+            reached,
+            gate: std::sync::Mutex::new(gate),
+            held_episode: std::sync::atomic::AtomicBool::new(false),
+        };
+        let gate = Gate {
+            reached: reached_rx,
+            open,
+        };
+        (std::sync::Arc::new(runner), gate)
+    }
+
+    /// Says that job `job_id`'s run is held, then blocks its thread until the gate opens. A
+    /// test that dropped its [`Gate`] lets every run through.
+    fn wait_at_gate(&self, job_id: String) {
+        let _ = self.reached.send(job_id);
+        let gate = self.gate.lock().unwrap_or_else(|e| e.into_inner());
+        let _ = gate.recv();
+    }
+
+    /// Whether `event` is the episode this runner holds, the first time it comes.
+    fn holds(&self, event: &kerb_agent::run::RunEvent) -> bool {
+        let Hold::AtEpisode(n) = self.hold else {
+            return false;
+        };
+        matches!(event, kerb_agent::run::RunEvent::Episode(e) if e.episode == n)
+            && !self
+                .held_episode
+                .swap(true, std::sync::atomic::Ordering::SeqCst)
+    }
+}
+
+/// The job id a run's working directory (`<data-dir>/jobs/<id>`, see
+/// [`crate::scheduler::job_dir`]) is named by.
+fn job_of(dir: &std::path::Path) -> String {
+    dir.file_name()
+        .map(|name| name.to_string_lossy().into_owned())
+        .unwrap_or_default()
+}
+
+impl crate::JobRunner for GatedRunner {
+    fn train(
+        &self,
+        request: &kerb_agent::run::TrainRequest,
+        observer: &mut dyn kerb_agent::run::RunObserver,
+        cancel: &kerb_agent::run::CancelToken,
+    ) -> anyhow::Result<kerb_agent::run::TrainOutcome> {
+        let job_id = job_of(&request.out_dir);
+        if self.hold == Hold::AtStart {
+            self.wait_at_gate(job_id.clone());
+        }
+        let mut gated = |event: &kerb_agent::run::RunEvent| {
+            if self.holds(event) {
+                self.wait_at_gate(job_id.clone());
+            }
+            observer.on_event(event)
+        };
+        kerb_agent::run::train(request, &mut gated, cancel)
+    }
+
+    fn evaluate(
+        &self,
+        request: &kerb_agent::run::EvalRequest,
+        observer: &mut dyn kerb_agent::run::RunObserver,
+        cancel: &kerb_agent::run::CancelToken,
+    ) -> anyhow::Result<kerb_agent::run::EvalOutcome> {
+        if self.hold == Hold::AtStart {
+            let dir = request.checkpoint.parent().unwrap_or(&request.checkpoint);
+            self.wait_at_gate(job_of(dir));
+        }
+        kerb_agent::run::evaluate(request, observer, cancel)
+    }
+}
+
+impl Gate {
+    /// Waits until a run is held; returns its job's id. Panics when none is within
+    /// [`GATE_PATIENCE`] (the test is stuck, or the job never ran).
+    pub async fn reached(&mut self) -> String {
+        match tokio::time::timeout(GATE_PATIENCE, self.reached.recv()).await {
+            Ok(Some(job_id)) => job_id,
+            Ok(None) => panic!("the gated runner is gone"),
+            Err(_) => panic!("no run reached the gate within {GATE_PATIENCE:?}"),
+        }
+    }
+
+    /// Lets one held run (or the next to arrive) go on.
+    pub fn open(&self) {
+        // Every runner holding the other end is gone: nothing is held.
+        let _ = self.open.send(());
+    }
+}

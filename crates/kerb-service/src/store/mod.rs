@@ -17,12 +17,14 @@
 
 mod backend;
 mod experiments;
+mod housekeeping;
 mod records;
 mod rows;
 #[cfg(test)]
 mod tests;
 
 pub use backend::{Backend, redacted};
+pub use housekeeping::ArtifactReferences;
 pub use rows::{
     CheckpointRow, ClaimRow, EvaluationRow, ExperimentRow, Inserted, JobRow, Lease, RecentPace,
     Totals,
