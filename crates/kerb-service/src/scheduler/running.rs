@@ -151,6 +151,21 @@ impl RunningJobs {
     pub(super) fn watch(&self) -> watch::Receiver<usize> {
         self.count.subscribe()
     }
+
+    /// Poisons the table, as a bug would: a thread panics while it holds the lock.
+    #[cfg(test)]
+    pub(super) fn poison(&self) {
+        let result = std::thread::scope(|scope| {
+            scope
+                .spawn(|| {
+                    let _held = self.jobs.lock().unwrap();
+                    panic!("a bug while the table is held");
+                })
+                .join()
+        });
+        assert!(result.is_err(), "the holder panicked");
+        assert!(self.jobs.is_poisoned());
+    }
 }
 
 #[cfg(test)]
@@ -190,20 +205,6 @@ mod tests {
         assert!(running.is_stopping("b") && running.is_stopping("gone"));
     }
 
-    /// Poisons the table: a thread panics while it holds the lock.
-    fn poison(running: &RunningJobs) {
-        let result = std::thread::scope(|scope| {
-            scope
-                .spawn(|| {
-                    let _held = running.jobs.lock().unwrap();
-                    panic!("a bug while the table is held");
-                })
-                .join()
-        });
-        assert!(result.is_err(), "the holder panicked");
-        assert!(running.jobs.is_poisoned());
-    }
-
     fn panic_text(panic: Box<dyn std::any::Any + Send>) -> String {
         panic
             .downcast_ref::<String>()
@@ -216,7 +217,7 @@ mod tests {
     fn a_poisoned_table_fails_loudly_instead_of_reading_as_empty() {
         let running = RunningJobs::new();
         running.insert("a", RunningJob::new(lease()));
-        poison(&running);
+        running.poison();
         type Read = Box<dyn Fn(&RunningJobs)>;
         let reads: [(&str, Read); 4] = [
             (

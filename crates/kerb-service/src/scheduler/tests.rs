@@ -269,3 +269,28 @@ async fn an_expired_lease_is_requeued_and_rerun_only_once_its_old_run_has_stoppe
         [outcome("expired"), outcome("queued"), outcome("succeeded")]
     );
 }
+
+#[tokio::test]
+async fn a_poisoned_table_of_running_jobs_shuts_the_process_down() {
+    let h = harness(1, Hold::AtStart).await;
+    h.submit(1, 1).await;
+    h.scheduler.running.poison();
+    let shutdown = CancellationToken::new();
+    // The loop's first tick is at once.
+    let run = tokio::spawn(Arc::clone(&h.scheduler).run(shutdown.clone()));
+    let ended = tokio::time::timeout(STUCK, run).await.unwrap();
+    let panic = ended.expect_err("the scheduler task fails").into_panic();
+    let message = panic.downcast_ref::<String>().cloned().unwrap_or_default();
+    assert!(message.contains("running jobs is poisoned"), "{message}");
+    assert!(
+        shutdown.is_cancelled(),
+        "the whole process is asked to stop"
+    );
+    let rows = h
+        .store
+        .list_jobs(None, None, 10, None)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(rows[0].status, JobStatus::Queued, "nothing was claimed");
+}
