@@ -3,7 +3,7 @@
 //!
 //! Sync and async meet at one channel per job: the run's observer sends every [`RunEvent`]
 //! into it, and an async writer task drains it, in order, into the store and the broadcast
-//! channel. The observer runs one event ahead of the writer ([`Pace::OneBehind`]): a report
+//! channel. The observer runs one event ahead of the writer (`Pace::OneBehind`): a report
 //! first waits until the previous event is stored, then hands over its own and returns, so
 //! the writer uploads a boundary's checkpoint while the run plays the next episode. That is
 //! safe because a run resumes from the store's latest checkpoint row, never from its local
@@ -12,16 +12,16 @@
 //! after a crash overwrites its row. A local file is never rewritten while the writer may
 //! still read it: the next write of the same file comes after a later report, which waited.
 //! A run resumed from a row written before artifacts (its files only on this disk) waits for
-//! each of its own events instead ([`Pace::Lockstep`]). The lease (owner, expiry, heartbeat,
+//! each of its own events instead (`Pace::Lockstep`). The lease (owner, expiry, heartbeat,
 //! attempts, cancel flag) lives in the `jobs` row, so a job whose worker died is found by its
 //! expired lease and resumed from its latest checkpoint.
 //!
 //! One job per file: this one is the claim and heartbeat loop ([`Scheduler::tick`]);
-//! [`job`] the job thread and how a run's end settles its job; [`reporter`] the job thread's
-//! side of the event channel; [`writer`] the async side, which stores the events and
-//! settles the job; [`running`] the table of local runs; [`housekeeping`] the removal of
-//! abandoned epochs' objects; [`paths`] where a job's files lie; [`runner`] the seam to the
-//! RL core.
+//! `job.rs` the job thread and what a run's end makes of its job; `reporter.rs` the job
+//! thread's side of the event channel; `writer.rs` the async side, which stores the events
+//! and settles the job; `running.rs` the table of local runs; `housekeeping.rs` the removal
+//! of abandoned epochs' objects ([`remove_abandoned_epochs`]); `paths.rs` where a job's
+//! files lie; `runner.rs` the seam to the RL core ([`JobRunner`]).
 //!
 //! [`RunEvent`]: kerb_agent::run::RunEvent
 
@@ -116,7 +116,7 @@ impl Scheduler {
     }
 
     /// Jobs running in this process. Panics if a thread panicked while changing the table of
-    /// running jobs (see [`running`]).
+    /// running jobs (see `running.rs`).
     pub fn running_jobs(&self) -> Vec<String> {
         self.running.ids()
     }

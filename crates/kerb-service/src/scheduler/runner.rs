@@ -8,7 +8,7 @@ use kerb_agent::run::{
 
 /// Runs the RL core for the scheduler; the seam where tests can drive a job step by step.
 pub trait JobRunner: Send + Sync + 'static {
-    /// Trains (see [`run::train`]).
+    /// Trains (see [`run::train()`]).
     fn train(
         &self,
         request: &TrainRequest,
