@@ -4,7 +4,7 @@
 //!
 //! A binary with its own `main` (`harness = false`): the S3 server's AWS variables must be set
 //! before any thread exists, since the artifact store reads them from the environment. Run it
-//! with `cargo test --release --test housekeeping`; PostgreSQL and moto are found as
+//! with `cargo test --release --test housekeeping` (`TEST_LOG=1` shows the service's log); PostgreSQL and moto are found as
 //! `kerb_service::testing` says (skipped with a line on stderr when missing, unless
 //! `KERB_REQUIRE_SERVICES` is set).
 
@@ -36,6 +36,10 @@ struct Backend {
 }
 
 fn main() {
+    // The service's log (the sweep's line among it) when `TEST_LOG` is set.
+    if std::env::var_os("TEST_LOG").is_some() {
+        tracing_subscriber::fmt().with_env_filter("info").init();
+    }
     let s3 = S3Server::start("housekeeping (PostgreSQL + S3)");
     if let Some(s3) = &s3 {
         for (key, value) in s3.env() {
