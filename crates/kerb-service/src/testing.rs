@@ -500,7 +500,7 @@ impl GatedRunner {
     /// test that dropped its [`Gate`] lets every run through.
     fn wait_at_gate(&self, job_id: String) {
         let _ = self.reached.send(job_id);
-        let gate = self.gate.lock().unwrap_or_else(|e| e.into_inner());
+        let gate = (self.gate.lock()).expect("the gate's lock is poisoned: a held run panicked");
         let _ = gate.recv();
     }
 

@@ -48,7 +48,7 @@ async fn harness(workers: usize, hold: Hold) -> Harness {
 }
 
 /// A short real training job: episodes of 30 frames, learning from the 8th decision.
-pub(super) fn short_train(episodes: u64, seed: u64) -> NewJob {
+fn short_train(episodes: u64, seed: u64) -> NewJob {
     NewJob::parse(&json!({
         "kind": "train", "preset": "seed", "seed": seed, "episodes": episodes,
         "hyperparameters": {
