@@ -22,17 +22,6 @@ use kerb_agent::run::{CheckpointKind, CheckpointRecord};
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
-/// Where a training run's starting state came from.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Restored {
-    /// The artifact store (or nothing, for a fresh run): the store's rows are the record,
-    /// whatever the working directory held.
-    FromStore,
-    /// The working directory as it was, named by a row from before artifacts: its files are
-    /// the record, so no file may get ahead of the rows.
-    LocalOnly,
-}
-
 /// One run's files: the job, the epoch it runs under, and what it has uploaded.
 pub struct RunFiles {
     artifacts: Artifacts,
@@ -57,15 +46,11 @@ impl RunFiles {
     }
 
     /// Makes the working directory hold the boundary `latest` records (nothing, for a job
-    /// that never reached one). A row from before artifacts (an absolute local path) leaves
-    /// the directory as it is: its files are where that row says.
+    /// that never reached one): the store's rows are the record, whatever the directory held.
     pub async fn restore_training(
         &self,
         latest: Option<&CheckpointRow>,
-    ) -> Result<Restored, ArtifactError> {
-        if latest.is_some_and(|row| Path::new(&row.path).is_absolute()) {
-            return Ok(Restored::LocalOnly);
-        }
+    ) -> Result<(), ArtifactError> {
         let checkpoints = checkpoint_dir(&self.dir);
         match tokio::fs::remove_dir_all(&checkpoints).await {
             Ok(()) => {}
@@ -78,13 +63,13 @@ impl RunFiles {
             }
         }
         let Some(row) = latest else {
-            return Ok(Restored::FromStore);
+            return Ok(());
         };
         self.artifacts
             .download(&row.path, &latest_checkpoint(&self.dir))
             .await?;
         let Some((job, epoch)) = epoch_of_key(&row.path) else {
-            return Ok(Restored::FromStore);
+            return Ok(());
         };
         let log = replay_log_dir(&self.dir);
         let written = segment_key(&job, epoch, "");
@@ -98,7 +83,7 @@ impl RunFiles {
                     .await?;
             }
         }
-        Ok(Restored::FromStore)
+        Ok(())
     }
 
     /// Fetches an evaluation job's checkpoint and its ensemble's further ones to the paths its
@@ -166,11 +151,11 @@ impl RunFiles {
             .map(|_| ())
     }
 
-    /// Deletes objects that rows no longer point at (a slot's earlier file), sparing legacy
-    /// local paths and the key just written.
+    /// Deletes objects that rows no longer point at (a slot's earlier file), sparing the key
+    /// just written.
     pub async fn discard(&self, replaced: &[String], kept: &str) -> Result<(), ArtifactError> {
         for key in replaced {
-            if key != kept && !Path::new(key).is_absolute() {
+            if key != kept {
                 self.artifacts.delete(key).await?;
             }
         }

@@ -331,12 +331,7 @@ async fn stage_checkpoint(
         .find_checkpoint(&source.id, &reference.which)
         .await?
         .ok_or_else(|| unavailable(format!("job {} has no such checkpoint", source.id)))?;
-    let local = std::path::Path::new(&checkpoint.path);
-    let copied = if local.is_absolute() {
-        state.artifacts.upload(local, target).await.map(|_| ())
-    } else {
-        state.artifacts.copy(&checkpoint.path, target).await
-    };
+    let copied = state.artifacts.copy(&checkpoint.path, target).await;
     copied.map_err(|e| unavailable(format!("checkpoint file could not be read: {e}")))
 }
 

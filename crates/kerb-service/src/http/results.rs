@@ -192,13 +192,9 @@ async fn download(
         .into_response())
 }
 
-/// A stored file as a streamed response body: an artifact key, or (for rows written before
-/// artifacts) a local path. `None` when it cannot be read.
+/// A stored file (its artifact key) as a streamed response body; `None` when it cannot be
+/// read.
 async fn artifact_body(state: &AppState, location: &str) -> Option<Body> {
-    if std::path::Path::new(location).is_absolute() {
-        let file = tokio::fs::File::open(location).await.ok()?;
-        return Some(Body::from_stream(tokio_util::io::ReaderStream::new(file)));
-    }
     let stream = state.artifacts.read(location).await.ok()?;
     Some(Body::from_stream(stream))
 }

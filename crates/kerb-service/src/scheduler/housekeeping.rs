@@ -18,7 +18,7 @@ use crate::store::Store;
 
 /// Deletes the objects of job `job_id`'s epochs before the one that wrote its `latest`
 /// checkpoint that no row names; says how many objects and bytes went. A job with no
-/// `latest` row, or one from before artifacts (a local path), keeps everything.
+/// `latest` row keeps everything.
 pub async fn remove_abandoned_epochs(
     store: &Store,
     artifacts: &Artifacts,

@@ -2,7 +2,7 @@
 //! writer through a [`Reporter`], and reports how the run ended. Also the one rule for what
 //! that end makes of the job's state ([`settle`]).
 
-use super::reporter::{Pace, Reporter};
+use super::reporter::Reporter;
 use super::runner::JobRunner;
 use super::running::StopReason;
 use crate::jobs::{EvalJobSettings, JobStatus};
@@ -38,9 +38,8 @@ pub(super) fn execute(
     plan: Plan,
     cancel: &CancelToken,
     tx: mpsc::UnboundedSender<WorkerMsg>,
-    pace: Pace,
 ) {
-    let mut reporter = Reporter::new(tx.clone(), pace);
+    let mut reporter = Reporter::new(tx.clone());
     let mut observer = |event: &RunEvent| reporter.report(event);
     let result = catch_unwind(AssertUnwindSafe(|| match &plan {
         Plan::Train(request) => runner

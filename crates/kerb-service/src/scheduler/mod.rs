@@ -3,7 +3,7 @@
 //!
 //! Sync and async meet at one channel per job: the run's observer sends every [`RunEvent`]
 //! into it, and an async writer task drains it, in order, into the store and the broadcast
-//! channel. The observer runs one event ahead of the writer (`Pace::OneBehind`): a report
+//! channel. The observer runs one event ahead of the writer: a report
 //! first waits until the previous event is stored, then hands over its own and returns, so
 //! the writer uploads a boundary's checkpoint while the run plays the next episode. That is
 //! safe because a run resumes from the store's latest checkpoint row, never from its local
@@ -11,8 +11,7 @@
 //! before it is committed, a kill -9 at any moment loses no episode, and an episode replayed
 //! after a crash overwrites its row. A local file is never rewritten while the writer may
 //! still read it: the next write of the same file comes after a later report, which waited.
-//! A run resumed from a row written before artifacts (its files only on this disk) waits for
-//! each of its own events instead (`Pace::Lockstep`). The lease (owner, expiry, heartbeat,
+//! The lease (owner, expiry, heartbeat,
 //! attempts, cancel flag) lives in the `jobs` row, so a job whose worker died is found by its
 //! expired lease and resumed from its latest checkpoint.
 //!
@@ -43,12 +42,11 @@ pub use writer::PersistError;
 use super::artifacts::Artifacts;
 use super::events::JobEvent;
 use super::jobs::{CheckpointSlot, CheckpointWhich, JobSettings, JobStatus};
-use super::run_files::{Restored, RunFiles};
+use super::run_files::RunFiles;
 use super::store::{JobRow, Lease, Store, StoreError};
 use futures::FutureExt;
 use job::{Plan, execute};
 use kerb_agent::run::{EvalRequest, TrainRequest};
-use reporter::Pace;
 use running::{RunningJob, RunningJobs, StopReason};
 use serde_json::Value;
 use std::panic::AssertUnwindSafe;
@@ -304,13 +302,10 @@ impl Scheduler {
             &id,
             row.lease_epoch,
         ));
-        let pace = match self.restore_files(&id, &plan, &files).await {
-            Ok(pace) => pace,
-            Err(message) => {
-                self.fail_unstarted(&id, &lease, &message).await;
-                return true;
-            }
-        };
+        if let Err(message) = self.restore_files(&id, &plan, &files).await {
+            self.fail_unstarted(&id, &lease, &message).await;
+            return true;
+        }
         let eval_settings = match &plan {
             Plan::Eval(_, settings) => Some(settings.clone()),
             Plan::Train(_) => None,
@@ -326,7 +321,7 @@ impl Scheduler {
         let runner = Arc::clone(&self.runner);
         let spawned = std::thread::Builder::new()
             .name(format!("job-{}", &id[..id.len().min(8)]))
-            .spawn(move || execute(runner.as_ref(), plan, &cancel, tx, pace));
+            .spawn(move || execute(runner.as_ref(), plan, &cancel, tx));
         if let Err(e) = spawned {
             self.forget(&id);
             let message = format!("could not start a job thread: {e}");
@@ -337,9 +332,8 @@ impl Scheduler {
         true
     }
 
-    /// Fetches what a run starts from into its working directory; says how the run may pace
-    /// its reports.
-    async fn restore_files(&self, id: &str, plan: &Plan, files: &RunFiles) -> Result<Pace, String> {
+    /// Fetches what a run starts from into its working directory.
+    async fn restore_files(&self, id: &str, plan: &Plan, files: &RunFiles) -> Result<(), String> {
         let restored = match plan {
             Plan::Train(_) => {
                 let latest = CheckpointWhich::Slot(CheckpointSlot::Latest);
@@ -350,16 +344,9 @@ impl Scheduler {
                     .map_err(|e| e.to_string())?;
                 files.restore_training(row.as_ref()).await
             }
-            Plan::Eval(request, _) => files
-                .restore_evaluation(request)
-                .await
-                .map(|()| Restored::FromStore),
+            Plan::Eval(request, _) => files.restore_evaluation(request).await,
         };
-        match restored {
-            Ok(Restored::FromStore) => Ok(Pace::OneBehind),
-            Ok(Restored::LocalOnly) => Ok(Pace::Lockstep),
-            Err(e) => Err(format!("could not fetch the job's files: {e}")),
-        }
+        restored.map_err(|e| format!("could not fetch the job's files: {e}"))
     }
 
     async fn fail_unstarted(&self, id: &str, lease: &Lease, message: &str) {

@@ -1,25 +1,15 @@
 //! The job thread's side of the event writer: a [`Reporter`] hands each run event to the async
-//! writer task and blocks the job thread as its [`Pace`] says, so the run never gets further
-//! ahead of the store than one event (see the module doc of [`super`]).
+//! writer task once the previous one is stored, so the run never gets further ahead of the
+//! store than one event (see the module doc of [`super`]).
 
 use super::job::WorkerMsg;
 use kerb_agent::run::RunEvent;
 use std::time::{Duration, Instant};
 use tokio::sync::{mpsc, oneshot};
 
-/// How far a run may go ahead of the writer storing its events.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub(super) enum Pace {
-    /// A report waits for the previous event to be stored, not for its own.
-    OneBehind,
-    /// A report waits for its own event to be stored.
-    Lockstep,
-}
-
 /// The job thread's side of the writer's channel.
 pub(super) struct Reporter {
     events: mpsc::UnboundedSender<WorkerMsg>,
-    pace: Pace,
     /// Where the writer will say whether the last event handed over is stored.
     unacknowledged: Option<oneshot::Receiver<Result<(), String>>>,
     /// Events handed over, and the time this thread spent blocked on the writer: what the
@@ -30,18 +20,17 @@ pub(super) struct Reporter {
 
 impl Reporter {
     /// A reporter sending into `events`.
-    pub(super) fn new(events: mpsc::UnboundedSender<WorkerMsg>, pace: Pace) -> Reporter {
+    pub(super) fn new(events: mpsc::UnboundedSender<WorkerMsg>) -> Reporter {
         Reporter {
             events,
-            pace,
             unacknowledged: None,
             reported: 0,
             waited: Duration::ZERO,
         }
     }
 
-    /// Hands one event to the writer, blocking this (job) thread as its pace says; an error
-    /// is the failure to store this event or, one behind, the one before.
+    /// Hands one event to the writer once the previous one is stored, blocking this (job)
+    /// thread until then; an error is the failure to store the previous event.
     pub(super) fn report(&mut self, event: &RunEvent) -> anyhow::Result<()> {
         self.wait_for_writer()?;
         let (ack, stored) = oneshot::channel();
@@ -50,9 +39,6 @@ impl Reporter {
             .map_err(|_| anyhow::anyhow!("the service stopped listening to this run"))?;
         self.unacknowledged = Some(stored);
         self.reported += 1;
-        if self.pace == Pace::Lockstep {
-            self.wait_for_writer()?;
-        }
         Ok(())
     }
 
@@ -78,7 +64,6 @@ impl Reporter {
         tracing::debug!(
             events = self.reported,
             waited_ms = self.waited.as_millis() as u64,
-            pace = ?self.pace,
             "the run's reports waited on the store"
         );
     }
@@ -116,10 +101,9 @@ mod tests {
         error: Option<(String, bool)>,
     }
 
-    /// A thread making `reports` reports with `pace`, then waiting for the writer. Returns the
-    /// writer's end of the channel, the index of each report as it returns, and the thread.
+    /// A thread making `reports` reports, then waiting for the writer. Returns the writer's
+    /// end of the channel, the index of each report as it returns, and the thread.
     fn reporting(
-        pace: Pace,
         reports: usize,
     ) -> (
         mpsc::UnboundedReceiver<WorkerMsg>,
@@ -129,7 +113,7 @@ mod tests {
         let (tx, rx) = mpsc::unbounded_channel();
         let (returned_tx, returned) = channel();
         let thread = std::thread::spawn(move || {
-            let mut reporter = Reporter::new(tx, pace);
+            let mut reporter = Reporter::new(tx);
             for index in 0..reports {
                 if let Err(e) = reporter.report(&evaluation_event()) {
                     let error = Some((e.to_string(), false));
@@ -171,8 +155,8 @@ mod tests {
     }
 
     #[test]
-    fn one_behind_a_report_returns_before_its_event_is_stored() {
-        let (mut rx, returned, thread) = reporting(Pace::OneBehind, 1);
+    fn a_report_returns_before_its_event_is_stored() {
+        let (mut rx, returned, thread) = reporting(1);
         let ack = next_ack(&mut rx);
         // The acknowledgement is still in hand: the report came back without it.
         assert_eq!(returned.recv_timeout(STUCK), Ok(0));
@@ -182,8 +166,8 @@ mod tests {
     }
 
     #[test]
-    fn one_behind_the_next_report_waits_for_the_previous_event_and_fails_with_it() {
-        let (mut rx, _, thread) = reporting(Pace::OneBehind, 3);
+    fn the_next_report_waits_for_the_previous_event_and_fails_with_it() {
+        let (mut rx, _, thread) = reporting(3);
         next_ack(&mut rx).send(Ok(())).unwrap();
         next_ack(&mut rx).send(Err("lease lost".into())).unwrap();
         // The second report returned; the third failed with the second's error.
@@ -195,40 +179,24 @@ mod tests {
     }
 
     #[test]
-    fn in_lockstep_a_report_waits_for_its_own_event() {
-        let (mut rx, _, thread) = reporting(Pace::Lockstep, 3);
-        next_ack(&mut rx).send(Ok(())).unwrap();
-        next_ack(&mut rx).send(Err("disk full".into())).unwrap();
-        // The second report itself failed: it waited for its own acknowledgement.
-        assert_eq!(thread.join().unwrap(), failed(1, "disk full", false));
-        assert!(
-            rx.try_recv().is_err(),
-            "the third event was never handed over"
+    fn every_acknowledged_report_returns() {
+        let (mut rx, _, thread) = reporting(3);
+        for _ in 0..3 {
+            next_ack(&mut rx).send(Ok(())).unwrap();
+        }
+        let ended = thread.join().unwrap();
+        assert_eq!(
+            ended,
+            Ended {
+                returned: 3,
+                error: None
+            }
         );
     }
 
     #[test]
-    fn every_acknowledged_report_returns() {
-        for pace in [Pace::OneBehind, Pace::Lockstep] {
-            let (mut rx, _, thread) = reporting(pace, 3);
-            for _ in 0..3 {
-                next_ack(&mut rx).send(Ok(())).unwrap();
-            }
-            let ended = thread.join().unwrap();
-            assert_eq!(
-                ended,
-                Ended {
-                    returned: 3,
-                    error: None
-                },
-                "{pace:?}"
-            );
-        }
-    }
-
-    #[test]
     fn a_writer_that_drops_an_event_unanswered_fails_the_run() {
-        let (mut rx, _, thread) = reporting(Pace::OneBehind, 1);
+        let (mut rx, _, thread) = reporting(1);
         drop(next_ack(&mut rx));
         let ended = thread.join().unwrap();
         let (message, at_end) = ended.error.expect("the run's end fails");
@@ -240,7 +208,7 @@ mod tests {
     fn report_fails_when_the_writer_is_gone() {
         let (tx, rx) = mpsc::unbounded_channel();
         drop(rx);
-        let mut reporter = Reporter::new(tx, Pace::OneBehind);
+        let mut reporter = Reporter::new(tx);
         assert!(reporter.report(&evaluation_event()).is_err());
     }
 }

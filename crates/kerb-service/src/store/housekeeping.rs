@@ -7,7 +7,7 @@ use std::collections::BTreeSet;
 /// The artifact keys a job's rows point at, read in one statement (one snapshot).
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub struct ArtifactReferences {
-    /// The key (or, from before artifacts, the local path) of the job's `latest` checkpoint.
+    /// The key of the job's `latest` checkpoint.
     pub latest: Option<String>,
     /// Every key the job's checkpoint rows name, `latest` among them.
     pub keys: BTreeSet<String>,
