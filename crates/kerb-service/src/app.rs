@@ -73,7 +73,8 @@ impl Application {
             .with_context(|| format!("Failed to open the database {}", redacted(&url)))?;
         let artifacts_url = runner_config.artifacts_url();
         let artifacts = Artifacts::open(&artifacts_url)
-            .with_context(|| format!("Failed to open the artifact store {artifacts_url}"))?;
+            .with_context(|| format!("Failed to open the artifact store {artifacts_url}"))?
+            .with_patience(runner_config.artifact_patience());
         artifacts
             .check()
             .await

@@ -11,8 +11,18 @@
 //! job reads only the epoch that wrote the job's latest checkpoint (copying what it still
 //! needs into its own epoch as it goes). Uploads and downloads stream in parts, so a file is
 //! never held in memory whole.
+//!
+//! An S3 store may be out of reach for a while (a restart, a network fault). Each request
+//! already retries a few times inside `object_store` (its [`RetryConfig`]: connection errors,
+//! 5xx, timeouts of idempotent requests, each multipart part on its own, for at most 20 s);
+//! past that, every operation here is tried again whole, with exponential backoff and a
+//! warning per retry, until its [`Patience`] runs out. Whole, because `object_store` cannot
+//! repeat what it has partly done: a multipart upload that lost a part, a download that broke
+//! mid-stream. An upload reads its file again from the start and a download rewrites its
+//! file, so a retried operation leaves what a first try would have.
 
 use bytes::Bytes;
+use futures::TryFutureExt;
 use futures::stream::{BoxStream, StreamExt, TryStreamExt};
 use object_store::aws::{AmazonS3Builder, AmazonS3ConfigKey};
 use object_store::local::LocalFileSystem;
@@ -30,6 +40,45 @@ use tokio::io::{AsyncReadExt, AsyncWriteExt};
 const PART_BYTES: usize = 8 * 1024 * 1024;
 /// Parts in flight at once per upload.
 const PARTS_IN_FLIGHT: usize = 2;
+
+/// How long artifact operations keep trying through an outage of their store before they
+/// fail (see the module doc).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Patience {
+    /// Time from an operation's first try after which no retry starts; zero retries nothing.
+    pub give_up_after: Duration,
+    /// The wait before the first retry; each later wait doubles it, up to `longest_wait`.
+    pub first_wait: Duration,
+    /// The longest wait between two tries.
+    pub longest_wait: Duration,
+}
+
+impl Patience {
+    /// Retries for up to `give_up_after`, waiting 0.1 s doubling to 5 s between tries (as the
+    /// scheduler waits for its database).
+    pub fn for_up_to(give_up_after: Duration) -> Patience {
+        Patience {
+            give_up_after,
+            first_wait: Duration::from_millis(100),
+            longest_wait: Duration::from_secs(5),
+        }
+    }
+
+    /// No retry beyond `object_store`'s own: a local directory's errors are its disk's, which
+    /// waiting does not mend.
+    pub const NONE: Patience = Patience {
+        give_up_after: Duration::ZERO,
+        first_wait: Duration::ZERO,
+        longest_wait: Duration::ZERO,
+    };
+}
+
+impl Default for Patience {
+    /// Five minutes: a store restarting, or a network fault healing, fails no job.
+    fn default() -> Patience {
+        Patience::for_up_to(Duration::from_secs(300))
+    }
+}
 
 /// An artifact failure.
 #[derive(Debug, Error)]
@@ -65,6 +114,7 @@ pub struct Artifacts {
     store: Arc<dyn ObjectStore>,
     root: Key,
     description: String,
+    patience: Patience,
 }
 
 /// An object's key and size.
@@ -74,6 +124,22 @@ pub struct Stored {
     pub key: String,
     /// Bytes.
     pub size: u64,
+}
+
+impl ArtifactError {
+    /// Whether trying again later may succeed: the store out of reach or failing inside
+    /// (`object_store` reports connection errors, timeouts and 5xx answers as `Generic`
+    /// once its own retries are spent), not a refusal (missing object, denied access) nor a
+    /// local file's error.
+    pub fn is_transient(&self) -> bool {
+        matches!(
+            self,
+            ArtifactError::Store {
+                source: object_store::Error::Generic { .. } | object_store::Error::JoinError { .. },
+                ..
+            }
+        )
+    }
 }
 
 impl Artifacts {
@@ -114,6 +180,7 @@ impl Artifacts {
                 store: Arc::new(store),
                 root: Key::from(prefix),
                 description: url.to_string(),
+                patience: Patience::default(),
             });
         }
         if url.contains("://") && !url.starts_with("file://") {
@@ -136,7 +203,51 @@ impl Artifacts {
             store: Arc::new(store),
             root: Key::default(),
             description: dir.display().to_string(),
+            patience: Patience::NONE,
         })
+    }
+
+    /// The same store, riding out outages with `patience` (an S3 store's default is
+    /// [`Patience::default`]; a directory's is [`Patience::NONE`], which this keeps).
+    pub fn with_patience(mut self, patience: Patience) -> Artifacts {
+        if self.patience != Patience::NONE {
+            self.patience = patience;
+        }
+        self
+    }
+
+    /// Runs `operation` (named `what` on `relative` in the log) until it succeeds, fails for
+    /// a reason waiting does not mend, or the store's patience is spent.
+    async fn patiently<T, F, Fut>(
+        &self,
+        what: &str,
+        relative: &str,
+        mut operation: F,
+    ) -> Result<T, ArtifactError>
+    where
+        F: FnMut() -> Fut,
+        Fut: std::future::Future<Output = Result<T, ArtifactError>>,
+    {
+        let started = tokio::time::Instant::now();
+        let mut wait = self.patience.first_wait;
+        let mut retry = 0u32;
+        loop {
+            match operation().await {
+                Err(e)
+                    if e.is_transient()
+                        && started.elapsed() + wait <= self.patience.give_up_after =>
+                {
+                    retry += 1;
+                    tracing::warn!(
+                        store = %self.description, operation = what, key = relative, retry,
+                        retry_in = ?wait, error = %e, "artifact store out of reach; retrying"
+                    );
+                    tokio::time::sleep(wait).await;
+                    wait = (wait * 2).min(self.patience.longest_wait);
+                }
+                result => return result,
+            }
+        }
     }
 
     /// Proves the store answers (and, for S3, that the bucket exists and the credentials
@@ -181,9 +292,21 @@ impl Artifacts {
     }
 
     /// Uploads a local file under `relative`, streaming it in parts when it is large.
-    /// The object appears whole or not at all.
+    /// The object appears whole or not at all. Retried whole, the file read again from its
+    /// start, while the store is out of reach (see [`Patience`]).
     pub async fn upload(&self, local: &Path, relative: &str) -> Result<Stored, ArtifactError> {
         let key = self.key(relative);
+        let size = self
+            .patiently("upload", relative, || self.upload_once(local, &key))
+            .await?;
+        Ok(Stored {
+            key: relative.to_string(),
+            size,
+        })
+    }
+
+    /// One try of [`Artifacts::upload`]; its size.
+    async fn upload_once(&self, local: &Path, key: &Key) -> Result<u64, ArtifactError> {
         let local_error = |source| ArtifactError::Local {
             path: local.to_path_buf(),
             source,
@@ -194,21 +317,23 @@ impl Artifacts {
             let mut body = Vec::with_capacity(size as usize);
             file.read_to_end(&mut body).await.map_err(local_error)?;
             self.store
-                .put(&key, PutPayload::from(body))
+                .put(key, PutPayload::from(body))
                 .await
                 .map_err(|e| self.error(e))?;
-        } else {
-            let upload = self
-                .store
-                .put_multipart(&key)
-                .await
-                .map_err(|e| self.error(e))?;
-            let mut parts = WriteMultipart::new_with_chunk_size(upload, PART_BYTES);
-            let mut buffer = vec![0u8; PART_BYTES];
+            return Ok(size);
+        }
+        let upload = self
+            .store
+            .put_multipart(key)
+            .await
+            .map_err(|e| self.error(e))?;
+        let mut parts = WriteMultipart::new_with_chunk_size(upload, PART_BYTES);
+        let mut buffer = vec![0u8; PART_BYTES];
+        let written: Result<(), ArtifactError> = async {
             loop {
                 let read = file.read(&mut buffer).await.map_err(local_error)?;
                 if read == 0 {
-                    break;
+                    return Ok(());
                 }
                 parts
                     .wait_for_capacity(PARTS_IN_FLIGHT)
@@ -216,16 +341,24 @@ impl Artifacts {
                     .map_err(|e| self.error(e))?;
                 parts.write(&buffer[..read]);
             }
-            parts.finish().await.map_err(|e| self.error(e))?;
         }
-        Ok(Stored {
-            key: relative.to_string(),
-            size,
-        })
+        .await;
+        match written {
+            Ok(()) => parts.finish().await.map_err(|e| self.error(e))?,
+            Err(e) => {
+                // The parts already sent are dropped by the store, not left to bill.
+                if let Err(abort) = parts.abort().await {
+                    tracing::warn!(key = %key, error = %abort, "aborting a failed multipart upload failed");
+                }
+                return Err(e);
+            }
+        };
+        Ok(size)
     }
 
     /// Downloads `relative` into a local file (through a temporary file beside it, renamed
-    /// into place once complete), streaming.
+    /// into place once complete), streaming. Retried whole, the temporary file written anew,
+    /// while the store is out of reach, broken streams included (see [`Patience`]).
     pub async fn download(&self, relative: &str, local: &Path) -> Result<u64, ArtifactError> {
         let local_error = |source| ArtifactError::Local {
             path: local.to_path_buf(),
@@ -237,10 +370,27 @@ impl Artifacts {
                 .map_err(local_error)?;
         }
         let partial = local.with_extension("partial");
-        let mut file = tokio::fs::File::create(&partial)
+        let size = self
+            .patiently("download", relative, || {
+                self.download_once(relative, &partial)
+            })
+            .await?;
+        tokio::fs::rename(&partial, local)
             .await
             .map_err(local_error)?;
-        let mut body = self.read(relative).await?;
+        Ok(size)
+    }
+
+    /// One try of [`Artifacts::download`], into `partial`; the bytes written.
+    async fn download_once(&self, relative: &str, partial: &Path) -> Result<u64, ArtifactError> {
+        let local_error = |source| ArtifactError::Local {
+            path: partial.to_path_buf(),
+            source,
+        };
+        let mut file = tokio::fs::File::create(partial)
+            .await
+            .map_err(local_error)?;
+        let mut body = self.read_once(relative).await?;
         let mut size = 0;
         while let Some(chunk) = body.next().await {
             let chunk = chunk?;
@@ -248,14 +398,22 @@ impl Artifacts {
             file.write_all(&chunk).await.map_err(local_error)?;
         }
         file.sync_all().await.map_err(local_error)?;
-        tokio::fs::rename(&partial, local)
-            .await
-            .map_err(local_error)?;
         Ok(size)
     }
 
-    /// An object's bytes as a stream (for an HTTP response).
+    /// An object's bytes as a stream (for an HTTP response). Opening it is retried while the
+    /// store is out of reach (see [`Patience`]); a stream that breaks once open is the
+    /// reader's to retry.
     pub async fn read(
+        &self,
+        relative: &str,
+    ) -> Result<BoxStream<'static, Result<Bytes, ArtifactError>>, ArtifactError> {
+        self.patiently("read", relative, || self.read_once(relative))
+            .await
+    }
+
+    /// One try of [`Artifacts::read`].
+    async fn read_once(
         &self,
         relative: &str,
     ) -> Result<BoxStream<'static, Result<Bytes, ArtifactError>>, ArtifactError> {
@@ -274,40 +432,55 @@ impl Artifacts {
             .boxed())
     }
 
-    /// Whether an object exists.
+    /// Whether an object exists. (This and the operations below retry as the ones above do:
+    /// a run lists, copies and deletes objects too, and an outage must fail none of them.)
     pub async fn exists(&self, relative: &str) -> Result<bool, ArtifactError> {
-        match self.store.head(&self.key(relative)).await {
-            Ok(_) => Ok(true),
-            Err(object_store::Error::NotFound { .. }) => Ok(false),
-            Err(e) => Err(self.error(e)),
-        }
+        let key = self.key(relative);
+        self.patiently("head", relative, || async {
+            match self.store.head(&key).await {
+                Ok(_) => Ok(true),
+                Err(object_store::Error::NotFound { .. }) => Ok(false),
+                Err(e) => Err(self.error(e)),
+            }
+        })
+        .await
     }
 
     /// Copies an object within the store (server-side where the store can).
     pub async fn copy(&self, from: &str, to: &str) -> Result<(), ArtifactError> {
-        self.store
-            .copy(&self.key(from), &self.key(to))
-            .await
-            .map_err(|e| self.error(e))
+        let (source, target) = (self.key(from), self.key(to));
+        self.patiently("copy", to, || async {
+            self.store
+                .copy(&source, &target)
+                .await
+                .map_err(|e| self.error(e))
+        })
+        .await
     }
 
     /// Deletes an object; one already gone is no error.
     pub async fn delete(&self, relative: &str) -> Result<(), ArtifactError> {
-        match self.store.delete(&self.key(relative)).await {
-            Ok(()) | Err(object_store::Error::NotFound { .. }) => Ok(()),
-            Err(e) => Err(self.error(e)),
-        }
+        let key = self.key(relative);
+        self.patiently("delete", relative, || async {
+            match self.store.delete(&key).await {
+                Ok(()) | Err(object_store::Error::NotFound { .. }) => Ok(()),
+                Err(e) => Err(self.error(e)),
+            }
+        })
+        .await
     }
 
     /// The objects under a prefix (a "directory" of keys), with their sizes.
     pub async fn list(&self, prefix: &str) -> Result<Vec<Stored>, ArtifactError> {
-        let prefix = self.key(prefix);
+        let key = self.key(prefix);
         let found: Vec<_> = self
-            .store
-            .list(Some(&prefix))
-            .try_collect()
-            .await
-            .map_err(|e| self.error(e))?;
+            .patiently("list", prefix, || {
+                self.store
+                    .list(Some(&key))
+                    .try_collect::<Vec<_>>()
+                    .map_err(|e| self.error(e))
+            })
+            .await?;
         Ok(found
             .into_iter()
             .map(|meta| Stored {

@@ -1,6 +1,7 @@
 //! Service configuration: flags and `KERB_*` environment variables, documented in place so
 //! `kerb serve --help` is the reference.
 
+use crate::artifacts::Patience;
 use clap::Parser;
 use std::path::PathBuf;
 use std::time::Duration;
@@ -48,6 +49,13 @@ pub struct RunnerConfig {
     /// Milliseconds between scheduler ticks (claim, heartbeat, reclaim, cancel polling).
     #[arg(long, env = "KERB_TICK_MS", default_value_t = 1000)]
     pub tick_ms: u64,
+
+    /// Seconds an operation on an S3 artifact store (an upload, a download, a listing) keeps
+    /// being tried again, waiting 0.1 s doubling to 5 s between tries and logging each, while
+    /// the store is out of reach, before it fails (and the job it serves with it). 0 leaves
+    /// only the few retries each request makes by itself, for at most 20 s.
+    #[arg(long, env = "KERB_ARTIFACT_RETRY_SECS", default_value_t = 300)]
+    pub artifact_retry_secs: u64,
 }
 
 impl RunnerConfig {
@@ -133,6 +141,11 @@ impl RunnerConfig {
     /// Scheduler tick period.
     pub fn tick(&self) -> Duration {
         Duration::from_millis(self.tick_ms.max(10))
+    }
+
+    /// How artifact operations ride out an outage of an S3 store.
+    pub fn artifact_patience(&self) -> Patience {
+        Patience::for_up_to(Duration::from_secs(self.artifact_retry_secs))
     }
 }
 
