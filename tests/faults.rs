@@ -104,12 +104,16 @@ impl Lab {
     /// The index of the worker holding job `id` once it is `episodes` episodes in, and the
     /// epoch it holds it under.
     async fn holder_once_in(&self, id: &str, episodes: i64) -> (usize, i64) {
-        wait_until("the job a few episodes in", Duration::from_secs(120), || async {
-            let row = self.store.job(id).await.ok()??;
-            let pid = owner_pid(row.lease_owner.as_deref()?);
-            let index = self.workers.iter().position(|w| w.pid() == pid)?;
-            (row.episodes_done >= episodes).then_some((index, row.lease_epoch))
-        })
+        wait_until(
+            "the job a few episodes in",
+            Duration::from_secs(120),
+            || async {
+                let row = self.store.job(id).await.ok()??;
+                let pid = owner_pid(row.lease_owner.as_deref()?);
+                let index = self.workers.iter().position(|w| w.pid() == pid)?;
+                (row.episodes_done >= episodes).then_some((index, row.lease_epoch))
+            },
+        )
         .await
     }
 
@@ -152,7 +156,8 @@ impl Lab {
         .await
         .unwrap();
         for row in rows {
-            let (episode, epoch, written): (i64, i64, String) = (row.get(0), row.get(1), row.get(2));
+            let (episode, epoch, written): (i64, i64, String) =
+                (row.get(0), row.get(1), row.get(2));
             let (from, until) = &window[&epoch];
             assert!(
                 from <= &written && &written <= until,
@@ -164,7 +169,10 @@ impl Lab {
 
     /// How many times the workers logged `line`.
     fn logged(&self, line: &str) -> usize {
-        self.workers.iter().map(|w| w.log().matches(line).count()).sum()
+        self.workers
+            .iter()
+            .map(|w| w.log().matches(line).count())
+            .sum()
     }
 }
 
@@ -247,18 +255,22 @@ async fn a_worker_partitioned_from_the_database_is_fenced_and_its_job_moves() {
     });
     let cut = Instant::now();
     let frozen_at = lab.episodes_done(&id).await;
-    let moved = wait_until("the job to move", Duration::from_secs(30), || async {
+    wait_until("the job to move", Duration::from_secs(30), || async {
         let row = lab.store.job(&id).await.ok()??;
         let owner = owner_pid(row.lease_owner.as_deref()?);
         (row.lease_epoch > epoch && owner != lab.workers[holder].pid()).then_some(())
     })
     .await;
-    let _ = moved;
     let moved_after = cut.elapsed();
     tokio::time::sleep(Duration::from_secs(30).saturating_sub(cut.elapsed())).await;
     lab.links[holder].set(Impairment::default());
     let healed = Instant::now();
-    let took = wait_all_succeeded(&lab.store, std::slice::from_ref(&id), Duration::from_secs(180)).await;
+    let took = wait_all_succeeded(
+        &lab.store,
+        std::slice::from_ref(&id),
+        Duration::from_secs(180),
+    )
+    .await;
     // The old holder learns it lost the lease once it reaches the database again.
     let old = &lab.workers[holder];
     wait_until(
@@ -274,7 +286,11 @@ async fn a_worker_partitioned_from_the_database_is_fenced_and_its_job_moves() {
     assert_eq!(claims.len(), 2, "{claims:?}");
     assert_eq!(owner_pid(&claims[0].owner), old.pid());
     assert_eq!(claims[0].outcome.as_deref(), Some("expired"), "{claims:?}");
-    assert_eq!(claims[1].outcome.as_deref(), Some("succeeded"), "{claims:?}");
+    assert_eq!(
+        claims[1].outcome.as_deref(),
+        Some("succeeded"),
+        "{claims:?}"
+    );
     assert!(claims[0].ended_at.as_deref().unwrap() <= claims[1].claimed_at.as_str());
     eprintln!(
         "{test}: partitioned at episode {frozen_at}; the job moved {:.1} s after the cut (lease \
@@ -363,7 +379,12 @@ async fn an_s3_outage_of_30_s_fails_no_job() {
     };
     let first = tiny_training(15, 3, 100);
     let first_id = lab.submit(&first).await;
-    wait_all_succeeded(&lab.store, std::slice::from_ref(&first_id), Duration::from_secs(60)).await;
+    wait_all_succeeded(
+        &lab.store,
+        std::slice::from_ref(&first_id),
+        Duration::from_secs(60),
+    )
+    .await;
     let spec = tiny_training(16, 30, 150);
     let id = lab.submit(&spec).await;
     lab.holder_once_in(&id, 3).await;
@@ -375,27 +396,44 @@ async fn an_s3_outage_of_30_s_fails_no_job() {
     // An evaluation claimed during the outage must fetch its checkpoint: its download waits.
     // (The API reaches S3 directly, so the submission's copy is made.)
     let evaluated = lab.submit(&evaluation(&first_id)).await;
-    wait_until("the evaluation to be claimed", Duration::from_secs(20), || async {
-        let row = lab.store.job(&evaluated).await.ok()??;
-        (row.status == JobStatus::Running).then_some(())
-    })
+    wait_until(
+        "the evaluation to be claimed",
+        Duration::from_secs(20),
+        || async {
+            let row = lab.store.job(&evaluated).await.ok()??;
+            (row.status == JobStatus::Running).then_some(())
+        },
+    )
     .await;
     tokio::time::sleep(Duration::from_secs(30).saturating_sub(down.elapsed())).await;
     let during = lab.episodes_done(&id).await;
     s3.start_again().unwrap();
     let up = Instant::now();
-    wait_until("the training to move on", Duration::from_secs(60), || async {
-        let row = lab.store.job(&id).await.ok()??;
-        assert_ne!(row.status, JobStatus::Failed, "{row:?}");
-        (row.episodes_done > during).then_some(())
-    })
+    wait_until(
+        "the training to move on",
+        Duration::from_secs(60),
+        || async {
+            let row = lab.store.job(&id).await.ok()??;
+            assert_ne!(row.status, JobStatus::Failed, "{row:?}");
+            (row.episodes_done > during).then_some(())
+        },
+    )
     .await;
     let recovered = up.elapsed();
-    wait_all_succeeded(&lab.store, &[id.clone(), evaluated.clone()], Duration::from_secs(180))
-        .await;
+    wait_all_succeeded(
+        &lab.store,
+        &[id.clone(), evaluated.clone()],
+        Duration::from_secs(180),
+    )
+    .await;
     // The same evaluation again, with S3 up all along: the same rows.
     let again = lab.submit(&evaluation(&first_id)).await;
-    wait_all_succeeded(&lab.store, std::slice::from_ref(&again), Duration::from_secs(60)).await;
+    wait_all_succeeded(
+        &lab.store,
+        std::slice::from_ref(&again),
+        Duration::from_secs(60),
+    )
+    .await;
     lab.assert_exact(&[(id.clone(), spec)]).await;
     let rows = |job: String| {
         let (client, api) = (lab.client.clone(), lab.api.address.clone());

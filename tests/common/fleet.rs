@@ -331,6 +331,9 @@ pub async fn assert_rows_equal(
     let served = served_rows(client, api, id).await;
     assert_eq!(served.len(), reference.len(), "job {id}: rows");
     for (number, (got, want)) in served.iter().zip(reference).enumerate() {
-        assert_eq!(got, want, "job {id}: episode {number} differs from the run with no fault");
+        assert_eq!(
+            got, want,
+            "job {id}: episode {number} differs from the run with no fault"
+        );
     }
 }

@@ -585,6 +585,67 @@ mod tests {
         artifacts.delete("jobs/k/copy").await.unwrap();
     }
 
+    /// An S3 store on a port nobody listens on: every request is refused at once, and
+    /// `object_store` itself retries none.
+    fn refusing_store(patience: Patience) -> Artifacts {
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .and_then(|l| l.local_addr())
+            .unwrap()
+            .port();
+        let store = AmazonS3Builder::new()
+            .with_endpoint(format!("http://127.0.0.1:{port}"))
+            .with_allow_http(true)
+            .with_bucket_name("kerb")
+            .with_region("us-east-1")
+            .with_access_key_id("kerb")
+            .with_secret_access_key("kerb")
+            .with_retry(RetryConfig {
+                max_retries: 0,
+                ..RetryConfig::default()
+            })
+            .build()
+            .unwrap();
+        Artifacts {
+            store: Arc::new(store),
+            root: Key::default(),
+            description: format!("s3 on port {port}"),
+            patience,
+        }
+    }
+
+    #[tokio::test]
+    async fn a_store_out_of_reach_is_tried_again_until_patience_runs_out() {
+        let patience = Patience {
+            give_up_after: Duration::from_millis(800),
+            first_wait: Duration::from_millis(100),
+            longest_wait: Duration::from_millis(200),
+        };
+        // Waits of 0.1, 0.2, 0.2 and 0.2 s fit in 0.8 s; a fifth would not.
+        let started = std::time::Instant::now();
+        let error = refusing_store(patience).exists("x").await.unwrap_err();
+        let waited = started.elapsed();
+        assert!(error.is_transient(), "{error}");
+        assert!(
+            waited >= Duration::from_millis(700) && waited < Duration::from_secs(5),
+            "{waited:?}"
+        );
+        let started = std::time::Instant::now();
+        // Neither a local file's error nor a store without patience waits.
+        let error = refusing_store(patience)
+            .upload(Path::new("/nonexistent"), "x")
+            .await
+            .unwrap_err();
+        assert!(
+            !error.is_transient(),
+            "a missing local file is no outage: {error}"
+        );
+        refusing_store(Patience::NONE)
+            .exists("x")
+            .await
+            .unwrap_err();
+        assert!(started.elapsed() < Duration::from_millis(500));
+    }
+
     #[test]
     fn keys_name_their_epoch() {
         let key = checkpoint_key("abc", 7, "best", 40);
