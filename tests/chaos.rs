@@ -236,8 +236,23 @@ async fn figures(pool: &sqlx::AnyPool, prefix: &str) -> (Vec<f64>, f64) {
     (latencies, count as f64 / (span / 60.0))
 }
 
+/// Seconds from a lease's end to the next claim of its job, for every job taken over.
+async fn retake_latencies(pool: &sqlx::AnyPool) -> Vec<f64> {
+    sqlx::query_scalar(
+        "SELECT CAST(EXTRACT(EPOCH FROM c.claimed_at - p.ended_at) AS DOUBLE PRECISION) \
+         FROM claims c JOIN claims p ON p.job_id = c.job_id AND p.epoch = c.epoch - 1 \
+         WHERE p.outcome = 'expired'",
+    )
+    .fetch_all(pool)
+    .await
+    .unwrap()
+}
+
 /// "p50 x s, p95 y s, max z s" of `values`.
 fn percentiles(values: &mut [f64]) -> String {
+    if values.is_empty() {
+        return "none".into();
+    }
     values.sort_by(f64::total_cmp);
     let at = |q: f64| values[((values.len() - 1) as f64 * q).round() as usize];
     format!(
@@ -348,19 +363,17 @@ async fn a_fleet_under_random_kills_and_freezes_loses_nothing() {
     }
     let (mut calm_latency, calm_rate) = figures(&pool, "chaos/calm/").await;
     let (mut storm_latency, storm_rate) = figures(&pool, "chaos/storm/").await;
-    let retaken: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM claims WHERE outcome = 'expired'")
-        .fetch_one(&pool)
-        .await
-        .unwrap();
+    let mut retaken = retake_latencies(&pool).await;
     eprintln!(
         "{test}: calm ({calm} jobs): claim latency {}; {calm_rate:.1} jobs/min",
         percentiles(&mut calm_latency)
     );
     eprintln!(
-        "{test}: chaos ({} jobs): claim latency {}; {storm_rate:.1} jobs/min; {retaken} leases \
-         expired and their jobs taken over",
+        "{test}: chaos ({} jobs): claim latency {}; {storm_rate:.1} jobs/min; of which jobs \
+         taken over after their lease expired: {}",
         count - calm,
-        percentiles(&mut storm_latency)
+        percentiles(&mut storm_latency),
+        percentiles(&mut retaken)
     );
     eprintln!(
         "{test}: signals {:?}; {:.1} s in all",
