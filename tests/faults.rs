@@ -4,7 +4,8 @@
 //! netem) and relays on the services' address (`tests/common/relay.rs`); an API-only
 //! `kerb serve` beside the test. The faults:
 //!
-//! - 100 ms each way (200 ms a round trip) and 5 % loss each way on every worker's link;
+//! - 100 ms each way (200 ms a round trip) and 5 % loss each way on every worker's link, with
+//!   one worker killed an episode into its job, so that the job resumes across that network;
 //! - one worker partitioned from the database for 30 s: its job moves once its lease ends,
 //!   and once the partition heals the old holder writes nothing (fenced);
 //! - the PostgreSQL server restarted mid-run;
@@ -206,11 +207,18 @@ async fn latency_and_loss_between_workers_and_services_lose_nothing() {
         jobs.push((lab.submit(spec).await, spec.clone()));
     }
     let ids: Vec<String> = jobs.iter().map(|(id, _)| id.clone()).collect();
+    // One holder dies an episode in, so that a run resumes across the bad network too: the
+    // other worker fetches the job's checkpoint and replay log through its own lossy link.
+    let (victim, _) = lab.holder_once_in(&ids[0], 1).await;
+    lab.workers[victim].signal(libc::SIGKILL);
     let took = wait_all_succeeded(&lab.store, &ids, Duration::from_secs(480)).await;
     lab.assert_exact(&jobs).await;
     for (id, _) in &jobs {
         lab.assert_written_inside_claims(id).await;
     }
+    let claims = lab.store.claims(&ids[0]).await.unwrap();
+    assert_eq!(claims.len(), 2, "{claims:?}");
+    assert_eq!(claims[0].outcome.as_deref(), Some("expired"), "{claims:?}");
     let attempts: Vec<i64> = {
         let mut all = Vec::new();
         for id in &ids {
@@ -226,8 +234,8 @@ async fn latency_and_loss_between_workers_and_services_lose_nothing() {
         );
     }
     eprintln!(
-        "{test}: 2 jobs × 3 episodes succeeded in {:.1} s under 200 ms round trips and 5 % loss \
-         (attempts {attempts:?}); {:.1} s in all",
+        "{test}: 2 jobs × 3 episodes, one resumed after its worker was killed, succeeded in \
+         {:.1} s under 200 ms round trips and 5 % loss (attempts {attempts:?}); {:.1} s in all",
         took.as_secs_f64(),
         started.elapsed().as_secs_f64()
     );
