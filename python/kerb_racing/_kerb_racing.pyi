@@ -30,7 +30,10 @@ class Env:
     def episode_return(self) -> float: ...
 
 class VecEnv:
-    """N CarRacing environments stepped on a thread pool."""
+    """N CarRacing environments stepped by the calling thread and ``num_threads - 1`` kept
+    helper threads."""
+
+    num_threads: int
 
     def __init__(
         self,
@@ -41,8 +44,9 @@ class VecEnv:
         max_episode_steps: int | None,
         num_threads: int,
         autoreset: str,
+        domain_randomize: bool,
     ) -> None: ...
-    def reset(self, seeds: list[int | None]) -> np.ndarray: ...
+    def reset(self, seeds: list[int | None], randomize: bool) -> np.ndarray: ...
     def step(
         self, actions: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]: ...

@@ -1,5 +1,7 @@
 """N kerb CarRacing envs as one ``gymnasium.vector.VectorEnv``, stepped in Rust threads with
-the GIL released, observations written into one NumPy array."""
+the GIL released, observations written into one NumPy array and ``info`` built in Rust in
+Gymnasium's vector layout (Python-side work per call is serial, so it is kept to a few
+checks)."""
 
 from __future__ import annotations
 
@@ -25,14 +27,6 @@ AUTORESET_MODES = {
     AutoresetMode.NEXT_STEP: "next_step",
     AutoresetMode.SAME_STEP: "same_step",
 }
-#: The per-step info keys and the dtype Gymnasium's ``SyncVectorEnv`` gives each.
-INFO_KEYS = {
-    "tiles_visited": np.int64,
-    "total_tiles": np.int64,
-    "speed": np.float64,
-    "on_grass": np.bool_,
-    "steps": np.int64,
-}
 
 
 def default_threads(num_envs: int) -> int:
@@ -42,26 +36,6 @@ def default_threads(num_envs: int) -> int:
     except AttributeError:  # not Linux
         cpus = os.cpu_count() or 1
     return max(1, min(num_envs, cpus))
-
-
-def masked(values: np.ndarray, mask: np.ndarray, dtype: type) -> np.ndarray:
-    """``values`` where ``mask`` holds and zero elsewhere, as Gymnasium batches a key that
-    only some envs reported."""
-    return np.where(mask, values, 0).astype(dtype)
-
-
-def add_step_info(infos: dict[str, Any], raw: dict[str, Any], mask: np.ndarray) -> None:
-    """Adds the step info of the envs in ``mask`` in Gymnasium's vector layout: per key an
-    array and a ``_key`` mask; ``lap_finished`` only for envs that terminated."""
-    if mask.any():
-        for key, dtype in INFO_KEYS.items():
-            infos[key] = masked(raw[key], mask, dtype)
-            infos[f"_{key}"] = mask.copy()
-    lap = raw["lap_finished"]
-    ended = mask & (lap >= 0)
-    if ended.any():
-        infos["lap_finished"] = ended & (lap == 1)
-        infos["_lap_finished"] = ended
 
 
 class CarRacingVec(VectorEnv):
@@ -74,7 +48,9 @@ class CarRacingVec(VectorEnv):
         continuous, lap_complete_percent, domain_randomize, lap_rule: as ``CarRacing``.
         max_episode_steps: truncation after this many steps (1,000, the registered
             ``TimeLimit``); None for none.
-        num_threads: worker threads (default: one per env, at most one per usable CPU).
+        num_threads: threads that step the envs, the calling thread included (it steps
+            envs too, with ``num_threads - 1`` kept helpers beside it; default: one per env, at
+            most one per usable CPU).
         autoreset_mode: ``AutoresetMode.NEXT_STEP`` (the default, Gymnasium 1.x's) or
             ``SAME_STEP`` (the last observation in ``info["final_obs"]``, the last info in
             ``info["final_info"]``). ``DISABLED`` is not supported.
@@ -173,10 +149,7 @@ class CarRacingVec(VectorEnv):
         """Steps every env; ``actions`` is (N, 3) for continuous envs, (N,) for discrete.
         Every action is checked before any env moves; a bad one raises ``TypeError`` or
         ``ValueError`` naming the env."""
-        observations, rewards, terminated, truncated, raw = self._core.step(
-            self._batched(actions)
-        )
-        return observations, rewards, terminated, truncated, self._infos(raw, terminated | truncated)
+        return self._core.step(self._batched(actions))
 
     def _batched(self, actions: Any) -> np.ndarray:
         """The actions as the contiguous float64 (N, 3) or int64 (N,) array the core reads."""
@@ -194,25 +167,6 @@ class CarRacingVec(VectorEnv):
         if array.shape != shape:
             raise ValueError(f"actions must have shape {shape}, got {array.shape}")
         return np.ascontiguousarray(array, dtype=dtype)
-
-    def _infos(self, raw: dict[str, Any], ended: np.ndarray) -> dict[str, Any]:
-        """``info`` in Gymnasium's vector layout, as ``SyncVectorEnv`` would build it."""
-        infos: dict[str, Any] = {}
-        if self.autoreset_mode == AutoresetMode.NEXT_STEP:
-            add_step_info(infos, raw, raw["stepped"])
-            return infos
-        # SAME_STEP: an env that ended reports the reset's (empty) info, its last step's info
-        # and observation go under final_info and final_obs.
-        if ended.any():
-            final_obs = np.full(self.num_envs, fill_value=None, dtype=object)
-            for i in np.flatnonzero(ended):
-                final_obs[i] = raw["final_obs"][i]
-            infos["final_obs"], infos["_final_obs"] = final_obs, ended.copy()
-            final_info: dict[str, Any] = {}
-            add_step_info(final_info, raw, ended)
-            infos["final_info"], infos["_final_info"] = final_info, ended.copy()
-        add_step_info(infos, raw, ~ended)
-        return infos
 
     def __deepcopy__(self, memo: dict[int, Any]) -> CarRacingVec:
         """Refuses with the reason: the physics state lives in Rust."""

@@ -10,9 +10,25 @@ pub fn frame_array(py: Python<'_>, height: usize, width: usize) -> Bound<'_, PyA
     PyArray3::zeros(py, [height, width, 3], false)
 }
 
-/// A new (n, 96, 96, 3) `uint8` array for a batch of observations.
-pub fn batch_array(py: Python<'_>, n: usize) -> Bound<'_, PyArray4<u8>> {
-    PyArray4::zeros(py, [n, STATE_H, STATE_W, 3], false)
+/// A new (n, 96, 96, 3) `uint8` array for a batch of observations, left as the allocator gave
+/// it: zeroing it would be a serial pass over every byte (0.4 MB at 16 envs) that the envs
+/// overwrite anyway. The caller draws every frame before Python sees the array.
+pub fn unfilled_batch_array(py: Python<'_>, n: usize) -> Bound<'_, PyArray4<u8>> {
+    // SAFETY: the bytes come from NumPy's allocator (C, across the FFI boundary) and are only
+    // written before they are read: the renderer's resolve pass stores every pixel of a frame
+    // (kerb-env's `Coverage::resolve`), and every caller draws every frame.
+    unsafe { PyArray4::new(py, [n, STATE_H, STATE_W, 3], false) }
+}
+
+/// A new 96×96×3 array holding a copy of `frame`.
+pub fn frame_from<'py>(py: Python<'py>, frame: &[u8]) -> Bound<'py, PyArray3<u8>> {
+    let array = frame_array(py, STATE_H, STATE_W);
+    array
+        .readwrite()
+        .as_slice_mut()
+        .expect("a new array is contiguous")
+        .copy_from_slice(frame);
+    array
 }
 
 /// Draws the env's current 96×96 observation into `out` (`FRAME_BYTES` long).

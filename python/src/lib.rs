@@ -6,6 +6,7 @@
 //! here.
 
 mod action;
+mod crew;
 mod error;
 mod frames;
 mod options;

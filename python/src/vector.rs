@@ -1,16 +1,23 @@
-//! `kerb_racing._kerb_racing.VecEnv`: N CarRacing envs stepped together on a thread pool with
-//! the GIL released, each drawing its frame straight into its row of one NumPy array.
-//! `kerb_racing.CarRacingVec` (the `gymnasium.vector.VectorEnv`) wraps it and shapes `info`.
+//! `kerb_racing._kerb_racing.VecEnv`: N CarRacing envs stepped together by a [`Crew`] (the
+//! calling thread and kept helpers) with the GIL released, each drawing its frame straight into
+//! its row of one NumPy array. `kerb_racing.CarRacingVec` (the `gymnasium.vector.VectorEnv`)
+//! wraps it.
+//!
+//! Everything a call does outside the envs runs on one thread and so bounds what threads can
+//! gain at small batches (Amdahl): the result arrays are left unzeroed (every byte is drawn),
+//! and `info` is built here in Gymnasium's vector layout at once rather than from raw arrays in
+//! Python.
 
 use crate::action::{ActionKind, checked_controls, checked_index};
+use crate::crew::Crew;
 use crate::error::BindingError;
-use crate::frames::{batch_array, draw_observation};
+use crate::frames::{draw_observation, frame_from, unfilled_batch_array};
 use crate::options::env_options;
 use kerb_env::{Action, CarRacing, FRAME_BYTES, StepInfo};
-use numpy::{PyArray1, PyArray4, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2};
+use numpy::{Element, PyArray1, PyArray4, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
-use rayon::prelude::*;
+use std::sync::{Mutex, PoisonError};
 
 /// Gymnasium 1.x's autoreset modes that the vector env supports.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -40,8 +47,23 @@ struct Outcome {
     final_frame: Option<Vec<u8>>,
 }
 
-/// What `step` returns to the Python wrapper: observations, rewards, terminations,
-/// truncations, and the raw per-env arrays `info` is made of.
+impl Outcome {
+    /// The episode ended on this step.
+    fn ended(&self) -> bool {
+        self.terminated || self.truncated
+    }
+}
+
+/// One env's share of a call: its slot, its row of the observation array, its outcome.
+struct Task<'a> {
+    index: usize,
+    slot: &'a mut Slot,
+    frame: &'a mut [u8],
+    outcome: &'a mut Outcome,
+}
+
+/// What `step` returns, as `gymnasium.vector.VectorEnv.step` does: observations, rewards,
+/// terminations, truncations and `info` in Gymnasium's vector layout.
 type StepResult<'py> = (
     Bound<'py, PyArray4<u8>>,
     Bound<'py, PyArray1<f64>>,
@@ -56,15 +78,15 @@ pub struct VecEnv {
     slots: Vec<Slot>,
     kind: ActionKind,
     autoreset: Autoreset,
-    /// None for one thread: the envs then step on the calling thread.
-    pool: Option<rayon::ThreadPool>,
+    /// The threads that step the envs, the caller's among them.
+    crew: Crew,
     reset_done: bool,
 }
 
 #[pymethods]
 impl VecEnv {
-    /// Builds `num_envs` envs stepped on `num_threads` threads; `autoreset` is
-    /// `"next_step"` or `"same_step"`.
+    /// Builds `num_envs` envs stepped on `num_threads` threads (the calling thread and
+    /// `num_threads − 1` kept helpers); `autoreset` is `"next_step"` or `"same_step"`.
     #[new]
     #[pyo3(signature = (num_envs, continuous, lap_rule, lap_complete_percent, max_episode_steps, num_threads, autoreset, domain_randomize))]
     #[allow(clippy::too_many_arguments)] // Python's keyword arguments, passed one to one.
@@ -105,7 +127,7 @@ impl VecEnv {
                 .collect(),
             kind: ActionKind::from_continuous(continuous),
             autoreset,
-            pool: thread_pool(num_threads)?,
+            crew: crew(num_threads)?,
             reset_done: false,
         })
     }
@@ -126,20 +148,12 @@ impl VecEnv {
                 self.slots.len()
             )));
         }
-        let observations = batch_array(py, self.slots.len());
-        {
-            let mut view = observations.readwrite();
-            let frames = view.as_slice_mut().expect("a new array is contiguous");
-            let mut outcomes = vec![Outcome::default(); self.slots.len()];
-            let (slots, pool) = (&mut self.slots, &self.pool);
-            py.detach(|| {
-                for_each_env(pool, slots, frames, &mut outcomes, |i, slot, frame, _| {
-                    slot.env.reset_with(seeds[i], randomize);
-                    slot.ended = false;
-                    draw(&slot.env, frame);
-                })
-            });
-        }
+        let mut outcomes = vec![Outcome::default(); self.slots.len()];
+        let observations = self.run(py, &mut outcomes, |task| {
+            task.slot.env.reset_with(seeds[task.index], randomize);
+            task.slot.ended = false;
+            draw(&task.slot.env, task.frame);
+        });
         self.reset_done = true;
         Ok(observations)
     }
@@ -155,31 +169,24 @@ impl VecEnv {
             return Err(BindingError::NotReset.into());
         }
         let actions = self.actions(actions)?;
-        let n = self.slots.len();
-        let observations = batch_array(py, n);
-        let mut outcomes = vec![Outcome::default(); n];
-        {
-            let mut view = observations.readwrite();
-            let frames = view.as_slice_mut().expect("a new array is contiguous");
-            let (slots, pool, autoreset) = (&mut self.slots, &self.pool, self.autoreset);
-            py.detach(|| {
-                for_each_env(pool, slots, frames, &mut outcomes, |i, slot, frame, out| {
-                    *out = advance(slot, actions[i], autoreset, frame);
-                })
-            });
-        }
-        let (rewards, terminated, truncated) = (
+        let mut outcomes = vec![Outcome::default(); self.slots.len()];
+        let autoreset = self.autoreset;
+        let observations = self.run(py, &mut outcomes, |task| {
+            *task.outcome = advance(task.slot, actions[task.index], autoreset, task.frame);
+        });
+        Ok((
+            observations,
             PyArray1::from_iter(py, outcomes.iter().map(|o| o.reward)),
             PyArray1::from_iter(py, outcomes.iter().map(|o| o.terminated)),
             PyArray1::from_iter(py, outcomes.iter().map(|o| o.truncated)),
-        );
-        Ok((
-            observations,
-            rewards,
-            terminated,
-            truncated,
-            raw_info(py, &outcomes)?,
+            self.infos(py, &outcomes)?,
         ))
+    }
+
+    /// Threads stepping the envs, the calling thread's included.
+    #[getter]
+    fn num_threads(&self) -> usize {
+        self.crew.threads()
     }
 
     /// Number of envs.
@@ -197,6 +204,49 @@ impl VecEnv {
 }
 
 impl VecEnv {
+    /// Runs `work` on every env with the GIL released, drawing into a new (N, 96, 96, 3)
+    /// array, which it returns.
+    fn run<'py, W>(
+        &mut self,
+        py: Python<'py>,
+        outcomes: &mut [Outcome],
+        work: W,
+    ) -> Bound<'py, PyArray4<u8>>
+    where
+        W: Fn(Task<'_>) + Send + Sync,
+    {
+        let observations = unfilled_batch_array(py, self.slots.len());
+        {
+            let mut view = observations.readwrite();
+            let frames = view.as_slice_mut().expect("a new array is contiguous");
+            let (slots, crew) = (&mut self.slots, &self.crew);
+            py.detach(|| for_each_env(crew, slots, frames, outcomes, work));
+        }
+        observations
+    }
+
+    /// `info` in Gymnasium's vector layout, as its `SyncVectorEnv` builds it from the single
+    /// envs' infos.
+    fn infos<'py>(&self, py: Python<'py>, outcomes: &[Outcome]) -> PyResult<Bound<'py, PyDict>> {
+        match self.autoreset {
+            // An env that was reset instead of stepped reports the reset's (empty) info.
+            Autoreset::NextStep => step_infos(py, outcomes, |o| o.stepped),
+            // An env that ended reports the reset's info; its last step's info and observation
+            // go under `final_info` and `final_obs`.
+            Autoreset::SameStep => {
+                let infos = step_infos(py, outcomes, |o| !o.ended())?;
+                let ended: Vec<bool> = outcomes.iter().map(Outcome::ended).collect();
+                if ended.contains(&true) {
+                    infos.set_item("final_obs", final_observations(py, outcomes)?)?;
+                    infos.set_item("_final_obs", PyArray1::from_slice(py, &ended))?;
+                    infos.set_item("final_info", step_infos(py, outcomes, Outcome::ended)?)?;
+                    infos.set_item("_final_info", PyArray1::from_slice(py, &ended))?;
+                }
+                Ok(infos)
+            }
+        }
+    }
+
     /// Reads and checks one action per env.
     fn actions(&self, actions: &Bound<'_, PyAny>) -> Result<Vec<Action>, PyErr> {
         let n = self.slots.len();
@@ -234,20 +284,15 @@ impl VecEnv {
     }
 }
 
-/// A pool of `num_threads` workers, or none for one thread.
-fn thread_pool(num_threads: usize) -> Result<Option<rayon::ThreadPool>, BindingError> {
-    match num_threads {
-        0 => Err(BindingError::Option(
+/// A crew of `num_threads` threads.
+fn crew(num_threads: usize) -> Result<Crew, BindingError> {
+    if num_threads == 0 {
+        return Err(BindingError::Option(
             "num_threads must be at least 1".into(),
-        )),
-        1 => Ok(None),
-        n => rayon::ThreadPoolBuilder::new()
-            .num_threads(n)
-            .thread_name(|i| format!("kerb-racing-{i}"))
-            .build()
-            .map(Some)
-            .map_err(|e| BindingError::Option(format!("cannot start {n} threads: {e}"))),
+        ));
     }
+    Crew::new(num_threads, "kerb-racing")
+        .map_err(|e| BindingError::Option(format!("cannot start {num_threads} threads: {e}")))
 }
 
 /// Checks that there is one action per env.
@@ -261,33 +306,48 @@ fn expect_rows(got: usize, n: usize) -> Result<(), BindingError> {
     }
 }
 
-/// Runs `work` on every env with its frame and outcome, on the pool when there is one.
+/// Runs `work` on every env's task, spread over the crew's threads.
+///
+/// Thread k of T starts with its own block of envs (from k·N/T on), so that an env tends to
+/// stay on one core from call to call (its state stays in that core's cache), and then takes
+/// whatever the others have not started: a helper that starts late, or an env that resets
+/// inside its step, does not leave the others idle.
 fn for_each_env<W>(
-    pool: &Option<rayon::ThreadPool>,
+    crew: &Crew,
     slots: &mut [Slot],
     frames: &mut [u8],
     outcomes: &mut [Outcome],
     work: W,
 ) where
-    W: Fn(usize, &mut Slot, &mut [u8], &mut Outcome) + Send + Sync,
+    W: Fn(Task<'_>) + Sync,
 {
-    let chunks = frames.chunks_mut(FRAME_BYTES);
-    match pool {
-        None => {
-            for (i, ((slot, frame), out)) in slots.iter_mut().zip(chunks).zip(outcomes).enumerate()
-            {
-                work(i, slot, frame, out);
+    let tasks: Vec<Mutex<Option<Task<'_>>>> = slots
+        .iter_mut()
+        .zip(frames.chunks_mut(FRAME_BYTES))
+        .zip(outcomes)
+        .enumerate()
+        .map(|(index, ((slot, frame), outcome))| {
+            Mutex::new(Some(Task {
+                index,
+                slot,
+                frame,
+                outcome,
+            }))
+        })
+        .collect();
+    let (n, threads) = (tasks.len(), crew.threads());
+    crew.run(&|thread| {
+        let first = thread * n / threads;
+        for k in 0..n {
+            let claimed = tasks[(first + k) % n]
+                .lock()
+                .unwrap_or_else(PoisonError::into_inner)
+                .take();
+            if let Some(task) = claimed {
+                work(task);
             }
         }
-        Some(pool) => pool.install(|| {
-            slots
-                .par_iter_mut()
-                .zip(frames.par_chunks_mut(FRAME_BYTES))
-                .zip(outcomes.par_iter_mut())
-                .enumerate()
-                .for_each(|(i, ((slot, frame), out))| work(i, slot, frame, out));
-        }),
-    }
+    });
 }
 
 /// One env's step under the autoreset rule, its observation drawn into `frame`.
@@ -329,43 +389,85 @@ fn draw(env: &CarRacing, frame: &mut [u8]) {
     draw_observation(env, frame).expect("the env was reset");
 }
 
-/// The per-env arrays `info` is built from: `stepped` (false where the step was an
-/// autoreset), kerb's counters, `lap_finished` as −1 (not ended), 0 or 1, and under
-/// `SameStep` `final_obs` (one frame per env, zero where no episode ended).
-fn raw_info<'py>(py: Python<'py>, outcomes: &[Outcome]) -> PyResult<Bound<'py, PyDict>> {
+/// The step info of the envs `reported` picks, as Gymnasium batches it: per key an array
+/// (zero where an env did not report) and a `_key` mask; `lap_finished` only for envs that
+/// reported the end of an episode. Empty when no env reports.
+fn step_infos<'py>(
+    py: Python<'py>,
+    outcomes: &[Outcome],
+    reported: impl Fn(&Outcome) -> bool,
+) -> PyResult<Bound<'py, PyDict>> {
     let dict = PyDict::new(py);
-    let column = |f: fn(&Outcome) -> i64| PyArray1::from_iter(py, outcomes.iter().map(f));
-    dict.set_item(
-        "stepped",
-        PyArray1::from_iter(py, outcomes.iter().map(|o| o.stepped)),
-    )?;
-    dict.set_item("tiles_visited", column(|o| o.info.tiles_visited as i64))?;
-    dict.set_item("total_tiles", column(|o| o.info.total_tiles as i64))?;
-    dict.set_item("steps", column(|o| i64::from(o.info.steps)))?;
-    dict.set_item(
-        "lap_finished",
-        column(|o| o.info.lap_finished.map_or(-1, i64::from)),
-    )?;
-    dict.set_item(
-        "speed",
-        PyArray1::from_iter(py, outcomes.iter().map(|o| o.info.speed)),
-    )?;
-    dict.set_item(
-        "on_grass",
-        PyArray1::from_iter(py, outcomes.iter().map(|o| o.info.on_grass)),
-    )?;
-    if outcomes.iter().any(|o| o.final_frame.is_some()) {
-        let finals = batch_array(py, outcomes.len());
-        {
-            let mut view = finals.readwrite();
-            let out = view.as_slice_mut().expect("a new array is contiguous");
-            for (o, chunk) in outcomes.iter().zip(out.chunks_mut(FRAME_BYTES)) {
-                if let Some(frame) = &o.final_frame {
-                    chunk.copy_from_slice(frame);
-                }
-            }
+    let mask: Vec<bool> = outcomes.iter().map(&reported).collect();
+    if mask.iter().any(|&m| m) {
+        // The dtypes Gymnasium gives Python ints, floats and bools.
+        let put = InfoColumns {
+            dict: &dict,
+            outcomes,
+            mask: &mask,
+        };
+        put.column("tiles_visited", |i| i.tiles_visited as i64)?;
+        put.column("total_tiles", |i| i.total_tiles as i64)?;
+        put.column("speed", |i| i.speed)?;
+        put.column("on_grass", |i| i.on_grass)?;
+        put.column("steps", |i| i64::from(i.steps))?;
+        let lap_reported: Vec<bool> = outcomes
+            .iter()
+            .zip(&mask)
+            .map(|(o, &m)| m && o.info.lap_finished.is_some())
+            .collect();
+        if lap_reported.iter().any(|&m| m) {
+            let put = InfoColumns {
+                mask: &lap_reported,
+                ..put
+            };
+            put.column("lap_finished", |i| i.lap_finished == Some(true))?;
         }
-        dict.set_item("final_obs", finals)?;
     }
     Ok(dict)
+}
+
+/// Writes info columns (a value array and its `_key` mask) into one dict.
+#[derive(Clone, Copy)]
+struct InfoColumns<'a, 'py> {
+    dict: &'a Bound<'py, PyDict>,
+    outcomes: &'a [Outcome],
+    /// The envs that report the keys.
+    mask: &'a [bool],
+}
+
+impl InfoColumns<'_, '_> {
+    /// Sets `key` to `value` of each reporting env's info (zero elsewhere) and `_key` to the
+    /// mask (an array of its own per key, as Gymnasium's).
+    fn column<T: Element + Default>(
+        &self,
+        key: &str,
+        value: impl Fn(&StepInfo) -> T,
+    ) -> PyResult<()> {
+        let py = self.dict.py();
+        let values = self
+            .outcomes
+            .iter()
+            .zip(self.mask)
+            .map(|(o, &m)| if m { value(&o.info) } else { T::default() });
+        self.dict.set_item(key, PyArray1::from_iter(py, values))?;
+        self.dict
+            .set_item(format!("_{key}"), PyArray1::from_slice(py, self.mask))
+    }
+}
+
+/// Under `SameStep`, `final_obs` as Gymnasium's: an object array holding the last frame of each
+/// env that ended and None for the others.
+fn final_observations<'py>(
+    py: Python<'py>,
+    outcomes: &[Outcome],
+) -> PyResult<Bound<'py, PyArray1<Py<PyAny>>>> {
+    let frames: Vec<Py<PyAny>> = outcomes
+        .iter()
+        .map(|o| match &o.final_frame {
+            Some(frame) => frame_from(py, frame).into_any().unbind(),
+            None => py.None(),
+        })
+        .collect();
+    Ok(PyArray1::from_vec(py, frames))
 }

@@ -85,14 +85,39 @@ def test_the_vector_env_equals_n_single_envs_in_a_sync_vector_env(
     assert_same(kerb.step(actions), reference.step(actions), "after reseed")
 
 
-def test_one_and_two_threads_give_the_same_results() -> None:
-    runs = []
-    for threads in (1, 2):
-        envs = CarRacingVec(4, num_threads=threads, max_episode_steps=EPISODE_STEPS)
-        envs.reset(seed=3)
+@pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
+def test_any_thread_count_gives_the_same_results(mode: AutoresetMode) -> None:
+    """5 envs (no even split), short episodes (resets inside steps, which move envs from
+    thread to thread), and more threads than envs."""
+    n, runs = 5, []
+    for threads in (1, 2, 3, 7):
+        envs = CarRacingVec(
+            n, num_threads=threads, max_episode_steps=EPISODE_STEPS, autoreset_mode=mode
+        )
+        assert envs.num_threads == threads
+        obs, _ = envs.reset(seed=3)
         rng = np.random.default_rng(1)
-        runs.append([envs.step(random_actions(rng, True, 4)) for _ in range(40)])
-    assert_same(runs[0], runs[1])
+        steps = [envs.step(random_actions(rng, True, n)) for _ in range(2 * EPISODE_STEPS + 3)]
+        runs.append((obs, steps, envs.reset(seed=[5, None, 6, None, 7])))
+    for run in runs[1:]:
+        assert_same(run, runs[0])
+
+
+def test_arrays_are_new_each_step() -> None:
+    """The observation batch is a new array every call (not a buffer reused under the
+    caller's feet), and its frames are fully drawn: each equals the single env's."""
+    envs = CarRacingVec(2, num_threads=2, max_episode_steps=EPISODE_STEPS)
+    singles = [TimeLimit(CarRacing(), EPISODE_STEPS) for _ in range(2)]
+    kept, _ = envs.reset(seed=21)
+    first = kept.copy()
+    for i, single in enumerate(singles):
+        np.testing.assert_array_equal(kept[i], single.reset(seed=21 + i)[0])
+    for _ in range(EPISODE_STEPS - 1):
+        obs, *_ = envs.step(np.tile([0.0, 1.0, 0.0], (2, 1)))
+        assert not np.shares_memory(obs, kept)
+        for i, single in enumerate(singles):
+            np.testing.assert_array_equal(obs[i], single.step(np.array([0.0, 1.0, 0.0]))[0])
+    np.testing.assert_array_equal(kept, first)
 
 
 def test_make_vec_builds_it_with_the_registered_time_limit() -> None:
