@@ -16,6 +16,11 @@ vector env once more from a kerb_racing unpacked in DIR (an older wheel), as "be
 
 Prints a Markdown table (median env steps/s and the range over the repeats, and each kerb
 row's ratio of 2 threads to 1); `--json` also writes every run.
+
+`--overhead` instead measures what a vector step costs on one thread beyond its envs' own
+work: µs per `CarRacingVec.step` of N envs against N steps of the bare compiled env
+(`_kerb_racing.Env.step`, which allocates its own frame and info), same actions, interleaved,
+`--before` included; the difference is the serial part that threads cannot split.
 """
 
 from __future__ import annotations
@@ -129,12 +134,42 @@ def run_envpool(v: Variant, seed: int) -> float:
     return count * batch / elapsed
 
 
+def overhead(n: int, batches: int, seed: int) -> dict[str, float]:
+    """µs per vector step of ``n`` envs on one thread, and per ``n`` bare single-env steps."""
+    import numpy as np
+    from kerb_racing import CarRacingVec, _kerb_racing
+
+    vec = CarRacingVec(n, num_threads=1)
+    actions = batched_actions(vec.action_space, batches, seed)
+    singles = [_kerb_racing.Env(True, "reference", 0.95, 1000, False) for _ in range(n)]
+    rows = [np.asarray(a, dtype=np.float64) for a in actions]
+    vec.reset(seed=seed)
+    for i, env in enumerate(singles):
+        env.reset(seed + i, True)
+
+    def step_singles(a: Any) -> None:
+        for env, row in zip(singles, a):
+            env.step(row)
+
+    return {
+        "vector_us": timed_steps(vec.step, actions) / batches * 1e6,
+        "singles_us": timed_steps(step_singles, rows) / batches * 1e6,
+    }
+
+
 RUNNERS = {"kerb": run_kerb, "before": run_kerb, "gymnasium": run_gymnasium, "envpool": run_envpool}
+
+
+def child_environment() -> dict[str, str]:
+    """The environment of a measuring process: NumPy's OpenBLAS held to one thread (no variant
+    uses BLAS, but its idle threads poll for work after start-up, on the same two cores the
+    variants' threads want)."""
+    return dict(os.environ, PYGAME_HIDE_SUPPORT_PROMPT="1", OPENBLAS_NUM_THREADS="1")
 
 
 def measure_in_child(v: Variant, seed: int, before: str | None) -> float | None:
     """Steps/s of one run of ``v`` in a fresh interpreter (None if it failed)."""
-    env = dict(os.environ, PYGAME_HIDE_SUPPORT_PROMPT="1")
+    env = child_environment()
     if v.impl == "before":
         env["PYTHONPATH"] = os.pathsep.join(filter(None, [before, env.get("PYTHONPATH")]))
     command = [sys.executable, __file__, "--child", json.dumps(asdict(v)), "--seed", str(seed)]
@@ -182,6 +217,28 @@ def markdown(rows: list[Variant], stats: dict[str, dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def print_overhead(args: argparse.Namespace) -> None:
+    """The ``--overhead`` table: medians over the repeats, each run in a fresh process."""
+    impls = ["kerb"] + (["before"] if args.before else [])
+    runs: dict[tuple[str, int], list[dict[str, float]]] = {}
+    for _ in range(args.repeat):
+        for impl in impls:
+            for n in (4, 16):
+                env = child_environment()
+                if impl == "before":
+                    env["PYTHONPATH"] = args.before
+                child = json.dumps(asdict(Variant(impl, n, 1)))
+                command = [sys.executable, __file__, "--overhead", "--child", child]
+                done = subprocess.run(command, env=env, capture_output=True, text=True, check=True)
+                runs.setdefault((impl, n), []).append(json.loads(done.stdout.splitlines()[-1]))
+    print("| implementation | envs | vector step, µs | N bare env steps, µs | serial part, µs |")
+    print("| --- | ---: | ---: | ---: | ---: |")
+    for (impl, n), r in runs.items():
+        vec = statistics.median(x["vector_us"] for x in r)
+        singles = statistics.median(x["singles_us"] for x in r)
+        print(f"| {impl} | {n} | {vec:.1f} | {singles:.1f} | {vec - singles:.1f} |")
+
+
 def main() -> None:
     """Runs every row ``--repeat`` times, interleaved, each in a fresh process."""
     parser = argparse.ArgumentParser(description=__doc__)
@@ -190,11 +247,18 @@ def main() -> None:
     parser.add_argument("--only", default="", help="run only rows whose label contains this")
     parser.add_argument("--before", default=None, help="a directory holding an older kerb_racing")
     parser.add_argument("--json", default=None)
+    parser.add_argument("--overhead", action="store_true", help="the serial part, see above")
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
         v = Variant(**json.loads(args.child))
-        print(RUNNERS[v.impl](v, args.seed))
+        if args.overhead:
+            print(json.dumps(overhead(v.envs, STEPS[v.impl] // v.envs, args.seed)))
+        else:
+            print(RUNNERS[v.impl](v, args.seed))
+        return
+    if args.overhead:
+        print_overhead(args)
         return
     rows = [v for v in variants(args.before is not None) if args.only in v.name]
     runs: dict[str, list[float]] = {v.name: [] for v in rows}

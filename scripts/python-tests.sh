@@ -20,7 +20,9 @@ fi
 # PyO3's build script asks this interpreter for the Python it builds against.
 export PYO3_PYTHON
 PYO3_PYTHON="$(cd "$venv/bin" && pwd)/python"
-(cd python && cargo fmt --check && cargo clippy --release --locked --all-targets -- -D warnings)
+# The Rust half's own unit tests (the vector env's thread crew) run here, not in the wheel.
+(cd python && cargo fmt --check && cargo clippy --release --locked --all-targets -- -D warnings \
+  && cargo test --release --locked --quiet)
 
 # The wheel (manylinux, as maturin's audit of the extension's symbols allows on this glibc).
 wheels=$target/wheels
