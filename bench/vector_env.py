@@ -65,6 +65,7 @@ def variants(with_before: bool) -> list[Variant]:
             if with_before:
                 rows.append(Variant("before", envs, threads))
             rows.append(Variant("envpool", envs, threads))
+        rows.append(Variant("kerb", envs, 2, "async"))
         rows.append(Variant("envpool", envs, 2, "async"))
         rows.append(Variant("gymnasium", envs, envs))
     return rows
@@ -85,13 +86,21 @@ def batched_actions(space: Any, count: int, seed: int) -> list[Any]:
 
 
 def run_kerb(v: Variant, seed: int) -> float:
-    """kerb_racing.CarRacingVec's ``step``."""
+    """kerb_racing.CarRacingVec's ``step`` (sync), or ``step_async`` then ``step_wait`` with
+    nothing between them (async: what splitting the call costs; its gain needs caller work to
+    overlap, which this loop has none of)."""
     import kerb_racing
 
     envs = kerb_racing.CarRacingVec(v.envs, num_threads=v.threads)
     actions = batched_actions(envs.action_space, STEPS[v.impl] // v.envs, seed)
     envs.reset(seed=seed)
-    return len(actions) * v.envs / timed_steps(envs.step, actions)
+
+    def split(action: Any) -> None:
+        envs.step_async(action)
+        envs.step_wait()
+
+    step = envs.step if v.mode == "sync" else split
+    return len(actions) * v.envs / timed_steps(step, actions)
 
 
 def run_gymnasium(v: Variant, seed: int) -> float:
@@ -209,7 +218,7 @@ def markdown(rows: list[Variant], stats: dict[str, dict[str, Any]]) -> str:
         one = stats.get(Variant(v.impl, v.envs, 1, v.mode).name)
         if v.threads == 2 and v.impl != "gymnasium" and one:
             ratio = f"{s['median'] / one['median']:.2f}×"
-        threads = "1 process/env" if v.impl == "gymnasium" else str(v.threads)
+        threads = "1 process per env" if v.impl == "gymnasium" else str(v.threads)
         lines.append(
             f"| {v.impl} | {v.envs} | {threads} | {v.mode} | "
             f"{s['median']:,} ({s['min']:,}–{s['max']:,}) | {ratio} |"

@@ -34,6 +34,7 @@ class VecEnv:
     helper threads."""
 
     num_threads: int
+    step_pending: bool
 
     def __init__(
         self,
@@ -49,5 +50,9 @@ class VecEnv:
     def reset(self, seeds: list[int | None], randomize: bool) -> np.ndarray: ...
     def step(
         self, actions: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]: ...
+    def step_async(self, actions: np.ndarray) -> None: ...
+    def step_wait(
+        self,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]: ...
     def __len__(self) -> int: ...

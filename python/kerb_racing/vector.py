@@ -9,6 +9,7 @@ import os
 from typing import Any
 
 import numpy as np
+from gymnasium.error import AlreadyPendingCallError, NoAsyncCallError
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
@@ -58,6 +59,11 @@ class CarRacingVec(VectorEnv):
 
     ``reset(seed=s)`` seeds env i with ``s + i``, as ``SyncVectorEnv`` does; a list gives
     each env its own seed.
+
+    ``step_async(actions)`` and ``step_wait()`` split a step as Gymnasium's ``AsyncVectorEnv``
+    does: the helper threads start stepping at once while the caller does other work (a
+    training update, logging), and ``step_wait`` steps what is left on the calling thread and
+    returns what ``step`` would have, bit for bit.
     """
 
     def __init__(
@@ -110,6 +116,7 @@ class CarRacingVec(VectorEnv):
         options: dict[str, Any] | None = None,
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Resets every env and returns the (N, 96, 96, 3) observations and an empty info."""
+        self._refuse_if_pending("reset")
         if options and "reset_mask" in options:
             raise ValueError(
                 "partial resets (options['reset_mask']) belong to autoreset_mode DISABLED, "
@@ -149,7 +156,35 @@ class CarRacingVec(VectorEnv):
         """Steps every env; ``actions`` is (N, 3) for continuous envs, (N,) for discrete.
         Every action is checked before any env moves; a bad one raises ``TypeError`` or
         ``ValueError`` naming the env."""
+        self._refuse_if_pending("step")
         return self._core.step(self._batched(actions))
+
+    def step_async(self, actions: Any) -> None:
+        """Checks ``actions`` as ``step`` does and starts the step on the ``num_threads - 1``
+        helper threads; returns at once (with one thread, all the stepping waits for
+        ``step_wait``)."""
+        self._refuse_if_pending("step_async")
+        self._core.step_async(self._batched(actions))
+
+    def step_wait(
+        self,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        """Finishes the step ``step_async`` started, the calling thread stepping envs too,
+        and returns what ``step`` would have."""
+        if not self._core.step_pending:
+            raise NoAsyncCallError(
+                "Calling `step_wait` without any prior call to `step_async`.", "step"
+            )
+        return self._core.step_wait()
+
+    def _refuse_if_pending(self, what: str) -> None:
+        """Gymnasium's ``AlreadyPendingCallError`` while a ``step_async`` awaits its wait."""
+        if self._core.step_pending:
+            raise AlreadyPendingCallError(
+                f"Calling `{what}` while waiting for a pending call to `step` to complete "
+                "(call `step_wait` first).",
+                "step",
+            )
 
     def _batched(self, actions: Any) -> np.ndarray:
         """The actions as the contiguous float64 (N, 3) or int64 (N,) array the core reads."""

@@ -1,4 +1,6 @@
 //! A crew: the calling thread and `threads − 1` kept helper threads running one job together.
+//! The helpers may start a job before the caller joins in ([`Crew::start`], then
+//! [`Crew::join`]), which is what the vector env's `step_async` / `step_wait` are.
 //!
 //! The vector env hands out a few env steps of 30–300 µs each per call, so what a hand-off
 //! costs decides whether two threads are near twice one. A general pool (rayon's, which this
@@ -23,15 +25,7 @@ const HELPER_SPIN: Duration = Duration::from_micros(200);
 const CALLER_SPIN: Duration = Duration::from_micros(500);
 
 /// A job: called once on every thread of the crew with the thread's index (the caller's is 0).
-type Job<'a> = dyn Fn(usize) + Sync + 'a;
-
-/// The job being run, its lifetime erased so that helpers can hold it.
-#[derive(Clone, Copy)]
-struct JobRef(*const Job<'static>);
-
-// SAFETY: the pointee is `Sync`, and `Crew::run` does not return (so the job it points to is
-// alive) until every helper has finished with it.
-unsafe impl Send for JobRef {}
+pub type Job = Arc<dyn Fn(usize) + Send + Sync>;
 
 /// What the caller and the helpers share.
 struct Shared {
@@ -48,7 +42,7 @@ struct Shared {
 
 /// The part of [`Shared`] behind its lock.
 struct State {
-    job: Option<JobRef>,
+    job: Option<Job>,
     shutdown: bool,
     /// A helper's share of the current job panicked.
     panicked: bool,
@@ -62,6 +56,8 @@ struct State {
 pub struct Crew {
     shared: Arc<Shared>,
     helpers: Vec<JoinHandle<()>>,
+    /// The job started and not yet joined.
+    started: Option<Job>,
 }
 
 impl Crew {
@@ -83,6 +79,7 @@ impl Crew {
         let mut crew = Crew {
             shared,
             helpers: Vec::new(),
+            started: None,
         };
         for index in 1..threads.max(1) {
             let shared = Arc::clone(&crew.shared);
@@ -100,22 +97,15 @@ impl Crew {
         self.helpers.len() + 1
     }
 
-    /// Runs `job(i)` on every thread `i` of the crew at once (the caller's is 0) and returns
-    /// when all have returned; a panic in any of them is raised here after all have returned.
-    pub fn run(&self, job: &Job<'_>) {
-        if self.helpers.is_empty() {
-            job(0);
-            return;
-        }
-        let shared = &*self.shared;
-        {
+    /// Hands `job` to the helpers, which start `job(i)` at once, each with its index `i`; the
+    /// caller's share, `job(0)`, waits for [`Crew::join`]. A job started before and not joined
+    /// is joined first.
+    pub fn start(&mut self, job: Job) {
+        self.join();
+        if !self.helpers.is_empty() {
+            let shared = &*self.shared;
             let mut state = shared.lock();
-            // SAFETY: only the lifetime changes; the helpers are done with the pointer before
-            // this function returns (`wait_for_helpers` below, reached even if `job` panics).
-            let erased = unsafe {
-                std::mem::transmute::<*const Job<'_>, *const Job<'static>>(std::ptr::from_ref(job))
-            };
-            state.job = Some(JobRef(erased));
+            state.job = Some(Arc::clone(&job));
             state.panicked = false;
             shared.running.store(self.helpers.len(), Ordering::Relaxed);
             shared.generation.fetch_add(1, Ordering::Release);
@@ -123,8 +113,17 @@ impl Crew {
                 shared.wake.notify_all();
             }
         }
+        self.started = Some(job);
+    }
+
+    /// Runs the caller's share (index 0) of the started job, if any, and waits for the
+    /// helpers' shares; a panic in any share is raised here after all have returned.
+    pub fn join(&mut self) {
+        let Some(job) = self.started.take() else {
+            return;
+        };
         let mine = catch_unwind(AssertUnwindSafe(|| job(0)));
-        let helper_panicked = shared.wait_for_helpers();
+        let helper_panicked = !self.helpers.is_empty() && self.shared.wait_for_helpers();
         if let Err(panic) = mine {
             resume_unwind(panic);
         }
@@ -135,6 +134,8 @@ impl Crew {
 impl Drop for Crew {
     /// Stops and joins the helpers.
     fn drop(&mut self) {
+        // A started job may use memory its starter frees after this; it must be over first.
+        let _ = catch_unwind(AssertUnwindSafe(|| self.join()));
         {
             let mut state = self.shared.lock();
             state.shutdown = true;
@@ -156,7 +157,7 @@ impl Shared {
 
     /// The next job after generation `seen` (which it updates), or None at shutdown: spins for
     /// [`HELPER_SPIN`], then parks.
-    fn next_job(&self, seen: &mut u64) -> Option<JobRef> {
+    fn next_job(&self, seen: &mut u64) -> Option<Job> {
         spin_until(HELPER_SPIN, || {
             self.generation.load(Ordering::Acquire) != *seen
         });
@@ -173,7 +174,7 @@ impl Shared {
             return None;
         }
         *seen = self.generation.load(Ordering::Acquire);
-        state.job
+        state.job.clone()
     }
 
     /// A helper is done with the current job; the last one wakes the caller if it parked.
@@ -223,9 +224,9 @@ fn spin_until(limit: Duration, done: impl Fn() -> bool) {
 fn help(shared: &Shared, index: usize) {
     let mut seen = 0;
     while let Some(job) = shared.next_job(&mut seen) {
-        // SAFETY: `Crew::run` keeps the job alive until this helper calls `finish`.
-        let job = unsafe { &*job.0 };
         let panicked = catch_unwind(AssertUnwindSafe(|| job(index))).is_err();
+        // Dropped before `finish`, so that the caller holds the last reference after its join.
+        drop(job);
         shared.finish(panicked);
     }
 }
@@ -233,18 +234,27 @@ fn help(shared: &Shared, index: usize) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::sync::atomic::AtomicUsize;
+
+    /// A job that counts, per thread index, how often it ran.
+    fn counting(threads: usize) -> (Job, Arc<Vec<AtomicUsize>>) {
+        let calls: Arc<Vec<AtomicUsize>> =
+            Arc::new((0..threads).map(|_| AtomicUsize::new(0)).collect());
+        let counts = Arc::clone(&calls);
+        let job: Job = Arc::new(move |i| {
+            counts[i].fetch_add(1, Ordering::Relaxed);
+        });
+        (job, calls)
+    }
 
     #[test]
     fn every_thread_runs_each_job_once_with_its_index() {
         for threads in 1..=3 {
-            let crew = Crew::new(threads, "test").unwrap();
+            let mut crew = Crew::new(threads, "test").unwrap();
             assert_eq!(crew.threads(), threads);
             for _ in 0..1000 {
-                let calls: Vec<AtomicUsize> = (0..threads).map(|_| AtomicUsize::new(0)).collect();
-                crew.run(&|i| {
-                    calls[i].fetch_add(1, Ordering::Relaxed);
-                });
+                let (job, calls) = counting(threads);
+                crew.start(job);
+                crew.join();
                 assert!(calls.iter().all(|c| c.load(Ordering::Relaxed) == 1));
             }
         }
@@ -252,28 +262,55 @@ mod tests {
 
     #[test]
     fn jobs_after_the_helpers_parked_still_run() {
-        let crew = Crew::new(2, "test").unwrap();
-        let total = AtomicUsize::new(0);
+        let mut crew = Crew::new(2, "test").unwrap();
         for _ in 0..3 {
             std::thread::sleep(HELPER_SPIN * 5);
-            crew.run(&|i| {
-                total.fetch_add(i + 1, Ordering::Relaxed);
-            });
+            let (job, calls) = counting(2);
+            crew.start(job);
+            crew.join();
+            assert!(calls.iter().all(|c| c.load(Ordering::Relaxed) == 1));
         }
-        assert_eq!(total.load(Ordering::Relaxed), 3 * 3);
+    }
+
+    #[test]
+    fn helpers_run_a_started_job_before_the_caller_joins() {
+        let mut crew = Crew::new(2, "test").unwrap();
+        let (job, calls) = counting(2);
+        crew.start(job);
+        let start = Instant::now();
+        while calls[1].load(Ordering::Relaxed) == 0 {
+            assert!(
+                start.elapsed() < Duration::from_secs(10),
+                "the helper never ran"
+            );
+            std::thread::yield_now();
+        }
+        assert_eq!(calls[0].load(Ordering::Relaxed), 0);
+        crew.join();
+        assert_eq!(calls[0].load(Ordering::Relaxed), 1);
+        crew.join(); // nothing started: a no-op
+    }
+
+    #[test]
+    fn dropping_a_crew_finishes_its_started_job() {
+        let (job, calls) = counting(3);
+        let mut crew = Crew::new(3, "test").unwrap();
+        crew.start(job);
+        drop(crew);
+        assert!(calls.iter().all(|c| c.load(Ordering::Relaxed) == 1));
     }
 
     #[test]
     fn a_helper_s_panic_reaches_the_caller_and_the_crew_goes_on() {
-        let crew = Crew::new(2, "test").unwrap();
+        let mut crew = Crew::new(2, "test").unwrap();
         let result = catch_unwind(AssertUnwindSafe(|| {
-            crew.run(&|i| assert_ne!(i, 1, "helper fails"));
+            crew.start(Arc::new(|i| assert_ne!(i, 1, "helper fails")));
+            crew.join();
         }));
         assert!(result.is_err());
-        let ran = AtomicUsize::new(0);
-        crew.run(&|_| {
-            ran.fetch_add(1, Ordering::Relaxed);
-        });
-        assert_eq!(ran.load(Ordering::Relaxed), 2);
+        let (job, calls) = counting(2);
+        crew.start(job);
+        crew.join();
+        assert!(calls.iter().all(|c| c.load(Ordering::Relaxed) == 1));
     }
 }

@@ -25,6 +25,12 @@ pub enum BindingError {
     /// A constructor argument kerb cannot honour.
     #[error("{0}")]
     Option(String),
+    /// `step`, `step_async` or `reset` while a `step_async` waits for its `step_wait`.
+    #[error("a step_async is pending: call step_wait first")]
+    StepPending,
+    /// `step_wait` without a `step_async` before it.
+    #[error("step_wait called without a step_async before it")]
+    NoStepPending,
 }
 
 impl From<EnvError> for BindingError {
@@ -45,6 +51,9 @@ impl From<BindingError> for PyErr {
                 PyValueError::new_err(message)
             }
             BindingError::NotReset => reset_needed(message),
+            BindingError::StepPending | BindingError::NoStepPending => {
+                PyRuntimeError::new_err(message)
+            }
         }
     }
 }

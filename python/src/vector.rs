@@ -1,7 +1,8 @@
 //! `kerb_racing._kerb_racing.VecEnv`: N CarRacing envs stepped together by a [`Crew`] (the
 //! calling thread and kept helpers) with the GIL released, each drawing its frame straight into
 //! its row of one NumPy array. `kerb_racing.CarRacingVec` (the `gymnasium.vector.VectorEnv`)
-//! wraps it.
+//! wraps it. A step can also be split like Gymnasium's `AsyncVectorEnv`'s: `step_async` hands
+//! it to the helpers and returns, `step_wait` joins in and collects it.
 //!
 //! Everything a call does outside the envs runs on one thread and so bounds what threads can
 //! gain at small batches (Amdahl): the result arrays are left unzeroed (every byte is drawn),
@@ -10,6 +11,7 @@
 
 use crate::action::{ActionKind, checked_controls, checked_index};
 use crate::crew::Crew;
+use crate::crew::Job;
 use crate::error::BindingError;
 use crate::frames::{draw_observation, frame_from, unfilled_batch_array};
 use crate::options::env_options;
@@ -17,7 +19,8 @@ use kerb_env::{Action, CarRacing, FRAME_BYTES, StepInfo};
 use numpy::{Element, PyArray1, PyArray4, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
-use std::sync::{Mutex, PoisonError};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 
 /// Gymnasium 1.x's autoreset modes that the vector env supports.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -54,13 +57,39 @@ impl Outcome {
     }
 }
 
-/// One env's share of a call: its slot, its row of the observation array, its outcome.
-struct Task<'a> {
-    index: usize,
-    slot: &'a mut Slot,
-    frame: &'a mut [u8],
-    outcome: &'a mut Outcome,
+/// What a call does to each env.
+enum Work {
+    /// `reset`: env i with `seeds[i]`.
+    Reset {
+        seeds: Vec<Option<u64>>,
+        randomize: bool,
+    },
+    /// `step`: env i with `actions[i]`.
+    Step {
+        actions: Vec<Action>,
+        autoreset: Autoreset,
+    },
 }
+
+/// One reset or step, shared by the crew's threads: each claims envs one at a time, steps the
+/// env and draws its frame into its row of the observation array.
+struct Call {
+    slots: Arc<[Mutex<Slot>]>,
+    work: Work,
+    /// Env i has been taken by a thread.
+    claimed: Box<[AtomicBool]>,
+    outcomes: Box<[Mutex<Outcome>]>,
+    frames: Frames,
+}
+
+/// The observation array's rows, as the threads of a call write them.
+struct Frames(*mut u8);
+
+// SAFETY: each row is written by the one thread that claimed its env (`Call::share`), and the
+// array is kept alive, and out of Python's reach, until the call is joined (`VecEnv::start`).
+unsafe impl Send for Frames {}
+// SAFETY: as above.
+unsafe impl Sync for Frames {}
 
 /// What `step` returns, as `gymnasium.vector.VectorEnv.step` does: observations, rewards,
 /// terminations, truncations and `info` in Gymnasium's vector layout.
@@ -75,12 +104,16 @@ type StepResult<'py> = (
 /// N CarRacing envs.
 #[pyclass(module = "kerb_racing._kerb_racing", name = "VecEnv")]
 pub struct VecEnv {
-    slots: Vec<Slot>,
+    /// The envs, each behind its own lock: a call's threads lock the envs they claim.
+    slots: Arc<[Mutex<Slot>]>,
     kind: ActionKind,
     autoreset: Autoreset,
     /// The threads that step the envs, the caller's among them.
     crew: Crew,
     reset_done: bool,
+    /// A step `step_async` started and `step_wait` has not collected: its call and the array
+    /// it draws into.
+    pending: Option<(Arc<Call>, Py<PyArray4<u8>>)>,
 }
 
 #[pymethods]
@@ -120,15 +153,18 @@ impl VecEnv {
         };
         Ok(VecEnv {
             slots: (0..num_envs)
-                .map(|_| Slot {
-                    env: CarRacing::new(options.clone()),
-                    ended: false,
+                .map(|_| {
+                    Mutex::new(Slot {
+                        env: CarRacing::new(options.clone()),
+                        ended: false,
+                    })
                 })
                 .collect(),
             kind: ActionKind::from_continuous(continuous),
             autoreset,
             crew: crew(num_threads)?,
             reset_done: false,
+            pending: None,
         })
     }
 
@@ -148,12 +184,9 @@ impl VecEnv {
                 self.slots.len()
             )));
         }
-        let mut outcomes = vec![Outcome::default(); self.slots.len()];
-        let observations = self.run(py, &mut outcomes, |task| {
-            task.slot.env.reset_with(seeds[task.index], randomize);
-            task.slot.ended = false;
-            draw(&task.slot.env, task.frame);
-        });
+        self.idle()?;
+        let (_, observations) = self.start(py, Work::Reset { seeds, randomize });
+        self.join(py);
         self.reset_done = true;
         Ok(observations)
     }
@@ -165,22 +198,25 @@ impl VecEnv {
         py: Python<'py>,
         actions: &Bound<'py, PyAny>,
     ) -> Result<StepResult<'py>, PyErr> {
-        if !self.reset_done {
-            return Err(BindingError::NotReset.into());
-        }
-        let actions = self.actions(actions)?;
-        let mut outcomes = vec![Outcome::default(); self.slots.len()];
-        let autoreset = self.autoreset;
-        let observations = self.run(py, &mut outcomes, |task| {
-            *task.outcome = advance(task.slot, actions[task.index], autoreset, task.frame);
-        });
-        Ok((
-            observations,
-            PyArray1::from_iter(py, outcomes.iter().map(|o| o.reward)),
-            PyArray1::from_iter(py, outcomes.iter().map(|o| o.terminated)),
-            PyArray1::from_iter(py, outcomes.iter().map(|o| o.truncated)),
-            self.infos(py, &outcomes)?,
-        ))
+        let (call, observations) = self.start_step(py, actions)?;
+        self.join(py);
+        self.collect(py, &call, observations)
+    }
+
+    /// Checks `actions` as `step` does and starts the step on the helper threads; returns at
+    /// once. The calling thread joins in at `step_wait`, which returns what `step` would have.
+    fn step_async(&mut self, py: Python<'_>, actions: &Bound<'_, PyAny>) -> PyResult<()> {
+        let (call, observations) = self.start_step(py, actions)?;
+        self.pending = Some((call, observations.unbind()));
+        Ok(())
+    }
+
+    /// Finishes the step `step_async` started (stepping envs on this thread too) and returns
+    /// it as `step` does.
+    fn step_wait<'py>(&mut self, py: Python<'py>) -> Result<StepResult<'py>, PyErr> {
+        let (call, observations) = self.pending.take().ok_or(BindingError::NoStepPending)?;
+        self.join(py);
+        self.collect(py, &call, observations.into_bound(py))
     }
 
     /// Threads stepping the envs, the calling thread's included.
@@ -194,6 +230,12 @@ impl VecEnv {
         self.slots.len()
     }
 
+    /// Whether a `step_async` waits for its `step_wait`.
+    #[getter]
+    fn step_pending(&self) -> bool {
+        self.pending.is_some()
+    }
+
     /// Refuses pickling with the reason (the state lives in Rust and cannot be rebuilt).
     fn __reduce__(&self) -> PyResult<()> {
         Err(pyo3::exceptions::PyTypeError::new_err(
@@ -204,25 +246,76 @@ impl VecEnv {
 }
 
 impl VecEnv {
-    /// Runs `work` on every env with the GIL released, drawing into a new (N, 96, 96, 3)
-    /// array, which it returns.
-    fn run<'py, W>(
+    /// Refuses a call while a `step_async` is pending.
+    fn idle(&self) -> Result<(), BindingError> {
+        match self.pending {
+            Some(_) => Err(BindingError::StepPending),
+            None => Ok(()),
+        }
+    }
+
+    /// Checks the env state and `actions`, then starts a step.
+    fn start_step<'py>(
         &mut self,
         py: Python<'py>,
-        outcomes: &mut [Outcome],
-        work: W,
-    ) -> Bound<'py, PyArray4<u8>>
-    where
-        W: Fn(Task<'_>) + Send + Sync,
-    {
-        let observations = unfilled_batch_array(py, self.slots.len());
-        {
-            let mut view = observations.readwrite();
-            let frames = view.as_slice_mut().expect("a new array is contiguous");
-            let (slots, crew) = (&mut self.slots, &self.crew);
-            py.detach(|| for_each_env(crew, slots, frames, outcomes, work));
+        actions: &Bound<'py, PyAny>,
+    ) -> Result<(Arc<Call>, Bound<'py, PyArray4<u8>>), PyErr> {
+        self.idle()?;
+        if !self.reset_done {
+            return Err(BindingError::NotReset.into());
         }
-        observations
+        let work = Work::Step {
+            actions: self.actions(actions)?,
+            autoreset: self.autoreset,
+        };
+        Ok(self.start(py, work))
+    }
+
+    /// Starts `work` on the crew's helpers, drawing into a new (N, 96, 96, 3) array; the
+    /// array must not reach Python before [`VecEnv::join`].
+    fn start<'py>(&mut self, py: Python<'py>, work: Work) -> (Arc<Call>, Bound<'py, PyArray4<u8>>) {
+        let n = self.slots.len();
+        let observations = unfilled_batch_array(py, n);
+        let call = Arc::new(Call {
+            slots: Arc::clone(&self.slots),
+            work,
+            claimed: (0..n).map(|_| AtomicBool::new(false)).collect(),
+            outcomes: (0..n).map(|_| Mutex::default()).collect(),
+            frames: Frames(observations.data()),
+        });
+        let threads = self.crew.threads();
+        let shared = Arc::clone(&call);
+        let job: Job = Arc::new(move |thread| shared.share(thread, threads));
+        self.crew.start(job);
+        (call, observations)
+    }
+
+    /// Runs the calling thread's share of the started call, with the GIL released, and waits
+    /// for the helpers'.
+    fn join(&mut self, py: Python<'_>) {
+        let crew = &mut self.crew;
+        py.detach(|| crew.join());
+    }
+
+    /// A joined step's result.
+    fn collect<'py>(
+        &self,
+        py: Python<'py>,
+        call: &Call,
+        observations: Bound<'py, PyArray4<u8>>,
+    ) -> Result<StepResult<'py>, PyErr> {
+        let outcomes: Vec<Outcome> = call
+            .outcomes
+            .iter()
+            .map(|o| std::mem::take(&mut *lock(o)))
+            .collect();
+        Ok((
+            observations,
+            PyArray1::from_iter(py, outcomes.iter().map(|o| o.reward)),
+            PyArray1::from_iter(py, outcomes.iter().map(|o| o.terminated)),
+            PyArray1::from_iter(py, outcomes.iter().map(|o| o.truncated)),
+            self.infos(py, &outcomes)?,
+        ))
     }
 
     /// `info` in Gymnasium's vector layout, as its `SyncVectorEnv` builds it from the single
@@ -306,48 +399,54 @@ fn expect_rows(got: usize, n: usize) -> Result<(), BindingError> {
     }
 }
 
-/// Runs `work` on every env's task, spread over the crew's threads.
-///
-/// Thread k of T starts with its own block of envs (from k·N/T on), so that an env tends to
-/// stay on one core from call to call (its state stays in that core's cache), and then takes
-/// whatever the others have not started: a helper that starts late, or an env that resets
-/// inside its step, does not leave the others idle.
-fn for_each_env<W>(
-    crew: &Crew,
-    slots: &mut [Slot],
-    frames: &mut [u8],
-    outcomes: &mut [Outcome],
-    work: W,
-) where
-    W: Fn(Task<'_>) + Sync,
-{
-    let tasks: Vec<Mutex<Option<Task<'_>>>> = slots
-        .iter_mut()
-        .zip(frames.chunks_mut(FRAME_BYTES))
-        .zip(outcomes)
-        .enumerate()
-        .map(|(index, ((slot, frame), outcome))| {
-            Mutex::new(Some(Task {
-                index,
-                slot,
-                frame,
-                outcome,
-            }))
-        })
-        .collect();
-    let (n, threads) = (tasks.len(), crew.threads());
-    crew.run(&|thread| {
+impl Drop for VecEnv {
+    /// Finishes a pending `step_async` first: its threads write into the array this frees.
+    fn drop(&mut self) {
+        self.crew.join();
+    }
+}
+
+impl Call {
+    /// Thread `thread` of `threads`' share: it starts with its own block of envs (from
+    /// thread·N/threads on), so that an env tends to stay on one core from call to call (its
+    /// state stays in that core's cache), and then takes whatever the others have not started:
+    /// a helper that starts late, or an env that resets inside its step, leaves no thread idle.
+    fn share(&self, thread: usize, threads: usize) {
+        let n = self.claimed.len();
         let first = thread * n / threads;
         for k in 0..n {
-            let claimed = tasks[(first + k) % n]
-                .lock()
-                .unwrap_or_else(PoisonError::into_inner)
-                .take();
-            if let Some(task) = claimed {
-                work(task);
+            let i = (first + k) % n;
+            if !self.claimed[i].swap(true, Ordering::AcqRel) {
+                self.run_env(i);
             }
         }
-    });
+    }
+
+    /// Env `i`'s part of the call, by the thread that claimed it.
+    fn run_env(&self, i: usize) {
+        let mut slot = lock(&self.slots[i]);
+        // SAFETY: the row is inside the array (i < N rows of FRAME_BYTES), and this thread
+        // alone holds it: it won env i's claim.
+        let frame = unsafe {
+            std::slice::from_raw_parts_mut(self.frames.0.add(i * FRAME_BYTES), FRAME_BYTES)
+        };
+        let outcome = match &self.work {
+            Work::Reset { seeds, randomize } => {
+                slot.env.reset_with(seeds[i], *randomize);
+                slot.ended = false;
+                draw(&slot.env, frame);
+                Outcome::default()
+            }
+            Work::Step { actions, autoreset } => advance(&mut slot, actions[i], *autoreset, frame),
+        };
+        *lock(&self.outcomes[i]) = outcome;
+    }
+}
+
+/// A lock, also after a panic elsewhere (an env that panicked mid-step is not used again in a
+/// way that matters: the panic reached Python).
+fn lock<T>(mutex: &Mutex<T>) -> MutexGuard<'_, T> {
+    mutex.lock().unwrap_or_else(PoisonError::into_inner)
 }
 
 /// One env's step under the autoreset rule, its observation drawn into `frame`.

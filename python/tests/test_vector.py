@@ -226,3 +226,59 @@ def test_domain_randomize_in_the_vector_env_is_each_envs() -> None:
         for i, single in enumerate(singles):
             expected, _ = single.reset(seed=None if seeds is None else seeds[i], options=options)
             np.testing.assert_array_equal(observations[i], expected)
+
+
+@pytest.mark.parametrize("threads", [1, 2, 3])
+@pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
+def test_step_async_then_step_wait_is_step(threads: int, mode: AutoresetMode) -> None:
+    """Bit for bit, across autoresets, with Python work between the two halves."""
+    n, runs = 4, []
+    for split in (False, True):
+        envs = CarRacingVec(
+            n, num_threads=threads, max_episode_steps=EPISODE_STEPS, autoreset_mode=mode
+        )
+        envs.reset(seed=8)
+        rng = np.random.default_rng(2)
+        steps = []
+        for _ in range(2 * EPISODE_STEPS + 3):
+            actions = random_actions(rng, True, n)
+            if split:
+                envs.step_async(actions)
+                busy = sum(range(2_000))  # the caller's own work while the helpers step
+                assert busy
+                steps.append(envs.step_wait())
+            else:
+                steps.append(envs.step(actions))
+        runs.append(steps)
+    assert_same(runs[1], runs[0])
+
+
+def test_async_misuse_raises_gymnasiums_errors() -> None:
+    envs = CarRacingVec(2, num_threads=2)
+    with pytest.raises(gym.error.NoAsyncCallError):
+        envs.step_wait()
+    with pytest.raises(gym.error.ResetNeeded):
+        envs.step_async(np.zeros((2, 3)))
+    envs.reset(seed=0)
+    with pytest.raises(ValueError, match="env 1"):
+        envs.step_async(np.array([[0, 1, 0], [0, 2, 0]]))
+    with pytest.raises(gym.error.NoAsyncCallError):  # the refused call started nothing
+        envs.step_wait()
+    envs.step_async(np.zeros((2, 3)))
+    for call in (
+        lambda: envs.step(np.zeros((2, 3))),
+        lambda: envs.step_async(np.zeros((2, 3))),
+        lambda: envs.reset(seed=0),
+    ):
+        with pytest.raises(gym.error.AlreadyPendingCallError):
+            call()
+    _, _, _, _, infos = envs.step_wait()
+    np.testing.assert_array_equal(infos["steps"], [1, 1])
+
+
+def test_an_env_dropped_with_a_step_pending_finishes_it_first() -> None:
+    for _ in range(20):
+        envs = CarRacingVec(4, num_threads=2)
+        envs.reset(seed=0)
+        envs.step_async(np.zeros((4, 3)))
+        del envs  # must not free the observation array under the helpers' feet
