@@ -10,8 +10,7 @@
 //! Python.
 
 use crate::action::{ActionKind, checked_controls, checked_index};
-use crate::crew::Crew;
-use crate::crew::Job;
+use crate::crew::{Crew, Job};
 use crate::error::BindingError;
 use crate::frames::{draw_observation, frame_from, unfilled_batch_array};
 use crate::options::env_options;
