@@ -18,9 +18,9 @@ Prints a Markdown table (median env steps/s and the range over the repeats, and 
 row's ratio of 2 threads to 1); `--json` also writes every run.
 
 `--overhead` instead measures what a vector step costs on one thread beyond its envs' own
-work: µs per `CarRacingVec.step` of N envs against N steps of the bare compiled env
-(`_kerb_racing.Env.step`, which allocates its own frame and info), same actions, interleaved,
-`--before` included; the difference is the serial part that threads cannot split.
+work: µs per `CarRacingVec.step` with 1, 4 and 16 envs (1,000 steps each, in alternating
+chunks), and the line through them, µs = serial + N × per_env; `serial`, the part of a call
+that does not grow with N, is what threads cannot split. `--before` included.
 """
 
 from __future__ import annotations
@@ -143,27 +143,28 @@ def run_envpool(v: Variant, seed: int) -> float:
     return count * batch / elapsed
 
 
-def overhead(n: int, batches: int, seed: int) -> dict[str, float]:
-    """µs per vector step of ``n`` envs on one thread, and per ``n`` bare single-env steps."""
+#: The batch sizes the ``--overhead`` fit runs.
+OVERHEAD_ENVS = (1, 4, 16)
+
+
+def overhead(batches: int, seed: int) -> dict[str, float]:
+    """µs per one-thread vector step at each of ``OVERHEAD_ENVS``, in alternating chunks of 25
+    steps (so that a change in the host's load hits all sizes alike), and the least-squares line
+    through them: µs = serial + envs × per_env."""
     import numpy as np
-    from kerb_racing import CarRacingVec, _kerb_racing
+    from kerb_racing import CarRacingVec
 
-    vec = CarRacingVec(n, num_threads=1)
-    actions = batched_actions(vec.action_space, batches, seed)
-    singles = [_kerb_racing.Env(True, "reference", 0.95, 1000, False) for _ in range(n)]
-    rows = [np.asarray(a, dtype=np.float64) for a in actions]
-    vec.reset(seed=seed)
-    for i, env in enumerate(singles):
-        env.reset(seed + i, True)
-
-    def step_singles(a: Any) -> None:
-        for env, row in zip(singles, a):
-            env.step(row)
-
-    return {
-        "vector_us": timed_steps(vec.step, actions) / batches * 1e6,
-        "singles_us": timed_steps(step_singles, rows) / batches * 1e6,
-    }
+    sizes = {}
+    for n in OVERHEAD_ENVS:
+        envs = CarRacingVec(n, num_threads=1)
+        envs.reset(seed=seed)
+        sizes[n] = (envs, batched_actions(envs.action_space, batches, seed), [0.0])
+    for k in range(0, batches, 25):
+        for envs, actions, spent in sizes.values():
+            spent[0] += timed_steps(envs.step, actions[k : k + 25])
+    us = {n: spent[0] / batches * 1e6 for n, (_, _, spent) in sizes.items()}
+    per_env, serial = np.polyfit(list(us), list(us.values()), 1)
+    return {"serial_us": serial, "per_env_us": per_env, **{f"{n}_envs_us": t for n, t in us.items()}}
 
 
 RUNNERS = {"kerb": run_kerb, "before": run_kerb, "gymnasium": run_gymnasium, "envpool": run_envpool}
@@ -229,23 +230,26 @@ def markdown(rows: list[Variant], stats: dict[str, dict[str, Any]]) -> str:
 def print_overhead(args: argparse.Namespace) -> None:
     """The ``--overhead`` table: medians over the repeats, each run in a fresh process."""
     impls = ["kerb"] + (["before"] if args.before else [])
-    runs: dict[tuple[str, int], list[dict[str, float]]] = {}
+    runs: dict[str, list[dict[str, float]]] = {impl: [] for impl in impls}
     for _ in range(args.repeat):
         for impl in impls:
-            for n in (4, 16):
-                env = child_environment()
-                if impl == "before":
-                    env["PYTHONPATH"] = args.before
-                child = json.dumps(asdict(Variant(impl, n, 1)))
-                command = [sys.executable, __file__, "--overhead", "--child", child]
-                done = subprocess.run(command, env=env, capture_output=True, text=True, check=True)
-                runs.setdefault((impl, n), []).append(json.loads(done.stdout.splitlines()[-1]))
-    print("| implementation | envs | vector step, µs | N bare env steps, µs | serial part, µs |")
-    print("| --- | ---: | ---: | ---: | ---: |")
-    for (impl, n), r in runs.items():
-        vec = statistics.median(x["vector_us"] for x in r)
-        singles = statistics.median(x["singles_us"] for x in r)
-        print(f"| {impl} | {n} | {vec:.1f} | {singles:.1f} | {vec - singles:.1f} |")
+            env = child_environment()
+            if impl == "before":
+                env["PYTHONPATH"] = args.before
+            child = json.dumps(asdict(Variant(impl, 1, 1)))
+            command = [sys.executable, __file__, "--overhead", "--child", child]
+            done = subprocess.run(command, env=env, capture_output=True, text=True, check=True)
+            runs[impl].append(json.loads(done.stdout.splitlines()[-1]))
+    keys = [f"{n}_envs_us" for n in OVERHEAD_ENVS] + ["per_env_us", "serial_us"]
+    print("| implementation | " + " | ".join(keys) + " |")
+    print("| --- |" + " ---: |" * len(keys))
+    for impl, r in runs.items():
+        cells = [
+            f"{statistics.median(x[k] for x in r):.1f} "
+            f"({min(x[k] for x in r):.1f}–{max(x[k] for x in r):.1f})"
+            for k in keys
+        ]
+        print(f"| {impl} | " + " | ".join(cells) + " |")
 
 
 def main() -> None:
@@ -262,7 +266,7 @@ def main() -> None:
     if args.child:
         v = Variant(**json.loads(args.child))
         if args.overhead:
-            print(json.dumps(overhead(v.envs, STEPS[v.impl] // v.envs, args.seed)))
+            print(json.dumps(overhead(1_000, args.seed)))
         else:
             print(RUNNERS[v.impl](v, args.seed))
         return
