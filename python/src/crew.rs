@@ -7,9 +7,9 @@
 //! replaced) parks the caller while its workers run and lets an idle worker fall asleep within
 //! microseconds, so every call paid two wake-ups (the worker's, then the caller's) of tens of
 //! microseconds each on this project's VMs. Here the caller works too (its share needs no
-//! hand-off at all), helpers spin for a short while after each job before they park (the next
-//! call usually comes within that), and the caller spins likewise before it parks to wait for
-//! the last helper.
+//! hand-off at all), helpers poll for a short while after each job before they park (the next
+//! call usually comes within that), and the caller polls likewise before it parks to wait for
+//! the last helper; both yield the core between polls (see [`spin_until`]).
 
 use std::panic::{AssertUnwindSafe, catch_unwind, resume_unwind};
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
@@ -17,10 +17,10 @@ use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-/// How long a helper spins for the next job before it parks: longer than the Python side of a
-/// typical vector step (a few tens of µs), short enough that an idle env costs no CPU.
+/// How long a helper polls for the next job before it parks: longer than the Python side of a
+/// typical vector step (a few tens of µs), short enough that an idle vector env holds no core.
 const HELPER_SPIN: Duration = Duration::from_micros(200);
-/// How long the caller spins for the last helper before it parks: about one env step with a
+/// How long the caller polls for the last helper before it parks: about one env step with a
 /// track generation in it.
 const CALLER_SPIN: Duration = Duration::from_micros(500);
 
@@ -29,7 +29,7 @@ pub type Job = Arc<dyn Fn(usize) + Send + Sync>;
 
 /// What the caller and the helpers share.
 struct Shared {
-    /// Bumped (under `state`) for every job and for the shutdown; helpers spin on it.
+    /// Bumped (under `state`) for every job and for the shutdown; helpers poll it.
     generation: AtomicU64,
     /// Helpers that have not finished the current job.
     running: AtomicUsize,
@@ -155,7 +155,7 @@ impl Shared {
         self.state.lock().unwrap_or_else(PoisonError::into_inner)
     }
 
-    /// The next job after generation `seen` (which it updates), or None at shutdown: spins for
+    /// The next job after generation `seen` (which it updates), or None at shutdown: polls for
     /// [`HELPER_SPIN`], then parks.
     fn next_job(&self, seen: &mut u64) -> Option<Job> {
         spin_until(HELPER_SPIN, || {
@@ -190,7 +190,7 @@ impl Shared {
         }
     }
 
-    /// Waits until every helper has finished the current job (spinning for [`CALLER_SPIN`],
+    /// Waits until every helper has finished the current job (polling for [`CALLER_SPIN`],
     /// then parked) and says whether one of them panicked.
     fn wait_for_helpers(&self) -> bool {
         spin_until(CALLER_SPIN, || self.running.load(Ordering::Acquire) == 0);
