@@ -1,16 +1,25 @@
-//! `kerb_racing._kerb_racing.VecEnv`: N CarRacing envs stepped together on a thread pool with
-//! the GIL released, each drawing its frame straight into its row of one NumPy array.
-//! `kerb_racing.CarRacingVec` (the `gymnasium.vector.VectorEnv`) wraps it and shapes `info`.
+//! `kerb_racing._kerb_racing.VecEnv`: N CarRacing envs stepped together by a [`Crew`] (the
+//! calling thread and kept helpers) with the GIL released, each drawing its frame straight into
+//! its row of one NumPy array. `kerb_racing.CarRacingVec` (the `gymnasium.vector.VectorEnv`)
+//! wraps it. A step can also be split like Gymnasium's `AsyncVectorEnv`'s: `step_async` hands
+//! it to the helpers and returns, `step_wait` joins in and collects it.
+//!
+//! Everything a call does outside the envs runs on one thread and so bounds what threads can
+//! gain at small batches (Amdahl): the result arrays are left unzeroed (every byte is drawn),
+//! and `info` is built here in Gymnasium's vector layout at once rather than from raw arrays in
+//! Python.
 
 use crate::action::{ActionKind, checked_controls, checked_index};
+use crate::crew::{Crew, Job};
 use crate::error::BindingError;
-use crate::frames::{batch_array, draw_observation};
+use crate::frames::{draw_observation, frame_from, unfilled_batch_array};
 use crate::options::env_options;
 use kerb_env::{Action, CarRacing, FRAME_BYTES, StepInfo};
-use numpy::{PyArray1, PyArray4, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2};
+use numpy::{Element, PyArray1, PyArray4, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
-use rayon::prelude::*;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 
 /// Gymnasium 1.x's autoreset modes that the vector env supports.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -40,8 +49,49 @@ struct Outcome {
     final_frame: Option<Vec<u8>>,
 }
 
-/// What `step` returns to the Python wrapper: observations, rewards, terminations,
-/// truncations, and the raw per-env arrays `info` is made of.
+impl Outcome {
+    /// The episode ended on this step.
+    fn ended(&self) -> bool {
+        self.terminated || self.truncated
+    }
+}
+
+/// What a call does to each env.
+enum Work {
+    /// `reset`: env i with `seeds[i]`.
+    Reset {
+        seeds: Vec<Option<u64>>,
+        randomize: bool,
+    },
+    /// `step`: env i with `actions[i]`.
+    Step {
+        actions: Vec<Action>,
+        autoreset: Autoreset,
+    },
+}
+
+/// One reset or step, shared by the crew's threads: each claims envs one at a time, steps the
+/// env and draws its frame into its row of the observation array.
+struct Call {
+    slots: Arc<[Mutex<Slot>]>,
+    work: Work,
+    /// Env i has been taken by a thread.
+    claimed: Box<[AtomicBool]>,
+    outcomes: Box<[Mutex<Outcome>]>,
+    frames: Frames,
+}
+
+/// The observation array's rows, as the threads of a call write them.
+struct Frames(*mut u8);
+
+// SAFETY: each row is written by the one thread that claimed its env (`Call::share`), and the
+// array is kept alive, and out of Python's reach, until the call is joined (`VecEnv::start`).
+unsafe impl Send for Frames {}
+// SAFETY: as above.
+unsafe impl Sync for Frames {}
+
+/// What `step` returns, as `gymnasium.vector.VectorEnv.step` does: observations, rewards,
+/// terminations, truncations and `info` in Gymnasium's vector layout.
 type StepResult<'py> = (
     Bound<'py, PyArray4<u8>>,
     Bound<'py, PyArray1<f64>>,
@@ -53,18 +103,22 @@ type StepResult<'py> = (
 /// N CarRacing envs.
 #[pyclass(module = "kerb_racing._kerb_racing", name = "VecEnv")]
 pub struct VecEnv {
-    slots: Vec<Slot>,
+    /// The envs, each behind its own lock: a call's threads lock the envs they claim.
+    slots: Arc<[Mutex<Slot>]>,
     kind: ActionKind,
     autoreset: Autoreset,
-    /// None for one thread: the envs then step on the calling thread.
-    pool: Option<rayon::ThreadPool>,
+    /// The threads that step the envs, the caller's among them.
+    crew: Crew,
     reset_done: bool,
+    /// A step `step_async` started and `step_wait` has not collected: its call and the array
+    /// it draws into.
+    pending: Option<(Arc<Call>, Py<PyArray4<u8>>)>,
 }
 
 #[pymethods]
 impl VecEnv {
-    /// Builds `num_envs` envs stepped on `num_threads` threads; `autoreset` is
-    /// `"next_step"` or `"same_step"`.
+    /// Builds `num_envs` envs stepped on `num_threads` threads (the calling thread and
+    /// `num_threads − 1` kept helpers); `autoreset` is `"next_step"` or `"same_step"`.
     #[new]
     #[pyo3(signature = (num_envs, continuous, lap_rule, lap_complete_percent, max_episode_steps, num_threads, autoreset, domain_randomize))]
     #[allow(clippy::too_many_arguments)] // Python's keyword arguments, passed one to one.
@@ -98,15 +152,18 @@ impl VecEnv {
         };
         Ok(VecEnv {
             slots: (0..num_envs)
-                .map(|_| Slot {
-                    env: CarRacing::new(options.clone()),
-                    ended: false,
+                .map(|_| {
+                    Mutex::new(Slot {
+                        env: CarRacing::new(options.clone()),
+                        ended: false,
+                    })
                 })
                 .collect(),
             kind: ActionKind::from_continuous(continuous),
             autoreset,
-            pool: thread_pool(num_threads)?,
+            crew: crew(num_threads)?,
             reset_done: false,
+            pending: None,
         })
     }
 
@@ -126,20 +183,9 @@ impl VecEnv {
                 self.slots.len()
             )));
         }
-        let observations = batch_array(py, self.slots.len());
-        {
-            let mut view = observations.readwrite();
-            let frames = view.as_slice_mut().expect("a new array is contiguous");
-            let mut outcomes = vec![Outcome::default(); self.slots.len()];
-            let (slots, pool) = (&mut self.slots, &self.pool);
-            py.detach(|| {
-                for_each_env(pool, slots, frames, &mut outcomes, |i, slot, frame, _| {
-                    slot.env.reset_with(seeds[i], randomize);
-                    slot.ended = false;
-                    draw(&slot.env, frame);
-                })
-            });
-        }
+        self.idle()?;
+        let (_, observations) = self.start(py, Work::Reset { seeds, randomize });
+        self.join(py);
         self.reset_done = true;
         Ok(observations)
     }
@@ -151,40 +197,42 @@ impl VecEnv {
         py: Python<'py>,
         actions: &Bound<'py, PyAny>,
     ) -> Result<StepResult<'py>, PyErr> {
-        if !self.reset_done {
-            return Err(BindingError::NotReset.into());
-        }
-        let actions = self.actions(actions)?;
-        let n = self.slots.len();
-        let observations = batch_array(py, n);
-        let mut outcomes = vec![Outcome::default(); n];
-        {
-            let mut view = observations.readwrite();
-            let frames = view.as_slice_mut().expect("a new array is contiguous");
-            let (slots, pool, autoreset) = (&mut self.slots, &self.pool, self.autoreset);
-            py.detach(|| {
-                for_each_env(pool, slots, frames, &mut outcomes, |i, slot, frame, out| {
-                    *out = advance(slot, actions[i], autoreset, frame);
-                })
-            });
-        }
-        let (rewards, terminated, truncated) = (
-            PyArray1::from_iter(py, outcomes.iter().map(|o| o.reward)),
-            PyArray1::from_iter(py, outcomes.iter().map(|o| o.terminated)),
-            PyArray1::from_iter(py, outcomes.iter().map(|o| o.truncated)),
-        );
-        Ok((
-            observations,
-            rewards,
-            terminated,
-            truncated,
-            raw_info(py, &outcomes)?,
-        ))
+        let (call, observations) = self.start_step(py, actions)?;
+        self.join(py);
+        self.collect(py, &call, observations)
+    }
+
+    /// Checks `actions` as `step` does and starts the step on the helper threads; returns at
+    /// once. The calling thread joins in at `step_wait`, which returns what `step` would have.
+    fn step_async(&mut self, py: Python<'_>, actions: &Bound<'_, PyAny>) -> PyResult<()> {
+        let (call, observations) = self.start_step(py, actions)?;
+        self.pending = Some((call, observations.unbind()));
+        Ok(())
+    }
+
+    /// Finishes the step `step_async` started (stepping envs on this thread too) and returns
+    /// it as `step` does.
+    fn step_wait<'py>(&mut self, py: Python<'py>) -> Result<StepResult<'py>, PyErr> {
+        let (call, observations) = self.pending.take().ok_or(BindingError::NoStepPending)?;
+        self.join(py);
+        self.collect(py, &call, observations.into_bound(py))
+    }
+
+    /// Threads stepping the envs, the calling thread's included.
+    #[getter]
+    fn num_threads(&self) -> usize {
+        self.crew.threads()
     }
 
     /// Number of envs.
     fn __len__(&self) -> usize {
         self.slots.len()
+    }
+
+    /// Whether a `step_async` waits for its `step_wait`.
+    #[getter]
+    fn step_pending(&self) -> bool {
+        self.pending.is_some()
     }
 
     /// Refuses pickling with the reason (the state lives in Rust and cannot be rebuilt).
@@ -197,6 +245,100 @@ impl VecEnv {
 }
 
 impl VecEnv {
+    /// Refuses a call while a `step_async` is pending.
+    fn idle(&self) -> Result<(), BindingError> {
+        match self.pending {
+            Some(_) => Err(BindingError::StepPending),
+            None => Ok(()),
+        }
+    }
+
+    /// Checks the env state and `actions`, then starts a step.
+    fn start_step<'py>(
+        &mut self,
+        py: Python<'py>,
+        actions: &Bound<'py, PyAny>,
+    ) -> Result<(Arc<Call>, Bound<'py, PyArray4<u8>>), PyErr> {
+        self.idle()?;
+        if !self.reset_done {
+            return Err(BindingError::NotReset.into());
+        }
+        let work = Work::Step {
+            actions: self.actions(actions)?,
+            autoreset: self.autoreset,
+        };
+        Ok(self.start(py, work))
+    }
+
+    /// Starts `work` on the crew's helpers, drawing into a new (N, 96, 96, 3) array; the
+    /// array must not reach Python before [`VecEnv::join`].
+    fn start<'py>(&mut self, py: Python<'py>, work: Work) -> (Arc<Call>, Bound<'py, PyArray4<u8>>) {
+        let n = self.slots.len();
+        let observations = unfilled_batch_array(py, n);
+        let call = Arc::new(Call {
+            slots: Arc::clone(&self.slots),
+            work,
+            claimed: (0..n).map(|_| AtomicBool::new(false)).collect(),
+            outcomes: (0..n).map(|_| Mutex::default()).collect(),
+            frames: Frames(observations.data()),
+        });
+        let threads = self.crew.threads();
+        let shared = Arc::clone(&call);
+        let job: Job = Arc::new(move |thread| shared.share(thread, threads));
+        self.crew.start(job);
+        (call, observations)
+    }
+
+    /// Runs the calling thread's share of the started call, with the GIL released, and waits
+    /// for the helpers'.
+    fn join(&mut self, py: Python<'_>) {
+        let crew = &mut self.crew;
+        py.detach(|| crew.join());
+    }
+
+    /// A joined step's result.
+    fn collect<'py>(
+        &self,
+        py: Python<'py>,
+        call: &Call,
+        observations: Bound<'py, PyArray4<u8>>,
+    ) -> Result<StepResult<'py>, PyErr> {
+        let outcomes: Vec<Outcome> = call
+            .outcomes
+            .iter()
+            .map(|o| std::mem::take(&mut *lock(o)))
+            .collect();
+        Ok((
+            observations,
+            PyArray1::from_iter(py, outcomes.iter().map(|o| o.reward)),
+            PyArray1::from_iter(py, outcomes.iter().map(|o| o.terminated)),
+            PyArray1::from_iter(py, outcomes.iter().map(|o| o.truncated)),
+            self.infos(py, &outcomes)?,
+        ))
+    }
+
+    /// `info` in Gymnasium's vector layout, as its `SyncVectorEnv` builds it from the single
+    /// envs' infos.
+    fn infos<'py>(&self, py: Python<'py>, outcomes: &[Outcome]) -> PyResult<Bound<'py, PyDict>> {
+        match self.autoreset {
+            // An env that was reset instead of stepped reports the reset's (empty) info.
+            Autoreset::NextStep => step_infos(py, outcomes, |o| o.stepped),
+            // An env that ended reports the reset's info; its last step's info and observation
+            // go under `final_info` and `final_obs`.
+            Autoreset::SameStep => {
+                let infos = step_infos(py, outcomes, |o| !o.ended())?;
+                let ended: Vec<bool> = outcomes.iter().map(Outcome::ended).collect();
+                if ended.contains(&true) {
+                    infos.set_item("final_obs", final_observations(py, outcomes)?)?;
+                    infos.set_item("_final_obs", PyArray1::from_slice(py, &ended))?;
+                    infos.set_item("final_info", step_infos(py, outcomes, Outcome::ended)?)?;
+                    infos.set_item("_final_info", PyArray1::from_slice(py, &ended))?;
+                }
+                Ok(infos)
+            }
+        }
+    }
+
     /// Reads and checks one action per env.
     fn actions(&self, actions: &Bound<'_, PyAny>) -> Result<Vec<Action>, PyErr> {
         let n = self.slots.len();
@@ -234,20 +376,15 @@ impl VecEnv {
     }
 }
 
-/// A pool of `num_threads` workers, or none for one thread.
-fn thread_pool(num_threads: usize) -> Result<Option<rayon::ThreadPool>, BindingError> {
-    match num_threads {
-        0 => Err(BindingError::Option(
+/// A crew of `num_threads` threads.
+fn crew(num_threads: usize) -> Result<Crew, BindingError> {
+    if num_threads == 0 {
+        return Err(BindingError::Option(
             "num_threads must be at least 1".into(),
-        )),
-        1 => Ok(None),
-        n => rayon::ThreadPoolBuilder::new()
-            .num_threads(n)
-            .thread_name(|i| format!("kerb-racing-{i}"))
-            .build()
-            .map(Some)
-            .map_err(|e| BindingError::Option(format!("cannot start {n} threads: {e}"))),
+        ));
     }
+    Crew::new(num_threads, "kerb-racing")
+        .map_err(|e| BindingError::Option(format!("cannot start {num_threads} threads: {e}")))
 }
 
 /// Checks that there is one action per env.
@@ -261,33 +398,54 @@ fn expect_rows(got: usize, n: usize) -> Result<(), BindingError> {
     }
 }
 
-/// Runs `work` on every env with its frame and outcome, on the pool when there is one.
-fn for_each_env<W>(
-    pool: &Option<rayon::ThreadPool>,
-    slots: &mut [Slot],
-    frames: &mut [u8],
-    outcomes: &mut [Outcome],
-    work: W,
-) where
-    W: Fn(usize, &mut Slot, &mut [u8], &mut Outcome) + Send + Sync,
-{
-    let chunks = frames.chunks_mut(FRAME_BYTES);
-    match pool {
-        None => {
-            for (i, ((slot, frame), out)) in slots.iter_mut().zip(chunks).zip(outcomes).enumerate()
-            {
-                work(i, slot, frame, out);
+impl Drop for VecEnv {
+    /// Finishes a pending `step_async` first: its threads write into the array this frees.
+    fn drop(&mut self) {
+        self.crew.join();
+    }
+}
+
+impl Call {
+    /// Thread `thread` of `threads`' share: it starts with its own block of envs (from
+    /// thread·N/threads on), so that an env tends to stay on one core from call to call (its
+    /// state stays in that core's cache), and then takes whatever the others have not started:
+    /// a helper that starts late, or an env that resets inside its step, leaves no thread idle.
+    fn share(&self, thread: usize, threads: usize) {
+        let n = self.claimed.len();
+        let first = thread * n / threads;
+        for k in 0..n {
+            let i = (first + k) % n;
+            if !self.claimed[i].swap(true, Ordering::AcqRel) {
+                self.run_env(i);
             }
         }
-        Some(pool) => pool.install(|| {
-            slots
-                .par_iter_mut()
-                .zip(frames.par_chunks_mut(FRAME_BYTES))
-                .zip(outcomes.par_iter_mut())
-                .enumerate()
-                .for_each(|(i, ((slot, frame), out))| work(i, slot, frame, out));
-        }),
     }
+
+    /// Env `i`'s part of the call, by the thread that claimed it.
+    fn run_env(&self, i: usize) {
+        let mut slot = lock(&self.slots[i]);
+        // SAFETY: the row is inside the array (i < N rows of FRAME_BYTES), and this thread
+        // alone holds it: it won env i's claim.
+        let frame = unsafe {
+            std::slice::from_raw_parts_mut(self.frames.0.add(i * FRAME_BYTES), FRAME_BYTES)
+        };
+        let outcome = match &self.work {
+            Work::Reset { seeds, randomize } => {
+                slot.env.reset_with(seeds[i], *randomize);
+                slot.ended = false;
+                draw(&slot.env, frame);
+                Outcome::default()
+            }
+            Work::Step { actions, autoreset } => advance(&mut slot, actions[i], *autoreset, frame),
+        };
+        *lock(&self.outcomes[i]) = outcome;
+    }
+}
+
+/// A lock, also after a panic elsewhere (an env that panicked mid-step is not used again in a
+/// way that matters: the panic reached Python).
+fn lock<T>(mutex: &Mutex<T>) -> MutexGuard<'_, T> {
+    mutex.lock().unwrap_or_else(PoisonError::into_inner)
 }
 
 /// One env's step under the autoreset rule, its observation drawn into `frame`.
@@ -329,43 +487,85 @@ fn draw(env: &CarRacing, frame: &mut [u8]) {
     draw_observation(env, frame).expect("the env was reset");
 }
 
-/// The per-env arrays `info` is built from: `stepped` (false where the step was an
-/// autoreset), kerb's counters, `lap_finished` as −1 (not ended), 0 or 1, and under
-/// `SameStep` `final_obs` (one frame per env, zero where no episode ended).
-fn raw_info<'py>(py: Python<'py>, outcomes: &[Outcome]) -> PyResult<Bound<'py, PyDict>> {
+/// The step info of the envs `reported` picks, as Gymnasium batches it: per key an array
+/// (zero where an env did not report) and a `_key` mask; `lap_finished` only for envs that
+/// reported the end of an episode. Empty when no env reports.
+fn step_infos<'py>(
+    py: Python<'py>,
+    outcomes: &[Outcome],
+    reported: impl Fn(&Outcome) -> bool,
+) -> PyResult<Bound<'py, PyDict>> {
     let dict = PyDict::new(py);
-    let column = |f: fn(&Outcome) -> i64| PyArray1::from_iter(py, outcomes.iter().map(f));
-    dict.set_item(
-        "stepped",
-        PyArray1::from_iter(py, outcomes.iter().map(|o| o.stepped)),
-    )?;
-    dict.set_item("tiles_visited", column(|o| o.info.tiles_visited as i64))?;
-    dict.set_item("total_tiles", column(|o| o.info.total_tiles as i64))?;
-    dict.set_item("steps", column(|o| i64::from(o.info.steps)))?;
-    dict.set_item(
-        "lap_finished",
-        column(|o| o.info.lap_finished.map_or(-1, i64::from)),
-    )?;
-    dict.set_item(
-        "speed",
-        PyArray1::from_iter(py, outcomes.iter().map(|o| o.info.speed)),
-    )?;
-    dict.set_item(
-        "on_grass",
-        PyArray1::from_iter(py, outcomes.iter().map(|o| o.info.on_grass)),
-    )?;
-    if outcomes.iter().any(|o| o.final_frame.is_some()) {
-        let finals = batch_array(py, outcomes.len());
-        {
-            let mut view = finals.readwrite();
-            let out = view.as_slice_mut().expect("a new array is contiguous");
-            for (o, chunk) in outcomes.iter().zip(out.chunks_mut(FRAME_BYTES)) {
-                if let Some(frame) = &o.final_frame {
-                    chunk.copy_from_slice(frame);
-                }
-            }
+    let mask: Vec<bool> = outcomes.iter().map(&reported).collect();
+    if mask.iter().any(|&m| m) {
+        // The dtypes Gymnasium gives Python ints, floats and bools.
+        let put = InfoColumns {
+            dict: &dict,
+            outcomes,
+            mask: &mask,
+        };
+        put.column("tiles_visited", |i| i.tiles_visited as i64)?;
+        put.column("total_tiles", |i| i.total_tiles as i64)?;
+        put.column("speed", |i| i.speed)?;
+        put.column("on_grass", |i| i.on_grass)?;
+        put.column("steps", |i| i64::from(i.steps))?;
+        let lap_reported: Vec<bool> = outcomes
+            .iter()
+            .zip(&mask)
+            .map(|(o, &m)| m && o.info.lap_finished.is_some())
+            .collect();
+        if lap_reported.iter().any(|&m| m) {
+            let put = InfoColumns {
+                mask: &lap_reported,
+                ..put
+            };
+            put.column("lap_finished", |i| i.lap_finished == Some(true))?;
         }
-        dict.set_item("final_obs", finals)?;
     }
     Ok(dict)
+}
+
+/// Writes info columns (a value array and its `_key` mask) into one dict.
+#[derive(Clone, Copy)]
+struct InfoColumns<'a, 'py> {
+    dict: &'a Bound<'py, PyDict>,
+    outcomes: &'a [Outcome],
+    /// The envs that report the keys.
+    mask: &'a [bool],
+}
+
+impl InfoColumns<'_, '_> {
+    /// Sets `key` to `value` of each reporting env's info (zero elsewhere) and `_key` to the
+    /// mask (an array of its own per key, as Gymnasium's).
+    fn column<T: Element + Default>(
+        &self,
+        key: &str,
+        value: impl Fn(&StepInfo) -> T,
+    ) -> PyResult<()> {
+        let py = self.dict.py();
+        let values = self
+            .outcomes
+            .iter()
+            .zip(self.mask)
+            .map(|(o, &m)| if m { value(&o.info) } else { T::default() });
+        self.dict.set_item(key, PyArray1::from_iter(py, values))?;
+        self.dict
+            .set_item(format!("_{key}"), PyArray1::from_slice(py, self.mask))
+    }
+}
+
+/// Under `SameStep`, `final_obs` as Gymnasium's: an object array holding the last frame of each
+/// env that ended and None for the others.
+fn final_observations<'py>(
+    py: Python<'py>,
+    outcomes: &[Outcome],
+) -> PyResult<Bound<'py, PyArray1<Py<PyAny>>>> {
+    let frames: Vec<Py<PyAny>> = outcomes
+        .iter()
+        .map(|o| match &o.final_frame {
+            Some(frame) => frame_from(py, frame).into_any().unbind(),
+            None => py.None(),
+        })
+        .collect();
+    Ok(PyArray1::from_vec(py, frames))
 }
