@@ -23,7 +23,7 @@ use kerb_agent::run::eval::TrackSet;
 use kerb_agent::run::policy::POLICY_FILE;
 use kerb_agent::run::train::choose_policy;
 use kerb_agent::run::{CancelToken, EpisodeRecord, EvalRequest, Policy};
-use kerb_service::plot::experiment::{ArmCurve, BandPoint, ExperimentPlot};
+use kerb_plot::experiment::{ArmCurve, BandPoint, ExperimentPlot};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Component, Path, PathBuf};

@@ -269,7 +269,7 @@ pub struct PlotArgs {
     #[arg(long, default_value = "human baseline")]
     pub reference_label: String,
     /// Episodes in the moving average.
-    #[arg(long, default_value_t = kerb_service::plot::DEFAULT_WINDOW)]
+    #[arg(long, default_value_t = kerb_plot::DEFAULT_WINDOW)]
     pub window: usize,
     /// Title (default: the run directory's name).
     #[arg(long)]

@@ -5,7 +5,7 @@ use super::PlotArgs;
 use super::train_cmd::{EVALUATIONS_CSV, EvaluationCsvRow};
 use anyhow::{Context, bail};
 use kerb_agent::run::{EpisodeRecord, ReturnSummary};
-use kerb_service::plot::{EvalPoint, EvalSeries, LearningCurve};
+use kerb_plot::{EvalPoint, EvalSeries, LearningCurve};
 use serde::de::DeserializeOwned;
 use std::path::{Path, PathBuf};
 

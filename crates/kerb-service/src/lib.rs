@@ -1,6 +1,5 @@
 //! The training service: HTTP API (axum), job scheduler with leases, SQLite or PostgreSQL
-//! store (sqlx), and
-//! the learning-curve plots it serves.
+//! store (sqlx), and the learning-curve plots it serves (drawn by `kerb-plot`).
 //!
 //! Run it with `cargo run --release` (or `kerb serve --help` for the settings), then:
 //!
@@ -21,7 +20,6 @@ pub mod events;
 pub mod http;
 pub mod jobs;
 pub mod metrics;
-pub mod plot;
 pub mod run_files;
 pub mod scheduler;
 pub mod serve;

@@ -10,12 +10,12 @@
 
 use super::Route;
 use super::error::ApiError;
-use crate::plot;
 use axum::extract::Path;
 use axum::http::{HeaderName, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use kerb_agent::run::{EpisodeRules, Preset};
+use kerb_plot as plot;
 use serde::Serialize;
 use serde_json::{Map, Value};
 use std::collections::BTreeMap;

@@ -7,7 +7,6 @@ use super::csv;
 use super::error::ApiError;
 use super::jobs::{load_job, query_params};
 use crate::artifacts::replay_gif_key;
-use crate::plot;
 use crate::store::CheckpointRow;
 use axum::Json;
 use axum::body::Body;
@@ -17,6 +16,7 @@ use axum::http::{HeaderMap, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use kerb_agent::run::{CheckpointKind, EpisodeRecord, ReturnSummary};
+use kerb_plot as plot;
 use serde::Serialize;
 use std::collections::HashMap;
 

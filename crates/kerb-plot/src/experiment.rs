@@ -130,9 +130,6 @@ mod tests {
         let png = plot.to_png().unwrap();
         let decoder = png::Decoder::new(std::io::Cursor::new(png));
         let info = decoder.read_info().unwrap().info().clone();
-        assert_eq!(
-            (info.width, info.height),
-            (crate::plot::WIDTH, crate::plot::HEIGHT)
-        );
+        assert_eq!((info.width, info.height), (crate::WIDTH, crate::HEIGHT));
     }
 }

@@ -6,10 +6,10 @@
 //! Drawn with `plotters`, as PNG (its bitmap backend, encoded with `png`) or SVG. The machines
 //! kerb runs on may have no fonts, so the text face (DejaVu Sans, `assets/fonts/`, with its
 //! licence) is compiled in. No HTTP, SQL or files here: the CLI and the service hand in numbers
-//! and get bytes back.
+//! and get bytes back, and `kerb plot` needs nothing of the service.
 //!
 //! ```no_run
-//! use kerb_service::plot::{EvalPoint, EvalSeries, LearningCurve};
+//! use kerb_plot::{EvalPoint, EvalSeries, LearningCurve};
 //! let curve = LearningCurve {
 //!     title: "seed preset, run 0".into(),
 //!     returns: vec![-5.0, 12.0, 40.0],
@@ -22,7 +22,7 @@
 //! };
 //! let png: Vec<u8> = curve.to_png()?;
 //! let svg: String = curve.to_svg()?;
-//! # Ok::<(), kerb_service::plot::PlotError>(())
+//! # Ok::<(), kerb_plot::PlotError>(())
 //! ```
 
 pub mod experiment;
@@ -46,7 +46,7 @@ pub const DEFAULT_WINDOW: usize = 20;
 const TICKS: f64 = 6.0;
 /// The one face every label is set in, registered with plotters under this family name.
 const FONT_FAMILY: &str = "sans-serif";
-const FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
+const FONT: &[u8] = include_bytes!("../assets/fonts/DejaVuSans.ttf");
 
 const GRID: RGBColor = RGBColor(232, 232, 236);
 const AXIS: RGBColor = RGBColor(90, 90, 96);
