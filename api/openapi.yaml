@@ -394,6 +394,13 @@ components:
             "minimum": 1,
             "type": "integer"
           },
+          "distil_updates": {
+            "default": 30000,
+            "description": "Adam steps a `distil-K` policy's student takes after training (no other rule reads\nit).",
+            "maximum": 10000000,
+            "minimum": 1,
+            "type": "integer"
+          },
           "domain_randomize": {
             "default": false,
             "description": "Train on Gymnasium's domain-randomised colours: every training episode's road,\nbackground and grass colours drawn at its reset, before its track (so its tracks are\nother than a plain run's). Validations play the default colours, as the test tracks\ndo; an evaluation plays random ones when it asks (`kerb eval --domain-randomize`, an\neval job's `domain_randomize`).",
@@ -609,8 +616,8 @@ components:
           },
           "policy": {
             "default": "best",
-            "description": "The checkpoints a finished run plays, chosen from its validations: `final` (the last),\n`best` (the highest validation mean) or `top-K` (the K highest, greedy on the mean of\ntheir Q-values; such a run keeps a periodic checkpoint at every validation).",
-            "pattern": "^(final|best|top-([2-9]|1[0-6]))$",
+            "description": "The checkpoints a finished run plays, chosen from its validations: `final` (the last),\n`best` (the highest validation mean), `top-K` (the K highest, greedy on the mean of\ntheir Q-values) or `distil-K` (one network taught by those K after training); a\n`top-K` or `distil-K` run keeps a periodic checkpoint at every validation.",
+            "pattern": "^(final|best|(top|distil)-([2-9]|1[0-6]))$",
             "type": "string"
           },
           "preprocess": {

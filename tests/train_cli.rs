@@ -368,6 +368,68 @@ fn a_finished_run_records_its_policy_and_eval_plays_it_on_named_tracks() {
     assert!(String::from_utf8_lossy(&missing.stderr).contains("policy.json"));
 }
 
+#[test]
+fn a_distil_run_plays_one_student_of_its_top_k_and_a_resume_keeps_it() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("run");
+    let mut args = train_args(&dir, "4");
+    args.extend_from_slice(&[
+        "--set",
+        "eval_interval=1",
+        "--set",
+        "checkpoint_interval=2",
+        "--set",
+        "eval_episodes=1",
+        "--set",
+        "policy=distil-2",
+        "--set",
+        "distil_updates=40",
+    ]);
+    kerb(&args);
+    let read_policy = || -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(dir.join("policy.json")).unwrap()).unwrap()
+    };
+    let policy = read_policy();
+    assert_eq!(policy["rule"], "distil-2");
+    let members = policy["members"].as_array().unwrap();
+    assert_eq!(members.len(), 1, "{policy}");
+    assert_eq!(members[0]["checkpoint"], "distil-2-40");
+    assert_eq!(members[0]["episode"], 4);
+    assert!(members[0]["validation_mean"].is_f64());
+    let teachers = policy["teachers"].as_array().unwrap();
+    assert_eq!(teachers.len(), 2);
+    // Every validation kept its checkpoint, though the interval keeps only every other.
+    for teacher in teachers {
+        let slot = teacher["checkpoint"].as_str().unwrap();
+        assert!(dir.join(format!("checkpoints/{slot}.safetensors")).exists());
+    }
+    let student = dir.join("checkpoints/distil-2-40.safetensors");
+    let load = |path: &Path| kerb_agent::ddqn::DdqnAgent::load(path).unwrap();
+    let (taught, taught_meta) = load(&student);
+    let (first_teacher, _) = load(&dir.join(format!(
+        "checkpoints/{}.safetensors",
+        teachers[0]["checkpoint"].as_str().unwrap()
+    )));
+    assert_ne!(taught.online().values(), first_teacher.online().values());
+
+    // `kerb eval --policy` plays the student alone.
+    let run = dir.to_str().unwrap();
+    let played: serde_json::Value =
+        serde_json::from_str(kerb(&["eval", "--policy", run, "--episodes", "1"]).trim()).unwrap();
+    assert_eq!(played["checkpoint"], student.to_str().unwrap());
+    assert_eq!(played["ensemble"], serde_json::json!([]));
+
+    // A run stopped after training but before its policy was written distils again on
+    // resume, to the same bits.
+    std::fs::remove_file(dir.join("policy.json")).unwrap();
+    std::fs::remove_file(&student).unwrap();
+    kerb(&["train", "--resume", run, "--quiet"]);
+    assert_eq!(read_policy(), policy);
+    let (again, again_meta) = load(&student);
+    assert_eq!(again_meta, taught_meta);
+    assert_eq!(again.online().values(), taught.online().values());
+}
+
 /// (frames, decisions) of each episode in an eval CSV.
 fn frames_and_decisions(csv_path: &Path) -> Vec<(u64, u64)> {
     csv::Reader::from_path(csv_path)

@@ -432,10 +432,13 @@ fn evaluate(
     cancel: &CancelToken,
 ) -> anyhow::Result<bool> {
     if !cell.join(POLICY_FILE).exists() {
-        let rule = spec.hyperparameters(arm)?.run.policy;
+        let hyperparameters = spec.hyperparameters(arm)?;
         std::fs::create_dir_all(cell)
             .with_context(|| format!("Failed to create {}", cell.display()))?;
-        choose_policy(training, rule)?.write(cell)?;
+        let Some(policy) = choose_policy(training, &hyperparameters, threads, cancel)? else {
+            return Ok(false);
+        };
+        policy.write(cell)?;
     }
     let policy = Policy::read(cell)?;
     for tracks in &spec.evaluation.tracks {

@@ -121,6 +121,11 @@ async fn bad_fields_are_named() {
             "max_episode_steps",
         ),
         (
+            json!({"kind": "train", "hyperparameters": {"policy": "distil-3"}}),
+            "invalid_hyperparameter",
+            "policy",
+        ),
+        (
             json!({"kind": "train", "episodes": 1, "hyperparameters": {"episodes": 0}}),
             "invalid_field",
             "episodes",

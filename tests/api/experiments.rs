@@ -140,6 +140,10 @@ async fn a_spec_that_cannot_run_is_refused_with_its_field_named() {
     gamma["arms"][0]["set"] = json!({"gamma": 2});
     let error = assert_error(post(gamma).await, 422, "invalid_field").await;
     assert_eq!(error["error"]["field"], "arms[0].set.gamma");
+    let mut distil = long_spec();
+    distil["arms"][0]["set"] = json!({"policy": "distil-2"});
+    let error = assert_error(post(distil).await, 422, "invalid_field").await;
+    assert_eq!(error["error"]["field"], "arms[0].set.policy");
     let mut decision = long_spec();
     decision["decision"] = json!({"adopt": "a", "over": "b"});
     let error = assert_error(post(decision).await, 422, "invalid_field").await;

@@ -412,6 +412,13 @@ impl DdqnAgent {
         Ok(())
     }
 
+    /// Plays `network` from now on: it becomes both the online and the target network (a
+    /// distilled student in its first teacher's checkpoint).
+    pub(crate) fn replace_networks(&mut self, network: QNetwork) {
+        self.target = network.clone();
+        self.online = network;
+    }
+
     /// Empties the replay buffer (and its open n-step window), as after a load.
     pub fn clear_replay(&mut self) {
         self.replay.clear();

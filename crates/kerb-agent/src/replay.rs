@@ -383,6 +383,17 @@ impl ReplayBuffer {
         }
     }
 
+    /// Copies the states alone (not the next states) of the transitions at `indices` back to
+    /// back into `states`.
+    pub fn copy_states_only(&self, indices: &[usize], states: &mut [u8]) {
+        for (&i, state) in indices
+            .iter()
+            .zip(states.chunks_exact_mut(self.state_len()))
+        {
+            self.copy_state(&self.transitions[i].state, state);
+        }
+    }
+
     fn copy_state(&self, ids: &[u64; MAX_STACK], out: &mut [u8]) {
         let planes = out.chunks_exact_mut(self.config.plane_len);
         for (&id, plane) in ids[..self.config.planes].iter().zip(planes) {

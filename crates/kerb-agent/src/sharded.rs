@@ -80,12 +80,13 @@ pub fn split<'a>(
         .collect()
 }
 
-/// The batch's loss and gradient: `gradient` of each shard, run on `pool` (the caller's
-/// thread among them), the losses and gradients summed in shard order.
-pub fn loss_gradient<'a, E: Send>(
+/// The batch's loss and gradient: `gradient` of each shard (a [`Shard`] of a drawn batch, or
+/// any other piece of one), run on `pool` (the caller's thread among them), the losses and
+/// gradients summed in shard order.
+pub fn loss_gradient<S: Send, E: Send>(
     pool: &UpdateThreads,
-    shards: Vec<Shard<'a>>,
-    gradient: impl Fn(Shard<'a>) -> Result<LossGradient, E> + Sync,
+    shards: Vec<S>,
+    gradient: impl Fn(S) -> Result<LossGradient, E> + Sync,
 ) -> Result<LossGradient, E> {
     let parts = pool.map(shards, gradient);
     let mut parts = parts
@@ -190,7 +191,7 @@ mod tests {
             let mut b = batch(4);
             let shards = split(&mut b, &shard_ranges(4, 4), 2);
             let pool = UpdateThreads::new(threads);
-            loss_gradient::<()>(&pool, shards, |shard| Ok(part(&shard.rows))).unwrap()
+            loss_gradient::<_, ()>(&pool, shards, |shard| Ok(part(&shard.rows))).unwrap()
         };
         let in_order = {
             let (mut loss, mut grads) = part(&(0..1));

@@ -3,7 +3,7 @@
 
 use kerb_agent::run::eval::{DEFAULT_EVAL_EPISODES, TEST_TRACK_SEED, TrackSet};
 use kerb_agent::run::presets::MAX_ACTION_REPEAT;
-use kerb_agent::run::{ConfigError, EpisodeRules, Hyperparameters, Policy, Preset};
+use kerb_agent::run::{ConfigError, EpisodeRules, Hyperparameters, Policy, PolicyRule, Preset};
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 use serde_with::{DeserializeFromStr, SerializeDisplay};
@@ -388,6 +388,14 @@ fn parse_train(
         overrides.insert("episodes".into(), Value::from(episodes));
     }
     let hyperparameters = preset.resolve(&overrides)?;
+    if let PolicyRule::Distil(_) = hyperparameters.run.policy {
+        return Err(SubmissionError::Hyperparameter(ConfigError::InvalidValue {
+            field: "policy".into(),
+            message: "distil-K is made by `kerb train` and `kerb experiment`; the service does \
+                      not distil yet"
+                .into(),
+        }));
+    }
     let total = hyperparameters.run.episodes;
     Ok((seed, total, JobSettings::Train(Box::new(hyperparameters))))
 }

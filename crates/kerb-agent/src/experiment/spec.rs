@@ -374,12 +374,12 @@ impl ExperimentSpec {
     }
 
     /// The arm whose runs `arm` shares: the first arm that trains exactly as `arm` does, its
-    /// hyperparameters equal but for the policy rule (which only chooses among a finished
-    /// run's checkpoints). Arms that differ only in their rule are compared on the same runs.
+    /// hyperparameters equal but for the policy's (which only choose among, or distil, a
+    /// finished run's checkpoints). Arms that differ only in their rule are compared on the same runs.
     pub fn training_owner<'a>(&'a self, arm: &'a ArmSpec) -> &'a ArmSpec {
         let training = |a: &ArmSpec| {
             self.hyperparameters(a).ok().map(|mut h| {
-                h.run.policy = crate::run::PolicyRule::Final;
+                h.run = h.run.training_only();
                 h
             })
         };
@@ -438,11 +438,15 @@ mod tests {
     }
 
     #[test]
-    fn arms_that_differ_only_in_their_policy_rule_share_their_runs() {
+    fn arms_that_differ_only_in_their_policy_share_their_runs() {
         let mut json = two_arms();
         json["arms"][1]["set"] = serde_json::json!({"policy": "best"});
-        json["arms"].as_array_mut().unwrap().push(serde_json::json!(
+        let arms = json["arms"].as_array_mut().unwrap();
+        arms.push(serde_json::json!(
             {"name": "C", "preset": "kerb", "set": {"policy": "best", "gamma": 0.9}}
+        ));
+        arms.push(serde_json::json!(
+            {"name": "D", "preset": "kerb", "set": {"policy": "distil-2", "distil_updates": 5}}
         ));
         let s = spec(json);
         let owners: Vec<&str> = s
@@ -450,7 +454,7 @@ mod tests {
             .iter()
             .map(|a| s.training_owner(a).name.as_str())
             .collect();
-        assert_eq!(owners, ["A", "A", "C"]);
+        assert_eq!(owners, ["A", "A", "C", "A"]);
     }
 
     #[test]

@@ -438,7 +438,7 @@ mod tests {
             run: RunFacts {
                 seed,
                 trained_by: None,
-                policy: PolicyRule::Best.choose(&[], 3),
+                policy: PolicyRule::Best.choose(&[], 3).unwrap(),
                 episodes_trained: 3,
                 decisions: 30,
                 wall_s: 1.0,

@@ -1,6 +1,7 @@
 //! The loops both the CLI and the service use: episode rules, presets, the training runner and
 //! the evaluation runner, and the events they report.
 
+pub mod distil;
 pub mod eval;
 pub mod events;
 pub mod policy;

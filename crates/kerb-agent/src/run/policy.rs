@@ -31,11 +31,17 @@ pub enum PolicyRule {
     /// The K checkpoints with the highest validation means, played greedy on the mean of
     /// their Q-values (written `top-K`; ties go to the earlier checkpoint).
     TopK(usize),
+    /// One network taught by the `top-K` checkpoints after the run has trained (written
+    /// `distil-K`; see [`crate::run::distil`]): played alone, it costs one network's forward
+    /// pass per decision where `top-K` costs K.
+    Distil(usize),
 }
 
 /// A policy rule that does not parse.
 #[derive(Debug, Error, Clone, PartialEq, Eq)]
-#[error("`{0}` is not a policy rule: final, best or top-K with K from 2 to {MAX_POLICY_MEMBERS}")]
+#[error(
+    "`{0}` is not a policy rule: final, best, top-K or distil-K with K from 2 to {MAX_POLICY_MEMBERS}"
+)]
 pub struct PolicyRuleError(String);
 
 impl fmt::Display for PolicyRule {
@@ -44,6 +50,7 @@ impl fmt::Display for PolicyRule {
             PolicyRule::Final => f.write_str("final"),
             PolicyRule::Best => f.write_str("best"),
             PolicyRule::TopK(k) => write!(f, "top-{k}"),
+            PolicyRule::Distil(k) => write!(f, "distil-{k}"),
         }
     }
 }
@@ -52,12 +59,18 @@ impl FromStr for PolicyRule {
     type Err = PolicyRuleError;
 
     fn from_str(name: &str) -> Result<Self, Self::Err> {
-        let members = name.strip_prefix("top-").map(str::parse::<usize>);
-        match (name, members) {
-            ("final", _) => Ok(PolicyRule::Final),
-            ("best", _) => Ok(PolicyRule::Best),
-            (_, Some(Ok(k))) if (2..=MAX_POLICY_MEMBERS).contains(&k) => Ok(PolicyRule::TopK(k)),
-            _ => Err(PolicyRuleError(name.to_string())),
+        let members = |prefix: &str| {
+            name.strip_prefix(prefix)
+                .and_then(|k| k.parse::<usize>().ok())
+                .filter(|k| (2..=MAX_POLICY_MEMBERS).contains(k))
+        };
+        match name {
+            "final" => Ok(PolicyRule::Final),
+            "best" => Ok(PolicyRule::Best),
+            _ => members("top-")
+                .map(PolicyRule::TopK)
+                .or_else(|| members("distil-").map(PolicyRule::Distil))
+                .ok_or_else(|| PolicyRuleError(name.to_string())),
         }
     }
 }
@@ -70,7 +83,7 @@ impl JsonSchema for PolicyRule {
     fn json_schema(_: &mut schemars::SchemaGenerator) -> schemars::Schema {
         schemars::json_schema!({
             "type": "string",
-            "pattern": "^(final|best|top-([2-9]|1[0-6]))$",
+            "pattern": "^(final|best|(top|distil)-([2-9]|1[0-6]))$",
         })
     }
 }
@@ -103,15 +116,37 @@ pub struct Policy {
     pub rule: PolicyRule,
     /// The chosen checkpoints (at least one).
     pub members: Vec<PolicyMember>,
+    /// For `distil-K`, the checkpoints that taught its one member (empty for other rules).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub teachers: Vec<PolicyMember>,
 }
 
 impl PolicyRule {
     /// The policy this rule chooses from a run's validations, in the order they ran, for a run
-    /// that stopped after `episodes_done` episodes. With no validation at all every rule falls
-    /// back to the `latest` checkpoint; with fewer than K, `top-K` plays all of them.
-    pub fn choose(self, validations: &[Validation], episodes_done: u64) -> Policy {
+    /// that stopped after `episodes_done` episodes; none for `distil-K`, whose policy is a
+    /// network made after training ([`crate::run::distil`]), not a choice among checkpoints.
+    pub fn choose(self, validations: &[Validation], episodes_done: u64) -> Option<Policy> {
+        let members = match self {
+            PolicyRule::Distil(_) => return None,
+            rule => rule.ranked_members(validations, episodes_done),
+        };
+        Some(Policy {
+            rule: self,
+            members,
+            teachers: Vec::new(),
+        })
+    }
+
+    /// The checkpoints this rule ranks first among a run's validations: those it plays, or
+    /// for `distil-K` those that teach (the `top-K`). With no validation at all every rule
+    /// falls back to the `latest` checkpoint; with fewer than K, all of them.
+    pub fn ranked_members(
+        self,
+        validations: &[Validation],
+        episodes_done: u64,
+    ) -> Vec<PolicyMember> {
         let ranked = rank(validations);
-        let members = match (self, ranked.as_slice()) {
+        match (self, ranked.as_slice()) {
             (PolicyRule::Final, _) | (_, []) => vec![PolicyMember {
                 episode: episodes_done,
                 checkpoint: "latest".into(),
@@ -122,7 +157,7 @@ impl PolicyRule {
                 checkpoint: "best".into(),
                 validation_mean: Some(first.mean),
             }],
-            (PolicyRule::TopK(k), ranked) => ranked
+            (PolicyRule::TopK(k) | PolicyRule::Distil(k), ranked) => ranked
                 .iter()
                 .take(k)
                 .map(|v| PolicyMember {
@@ -131,16 +166,13 @@ impl PolicyRule {
                     validation_mean: Some(v.mean),
                 })
                 .collect(),
-        };
-        Policy {
-            rule: self,
-            members,
         }
     }
 
-    /// Whether the rule plays periodic checkpoints, so a run keeps one at every validation.
+    /// Whether the rule plays or teaches from periodic checkpoints, so a run keeps one at
+    /// every validation.
     pub fn needs_periodic_checkpoints(self) -> bool {
-        matches!(self, PolicyRule::TopK(_))
+        matches!(self, PolicyRule::TopK(_) | PolicyRule::Distil(_))
     }
 }
 
@@ -201,10 +233,17 @@ mod tests {
 
     #[test]
     fn rules_have_one_spelling_each() {
-        for rule in [PolicyRule::Final, PolicyRule::Best, PolicyRule::TopK(3)] {
+        for rule in [
+            PolicyRule::Final,
+            PolicyRule::Best,
+            PolicyRule::TopK(3),
+            PolicyRule::Distil(16),
+        ] {
             assert_eq!(rule.to_string().parse::<PolicyRule>(), Ok(rule));
         }
-        for bad in ["top-1", "top-17", "top-", "top-x", "Best", ""] {
+        for bad in [
+            "top-1", "top-17", "top-", "top-x", "Best", "", "distil-1", "distil",
+        ] {
             assert!(bad.parse::<PolicyRule>().is_err(), "{bad}");
         }
     }
@@ -218,12 +257,12 @@ mod tests {
             (200, 30.0),
             (250, 5.0),
         ]);
-        let policy = PolicyRule::TopK(3).choose(&v, 260);
+        let policy = PolicyRule::TopK(3).choose(&v, 260).unwrap();
         let episodes: Vec<u64> = policy.members.iter().map(|m| m.episode).collect();
         assert_eq!(episodes, [100, 200, 150]);
         assert_eq!(policy.members[0].checkpoint, "episode_100");
         assert_eq!(policy.members[2].validation_mean, Some(20.0));
-        let best = PolicyRule::Best.choose(&v, 260);
+        let best = PolicyRule::Best.choose(&v, 260).unwrap();
         assert_eq!(best.members.len(), 1);
         assert_eq!(
             (best.members[0].episode, best.members[0].checkpoint.as_str()),
@@ -234,7 +273,7 @@ mod tests {
     #[test]
     fn without_validations_every_rule_plays_the_latest_checkpoint() {
         for rule in [PolicyRule::Final, PolicyRule::Best, PolicyRule::TopK(3)] {
-            let policy = rule.choose(&[], 7);
+            let policy = rule.choose(&[], 7).unwrap();
             assert_eq!(
                 policy.members,
                 [PolicyMember {
@@ -244,14 +283,18 @@ mod tests {
                 }]
             );
         }
-        let few = PolicyRule::TopK(3).choose(&validations(&[(2, 1.0), (4, 3.0)]), 5);
+        let few = PolicyRule::TopK(3)
+            .choose(&validations(&[(2, 1.0), (4, 3.0)]), 5)
+            .unwrap();
         assert_eq!(few.members.len(), 2);
     }
 
     #[test]
     fn a_policy_file_round_trips() {
         let dir = tempfile::tempdir().unwrap();
-        let policy = PolicyRule::TopK(2).choose(&validations(&[(1, 1.0), (2, 2.0)]), 2);
+        let policy = PolicyRule::TopK(2)
+            .choose(&validations(&[(1, 1.0), (2, 2.0)]), 2)
+            .unwrap();
         policy.write(dir.path()).unwrap();
         assert_eq!(Policy::read(dir.path()).unwrap(), policy);
         let paths = policy.checkpoint_paths(dir.path());

@@ -93,10 +93,16 @@ pub struct RunConfig {
     #[schemars(range(min = 0.0, max = 1000.0))]
     pub skipped_tile_penalty: f64,
     /// The checkpoints a finished run plays, chosen from its validations: `final` (the last),
-    /// `best` (the highest validation mean) or `top-K` (the K highest, greedy on the mean of
-    /// their Q-values; such a run keeps a periodic checkpoint at every validation).
+    /// `best` (the highest validation mean), `top-K` (the K highest, greedy on the mean of
+    /// their Q-values) or `distil-K` (one network taught by those K after training); a
+    /// `top-K` or `distil-K` run keeps a periodic checkpoint at every validation.
     #[serde(default)]
     pub policy: PolicyRule,
+    /// Adam steps a `distil-K` policy's student takes after training (no other rule reads
+    /// it).
+    #[serde(default = "default_distil_updates")]
+    #[schemars(range(min = 1, max = 10_000_000))]
+    pub distil_updates: u64,
     /// Train on Gymnasium's domain-randomised colours: every training episode's road,
     /// background and grass colours drawn at its reset, before its track (so its tracks are
     /// other than a plain run's). Validations play the default colours, as the test tracks
@@ -104,6 +110,25 @@ pub struct RunConfig {
     /// eval job's `domain_randomize`).
     #[serde(default)]
     pub domain_randomize: bool,
+}
+
+/// The student's Adam steps of a `distil-K` policy that names no count.
+pub const DEFAULT_DISTIL_UPDATES: u64 = 30_000;
+
+fn default_distil_updates() -> u64 {
+    DEFAULT_DISTIL_UPDATES
+}
+
+impl RunConfig {
+    /// These settings with the policy's own (the rule and its distillation) at their
+    /// defaults: two runs that agree on this train alike, whatever they play.
+    pub fn training_only(&self) -> RunConfig {
+        RunConfig {
+            policy: PolicyRule::Final,
+            distil_updates: DEFAULT_DISTIL_UPDATES,
+            ..self.clone()
+        }
+    }
 }
 
 /// The complete, resolved hyperparameter set of a run (flat: every key at the top level).
@@ -224,6 +249,7 @@ fn seed() -> Hyperparameters {
             early_stop_after: 0,
             skipped_tile_penalty: 0.0,
             policy: PolicyRule::Final,
+            distil_updates: DEFAULT_DISTIL_UPDATES,
             domain_randomize: false,
         },
     }
@@ -308,6 +334,7 @@ fn kerb() -> Hyperparameters {
         early_stop_after: 800,
         skipped_tile_penalty: 10.0,
         policy: PolicyRule::TopK(3),
+        distil_updates: DEFAULT_DISTIL_UPDATES,
         domain_randomize: false,
     };
     h

@@ -9,6 +9,7 @@
 //! included, and a resumed run plays that episode again from the last boundary, as the
 //! uninterrupted run did.
 
+use super::distil::{FinishedRun, distil};
 use super::eval::{EvalSettings, evaluate_agent};
 use super::events::{CheckpointKind, CheckpointRecord, EpisodeRecord, EvaluationRecord};
 use super::policy::{Policy, PolicyRule, Validation};
@@ -109,15 +110,39 @@ pub fn completed_episodes(out_dir: &Path) -> anyhow::Result<u64> {
     parse_meta(&metadata, meta::EPISODE)
 }
 
-/// The policy `rule` chooses for the finished run in `out_dir`, from the validations and the
-/// episode count its `latest` checkpoint records: what the run would have recorded with that
-/// rule (training does not depend on the rule, only the choice at its end does).
-pub fn choose_policy(out_dir: &Path, rule: PolicyRule) -> anyhow::Result<Policy> {
+/// The policy that `h`'s rule chooses for the finished run in `out_dir`, from the
+/// validations and the episode count its `latest` checkpoint records: what the run would have
+/// recorded with that rule, `h` being the run's hyperparameters but for the policy's own
+/// ([`RunConfig::training_only`]: training does not depend on them). A `distil-K` rule
+/// teaches its student from the replay buffer rebuilt from the run's log, on `threads`
+/// threads, unless an earlier call saved it; `None` if `cancel` stopped that.
+pub fn choose_policy(
+    out_dir: &Path,
+    h: &Hyperparameters,
+    threads: usize,
+    cancel: &CancelToken,
+) -> anyhow::Result<Option<Policy>> {
     let latest = latest_checkpoint(out_dir);
     let metadata = crate::checkpoint::read_metadata(&latest)
         .with_context(|| format!("Failed to read {}", latest.display()))?;
     let episodes = parse_meta(&metadata, meta::EPISODE)?;
-    Ok(rule.choose(&parse_validations(&metadata)?, episodes))
+    let validations = parse_validations(&metadata)?;
+    let PolicyRule::Distil(teachers) = h.run.policy else {
+        return Ok(h.run.policy.choose(&validations, episodes));
+    };
+    let (mut agent, metadata) =
+        DdqnAgent::load(&latest).with_context(|| format!("Failed to load {}", latest.display()))?;
+    resume_replay(&mut agent, &metadata, episodes, &replay_log_dir(out_dir))?;
+    let run = FinishedRun {
+        out_dir,
+        hyperparameters: h,
+        seed: parse_meta(&metadata, meta::RUN_SEED)?,
+        validations: &validations,
+        episodes,
+        replay: agent.replay(),
+        threads,
+    };
+    distil(&run, teachers, cancel)
 }
 
 /// The replay log's directory inside the checkpoint directory.
@@ -185,7 +210,7 @@ pub fn train(
                 "no better evaluation for {} evaluations: stopping early",
                 h.run.early_stop_patience.unwrap_or_default()
             );
-            return finished(request, &progress, true);
+            return finished(request, &progress, true, &agent, cancel);
         }
         let episode = progress.next_episode;
         let seed = track_seed(request.seed, episode);
@@ -224,7 +249,7 @@ pub fn train(
         }
         progress = next;
     }
-    finished(request, &progress, false)
+    finished(request, &progress, false, &agent, cancel)
 }
 
 /// The outcome of a run that spent its budget or its patience: its policy chosen and written
@@ -233,9 +258,29 @@ fn finished(
     request: &TrainRequest,
     progress: &RunProgress,
     stopped_early: bool,
+    agent: &DdqnAgent,
+    cancel: &CancelToken,
 ) -> anyhow::Result<TrainOutcome> {
     let rule = request.hyperparameters.run.policy;
-    let policy = rule.choose(&progress.validations, progress.next_episode);
+    let chosen = match rule {
+        PolicyRule::Distil(teachers) => {
+            let run = FinishedRun {
+                out_dir: &request.out_dir,
+                hyperparameters: &request.hyperparameters,
+                seed: request.seed,
+                validations: &progress.validations,
+                episodes: progress.next_episode,
+                replay: agent.replay(),
+                threads: request.threads,
+            };
+            distil(&run, teachers, cancel)?
+        }
+        rule => rule.choose(&progress.validations, progress.next_episode),
+    };
+    // A stopped distillation starts again when the run is resumed.
+    let Some(policy) = chosen else {
+        return Ok(stopped(progress, true));
+    };
     policy.write(&request.out_dir)?;
     Ok(TrainOutcome {
         stopped_early,

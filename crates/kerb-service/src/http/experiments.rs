@@ -22,8 +22,8 @@ use kerb_agent::experiment::{
     ArmSpec, ExperimentSpec, ExperimentSummary, RunResult, SpecError, check_extension_keys,
     summarize,
 };
-use kerb_agent::run::Policy;
 use kerb_agent::run::eval::TrackSet;
+use kerb_agent::run::{Policy, PolicyRule};
 use serde::Serialize;
 use serde_json::{Value, json};
 use std::collections::{BTreeMap, HashMap};
@@ -476,6 +476,17 @@ async fn parse_spec(state: &AppState, body: Value) -> Result<ExperimentSpec, Api
         None => spec.validate().map(|()| spec),
     }
     .map_err(invalid_field)?;
+    if let Some(at) = spec.arms.iter().position(|arm| {
+        spec.hyperparameters(arm)
+            .is_ok_and(|h| matches!(h.run.policy, PolicyRule::Distil(_)))
+    }) {
+        return Err(ApiError::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid_field",
+            "distil-K is made by `kerb experiment run`; the service does not distil yet",
+        )
+        .with_field(format!("arms[{at}].set.policy")));
+    }
     if spec.arms.len() * spec.all_seeds().len() > MAX_RUNS {
         return Err(ApiError::new(
             StatusCode::UNPROCESSABLE_ENTITY,

@@ -177,7 +177,7 @@ pub async fn policy_under(
             mean: e.mean_return,
         })
         .collect();
-    Ok(Some(rule.choose(&validations, row.episodes_done as u64)))
+    Ok(rule.choose(&validations, row.episodes_done as u64))
 }
 
 /// Fills in an eval submission's `policy` reference with the policy's checkpoints; a job
