@@ -239,20 +239,6 @@ impl TestApp {
         out
     }
 
-    /// When the job was first claimed and when it settled (stored timestamps, millisecond
-    /// UTC text, so text order is time order). The slot is freed only after `finished_at`
-    /// is written, so these spans cover each job's time in a slot.
-    pub async fn span(&self, id: &str) -> (String, String) {
-        let job = self.job(id).await;
-        let at = |key: &str| {
-            job[key]
-                .as_str()
-                .unwrap_or_else(|| panic!("no {key}: {job}"))
-                .to_string()
-        };
-        (at("started_at"), at("finished_at"))
-    }
-
     /// Cancels a job and waits until it is settled as cancelled.
     pub async fn cancel(&self, id: &str) -> Value {
         let response = self.post(&format!("/v1/jobs/{id}/cancel")).await;

@@ -1,9 +1,10 @@
 //! The scheduler's mechanics with the real runner on short real jobs: concurrency limit,
-//! priority order, cancel and resume, graceful restart, SSE, pagination and exports. What a
-//! scripted runner used to count (runs at once, start order) is read from the jobs' stored
-//! claim and settle times instead.
+//! priority order, cancel and resume, graceful restart, SSE, pagination and exports. Runs at
+//! once and start order are seen, not inferred: a gated runner holds each real run at its
+//! start until the test lets it go, so the test knows which jobs hold the slots.
 
 use crate::helpers::{Options, TestApp, assert_error, short_train, spawn_app, spawn_app_with};
+use kerb_service::testing::{Gate, GatedRunner, Hold};
 use serde_json::{Value, json};
 use std::sync::Arc;
 use std::time::Duration;
@@ -20,61 +21,86 @@ async fn submit_train(app: &TestApp, episodes: u64, seed: u64) -> String {
         .to_string()
 }
 
-/// The most spans open at one instant. At equal timestamps an end counts before a start:
-/// a slot freed and refilled within one millisecond was never held twice.
-fn peak_overlap(spans: &[(String, String)]) -> usize {
-    let mut edges: Vec<(&str, i32)> = spans
-        .iter()
-        .flat_map(|(start, end)| [(start.as_str(), 1), (end.as_str(), -1)])
-        .collect();
-    edges.sort();
-    let mut open = 0;
-    let mut peak = 0;
-    for (_, step) in edges {
-        open += step;
-        peak = peak.max(open);
+/// The ids of the jobs whose status is `status`, sorted.
+async fn with_status(app: &TestApp, ids: &[String], status: &str) -> Vec<String> {
+    let mut found = Vec::new();
+    for id in ids {
+        if app.job(id).await["status"] == status {
+            found.push(id.clone());
+        }
     }
-    peak as usize
+    found.sort();
+    found
 }
 
-#[test]
-fn peak_overlap_counts_open_spans() {
-    let span = |a: &str, b: &str| (a.to_string(), b.to_string());
-    assert_eq!(peak_overlap(&[span("1", "3"), span("3", "5")]), 1);
-    assert_eq!(
-        peak_overlap(&[span("1", "4"), span("2", "5"), span("3", "6")]),
-        3
-    );
-    assert_eq!(
-        peak_overlap(&[span("1", "4"), span("2", "3"), span("4", "6")]),
-        2
-    );
+/// The first of `ids` to succeed (the gate lets any one held run go).
+async fn first_to_succeed(app: &TestApp, ids: &[String]) -> String {
+    let deadline = tokio::time::Instant::now() + WAIT;
+    loop {
+        if let Some(id) = with_status(app, ids, "succeeded").await.into_iter().next() {
+            return id;
+        }
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "none of {ids:?} succeeded"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+fn sorted(mut ids: Vec<String>) -> Vec<String> {
+    ids.sort();
+    ids
+}
+
+/// A server whose runs each wait at their start until the test lets them go.
+async fn gated_app(workers: usize) -> (TestApp, Gate) {
+    let (runner, gate) = GatedRunner::new(Hold::AtStart);
+    let app = spawn_app_with(Options {
+        workers,
+        runner,
+        ..Options::default()
+    })
+    .await;
+    (app, gate)
 }
 
 #[tokio::test]
 async fn the_concurrency_limit_holds() {
-    let app = spawn_app_with(Options {
-        workers: 2,
-        ..Options::default()
-    })
-    .await;
+    let (app, mut gate) = gated_app(2).await;
     let mut ids = Vec::new();
     for seed in 0..5 {
         ids.push(submit_train(&app, 3, seed).await);
     }
-    let mut spans = Vec::new();
-    for id in &ids {
-        let job = app.wait_for(id, &["succeeded", "failed"], WAIT).await;
-        assert_eq!(job["status"], "succeeded", "{job}");
-        assert_eq!(job["progress"]["episodes_done"], 3);
-        assert_eq!(job["attempts"], 1);
-        spans.push(app.span(id).await);
-    }
+    // Two runs held at their start fill both slots: the other three stay queued.
+    let mut held = vec![gate.reached().await, gate.reached().await];
     assert_eq!(
-        peak_overlap(&spans),
-        2,
-        "two at once, never more: {spans:?}"
+        with_status(&app, &ids, "running").await,
+        sorted(held.clone())
     );
+    assert_eq!(with_status(&app, &ids, "queued").await.len(), 3);
+    // Each further run starts only once a slot is free: when it reaches the gate, the run
+    // let go before it has finished and exactly two are running.
+    let mut finished = 0;
+    while finished < ids.len() {
+        gate.open();
+        let released = first_to_succeed(&app, &held).await;
+        held.retain(|id| *id != released);
+        finished += 1;
+        if finished + held.len() < ids.len() {
+            let next = gate.reached().await;
+            held.push(next);
+            assert_eq!(
+                with_status(&app, &ids, "running").await,
+                sorted(held.clone())
+            );
+        }
+    }
+    for id in &ids {
+        let job = app.job(id).await;
+        assert_eq!(job["progress"]["episodes_done"], 3, "{job}");
+        assert_eq!(job["attempts"], 1, "{job}");
+    }
     app.stop().await;
 }
 
@@ -103,25 +129,26 @@ async fn a_freed_slot_is_filled_at_once_not_at_the_next_tick() {
 
 #[tokio::test]
 async fn higher_priority_runs_first_then_fifo() {
-    let app = spawn_app().await;
-    let blocker = submit_train(&app, LONG, 100).await;
-    app.wait_for(&blocker, &["running"], WAIT).await;
+    let (app, mut gate) = gated_app(1).await;
+    let first = submit_train(&app, 1, 100).await;
+    assert_eq!(gate.reached().await, first);
     let mut ids = Vec::new();
     for (seed, priority) in [(1, 0), (2, 0), (3, 5)] {
         let mut body = short_train(1, seed);
         body["priority"] = json!(priority);
         ids.push(app.submit(&body).await["id"].as_str().unwrap().to_string());
     }
-    app.cancel(&blocker).await;
+    // The order runs reach the gate is the order they were claimed in.
     let mut claimed = Vec::new();
-    for (id, seed) in ids.iter().zip([1, 2, 3]) {
-        app.wait_for(id, &["succeeded"], WAIT).await;
-        claimed.push((app.span(id).await.0, seed));
+    for _ in &ids {
+        gate.open();
+        claimed.push(gate.reached().await);
     }
-    claimed.sort();
-    let order: Vec<i32> = claimed.iter().map(|c| c.1).collect();
-    assert_eq!(order, [3, 1, 2], "claim times: {claimed:?}");
-    assert!(app.span(&blocker).await.1 <= claimed[0].0, "one at a time");
+    gate.open();
+    assert_eq!(claimed, [ids[2].clone(), ids[0].clone(), ids[1].clone()]);
+    for id in &ids {
+        app.wait_for(id, &["succeeded"], WAIT).await;
+    }
     app.stop().await;
 }
 
