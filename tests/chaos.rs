@@ -36,7 +36,8 @@ mod relay;
 #[path = "common/seeded.rs"]
 mod seeded;
 
-use fleet::{Member, Services, Settings, assert_each_episode_once, tiny_training};
+use fleet::{Member, Services, Settings};
+use fleet_http::{assert_each_episode_once, tiny_training};
 use kerb_service::jobs::JobStatus;
 use kerb_service::store::Store;
 use seeded::SplitMix;

@@ -21,10 +21,12 @@
 //! Also: a process refuses to start on a store it cannot use (a wrong or unreachable database,
 //! an unreachable S3 endpoint, a missing bucket, credentials the server refuses), with the cause.
 
+// Shared with the other fleet tests, which use what this one does not.
+#[allow(dead_code)]
 #[path = "common/fleet_http.rs"]
 mod fleet_http;
 
-use fleet_http::{submit, wait_until};
+use fleet_http::{assert_each_episode_once, submit, tiny_training, wait_all_succeeded, wait_until};
 use kerb_service::jobs::JobStatus;
 use kerb_service::store::{Backend, ClaimRow, Store};
 use kerb_service::testing::{
@@ -44,22 +46,12 @@ const FLEET_LEASE_SECS: u64 = 2;
 
 /// A training job of a few seconds: the seed preset on episodes of up to 150 frames.
 fn job(seed: u64) -> Value {
-    let mut body = job_lasting(EPISODES);
-    body["seed"] = json!(seed);
-    body
+    tiny_training(seed, EPISODES, 150)
 }
 
 /// The same job with an episode budget of `episodes`.
 fn job_lasting(episodes: u64) -> Value {
-    json!({
-        "kind": "train",
-        "preset": "seed",
-        "seed": 0,
-        "episodes": episodes,
-        "hyperparameters": {
-            "max_episode_steps": 150, "batch_size": 4, "buffer_size": 512, "learning_starts": 8
-        }
-    })
+    tiny_training(0, episodes, 150)
 }
 
 /// A `kerb` process of the fleet.
@@ -308,27 +300,13 @@ async fn a_fleet_survives_a_killed_and_a_frozen_worker() {
     .await;
     frozen.signal(libc::SIGCONT);
 
-    wait_until("every job to succeed", Duration::from_secs(300), || async {
-        let mut done = 0;
-        for id in &ids {
-            let row = store.job(id).await.unwrap()?;
-            assert_ne!(row.status, JobStatus::Failed, "{row:?}");
-            done += usize::from(row.status == JobStatus::Succeeded);
-        }
-        (done == ids.len()).then_some(())
-    })
-    .await;
+    wait_all_succeeded(&store, &ids, Duration::from_secs(300)).await;
 
     let pool = sqlx::AnyPool::connect(&url).await.unwrap();
     let mut by_seed: HashMap<u64, Vec<Vec<String>>> = HashMap::new();
     for (index, id) in ids.iter().enumerate() {
+        assert_each_episode_once(&store, id, EPISODES).await;
         let episodes = store.episodes(id).await.unwrap();
-        let numbers: Vec<u64> = episodes.iter().map(|e| e.episode).collect();
-        assert_eq!(
-            numbers,
-            (0..EPISODES).collect::<Vec<_>>(),
-            "job {id}: each episode once"
-        );
         // Every column but the wall time, which no two runs share.
         let rows = episodes
             .iter()

@@ -18,11 +18,12 @@
 //! Needs podman (`scripts/container.sh setup`, as `.ci/run` runs it): skipped, and said so,
 //! without, unless `KERB_REQUIRE_SERVICES` is set: then it fails.
 
+// Shared with the other fleet tests, which use what this one does not.
+#[allow(dead_code)]
 #[path = "common/fleet_http.rs"]
 mod fleet_http;
 
-use fleet_http::{submit, wait_until};
-use kerb_service::jobs::JobStatus;
+use fleet_http::{assert_each_episode_once, submit, wait_all_succeeded, wait_until};
 use kerb_service::store::Store;
 use kerb_service::testing::{Scratch, TEST_BUCKET, needed};
 use serde_json::{Value, json};
@@ -535,31 +536,11 @@ async fn a_fleet_of_containers_survives_a_killed_worker() {
     ]);
     assert_eq!(state, "false 137", "killed by SIGKILL");
 
-    wait_until("every job to succeed", Duration::from_secs(300), || async {
-        let mut done = 0;
-        for id in &ids {
-            let row = store.job(id).await.unwrap()?;
-            assert_ne!(row.status, JobStatus::Failed, "{row:?}");
-            done += usize::from(row.status == JobStatus::Succeeded);
-        }
-        (done == ids.len()).then_some(())
-    })
-    .await;
+    wait_all_succeeded(&store, &ids, Duration::from_secs(300)).await;
 
     let mut by_seed: HashMap<u64, Vec<Vec<String>>> = HashMap::new();
     for (id, seed) in ids.iter().zip(seeds) {
-        let numbers: Vec<u64> = store
-            .episodes(id)
-            .await
-            .unwrap()
-            .iter()
-            .map(|e| e.episode)
-            .collect();
-        assert_eq!(
-            numbers,
-            (0..episodes).collect::<Vec<_>>(),
-            "job {id}: each episode once"
-        );
+        assert_each_episode_once(&store, id, episodes).await;
         let (_, rows) = episode_rows(&client, &api, id).await;
         by_seed.entry(seed).or_default().push(rows);
     }

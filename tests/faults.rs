@@ -36,11 +36,8 @@ mod relay;
 #[path = "common/seeded.rs"]
 mod seeded;
 
-use fleet::{
-    Member, Services, Settings, assert_each_episode_once, assert_rows_equal, owner_pid,
-    reference_rows, tiny_training, wait_all_succeeded,
-};
-use fleet_http::{submit, wait_until};
+use fleet::{Member, Services, Settings, assert_rows_equal, owner_pid, reference_rows};
+use fleet_http::{assert_each_episode_once, submit, tiny_training, wait_all_succeeded, wait_until};
 use kerb_service::jobs::JobStatus;
 use kerb_service::store::{Backend, Store};
 use netlab::{Impairment, Link};

@@ -61,6 +61,17 @@ fn train_args<'a>(dir: &'a Path, episodes: &'a str) -> Vec<&'a str> {
     args
 }
 
+/// The small run's 4 episodes into `dir`, validated on one track after each, with each of
+/// `settings` (`key=value`) set.
+fn validated_run_args<'a>(dir: &'a Path, settings: &[&'a str]) -> Vec<&'a str> {
+    let mut args = train_args(dir, "4");
+    args.extend_from_slice(&["--set", "eval_interval=1", "--set", "eval_episodes=1"]);
+    for setting in settings {
+        args.extend_from_slice(&["--set", setting]);
+    }
+    args
+}
+
 fn train(dir: &Path, episodes: &str) {
     kerb(&train_args(dir, episodes));
 }
@@ -298,18 +309,10 @@ fn eval_plays_an_ensemble_and_names_its_members() {
 fn a_finished_run_records_its_policy_and_eval_plays_it_on_named_tracks() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("run");
-    let mut args = train_args(&dir, "4");
-    args.extend_from_slice(&[
-        "--set",
-        "eval_interval=1",
-        "--set",
-        "checkpoint_interval=1",
-        "--set",
-        "eval_episodes=1",
-        "--set",
-        "policy=top-2",
-    ]);
-    kerb(&args);
+    kerb(&validated_run_args(
+        &dir,
+        &["checkpoint_interval=1", "policy=top-2"],
+    ));
     let policy: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("policy.json")).unwrap()).unwrap();
     assert_eq!(policy["rule"], "top-2");
@@ -372,20 +375,12 @@ fn a_finished_run_records_its_policy_and_eval_plays_it_on_named_tracks() {
 fn a_distil_run_plays_one_student_of_its_top_k_and_a_resume_keeps_it() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("run");
-    let mut args = train_args(&dir, "4");
-    args.extend_from_slice(&[
-        "--set",
-        "eval_interval=1",
-        "--set",
+    let settings = [
         "checkpoint_interval=2",
-        "--set",
-        "eval_episodes=1",
-        "--set",
         "policy=distil-2",
-        "--set",
         "distil_updates=40",
-    ]);
-    kerb(&args);
+    ];
+    kerb(&validated_run_args(&dir, &settings));
     let read_policy = || -> serde_json::Value {
         serde_json::from_slice(&std::fs::read(dir.join("policy.json")).unwrap()).unwrap()
     };

@@ -41,15 +41,7 @@ fn init_logging() {
 /// takes milliseconds, so a test that must act on a running job gives it many episodes and
 /// cancels it rather than waiting for a fixed time.
 pub fn short_train(episodes: u64, seed: u64) -> Value {
-    json!({
-        "kind": "train",
-        "preset": "seed",
-        "seed": seed,
-        "episodes": episodes,
-        "hyperparameters": {
-            "max_episode_steps": 30, "batch_size": 4, "buffer_size": 512, "learning_starts": 8
-        }
-    })
+    crate::fleet_http::tiny_training(seed, episodes, 30)
 }
 
 /// How a test app differs from the defaults.

@@ -6,6 +6,10 @@ mod crash;
 mod errors;
 mod experiments;
 mod fencing;
+// Shared with the fleet tests; this suite uses its tiny training job.
+#[allow(dead_code)]
+#[path = "../common/fleet_http.rs"]
+mod fleet_http;
 mod helpers;
 mod openapi;
 mod resume;

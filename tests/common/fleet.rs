@@ -8,17 +8,13 @@
 //! fault (`kerb train` on this machine, training being deterministic).
 
 use crate::csv_rows::rows_without_wall_time;
-use crate::fleet_http::wait_until;
 use crate::netlab::{Link, SERVICES};
 use crate::relay::Relay;
-use kerb_service::jobs::JobStatus;
-use kerb_service::store::Store;
 use kerb_service::testing::{S3Server, ThrowawayPostgres, listening_address};
-use serde_json::{Value, json};
+use serde_json::Value;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
 
 /// The services of a fleet: the database and the S3 server, and the relays namespaced
 /// workers reach them through.
@@ -228,54 +224,6 @@ pub fn owner_pid(owner: &str) -> u32 {
         .nth(1)
         .and_then(|p| p.parse().ok())
         .expect("worker-<pid>-<id>")
-}
-
-/// A training job of the seed preset with `episodes` episodes of up to `frames` frames,
-/// learning from its 8th decision on batches of 4: a fraction of a second per episode, and
-/// about 1.9 MB of artifacts per episode (its `latest` checkpoint and replay segment).
-pub fn tiny_training(seed: u64, episodes: u64, frames: u64) -> Value {
-    json!({
-        "kind": "train",
-        "preset": "seed",
-        "seed": seed,
-        "episodes": episodes,
-        "hyperparameters": {
-            "max_episode_steps": frames, "batch_size": 4, "buffer_size": 512, "learning_starts": 8
-        }
-    })
-}
-
-/// Waits until every job of `ids` has succeeded (panicking on one that failed); the time it
-/// took.
-pub async fn wait_all_succeeded(store: &Store, ids: &[String], limit: Duration) -> Duration {
-    let started = Instant::now();
-    wait_until("every job to succeed", limit, || async {
-        let mut done = 0;
-        for id in ids {
-            let row = store.job(id).await.ok()??;
-            assert_ne!(row.status, JobStatus::Failed, "{row:?}");
-            done += usize::from(row.status == JobStatus::Succeeded);
-        }
-        (done == ids.len()).then_some(())
-    })
-    .await;
-    started.elapsed()
-}
-
-/// Asserts that job `id` stored each of its `episodes` episodes once, in order.
-pub async fn assert_each_episode_once(store: &Store, id: &str, episodes: u64) {
-    let numbers: Vec<u64> = store
-        .episodes(id)
-        .await
-        .unwrap()
-        .iter()
-        .map(|e| e.episode)
-        .collect();
-    assert_eq!(
-        numbers,
-        (0..episodes).collect::<Vec<_>>(),
-        "job {id}: each episode once"
-    );
 }
 
 /// The episode rows the API serves for job `id`, as CSV fields without the wall time.

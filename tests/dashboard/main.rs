@@ -9,6 +9,9 @@
 //! each page there.
 
 #[allow(dead_code)]
+#[path = "../common/fleet_http.rs"]
+mod fleet_http;
+#[allow(dead_code)]
 #[path = "../api/helpers.rs"]
 mod helpers;
 

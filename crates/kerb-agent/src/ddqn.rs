@@ -608,6 +608,14 @@ pub fn huber_loss(
     (loss, dq)
 }
 
+/// Random 96×96 frames drawn from `Pcg64::from_seed(seed)`, for tests that fill a replay
+/// buffer.
+#[cfg(test)]
+pub(crate) fn random_frames(seed: u64) -> impl FnMut() -> Vec<u8> {
+    let mut rng = Pcg64::from_seed(seed);
+    move || (0..96 * 96).map(|_| rng.below(256) as u8).collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -733,12 +741,7 @@ mod tests {
         c.augment_shift = shift;
         c.n_step = 1;
         let mut agent = DdqnAgent::new(&c, 3).unwrap();
-        let mut rng = Pcg64::from_seed(9);
-        let mut state = || {
-            (0..96 * 96)
-                .map(|_| rng.below(256) as u8)
-                .collect::<Vec<_>>()
-        };
+        let mut state = random_frames(9);
         for i in 0..40 {
             let (s, next) = (state(), state());
             let reward = (i % 7) as f32 * 0.3 - 0.5;

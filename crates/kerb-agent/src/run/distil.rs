@@ -357,12 +357,7 @@ mod tests {
         let c = Preset::Kerb.hyperparameters().agent;
         let mut agent = DdqnAgent::new(&c, 3).unwrap();
         let other = DdqnAgent::new(&c, 4).unwrap();
-        let mut rng = Pcg64::from_seed(9);
-        let mut state = || {
-            (0..96 * 96)
-                .map(|_| rng.below(256) as u8)
-                .collect::<Vec<_>>()
-        };
+        let mut state = crate::ddqn::random_frames(9);
         for i in 0..48 {
             let (s, next) = (state(), state());
             agent
