@@ -945,12 +945,12 @@ components:
         priority: { $ref: "#/components/schemas/Priority" }
     CheckpointReference:
       type: object
-      description: A training job's checkpoint, by slot or by the episode it was written after.
+      description: A training job's checkpoint, by slot or by the episode it was written after (`distilled` is the student a `distil-K` job taught after training, which no episode number names).
       additionalProperties: false
       required: [job_id, which]
       properties:
         job_id: { type: string }
-        which: { oneOf: [{ type: string, enum: [latest, best] }, { type: integer, minimum: 0, maximum: 18446744073709551615 }] }
+        which: { oneOf: [{ type: string, enum: [latest, best, distilled] }, { type: integer, minimum: 0, maximum: 18446744073709551615 }] }
     SubmissionId: { type: string, minLength: 1, maxLength: 128, description: Idempotency key (characters, not bytes). }
     Priority: { type: integer, minimum: -1000, maximum: 1000, default: 0, description: Higher runs first. }
     Job:
@@ -996,10 +996,10 @@ components:
         finished_at: { type: [string, "null"] }
     Policy:
       type: object
-      description: A finished run's policy, chosen from its validations by its `policy` hyperparameter.
+      description: A finished run's policy, chosen from its validations by its `policy` hyperparameter (for `distil-K`, the one network its job taught from its top K after training).
       required: [rule, members]
       properties:
-        rule: { type: string, description: "final, best or top-K" }
+        rule: { type: string, description: "final, best, top-K or distil-K" }
         members:
           type: array
           minItems: 1
@@ -1009,7 +1009,17 @@ components:
             required: [episode, checkpoint, validation_mean]
             properties:
               episode: { type: integer, description: Training episodes behind the checkpoint. }
-              checkpoint: { type: string, description: "Its slot: best, latest or episode_N." }
+              checkpoint: { type: string, description: "Its slot: best, latest, episode_N, or distil-K-N (the distilled checkpoint)." }
+              validation_mean: { type: [number, "null"] }
+        teachers:
+          type: array
+          description: For `distil-K`, the checkpoints that taught its member, highest validation mean first (absent for other rules).
+          items:
+            type: object
+            required: [episode, checkpoint, validation_mean]
+            properties:
+              episode: { type: integer }
+              checkpoint: { type: string }
               validation_mean: { type: [number, "null"] }
     EpisodeRecord:
       type: object
@@ -1042,7 +1052,7 @@ components:
       properties:
         id: { type: string }
         job_id: { type: string }
-        kind: { type: string, enum: [latest, periodic, best] }
+        kind: { type: string, enum: [latest, periodic, best, distilled] }
         episode: { type: integer }
         global_step: { type: integer }
         size_bytes: { type: integer }

@@ -121,7 +121,7 @@ async fn bad_fields_are_named() {
             "max_episode_steps",
         ),
         (
-            json!({"kind": "train", "hyperparameters": {"policy": "distil-3"}}),
+            json!({"kind": "train", "hyperparameters": {"policy": "distil-1"}}),
             "invalid_hyperparameter",
             "policy",
         ),

@@ -140,10 +140,12 @@ async fn a_spec_that_cannot_run_is_refused_with_its_field_named() {
     gamma["arms"][0]["set"] = json!({"gamma": 2});
     let error = assert_error(post(gamma).await, 422, "invalid_field").await;
     assert_eq!(error["error"]["field"], "arms[0].set.gamma");
+    // A distil-K arm sharing the job of an arm that does not distil as it does.
     let mut distil = long_spec();
-    distil["arms"][0]["set"] = json!({"policy": "distil-2"});
+    distil["arms"] = json!([{"name": "a", "preset": "seed"},
+        {"name": "b", "preset": "seed", "set": {"policy": "distil-2"}}]);
     let error = assert_error(post(distil).await, 422, "invalid_field").await;
-    assert_eq!(error["error"]["field"], "arms[0].set.policy");
+    assert_eq!(error["error"]["field"], "arms[1].set.policy");
     let mut decision = long_spec();
     decision["decision"] = json!({"adopt": "a", "over": "b"});
     let error = assert_error(post(decision).await, 422, "invalid_field").await;

@@ -291,6 +291,67 @@ fn cli_eval(args: &[&str]) -> Value {
 }
 
 #[tokio::test]
+async fn a_distilling_job_has_the_cli_runs_student_and_an_eval_job_plays_it_alone() {
+    let overrides = json!({
+        "episodes": 4, "max_episode_steps": 80, "batch_size": 8, "buffer_size": 512,
+        "learning_starts": 16, "eval_interval": 1, "eval_episodes": 2,
+        "policy": "distil-2", "distil_updates": 30
+    });
+    let app = spawn_app().await;
+    let body = json!({"kind": "train", "preset": "kerb", "seed": 3, "hyperparameters": overrides});
+    let id = app.submit(&body).await["id"].as_str().unwrap().to_string();
+    let done = app.wait_for(&id, &["succeeded", "failed"], WAIT).await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+    let policy = &done["policy"];
+    assert_eq!(policy["rule"], "distil-2", "{done}");
+    assert_eq!(policy["members"][0]["checkpoint"], "distil-2-30");
+    assert_eq!(policy["teachers"].as_array().unwrap().len(), 2);
+    let checkpoints = app.get_json(&format!("/v1/jobs/{id}/checkpoints")).await;
+    let kinds: Vec<&str> = checkpoints["checkpoints"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|c| c["kind"].as_str())
+        .collect();
+    assert_eq!(
+        kinds.iter().filter(|k| **k == "distilled").count(),
+        1,
+        "{checkpoints}"
+    );
+
+    let cli = tempfile::tempdir().unwrap();
+    let out = cli.path().join("run");
+    cli_train_kerb(&out, 3, &overrides);
+    let recorded: Value =
+        serde_json::from_slice(&std::fs::read(out.join("policy.json")).unwrap()).unwrap();
+    assert_eq!(&recorded, policy, "the job taught what the CLI run taught");
+
+    let eval =
+        json!({"kind": "eval", "policy": {"job_id": id}, "tracks": "heldout", "episodes": 2});
+    let eval_id = app.submit(&eval).await["id"].as_str().unwrap().to_string();
+    let played = app.wait_for(&eval_id, &["succeeded", "failed"], WAIT).await;
+    assert_eq!(played["status"], "succeeded", "{played}");
+    assert_eq!(played["evaluation"]["checkpoint"]["which"], "distilled");
+    let ensemble = played["evaluation"]["ensemble"].as_array();
+    assert!(ensemble.is_none_or(Vec::is_empty), "one network: {played}");
+    let page = app.get_json(&format!("/v1/jobs/{eval_id}/episodes")).await;
+    let csv = cli.path().join("policy.csv");
+    let run = out.to_str().unwrap();
+    let args = [
+        "--policy",
+        run,
+        "--tracks",
+        "heldout",
+        "--episodes",
+        "2",
+        "--out",
+    ];
+    cli_eval(&[&args[..], &[csv.to_str().unwrap()]].concat());
+    assert_rows_are_the_page(&csv, &page);
+    app.stop().await;
+}
+
+#[tokio::test]
 async fn a_training_job_has_the_cli_runs_policy_and_an_eval_job_plays_it() {
     let overrides = json!({
         "episodes": 4, "max_episode_steps": 80, "batch_size": 8, "buffer_size": 512,

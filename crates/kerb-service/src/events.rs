@@ -101,8 +101,8 @@ pub struct EventCursor {
 }
 
 impl EventCursor {
-    /// The highest rank: the `best` checkpoint's.
-    pub const MAX_RANK: u8 = 4;
+    /// The highest rank: the `distilled` checkpoint's, the last a run writes.
+    pub const MAX_RANK: u8 = 5;
 }
 
 impl std::fmt::Display for EventCursor {
@@ -169,7 +169,8 @@ impl JobEvent {
                 match record.kind {
                     run::CheckpointKind::Latest => 2,
                     run::CheckpointKind::Periodic => 3,
-                    run::CheckpointKind::Best => EventCursor::MAX_RANK,
+                    run::CheckpointKind::Best => 4,
+                    run::CheckpointKind::Distilled => EventCursor::MAX_RANK,
                 },
             ),
         }
@@ -188,7 +189,7 @@ mod tests {
     #[test]
     fn event_ids_round_trip_and_order_by_history() {
         let id = |position, rank| EventCursor { position, rank };
-        for cursor in [id(0, 0), id(12, 3), id(u64::MAX / 2, 4)] {
+        for cursor in [id(0, 0), id(12, 3), id(u64::MAX / 2, 5)] {
             assert_eq!(cursor.to_string().parse::<EventCursor>(), Ok(cursor));
         }
         for bad in [
@@ -196,7 +197,7 @@ mod tests {
             "1",
             "1.",
             ".1",
-            "1.5",
+            "1.6",
             "1.10",
             "-1.0",
             "1.0.0",

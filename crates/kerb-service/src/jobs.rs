@@ -3,7 +3,7 @@
 
 use kerb_agent::run::eval::{DEFAULT_EVAL_EPISODES, TEST_TRACK_SEED, TrackSet};
 use kerb_agent::run::presets::MAX_ACTION_REPEAT;
-use kerb_agent::run::{ConfigError, EpisodeRules, Hyperparameters, Policy, PolicyRule, Preset};
+use kerb_agent::run::{ConfigError, EpisodeRules, Hyperparameters, Policy, Preset};
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 use serde_with::{DeserializeFromStr, SerializeDisplay};
@@ -68,6 +68,8 @@ pub enum CheckpointSlot {
     Latest,
     /// The best-evaluating checkpoint.
     Best,
+    /// The network a `distil-K` policy taught after training.
+    Distilled,
 }
 
 /// A reference to a training job's checkpoint.
@@ -134,6 +136,10 @@ pub fn policy_references(job_id: &str, policy: &Policy) -> Vec<CheckpointRef> {
             which: match m.checkpoint.as_str() {
                 "latest" => CheckpointWhich::Slot(CheckpointSlot::Latest),
                 "best" => CheckpointWhich::Slot(CheckpointSlot::Best),
+                // A job distils once, by its own rule: its one `distilled` checkpoint.
+                slot if slot.starts_with("distil-") => {
+                    CheckpointWhich::Slot(CheckpointSlot::Distilled)
+                }
                 _ => CheckpointWhich::Episode(m.episode),
             },
         })
@@ -388,14 +394,6 @@ fn parse_train(
         overrides.insert("episodes".into(), Value::from(episodes));
     }
     let hyperparameters = preset.resolve(&overrides)?;
-    if let PolicyRule::Distil(_) = hyperparameters.run.policy {
-        return Err(SubmissionError::Hyperparameter(ConfigError::InvalidValue {
-            field: "policy".into(),
-            message: "distil-K is made by `kerb train` and `kerb experiment`; the service does \
-                      not distil yet"
-                .into(),
-        }));
-    }
     let total = hyperparameters.run.episodes;
     Ok((seed, total, JobSettings::Train(Box::new(hyperparameters))))
 }

@@ -17,6 +17,7 @@ use crate::artifacts::{
 use crate::scheduler::job_dir;
 use crate::store::CheckpointRow;
 use kerb_agent::run::eval::EvalRequest;
+use kerb_agent::run::policy::periodic_slot;
 use kerb_agent::run::train::{checkpoint_dir, latest_checkpoint, replay_log_dir};
 use kerb_agent::run::{CheckpointKind, CheckpointRecord};
 use std::collections::BTreeSet;
@@ -46,10 +47,13 @@ impl RunFiles {
     }
 
     /// Makes the working directory hold the boundary `latest` records (nothing, for a job
-    /// that never reached one): the store's rows are the record, whatever the directory held.
+    /// that never reached one), and the `periodic` checkpoints given (those a distillation at
+    /// the run's end may teach from): the store's rows are the record, whatever the directory
+    /// held.
     pub async fn restore_training(
         &self,
         latest: Option<&CheckpointRow>,
+        periodic: &[CheckpointRow],
     ) -> Result<(), ArtifactError> {
         let checkpoints = checkpoint_dir(&self.dir);
         match tokio::fs::remove_dir_all(&checkpoints).await {
@@ -61,6 +65,11 @@ impl RunFiles {
                     source,
                 });
             }
+        }
+        for row in periodic {
+            let local =
+                checkpoints.join(format!("{}.safetensors", periodic_slot(row.episode as u64)));
+            self.artifacts.download(&row.path, &local).await?;
         }
         let Some(row) = latest else {
             return Ok(());

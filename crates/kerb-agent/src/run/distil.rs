@@ -20,9 +20,10 @@
 //! step is started again from the beginning, and gives the same network.
 
 use super::eval::{EvalSettings, evaluate_agent};
+use super::events::{CheckpointKind, CheckpointRecord};
 use super::policy::{Policy, PolicyMember, PolicyRule, Validation};
 use super::train::{checkpoint_dir, meta};
-use super::{CancelToken, Hyperparameters};
+use super::{CancelToken, Hyperparameters, RunEvent, RunObserver};
 use crate::ddqn::DdqnAgent;
 use crate::network::{N_ACTIONS, QNetwork};
 use crate::optim::{Adam, clip_grad_norm};
@@ -73,6 +74,8 @@ pub struct FinishedRun<'a> {
     pub validations: &'a [Validation],
     /// Episodes trained.
     pub episodes: u64,
+    /// Env frames trained.
+    pub global_step: u64,
     /// The replay buffer as training left it.
     pub replay: &'a ReplayBuffer,
     /// Threads for the updates and the validation (speed only).
@@ -80,10 +83,12 @@ pub struct FinishedRun<'a> {
 }
 
 /// The `distil-K` policy of a finished run: its student, taught now or read back from an
-/// earlier step that saved it. `None` when `cancel` stopped the teaching or the validation.
+/// earlier step that saved it, and reported to `observer` as the `distilled` checkpoint.
+/// `None` when `cancel` stopped the teaching or the validation.
 pub fn distil(
     run: &FinishedRun<'_>,
     teachers: usize,
+    observer: &mut dyn RunObserver,
     cancel: &CancelToken,
 ) -> anyhow::Result<Option<Policy>> {
     let rule = PolicyRule::Distil(teachers);
@@ -97,6 +102,13 @@ pub fn distil(
             None => return Ok(None),
         },
     };
+    observer.on_event(&RunEvent::Checkpoint(CheckpointRecord {
+        kind: CheckpointKind::Distilled,
+        episode: run.episodes,
+        global_step: run.global_step,
+        path: path.clone(),
+        eval_mean_return: Some(validation_mean),
+    }))?;
     Ok(Some(Policy {
         rule,
         members: vec![PolicyMember {

@@ -51,6 +51,9 @@ pub enum CheckpointKind {
     Periodic,
     /// The best evaluation so far.
     Best,
+    /// The one network a `distil-K` policy taught after training (the last file a run
+    /// writes).
+    Distilled,
 }
 
 /// A checkpoint file that was written (atomically: the file is complete when this arrives).

@@ -139,10 +139,11 @@ pub fn choose_policy(
         seed: parse_meta(&metadata, meta::RUN_SEED)?,
         validations: &validations,
         episodes,
+        global_step: parse_meta(&metadata, meta::GLOBAL_STEP)?,
         replay: agent.replay(),
         threads,
     };
-    distil(&run, teachers, cancel)
+    distil(&run, teachers, &mut |_: &RunEvent| Ok(()), cancel)
 }
 
 /// The replay log's directory inside the checkpoint directory.
@@ -210,7 +211,7 @@ pub fn train(
                 "no better evaluation for {} evaluations: stopping early",
                 h.run.early_stop_patience.unwrap_or_default()
             );
-            return finished(request, &progress, true, &agent, cancel);
+            return finished(request, &progress, true, &agent, observer, cancel);
         }
         let episode = progress.next_episode;
         let seed = track_seed(request.seed, episode);
@@ -249,7 +250,7 @@ pub fn train(
         }
         progress = next;
     }
-    finished(request, &progress, false, &agent, cancel)
+    finished(request, &progress, false, &agent, observer, cancel)
 }
 
 /// The outcome of a run that spent its budget or its patience: its policy chosen and written
@@ -259,6 +260,7 @@ fn finished(
     progress: &RunProgress,
     stopped_early: bool,
     agent: &DdqnAgent,
+    observer: &mut dyn RunObserver,
     cancel: &CancelToken,
 ) -> anyhow::Result<TrainOutcome> {
     let rule = request.hyperparameters.run.policy;
@@ -270,10 +272,11 @@ fn finished(
                 seed: request.seed,
                 validations: &progress.validations,
                 episodes: progress.next_episode,
+                global_step: progress.global_step,
                 replay: agent.replay(),
                 threads: request.threads,
             };
-            distil(&run, teachers, cancel)?
+            distil(&run, teachers, observer, cancel)?
         }
         rule => rule.choose(&progress.validations, progress.next_episode),
     };
@@ -494,6 +497,9 @@ fn save(
         CheckpointKind::Best => dir.join("best.safetensors"),
         CheckpointKind::Periodic => {
             dir.join(format!("episode_{}.safetensors", progress.next_episode))
+        }
+        CheckpointKind::Distilled => {
+            anyhow::bail!("the distilled checkpoint is the distillation's to write")
         }
     };
     let mut extra = BTreeMap::new();

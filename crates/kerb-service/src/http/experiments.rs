@@ -476,14 +476,16 @@ async fn parse_spec(state: &AppState, body: Value) -> Result<ExperimentSpec, Api
         None => spec.validate().map(|()| spec),
     }
     .map_err(invalid_field)?;
-    if let Some(at) = spec.arms.iter().position(|arm| {
-        spec.hyperparameters(arm)
-            .is_ok_and(|h| matches!(h.run.policy, PolicyRule::Distil(_)))
-    }) {
+    if let Some(at) = spec
+        .arms
+        .iter()
+        .position(|arm| distils_elsewhere(&spec, arm))
+    {
         return Err(ApiError::new(
             StatusCode::UNPROCESSABLE_ENTITY,
             "invalid_field",
-            "distil-K is made by `kerb experiment run`; the service does not distil yet",
+            "a distil-K arm shares the training job of an earlier arm that does not distil as it \
+             does, and the service distils in the training job: put the distil-K arm first",
         )
         .with_field(format!("arms[{at}].set.policy")));
     }
@@ -498,6 +500,20 @@ async fn parse_spec(state: &AppState, body: Value) -> Result<ExperimentSpec, Api
         .with_field("seeds"));
     }
     Ok(spec)
+}
+
+/// Whether `arm` plays a `distil-K` policy that its shared training job will not make: the
+/// service distils at the end of a training job, by that job's own settings (`kerb experiment
+/// run` distils a finished run on demand instead).
+fn distils_elsewhere(spec: &ExperimentSpec, arm: &ArmSpec) -> bool {
+    let run = |a: &ArmSpec| spec.hyperparameters(a).ok().map(|h| h.run);
+    match run(arm) {
+        Some(own) if matches!(own.policy, PolicyRule::Distil(_)) => run(spec.training_owner(arm))
+            .is_none_or(|owner| {
+                (owner.policy, owner.distil_updates) != (own.policy, own.distil_updates)
+            }),
+        _ => false,
+    }
 }
 
 async fn submit(

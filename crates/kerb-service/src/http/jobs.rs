@@ -5,7 +5,10 @@ use super::Route;
 use super::csv;
 use super::error::{ApiError, ApiJson};
 use crate::artifacts::{eval_checkpoint_key, eval_member_key, job_prefix};
-use crate::jobs::{CheckpointRef, EvalJobSettings, JobKind, JobSettings, JobStatus, NewJob};
+use crate::jobs::{
+    CheckpointRef, CheckpointSlot, CheckpointWhich, EvalJobSettings, JobKind, JobSettings,
+    JobStatus, NewJob,
+};
 use crate::scheduler::job_dir;
 use crate::store::{Inserted, JobRow, RecentPace};
 use axum::Json;
@@ -14,7 +17,8 @@ use axum::extract::{Path, Query, State};
 use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
-use kerb_agent::run::policy::Validation;
+use kerb_agent::run::distil::student_slot;
+use kerb_agent::run::policy::{PolicyMember, Validation};
 use kerb_agent::run::{Policy, PolicyRule};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
@@ -151,7 +155,8 @@ pub async fn job_policy(state: &AppState, row: &JobRow) -> Result<Option<Policy>
 }
 
 /// The policy `rule` (default: the job's own) chooses for a succeeded train job from its
-/// stored validations; `None` for any other job.
+/// stored validations; `None` for any other job. A `distil-K` policy is the job's distilled
+/// checkpoint, so only a job whose own rule it is (with the same updates) has one.
 pub async fn policy_under(
     state: &AppState,
     row: &JobRow,
@@ -177,7 +182,26 @@ pub async fn policy_under(
             mean: e.mean_return,
         })
         .collect();
-    Ok(rule.choose(&validations, row.episodes_done as u64))
+    let episodes = row.episodes_done as u64;
+    let PolicyRule::Distil(teachers) = rule else {
+        return Ok(rule.choose(&validations, episodes));
+    };
+    if rule != h.run.policy {
+        return Ok(None);
+    }
+    let distilled = CheckpointWhich::Slot(CheckpointSlot::Distilled);
+    let Some(student) = state.store.find_checkpoint(&row.id, &distilled).await? else {
+        return Ok(None);
+    };
+    Ok(Some(Policy {
+        rule,
+        members: vec![PolicyMember {
+            episode: student.episode as u64,
+            checkpoint: student_slot(teachers, h.run.distil_updates),
+            validation_mean: student.eval_mean_return,
+        }],
+        teachers: rule.ranked_members(&validations, episodes),
+    }))
 }
 
 /// Fills in an eval submission's `policy` reference with the policy's checkpoints; a job

@@ -46,7 +46,7 @@ use super::run_files::RunFiles;
 use super::store::{JobRow, Lease, Store, StoreError};
 use futures::FutureExt;
 use job::{Plan, execute};
-use kerb_agent::run::{EvalRequest, TrainRequest};
+use kerb_agent::run::{CheckpointKind, EvalRequest, PolicyRule, TrainRequest};
 use running::{RunningJob, RunningJobs, StopReason};
 use serde_json::Value;
 use std::panic::AssertUnwindSafe;
@@ -335,14 +335,24 @@ impl Scheduler {
     /// Fetches what a run starts from into its working directory.
     async fn restore_files(&self, id: &str, plan: &Plan, files: &RunFiles) -> Result<(), String> {
         let restored = match plan {
-            Plan::Train(_) => {
+            Plan::Train(request) => {
                 let latest = CheckpointWhich::Slot(CheckpointSlot::Latest);
                 let row = self
                     .store
                     .find_checkpoint(id, &latest)
                     .await
                     .map_err(|e| e.to_string())?;
-                files.restore_training(row.as_ref()).await
+                // A run that distils at its end reads its validated checkpoints again.
+                let mut teachers = Vec::new();
+                if let PolicyRule::Distil(_) = request.hyperparameters.run.policy {
+                    teachers = self
+                        .store
+                        .checkpoints(id)
+                        .await
+                        .map_err(|e| e.to_string())?;
+                    teachers.retain(|c| c.kind == CheckpointKind::Periodic);
+                }
+                files.restore_training(row.as_ref(), &teachers).await
             }
             Plan::Eval(request, _) => files.restore_evaluation(request).await,
         };

@@ -241,12 +241,15 @@ impl Store {
         let (kind, episode) = match which {
             CheckpointWhich::Slot(CheckpointSlot::Latest) => (Some("latest"), None),
             CheckpointWhich::Slot(CheckpointSlot::Best) => (Some("best"), None),
+            CheckpointWhich::Slot(CheckpointSlot::Distilled) => (Some("distilled"), None),
             CheckpointWhich::Episode(n) => (None, Some(*n as i64)),
         };
         let columns = self.backend.columns(CHECKPOINT_COLUMNS);
+        // An episode names what training wrote after it, never the student taught later.
         let q = sql(format!(
             "SELECT {columns} FROM checkpoints WHERE job_id = $1 \
-               AND ($2 IS NULL OR kind = $2) AND ($3 IS NULL OR episode = $3) \
+               AND ($2 IS NULL OR kind = $2) \
+               AND ($3 IS NULL OR (episode = $3 AND kind <> 'distilled')) \
              ORDER BY episode DESC, kind LIMIT 1"
         ));
         Ok(sqlx::query_as(q)

@@ -478,14 +478,11 @@ async fn the_timestamptz_migration_keeps_existing_rows() {
         return;
     };
     let migrator = Backend::Postgres.migrator();
-    let (before, last) = {
+    let before = {
         let versions: Vec<i64> = migrator.iter().map(|m| m.version).collect();
-        (versions[versions.len() - 2], versions[versions.len() - 1])
+        let at = versions.iter().position(|&v| v == 20261224120000);
+        versions[at.expect("the migration under test is there") - 1]
     };
-    assert_eq!(
-        last, 20261224120000,
-        "the migration under test is the last one"
-    );
     sqlx::any::install_default_drivers();
     let pool = sqlx::AnyPool::connect(&url).await.unwrap();
     migrator.run_to(before, &pool).await.unwrap();
@@ -574,4 +571,49 @@ async fn the_timestamptz_migration_keeps_existing_rows() {
     let beaten = store.job("held").await.unwrap().unwrap();
     assert!(beaten.heartbeat_at.as_deref() > Some(past));
     assert!(beaten.lease_expires_at.as_deref() < Some(future));
+}
+
+/// A distilled student is a checkpoint of its own slot: found by that slot, replaced by the
+/// next one, and never what an episode number names (the periodic checkpoint of that episode
+/// is).
+#[tokio::test]
+async fn a_distilled_checkpoint_has_its_own_slot() {
+    for (_db, store) in stores("a_distilled_checkpoint_has_its_own_slot").await {
+        let lease = claimed(&store, "a", "w", LEASE).await;
+        let record = |kind, path: &str| CheckpointRecord {
+            kind,
+            episode: 4,
+            global_step: 40,
+            path: path.into(),
+            eval_mean_return: Some(1.5),
+        };
+        let stored = |key: &str| crate::artifacts::Stored {
+            key: key.into(),
+            size: 5,
+        };
+        let periodic = record(CheckpointKind::Periodic, "p");
+        store
+            .record_checkpoint("a", &lease, &periodic, &stored("periodic"))
+            .await
+            .unwrap();
+        for key in ["first", "second"] {
+            let student = record(CheckpointKind::Distilled, key);
+            let (_, replaced) = store
+                .record_checkpoint("a", &lease, &student, &stored(key))
+                .await
+                .unwrap();
+            assert_eq!(replaced.is_empty(), key == "first", "{:?}", store.backend());
+        }
+        let find = |which| {
+            let store = &store;
+            async move { store.find_checkpoint("a", &which).await.unwrap().unwrap() }
+        };
+        let distilled = find(CheckpointWhich::Slot(CheckpointSlot::Distilled)).await;
+        assert_eq!(
+            (distilled.kind, distilled.path.as_str()),
+            (CheckpointKind::Distilled, "second")
+        );
+        assert_eq!(find(CheckpointWhich::Episode(4)).await.path, "periodic");
+        assert_eq!(store.checkpoints("a").await.unwrap().len(), 2);
+    }
 }
