@@ -1,7 +1,6 @@
 //! NumPy arrays for frames, and drawing the current scene into them.
 
-use kerb_env::render::{Renderer, render_observation};
-use kerb_env::{CarRacing, EnvError, FRAME_BYTES, STATE_H, STATE_W};
+use kerb_env::{CarRacing, EnvError, FRAME_BYTES, Renderer, STATE_H, STATE_W, render_observation};
 use numpy::{PyArray3, PyArray4, PyArrayMethods};
 use pyo3::prelude::*;
 

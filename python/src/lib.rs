@@ -22,9 +22,9 @@ fn _kerb_racing(module: &Bound<'_, PyModule>) -> PyResult<()> {
     module.add_class::<vector::VecEnv>()?;
     module.add("STATE_W", kerb_env::STATE_W)?;
     module.add("STATE_H", kerb_env::STATE_H)?;
-    module.add("VIDEO_W", kerb_env::constants::VIDEO_W)?;
-    module.add("VIDEO_H", kerb_env::constants::VIDEO_H)?;
-    module.add("MAX_EPISODE_STEPS", kerb_env::constants::MAX_EPISODE_STEPS)?;
+    module.add("VIDEO_W", kerb_env::VIDEO_W)?;
+    module.add("VIDEO_H", kerb_env::VIDEO_H)?;
+    module.add("MAX_EPISODE_STEPS", kerb_env::MAX_EPISODE_STEPS)?;
     module.add("TRACK_SETS", track_sets(module.py())?)?;
     Ok(())
 }

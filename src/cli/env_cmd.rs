@@ -7,10 +7,9 @@
 
 use super::{EnvBenchArgs, TracksArgs};
 use anyhow::{Context, bail};
-use kerb_env::render::render_observation;
-use kerb_env::rng::Pcg64;
-use kerb_env::track::Track;
-use kerb_env::{Action, CarRacing, Controls, EnvOptions, FRAME_BYTES};
+use kerb_env::{
+    Action, CarRacing, Controls, EnvOptions, FRAME_BYTES, Pcg64, Track, render_observation,
+};
 use std::ops::Range;
 use std::time::{Duration, Instant};
 

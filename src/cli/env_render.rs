@@ -10,10 +10,10 @@ use std::path::PathBuf;
 use anyhow::{Context, bail};
 
 use super::{RenderArgs, RenderPolicy};
-use kerb_env::picture::{GifRecorder, RgbImage, write_png};
-use kerb_env::render::Renderer;
-use kerb_env::rng::Pcg64;
-use kerb_env::{Action, CarRacing, EnvOptions, PAPER_ACTION_COUNT, STATE_H, STATE_W};
+use kerb_env::{
+    Action, CarRacing, EnvOptions, GifRecorder, PAPER_ACTION_COUNT, Pcg64, Renderer, RgbImage,
+    STATE_H, STATE_W, write_png,
+};
 
 /// Paper action 4: full gas, no steering, no brake.
 const STRAIGHT_GAS: usize = 4;
@@ -228,7 +228,7 @@ mod tests {
         let mut video = args(Some(png.clone()), 2, true);
         video.steps = 60;
         render(&video).unwrap();
-        let image = kerb_env::picture::read_png(&png).unwrap();
+        let image = kerb_env::read_png(&png).unwrap();
         assert_eq!((image.width(), image.height()), (1200, 800));
         // The camera keeps the hull upright at the centre column, a quarter of the surface
         // up from the bottom (row 600 of 800); its cabin covers the pixels just below.

@@ -9,7 +9,7 @@
 
 use kerb_agent::run::Preset;
 use kerb_agent::{AgentConfig, DdqnAgent};
-use kerb_env::rng::Pcg64;
+use kerb_env::Pcg64;
 use std::time::Instant;
 
 /// Median, p10 and p90 in milliseconds of `runs` timed calls after `warmup` untimed ones.

@@ -8,7 +8,7 @@
 //! into shards; applying them is pure, so any shard on any thread shifts its rows to the same
 //! bits.
 
-use kerb_env::rng::Pcg64;
+use kerb_env::Pcg64;
 
 /// Where one state's crop starts inside its padded copy: 0..=2·pad on each axis, `pad` being
 /// no shift at all.

@@ -9,7 +9,7 @@
 use super::config::AgentConfig;
 use super::ddqn::{AgentError, AgentProgress, DdqnAgent, fresh_adam, geometry_of};
 use super::network::{PARAM_NAMES, QNetwork};
-use kerb_env::rng::{Pcg64, Pcg64State};
+use kerb_env::{Pcg64, Pcg64State};
 use safetensors::tensor::{Dtype, TensorView};
 use safetensors::{SafeTensorError, SafeTensors};
 use std::collections::{BTreeMap, HashMap};

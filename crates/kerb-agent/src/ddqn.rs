@@ -21,7 +21,7 @@ use super::replay::{
 use crate::augment::{Planes, Shift, draw_shifts, shift_states};
 use crate::sharded::{self, LossGradient, Shard, shard_ranges};
 use crate::threads::UpdateThreads;
-use kerb_env::rng::Pcg64;
+use kerb_env::Pcg64;
 use std::collections::BTreeMap;
 use std::path::Path;
 use thiserror::Error;

@@ -6,7 +6,7 @@
 //! 1e-7, PyTorch 1e-8).
 
 use crate::threads::{UpdateThreads, groups, groups_mut};
-use kerb_env::simd;
+use kerb_env::simd_fast;
 
 /// Adam's hyperparameters and state: first and second moments per parameter, and the step count.
 #[derive(Clone, Debug, PartialEq)]
@@ -131,7 +131,7 @@ impl AdamRule {
             b2,
             eps,
         } = self;
-        simd::fast(
+        simd_fast(
             #[inline(always)]
             || {
                 for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
@@ -195,7 +195,7 @@ fn clip_by_ordered_norm(grads: &mut [Vec<f32>], max_norm: f64) -> f64 {
 /// another order than one element after another, so not the same bits).
 fn lane_sum_of_squares(grads: &[Vec<f32>]) -> f64 {
     const LANES: usize = 16;
-    simd::fast(
+    simd_fast(
         #[inline(always)]
         || {
             let mut lanes = [0.0f64; LANES];

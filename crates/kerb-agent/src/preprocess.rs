@@ -6,7 +6,7 @@
 //! through [`PreprocessMode::input_scale`].
 
 use super::config::{AgentConfig, PreprocessMode};
-use kerb_env::constants::{FRAME_BYTES, STATE_H, STATE_W};
+use kerb_env::{FRAME_BYTES, STATE_H, STATE_W};
 use thiserror::Error;
 
 /// Rows the paper's crop keeps: `int(96 · 0.85)`.

@@ -11,7 +11,7 @@
 //! if the end was terminal and γ^m (m steps to the end) if it was only cut off.
 
 use super::config::ReplaySampling;
-use kerb_env::rng::Pcg64;
+use kerb_env::Pcg64;
 use std::collections::VecDeque;
 use thiserror::Error;
 

@@ -3,7 +3,7 @@
 
 use kerb_agent::run::Preset;
 use kerb_agent::{AgentConfig, DdqnAgent};
-use kerb_env::rng::Pcg64;
+use kerb_env::Pcg64;
 use std::collections::BTreeMap;
 
 /// A small, fast config: the seed preset's network with a short buffer and learning at once.

@@ -7,9 +7,7 @@ mod render_common;
 
 use std::path::PathBuf;
 
-use kerb_env::picture::{RgbImage, write_png};
-use kerb_env::render::{Renderer, Scene};
-use kerb_env::{STATE_H, STATE_W};
+use kerb_env::{Renderer, RgbImage, STATE_H, STATE_W, Scene, write_png};
 use render_common::*;
 
 /// The directory the frames go to: the argument, else the workspace's `docs/frames`.

@@ -91,7 +91,7 @@ const fn controls(steer: f64, gas: f64, brake: f64) -> Controls {
 
 /// Gymnasium's discrete actions: do nothing, steer right, steer left, gas 0.2, brake 0.8.
 /// Expressed as continuous controls (steer right = +0.6 gives a wheel target of −0.6).
-pub const GYM_DISCRETE: [Controls; 5] = [
+pub(crate) const GYM_DISCRETE: [Controls; 5] = [
     controls(0.0, 0.0, 0.0),
     controls(0.6, 0.0, 0.0),
     controls(-0.6, 0.0, 0.0),

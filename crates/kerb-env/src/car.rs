@@ -15,7 +15,7 @@ use super::tiles::Convex;
 use rapier2d::prelude::*;
 
 /// The speed cap Box2D imposes through `b2_maxTranslation` (2 units per 1/50 s step).
-pub const MAX_SPEED: f64 = 100.0;
+pub(crate) const MAX_SPEED: f64 = 100.0;
 /// Steering motor gain: rad/s of motor speed per rad of steering error.
 const STEER_GAIN: f64 = 50.0;
 /// Steering motor speed limit (rad/s).
@@ -45,7 +45,7 @@ pub enum WheelPlacement {
 
 /// Per-wheel state that is not rigid-body state (spec §4.1).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct WheelState {
+pub(crate) struct WheelState {
     /// Engine throttle, rear wheels only, ramped by at most 0.1 per step.
     pub gas: f64,
     /// Brake input (≥ 0.9 locks the wheel).
@@ -58,9 +58,10 @@ pub struct WheelState {
     pub phase: f64,
 }
 
-/// Mass properties of one body, for checks against the reference (spec §1.2).
+/// Mass properties of one body, for the unit tests' checks against the reference (spec §1.2).
+#[cfg(test)]
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct MassInfo {
+pub(crate) struct MassInfo {
     /// Mass.
     pub mass: f64,
     /// Centre of mass in the body frame.
@@ -157,7 +158,7 @@ impl World {
 }
 
 /// The hull's four convex polygons in units (hull frame).
-pub fn hull_polygons() -> [Vec<[f64; 2]>; 4] {
+pub(crate) fn hull_polygons() -> [Vec<[f64; 2]>; 4] {
     HULL_POLYGONS_PX.map(|poly| {
         poly.iter()
             .map(|&[x, y]| [x * CAR_SIZE, y * CAR_SIZE])
@@ -166,7 +167,7 @@ pub fn hull_polygons() -> [Vec<[f64; 2]>; 4] {
 }
 
 /// The wheel box corners in the wheel frame, counter-clockwise.
-pub const WHEEL_BOX: [[f64; 2]; 4] = [
+pub(crate) const WHEEL_BOX: [[f64; 2]; 4] = [
     [-WHEEL_W, -WHEEL_R],
     [WHEEL_W, -WHEEL_R],
     [WHEEL_W, WHEEL_R],
@@ -205,7 +206,7 @@ fn rotate(angle_cos: f64, angle_sin: f64, [x, y]: [f64; 2]) -> [f64; 2] {
 }
 
 /// The car: rapier bodies plus the reference's wheel model.
-pub struct Car {
+pub(crate) struct Car {
     world: World,
     hull: RigidBodyHandle,
     wheels: [RigidBodyHandle; 4],
@@ -217,7 +218,7 @@ pub struct Car {
 
 impl Car {
     /// Builds the car with its hull origin at (x, y), heading `angle` (0 = nose towards +y).
-    pub fn new(x: f64, y: f64, angle: f64, placement: WheelPlacement) -> Car {
+    pub(crate) fn new(x: f64, y: f64, angle: f64, placement: WheelPlacement) -> Car {
         let mut world = World::new();
         let hull = world.add_body(x, y, angle, hull_shapes());
         let (c, s) = (angle.cos(), angle.sin());
@@ -266,19 +267,19 @@ impl Car {
     }
 
     /// Wheel i's box at its current pose, counter-clockwise.
-    pub fn wheel_world(&self, i: usize) -> [[f64; 2]; 4] {
+    pub(crate) fn wheel_world(&self, i: usize) -> [[f64; 2]; 4] {
         WHEEL_BOX.map(self.to_world(self.wheels[i]))
     }
 
     /// Sets the steering target of the front wheels (spec §4.2; the env passes −steer).
-    pub fn steer(&mut self, target: f64) {
+    pub(crate) fn steer(&mut self, target: f64) {
         self.state[0].steer = target;
         self.state[1].steer = target;
     }
 
     /// Opens the throttle of the rear wheels towards `gas` (clipped to [0, 1]), rising by at
     /// most 0.1 per call and dropping at once.
-    pub fn gas(&mut self, gas: f64) {
+    pub(crate) fn gas(&mut self, gas: f64) {
         let gas = gas.clamp(0.0, 1.0);
         for wheel in &mut self.state[2..] {
             wheel.gas += (gas - wheel.gas).min(GAS_RAMP);
@@ -286,20 +287,21 @@ impl Car {
     }
 
     /// Sets every wheel's brake.
-    pub fn brake(&mut self, brake: f64) {
+    pub(crate) fn brake(&mut self, brake: f64) {
         for wheel in &mut self.state {
             wheel.brake = brake;
         }
     }
 
-    /// The per-wheel scalar state.
-    pub fn wheel_states(&self) -> &[WheelState; 4] {
+    /// The per-wheel scalar state (for the unit tests).
+    #[cfg(test)]
+    fn wheel_states(&self) -> &[WheelState; 4] {
         &self.state
     }
 
     /// One car update (spec §4.3): steering motors, engine, brake and tyre forces, given each
     /// wheel's friction limit (400 on road, 240 on grass). Forces replace last step's.
-    pub fn update(&mut self, friction_limits: [f64; 4]) {
+    pub(crate) fn update(&mut self, friction_limits: [f64; 4]) {
         let hull_rot = *self.world.bodies[self.hull].rotation();
         for (i, &friction_limit) in friction_limits.iter().enumerate() {
             let wheel = &self.world.bodies[self.wheels[i]];
@@ -327,7 +329,7 @@ impl Car {
     }
 
     /// Advances the rapier world by one 1/50 s step.
-    pub fn step_physics(&mut self) {
+    pub(crate) fn step_physics(&mut self) {
         self.world.step();
     }
 
@@ -342,29 +344,29 @@ impl Car {
     }
 
     /// The hull body's origin and angle.
-    pub fn hull_pose(&self) -> Pose {
+    pub(crate) fn hull_pose(&self) -> Pose {
         self.pose(self.hull)
     }
 
     /// Wheel i's pose.
-    pub fn wheel_pose(&self, i: usize) -> Pose {
+    pub(crate) fn wheel_pose(&self, i: usize) -> Pose {
         self.pose(self.wheels[i])
     }
 
     /// |hull linear velocity|.
-    pub fn speed(&self) -> f64 {
+    pub(crate) fn speed(&self) -> f64 {
         f64::from(self.world.bodies[self.hull].linvel().length())
     }
 
     /// Front-left wheel's steering joint angle (wheel angle − hull angle).
-    pub fn steering_angle(&self) -> f64 {
+    pub(crate) fn steering_angle(&self) -> f64 {
         let hull = self.world.bodies[self.hull].rotation();
         let wheel = self.world.bodies[self.wheels[0]].rotation();
         f64::from((hull.inverse() * *wheel).angle())
     }
 
     /// What the renderer needs to draw the car and its indicator bars.
-    pub fn view(&self) -> CarView {
+    pub(crate) fn view(&self) -> CarView {
         let hull = &self.world.bodies[self.hull];
         CarView {
             hull: self.hull_pose(),
@@ -379,8 +381,10 @@ impl Car {
         }
     }
 
-    /// Mass properties of the hull and of wheel 0, as rapier computed them from the densities.
-    pub fn mass_info(&self) -> (MassInfo, MassInfo) {
+    /// Mass properties of the hull and of wheel 0, as rapier computed them from the densities
+    /// (for the unit tests).
+    #[cfg(test)]
+    fn mass_info(&self) -> (MassInfo, MassInfo) {
         let info = |handle: RigidBodyHandle| {
             let props = &self.world.bodies[handle].mass_properties().local_mprops;
             MassInfo {
@@ -393,8 +397,9 @@ impl Car {
     }
 
     /// Moves the whole car rigidly by (dx, dy) and gives every body the velocity `v`; for tests
-    /// and tools that need the car somewhere specific.
-    pub fn teleport(&mut self, dx: f64, dy: f64, v: [f64; 2]) {
+    /// that need the car somewhere specific (the unit tests, and the `test-hooks` feature).
+    #[cfg(any(test, feature = "test-hooks"))]
+    pub(crate) fn teleport(&mut self, dx: f64, dy: f64, v: [f64; 2]) {
         let handles = std::iter::once(self.hull).chain(self.wheels);
         for handle in handles {
             let body = &mut self.world.bodies[handle];

@@ -9,35 +9,51 @@
 //! println!("{} {} {}", first_frame.len(), step.reward, step.info.tiles_visited);
 //! ```
 
-pub mod actions;
-pub mod car;
-pub mod colours;
-pub mod constants;
-pub mod picture;
-pub mod render;
-pub mod rng;
-pub mod simd;
+// The modules are private: what other crates use is re-exported below, and nothing else.
+mod actions;
+mod car;
+mod colours;
+mod constants;
+mod picture;
+mod render;
+mod rng;
+mod simd;
 mod tiles;
-pub mod track;
-pub mod track_sets;
+mod track;
+mod track_sets;
 
+// The task: actions, options and the env itself (defined in this file), its tracks and colours.
 pub use actions::{Action, ActionError, Controls, PAPER_ACTION_COUNT, PAPER_ACTIONS};
-pub use constants::{FRAME_BYTES, STATE_H, STATE_W};
-
 pub use car::WheelPlacement;
 pub use colours::SceneColours;
-pub use track_sets::TrackSet;
+pub use constants::{
+    Colour, FRAME_BYTES, MAX_EPISODE_STEPS, STATE_H, STATE_W, VIDEO_H, VIDEO_W, WINDOW_H, WINDOW_W,
+};
+pub use track::{Tile, Track, TrackPoint};
+pub use track_sets::{
+    HELDOUT_TRACK_SEED, TEST_TRACK_SEED, TrackSet, TrackSetError, VALIDATION_TRACK_SEED,
+};
+// Drawing a scene at any size, and the PNG and GIF files made from frames.
+pub use picture::{GifRecorder, PictureError, RgbImage, read_png, write_png};
+pub use render::{
+    CarView, Pose, RenderError, Renderer, RoadPolygon, Scene, WheelView, render_frame,
+    render_observation,
+};
+// NumPy's generator, which kerb-agent also seeds its own draws from.
+pub use rng::{NumpyIntegers, Pcg64, Pcg64State};
+/// Runs a closure compiled for the widest vector extension this CPU has (AVX-512, or AVX2 and
+/// FMA), with the same arithmetic on every path: the rasteriser's loops and kerb-agent's
+/// Q-network kernels run inside it.
+pub use simd::fast as simd_fast;
+pub use simd::has_avx512;
 
 use car::Car;
 use constants::{
     FRICTION_LIMIT, GRASS_FRICTION_FACTOR, OFF_PLAYFIELD_REWARD, PLAYFIELD, STEP_PENALTY,
     TRACK_REWARD,
 };
-use render::{CarView, RoadPolygon, Scene};
-use rng::{NumpyIntegers, Pcg64};
 use thiserror::Error;
 use tiles::TileField;
-use track::Track;
 
 /// When an episode counts as a finished lap.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -514,7 +530,8 @@ impl CarRacing {
     }
 
     /// Moves the car rigidly by (dx, dy) and sets every car body's velocity to `velocity`:
-    /// for tools and tests that need the car in a particular place.
+    /// for tests that need the car in a particular place (the `test-hooks` feature only).
+    #[cfg(feature = "test-hooks")]
     pub fn displace_car(&mut self, dx: f64, dy: f64, velocity: [f64; 2]) -> Result<(), EnvError> {
         let episode = self.episode.as_mut().ok_or(EnvError::NotReset)?;
         episode.car.teleport(dx, dy, velocity);

@@ -128,7 +128,7 @@ fn check_size(width: usize, height: usize, rgb: &[u8]) -> Result<(), PictureErro
 
 /// Nearest-neighbour upscale of rows `width` pixels wide by an integer `factor` (0 is taken
 /// as 1); a trailing partial row is dropped.
-pub fn upscale_nearest(width: usize, rgb: &[u8], factor: usize) -> Vec<u8> {
+pub(crate) fn upscale_nearest(width: usize, rgb: &[u8], factor: usize) -> Vec<u8> {
     let factor = factor.max(1);
     let row_bytes = width * 3;
     if row_bytes == 0 {
@@ -200,11 +200,11 @@ pub fn read_png(path: &Path) -> Result<RgbImage, PictureError> {
 }
 
 /// Frame delay of the animation in centiseconds: 2 cs = 50 fps, the env's rate.
-pub const GIF_FRAME_DELAY_CS: u16 = 2;
+pub(crate) const GIF_FRAME_DELAY_CS: u16 = 2;
 
 /// NeuQuant sampling factor for per-frame palettes: 1 is best and slowest, 30 fastest. Our
 /// frames are mostly a few flat colours, so a coarse sample still finds every one of them.
-pub const GIF_QUANTISER_SPEED: i32 = 10;
+pub(crate) const GIF_QUANTISER_SPEED: i32 = 10;
 
 /// Writes an episode as an animated GIF (looping, 50 fps), one frame at a time, so a long
 /// episode never sits in memory.

@@ -1,5 +1,5 @@
 //! Runtime choice of vector width for the hand-written hot loops: the rasteriser's here, and
-//! the Q-network's in `kerb-agent` (which is why this module is public).
+//! the Q-network's in `kerb-agent` (which is why the crate re-exports `fast` as `simd_fast`).
 //!
 //! The crate is built for the baseline x86-64 target (SSE2), so LLVM vectorises those loops
 //! 4 lanes wide (2 for f64). [`fast`] runs a closure inside a function compiled with AVX-512
@@ -25,7 +25,7 @@ pub fn has_avx512() -> bool {
 }
 
 /// Whether this CPU has AVX2 and FMA (for kernels written with their intrinsics).
-pub fn has_avx2() -> bool {
+pub(crate) fn has_avx2() -> bool {
     width() != Width::Baseline
 }
 

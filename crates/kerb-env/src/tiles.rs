@@ -3,13 +3,13 @@
 //! coarse uniform grid so each query only tests the few tiles near the part.
 
 /// Polygons this close already touch (two Box2D polygon skins of 0.01).
-pub const CONTACT_SKIN: f64 = 0.02;
+pub(crate) const CONTACT_SKIN: f64 = 0.02;
 /// Side of a grid cell; a tile (3.5 × 13.3) spans only a few cells, a wheel at most four.
 const CELL: f64 = 8.0;
 
 /// A convex polygon of at most 8 vertices, counter-clockwise.
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Convex {
+pub(crate) struct Convex {
     points: [[f64; 2]; 8],
     len: usize,
 }
@@ -17,7 +17,7 @@ pub struct Convex {
 impl Convex {
     /// The convex hull of `points` (Box2D senses a tile quad through its hull, which matters
     /// when a sharp turn folds the inner edge of a quad over itself).
-    pub fn hull(points: &[[f64; 2]]) -> Convex {
+    pub(crate) fn hull(points: &[[f64; 2]]) -> Convex {
         let mut sorted: Vec<[f64; 2]> = points.to_vec();
         sorted.sort_by(|a, b| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1])));
         sorted.dedup();
@@ -49,7 +49,7 @@ impl Convex {
     }
 
     /// The polygon with every vertex mapped by `f` (a rigid motion keeps it convex and CCW).
-    pub fn map(&self, f: impl Fn([f64; 2]) -> [f64; 2]) -> Convex {
+    pub(crate) fn map(&self, f: impl Fn([f64; 2]) -> [f64; 2]) -> Convex {
         let mut out = *self;
         for p in &mut out.points[..self.len] {
             *p = f(*p);
@@ -58,12 +58,12 @@ impl Convex {
     }
 
     /// The vertices, counter-clockwise.
-    pub fn points(&self) -> &[[f64; 2]] {
+    pub(crate) fn points(&self) -> &[[f64; 2]] {
         &self.points[..self.len]
     }
 
     /// Axis-aligned bounds: [min_x, min_y, max_x, max_y].
-    pub fn bounds(&self) -> [f64; 4] {
+    pub(crate) fn bounds(&self) -> [f64; 4] {
         bounds_of(self.points())
     }
 }
@@ -130,7 +130,7 @@ fn separated_by_edges_of(a: &[[f64; 2]], b: &[[f64; 2]], margin: f64) -> bool {
 /// Whether two convex polygons (CCW) are within `margin` of each other, by the separating-axis
 /// theorem. Near two corners it is slightly generous (the margin is square, not round), which
 /// is well below anything the reward or friction can notice.
-pub fn overlaps(a: &[[f64; 2]], b: &[[f64; 2]], margin: f64) -> bool {
+pub(crate) fn overlaps(a: &[[f64; 2]], b: &[[f64; 2]], margin: f64) -> bool {
     !separated_by_edges_of(a, b, margin) && !separated_by_edges_of(b, a, margin)
 }
 
@@ -165,7 +165,7 @@ fn bounds_touch(a: &[f64; 4], b: &[f64; 4], margin: f64) -> bool {
 
 /// The tiles of one track, ready for overlap queries.
 #[derive(Clone, Debug)]
-pub struct TileField {
+pub(crate) struct TileField {
     hulls: Vec<Convex>,
     axes: Vec<EdgeAxes>,
     bounds: Vec<[f64; 4]>,
@@ -179,7 +179,7 @@ pub struct TileField {
 
 impl TileField {
     /// Indexes the tile quads (track order).
-    pub fn new<'a>(quads: impl IntoIterator<Item = &'a [[f64; 2]; 4]>) -> TileField {
+    pub(crate) fn new<'a>(quads: impl IntoIterator<Item = &'a [[f64; 2]; 4]>) -> TileField {
         let hulls: Vec<Convex> = quads.into_iter().map(|q| Convex::hull(q)).collect();
         let bounds: Vec<[f64; 4]> = hulls.iter().map(Convex::bounds).collect();
         let axes = hulls.iter().map(|h| EdgeAxes::of(h.points())).collect();
@@ -262,7 +262,7 @@ impl TileField {
 
     /// Appends to `out`, in increasing order and without repeats, every tile the convex
     /// polygon `part` touches.
-    pub fn touching(&self, part: &[[f64; 2]], out: &mut Vec<u32>) {
+    pub(crate) fn touching(&self, part: &[[f64; 2]], out: &mut Vec<u32>) {
         let start = out.len();
         let b = bounds_of(part);
         let Some((xs, ys)) = self.cell_range(&b) else {

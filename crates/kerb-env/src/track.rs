@@ -219,7 +219,7 @@ fn traverse(checkpoints: &[Checkpoint; CHECKPOINTS]) -> Vec<TrackPoint> {
 
 /// The indices (i1, i2) of the last two start-line crossings, scanning backwards (§3.3), or
 /// `None` when the traversal crossed fewer than twice.
-pub fn lap_bounds(traversal: &[TrackPoint]) -> Option<(usize, usize)> {
+pub(crate) fn lap_bounds(traversal: &[TrackPoint]) -> Option<(usize, usize)> {
     let mut i2 = None;
     let mut i = traversal.len();
     loop {
@@ -247,9 +247,10 @@ fn lap_from_traversal(traversal: &[TrackPoint]) -> Option<Vec<TrackPoint>> {
     (glue <= TRACK_DETAIL_STEP).then_some(lap)
 }
 
-/// The raw traversal of the attempt the generator's next 24 draws give (for tests and tools
-/// that check §3.7's raw length and crossing indices).
-pub fn raw_traversal(rng: &mut Pcg64) -> Vec<TrackPoint> {
+/// The raw traversal of the attempt the generator's next 24 draws give (for the tests that
+/// check §3.7's raw length and crossing indices).
+#[cfg(test)]
+fn raw_traversal(rng: &mut Pcg64) -> Vec<TrackPoint> {
     traverse(&draw_checkpoints(rng))
 }
 

@@ -2,8 +2,7 @@
 
 mod render_common;
 
-use kerb_env::rng::Pcg64;
-use kerb_env::track::Track;
+use kerb_env::{Pcg64, Track};
 
 /// Parses `idx,alpha,beta,x,y` rows.
 fn golden_rows() -> Vec<[f64; 5]> {

@@ -1,17 +1,16 @@
 //! One renderer drawing a whole lap of seed 0: the frames it keeps state between (the cached
 //! score readout) must equal those of a fresh renderer, whatever the score and the bars do.
 //! Also the fixed workload for counting the renderer's instructions with callgrind:
-//! `valgrind --tool=callgrind --toggle-collect='kerb_env::render::render_observation'`.
+//! `valgrind --tool=callgrind --toggle-collect='kerb_env::render_observation'`.
 
 mod render_common;
 
-use kerb_env::FRAME_BYTES;
-use kerb_env::render::{Renderer, Scene, render_observation};
+use kerb_env::{FRAME_BYTES, Renderer, Scene, render_observation};
 use render_common::*;
 
 /// The seed-0 scene with the car at track point `i`, moving at `speed`, showing `score`.
 fn scene_at<'a>(
-    road: &'a [kerb_env::render::RoadPolygon],
+    road: &'a [kerb_env::RoadPolygon],
     points: &[Point],
     i: usize,
     score: f64,

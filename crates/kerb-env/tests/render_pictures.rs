@@ -3,9 +3,10 @@
 
 mod render_common;
 
-use kerb_env::picture::{GifRecorder, read_png, write_png};
-use kerb_env::render::{Renderer, render_frame, render_observation};
-use kerb_env::{FRAME_BYTES, STATE_H, STATE_W};
+use kerb_env::{
+    FRAME_BYTES, GifRecorder, Renderer, STATE_H, STATE_W, read_png, render_frame,
+    render_observation, write_png,
+};
 use render_common::*;
 
 #[test]

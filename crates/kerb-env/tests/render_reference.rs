@@ -3,8 +3,7 @@
 
 mod render_common;
 
-use kerb_env::render::Renderer;
-use kerb_env::{FRAME_BYTES, STATE_W};
+use kerb_env::{FRAME_BYTES, Renderer, STATE_W};
 use render_common::*;
 
 fn our_seed0_frame() -> Vec<u8> {

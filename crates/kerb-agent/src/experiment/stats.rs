@@ -6,7 +6,7 @@
 //! `rng.integers(0, n, size=n)`, so a reviewer can recompute any interval with NumPy alone
 //! (`tests/data/experiment_stats.py` does, and the unit tests hold this module to its output).
 
-use kerb_env::rng::{NumpyIntegers, Pcg64};
+use kerb_env::{NumpyIntegers, Pcg64};
 
 /// The confidence of every interval.
 pub const CONFIDENCE: f64 = 0.95;

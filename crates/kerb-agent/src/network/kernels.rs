@@ -7,7 +7,7 @@ use super::{
     NetworkError, POOL, Result, Tail,
 };
 use candle_core::{CpuStorage, Device, Storage, Tensor};
-use kerb_env::simd;
+use kerb_env::{has_avx512, simd_fast};
 
 /// (batch, channels, rows, cols) of an activation map.
 #[derive(Clone, Copy, Debug)]
@@ -151,12 +151,12 @@ pub(super) fn conv_direct<'a, const F: usize, const R: usize>(
 ) -> Vec<f32> {
     let mut out = vec![0f32; shape.batch * F * shape.out.0 * shape.out.1];
     #[cfg(target_arch = "x86_64")]
-    if simd::has_avx512() {
+    if has_avx512() {
         // SAFETY: the CPU has AVX-512F, checked just above.
         unsafe { conv_direct_avx512::<F, R>(shape, kernels, &run, &mut out) };
         return out;
     }
-    simd::fast(
+    simd_fast(
         #[inline(always)]
         || conv_direct_portable::<F, R>(shape, kernels, &run, &mut out),
     );
@@ -221,7 +221,7 @@ pub(super) fn conv_direct_portable<'a, const F: usize, const R: usize>(
     out: &mut [f32],
 ) {
     let by_tap = weights_by_tap::<F>(kernels);
-    // Both closures must be inlined into the caller's feature frame (`simd::fast`): compiled
+    // Both closures must be inlined into the caller's feature frame (`kerb_env::simd_fast`): compiled
     // as functions of their own they get the baseline SSE2 only (measured: 58 % of a
     // training run's time in them on an AVX2 machine).
     for_output_blocks::<F, R>(

@@ -21,9 +21,7 @@ mod kernels;
 mod tests;
 
 use candle_core::{Device, Tensor};
-use kerb_env::PAPER_ACTION_COUNT;
-use kerb_env::rng::Pcg64;
-use kerb_env::simd;
+use kerb_env::{PAPER_ACTION_COUNT, Pcg64, simd_fast};
 use kernels::{
     Dims, PhasedInput, VECTOR, channel_sums, column_sums, conv1_direct, conv1_weight_grad,
     conv2_backward, conv2_direct, dense, matrix, pool_planar_bias_relu, relu_grad,
@@ -334,7 +332,7 @@ impl QNetwork {
     /// Q-values plus what the backward pass needs.
     pub fn forward(&self, states: &[u8], batch: usize) -> Result<(Vec<f32>, ForwardCache)> {
         let input = self.input_values(states, batch)?;
-        let phased = simd::fast(
+        let phased = simd_fast(
             #[inline(always)]
             || PhasedInput::new(&input, &self.geometry, batch),
         );
@@ -356,7 +354,7 @@ impl QNetwork {
             return Err(NetworkError::Mismatch);
         }
         let input = first.input_values(states, batch)?;
-        let phased = simd::fast(
+        let phased = simd_fast(
             #[inline(always)]
             || PhasedInput::new(&input, &first.geometry, batch),
         );
@@ -381,7 +379,7 @@ impl QNetwork {
         // Converting once and copying whole kernel rows is cheaper than converting each of the
         // ~5 overlapping copies im2col makes of every pixel.
         let mut input = Vec::with_capacity(expected + INPUT_PAD);
-        simd::fast(
+        simd_fast(
             #[inline(always)]
             || scale_bytes(states, self.input_scale, &mut input),
         );
@@ -400,7 +398,7 @@ impl QNetwork {
     ) -> Result<(Vec<f32>, Tail)> {
         let g = &self.geometry;
         let conv1_dims = Dims::new(batch, maps, g.conv1);
-        let (pooled1, arg1) = simd::fast(
+        let (pooled1, arg1) = simd_fast(
             #[inline(always)]
             || pool_planar_bias_relu(conv1, conv1_dims, first, &self.values[1]),
         );
@@ -410,7 +408,7 @@ impl QNetwork {
         pooled1.extend([0.0; VECTOR]);
         let conv2 = conv2_direct(&pooled1, g, batch, &self.values[2]);
         let conv2_dims = Dims::new(batch, CONV2_FILTERS, g.conv2);
-        let (flat, arg2) = simd::fast(
+        let (flat, arg2) = simd_fast(
             #[inline(always)]
             || pool_planar_bias_relu(&conv2, conv2_dims, 0, &self.values[3]),
         );
@@ -455,14 +453,14 @@ impl QNetwork {
         let d_flat = with_both(&d_flat, &cache.tail.flat, relu_grad)?;
         let pool2_dims = Dims::new(batch, CONV2_FILTERS, g.pool2);
         let d_conv2_bias = channel_sums(&d_flat, pool2_dims);
-        let (dw_conv2, mut d_pooled1) = simd::fast(
+        let (dw_conv2, mut d_pooled1) = simd_fast(
             #[inline(always)]
             || conv2_backward(g, &cache.tail, &self.values[2], &d_flat),
         );
         let pool1_dims = Dims::new(batch, CONV1_FILTERS, g.pool1);
         relu_grad_in_place(&mut d_pooled1, &cache.tail.pooled1);
         let d_conv1_bias = channel_sums(&d_pooled1, pool1_dims);
-        let dw_conv1 = simd::fast(
+        let dw_conv1 = simd_fast(
             #[inline(always)]
             || conv1_weight_grad(g, &cache.input, &d_pooled1, &cache.tail.arg1),
         );

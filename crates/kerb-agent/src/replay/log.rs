@@ -465,7 +465,7 @@ mod tests {
     use super::*;
     use crate::config::ReplaySampling;
     use crate::replay::{Batch, ReplayConfig};
-    use kerb_env::rng::Pcg64;
+    use kerb_env::Pcg64;
 
     const ACTIONS: usize = 5;
 

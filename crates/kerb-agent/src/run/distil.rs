@@ -30,7 +30,7 @@ use crate::replay::ReplayBuffer;
 use crate::sharded::{self, LossGradient, shard_ranges};
 use crate::threads::UpdateThreads;
 use anyhow::{Context, ensure};
-use kerb_env::rng::Pcg64;
+use kerb_env::Pcg64;
 use std::collections::BTreeMap;
 use std::ops::Range;
 use std::path::{Path, PathBuf};

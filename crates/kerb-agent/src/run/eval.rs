@@ -11,8 +11,7 @@ use crate::ddqn::{DdqnAgent, Decision, argmax};
 use crate::network::N_ACTIONS;
 use crate::preprocess::Preprocessor;
 use anyhow::{Context, bail};
-use kerb_env::picture::{GifRecorder, PictureError};
-use kerb_env::{CarRacing, EnvOptions, STATE_H, STATE_W};
+use kerb_env::{CarRacing, EnvOptions, GifRecorder, PictureError, STATE_H, STATE_W};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -20,7 +19,7 @@ use std::sync::mpsc;
 use std::time::Instant;
 
 pub use kerb_env::TrackSet;
-pub use kerb_env::track_sets::{HELDOUT_TRACK_SEED, TEST_TRACK_SEED, VALIDATION_TRACK_SEED};
+pub use kerb_env::{HELDOUT_TRACK_SEED, TEST_TRACK_SEED, VALIDATION_TRACK_SEED};
 
 /// Episodes of an evaluation that names no count.
 pub const DEFAULT_EVAL_EPISODES: u64 = 10;

@@ -323,7 +323,7 @@ fn kerb() -> Hyperparameters {
         action_repeat: 2,
         eval_action_repeat: Some(1),
         ignore_env_termination: false,
-        max_episode_steps: Some(kerb_env::constants::MAX_EPISODE_STEPS),
+        max_episode_steps: Some(kerb_env::MAX_EPISODE_STEPS),
         lap_rule: LapRule::Reference,
         checkpoint_interval: 50,
         eval_interval: 50,

@@ -130,7 +130,7 @@ impl EpisodeRules {
     pub fn default_step_limit(self) -> Option<u32> {
         match self {
             EpisodeRules::Standard | EpisodeRules::KerbTrain | EpisodeRules::KerbTrainTerminal => {
-                Some(kerb_env::constants::MAX_EPISODE_STEPS)
+                Some(kerb_env::MAX_EPISODE_STEPS)
             }
             EpisodeRules::SeedTrain | EpisodeRules::SeedTest => None,
         }

@@ -154,11 +154,11 @@ pub enum RenderError {
 }
 
 /// The largest frame side [`Renderer::new`] accepts (keeps pixel indices and buffers sane).
-pub const MAX_FRAME_SIDE: usize = 16_384;
+pub(crate) const MAX_FRAME_SIDE: usize = 16_384;
 
 /// Zoom in surface pixels per world unit at simulated time `t` (§8.2): the camera starts at
 /// 0.1·SCALE and reaches ZOOM·SCALE after one second.
-pub fn zoom_at(t: f64) -> f64 {
+pub(crate) fn zoom_at(t: f64) -> f64 {
     0.1 * SCALE * (1.0 - t).max(0.0) + ZOOM * SCALE * t.min(1.0)
 }
 

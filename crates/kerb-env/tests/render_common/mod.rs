@@ -6,27 +6,44 @@
 
 use std::path::PathBuf;
 
-use kerb_env::constants::{
-    BACKGROUND_COLOUR, BORDER, BORDER_MIN_COUNT, CURB_RED, CURB_WHITE, GRASS_COLOUR, ROAD_COLOUR,
-    TRACK_REWARD, TRACK_TURN_RATE, TRACK_WIDTH, WHEEL_POS,
-};
-use kerb_env::render::{CarView, Pose, RoadPolygon, Scene};
+use kerb_env::{CarView, Colour, Pose, RoadPolygon, Scene};
+
+// Gymnasium's `car_racing.py` values, written out here rather than taken from kerb-env, so
+// that the scenes these tests draw follow the reference and not the code under test.
+const SCALE: f64 = 6.0;
+const CAR_SIZE: f64 = 0.02;
+const TRACK_TURN_RATE: f64 = 0.31;
+const TRACK_WIDTH: f64 = 40.0 / SCALE;
+const BORDER: f64 = 8.0 / SCALE;
+const BORDER_MIN_COUNT: usize = 4;
+const TRACK_REWARD: f64 = 1000.0;
+const WHEEL_POS: [[f64; 2]; 4] = [
+    [-55.0 * CAR_SIZE, 80.0 * CAR_SIZE],
+    [55.0 * CAR_SIZE, 80.0 * CAR_SIZE],
+    [-55.0 * CAR_SIZE, -82.0 * CAR_SIZE],
+    [55.0 * CAR_SIZE, -82.0 * CAR_SIZE],
+];
+const ROAD_COLOUR: Colour = [102.0, 102.0, 102.0];
+const BACKGROUND_COLOUR: Colour = [102.0, 204.0, 102.0];
+const GRASS_COLOUR: Colour = [102.0, 230.0, 102.0];
+const CURB_WHITE: Colour = [255.0, 255.0, 255.0];
+const CURB_RED: Colour = [255.0, 0.0, 0.0];
 
 /// Where the golden data lives: inside the crate, so a fresh clone needs nothing else.
-pub fn reference_dir() -> PathBuf {
+pub(crate) fn reference_dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data")
 }
 
 /// One centre-line point of the reference track.
 #[derive(Clone, Copy, Debug)]
-pub struct Point {
+pub(crate) struct Point {
     pub beta: f64,
     pub x: f64,
     pub y: f64,
 }
 
 /// The seed-0 track points, in order.
-pub fn seed0_track() -> Vec<Point> {
+pub(crate) fn seed0_track() -> Vec<Point> {
     let text = std::fs::read_to_string(reference_dir().join("gym_track_seed0.csv"))
         .expect("reference track CSV");
     text.lines()
@@ -68,7 +85,7 @@ fn curb_flags(points: &[Point]) -> Vec<bool> {
 }
 
 /// The draw list of §3.6: tile i, then its curb if any. `visited` tiles show the base colour.
-pub fn road(points: &[Point], visited: &[usize]) -> Vec<RoadPolygon> {
+pub(crate) fn road(points: &[Point], visited: &[usize]) -> Vec<RoadPolygon> {
     let n = points.len();
     let flags = curb_flags(points);
     let mut list = Vec::new();
@@ -106,7 +123,7 @@ pub fn road(points: &[Point], visited: &[usize]) -> Vec<RoadPolygon> {
 }
 
 /// A car at rest at (x, y) with hull angle `angle`: wheels at their anchors, straight.
-pub fn car_at(x: f64, y: f64, angle: f64) -> CarView {
+pub(crate) fn car_at(x: f64, y: f64, angle: f64) -> CarView {
     let (sin, cos) = angle.sin_cos();
     let mut car = CarView {
         hull: Pose { x, y, angle },
@@ -123,17 +140,17 @@ pub fn car_at(x: f64, y: f64, angle: f64) -> CarView {
 }
 
 /// Simulated time after `steps` agent steps past reset, accumulated as the env does.
-pub fn time_after(steps: u32) -> f64 {
+pub(crate) fn time_after(steps: u32) -> f64 {
     (0..=steps).fold(0.0, |t, _| t + 0.02)
 }
 
 /// Hull angle of the reference car after 60 no-op steps on seed 0 (it settles from the
 /// start heading −0.0890).
-pub const SEED0_STEP60_ANGLE: f64 = -0.0847;
+pub(crate) const SEED0_STEP60_ANGLE: f64 = -0.0847;
 
 /// The seed-0 scene after 60 no-op steps: tiles 0 and 1 touched at reset, reward
 /// 2·1000/N − 60·0.1 shown as "0000".
-pub fn seed0_step60<'a>(road: &'a [RoadPolygon], points: &[Point]) -> Scene<'a> {
+pub(crate) fn seed0_step60<'a>(road: &'a [RoadPolygon], points: &[Point]) -> Scene<'a> {
     Scene {
         road,
         background: BACKGROUND_COLOUR,
@@ -145,7 +162,7 @@ pub fn seed0_step60<'a>(road: &'a [RoadPolygon], points: &[Point]) -> Scene<'a> 
 }
 
 /// The 96×96 reference observation from the `.npy` file (uint8, (96, 96, 3), C order).
-pub fn reference_frame() -> Vec<u8> {
+pub(crate) fn reference_frame() -> Vec<u8> {
     let bytes = std::fs::read(reference_dir().join("gym_frame_seed0_step60.npy"))
         .expect("reference frame .npy");
     assert_eq!(&bytes[..6], b"\x93NUMPY", "not an .npy file");
@@ -159,7 +176,7 @@ pub fn reference_frame() -> Vec<u8> {
 }
 
 /// RGB of pixel (row, col) of a frame `width` wide.
-pub fn pixel(frame: &[u8], width: usize, r: usize, c: usize) -> [u8; 3] {
+pub(crate) fn pixel(frame: &[u8], width: usize, r: usize, c: usize) -> [u8; 3] {
     let i = (r * width + c) * 3;
     [frame[i], frame[i + 1], frame[i + 2]]
 }
