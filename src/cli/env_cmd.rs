@@ -53,7 +53,7 @@ struct TrackRow {
 }
 
 /// Prints the track CSV.
-pub fn tracks(args: &TracksArgs) -> anyhow::Result<()> {
+pub(super) fn tracks(args: &TracksArgs) -> anyhow::Result<()> {
     let seeds = parse_seeds(&args.seeds)?;
     let mut out = csv::Writer::from_writer(std::io::stdout().lock());
     for seed in seeds {
@@ -281,7 +281,7 @@ fn measure(steps: u64, render: bool) -> anyhow::Result<BenchReport> {
 }
 
 /// Runs the env benchmark.
-pub fn bench(args: &EnvBenchArgs) -> anyhow::Result<()> {
+pub(super) fn bench(args: &EnvBenchArgs) -> anyhow::Result<()> {
     if args.steps == 0 {
         bail!("--steps must be at least 1");
     }

@@ -69,7 +69,7 @@ impl FrameSource {
 }
 
 /// Writes the requested PNG and/or GIF.
-pub fn render(args: &RenderArgs) -> anyhow::Result<()> {
+pub(super) fn render(args: &RenderArgs) -> anyhow::Result<()> {
     if args.out.is_none() && args.gif.is_none() {
         bail!("nothing to write: give --out FILE.png and/or --gif FILE.gif");
     }

@@ -10,7 +10,7 @@ use kerb_agent::run::{
 use std::path::{Path, PathBuf};
 
 /// Evaluates from the command line.
-pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
+pub(super) fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     let (checkpoint, ensemble) = match &args.policy {
         Some(run_dir) => policy_checkpoints(&Policy::read(run_dir)?, run_dir),
         None => (

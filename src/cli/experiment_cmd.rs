@@ -46,7 +46,7 @@ const LOCK_FILE: &str = "lock";
 const WALL_FILE: &str = "wall.json";
 
 /// Runs or resumes the experiment of `args.spec` in `args.out`.
-pub fn run(args: &ExperimentRunArgs) -> anyhow::Result<()> {
+pub(super) fn run(args: &ExperimentRunArgs) -> anyhow::Result<()> {
     let spec = read_spec(&args.spec, &args.out)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("Failed to create {}", args.out.display()))?;
@@ -257,7 +257,7 @@ impl<'a> WorkQueue<'a> {
 }
 
 /// Prints the report of experiment directory `args.dir`, rewriting its summary files.
-pub fn report(args: &ExperimentReportArgs) -> anyhow::Result<()> {
+pub(super) fn report(args: &ExperimentReportArgs) -> anyhow::Result<()> {
     let spec = read_frozen(&args.dir)?;
     let summary = write_outputs(&args.dir, &spec)?;
     print!("{}", kerb_agent::experiment::report::markdown(&summary));

@@ -21,7 +21,7 @@ use std::str::FromStr;
 /// kerb: train and evaluate Double DQN agents on a fast Rust CarRacing.
 #[derive(Debug, Parser)]
 #[command(name = "kerb", version, about)]
-pub struct Cli {
+pub(crate) struct Cli {
     /// What to do; without a subcommand kerb starts the service.
     #[command(subcommand)]
     pub command: Option<Command>,
@@ -29,7 +29,7 @@ pub struct Cli {
 
 /// Subcommands.
 #[derive(Debug, Subcommand)]
-pub enum Command {
+pub(crate) enum Command {
     /// Run the HTTP training service (the default).
     Serve(kerb_service::config::ServiceConfig),
     /// Run jobs from a shared database, without the API (a health endpoint only).
@@ -50,7 +50,7 @@ pub enum Command {
 
 /// `kerb env …` subcommands.
 #[derive(Debug, Subcommand)]
-pub enum EnvCommand {
+pub(crate) enum EnvCommand {
     /// Print `seed,tiles,curbs,length` CSV for a range of track seeds.
     Tracks(TracksArgs),
     /// Measure steps per second (observation rendered every step) and reset time.
@@ -61,7 +61,7 @@ pub enum EnvCommand {
 
 /// Arguments of `kerb env tracks`.
 #[derive(Debug, Args)]
-pub struct TracksArgs {
+pub(crate) struct TracksArgs {
     /// Seed range, `A..B` (B excluded) or a single seed.
     #[arg(long, default_value = "0..10")]
     pub seeds: String,
@@ -69,7 +69,7 @@ pub struct TracksArgs {
 
 /// Arguments of `kerb env bench`.
 #[derive(Debug, Args)]
-pub struct EnvBenchArgs {
+pub(crate) struct EnvBenchArgs {
     /// Steps to time.
     #[arg(long, default_value_t = 20_000)]
     pub steps: u64,
@@ -80,7 +80,7 @@ pub struct EnvBenchArgs {
 
 /// A scripted policy for `kerb env render`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum RenderPolicy {
+pub(crate) enum RenderPolicy {
     /// No controls.
     Noop,
     /// Uniformly random paper actions (seeded).
@@ -91,7 +91,7 @@ pub enum RenderPolicy {
 
 /// Arguments of `kerb env render`.
 #[derive(Debug, Args)]
-pub struct RenderArgs {
+pub(crate) struct RenderArgs {
     /// Track seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -117,7 +117,7 @@ pub struct RenderArgs {
 
 /// Arguments of `kerb train`.
 #[derive(Debug, Args)]
-pub struct TrainArgs {
+pub(crate) struct TrainArgs {
     /// Starting hyperparameter set.
     #[arg(long, default_value_t, value_parser = named::<Preset>())]
     pub preset: Preset,
@@ -147,7 +147,7 @@ pub struct TrainArgs {
 
 /// Arguments of `kerb eval`.
 #[derive(Debug, Args)]
-pub struct EvalArgs {
+pub(crate) struct EvalArgs {
     /// Checkpoint file (safetensors).
     #[arg(long, required_unless_present = "policy")]
     pub checkpoint: Option<PathBuf>,
@@ -195,7 +195,7 @@ pub struct EvalArgs {
 
 /// `kerb experiment …` subcommands.
 #[derive(Debug, Subcommand)]
-pub enum ExperimentCommand {
+pub(crate) enum ExperimentCommand {
     /// Run (or resume) an experiment from its spec, on this machine.
     Run(ExperimentRunArgs),
     /// Print an experiment directory's report (Markdown) and rewrite its summary files.
@@ -204,7 +204,7 @@ pub enum ExperimentCommand {
 
 /// Arguments of `kerb experiment run`.
 #[derive(Debug, Args)]
-pub struct ExperimentRunArgs {
+pub(crate) struct ExperimentRunArgs {
     /// The spec (TOML, or JSON for a `.json` name).
     pub spec: PathBuf,
     /// The experiment's directory: its frozen spec, every run, the summary and the report.
@@ -222,7 +222,7 @@ pub struct ExperimentRunArgs {
 
 /// Arguments of `kerb experiment report`.
 #[derive(Debug, Args)]
-pub struct ExperimentReportArgs {
+pub(crate) struct ExperimentReportArgs {
     /// The experiment's directory (`kerb experiment run --out`).
     pub dir: PathBuf,
 }
@@ -240,13 +240,13 @@ fn cancel_on_ctrl_c() -> anyhow::Result<CancelToken> {
 }
 
 /// `--threads`, or every core the process may use.
-pub fn threads_or_all(threads: Option<u16>) -> usize {
+pub(crate) fn threads_or_all(threads: Option<u16>) -> usize {
     threads.map_or_else(kerb_agent::process::available_cores, usize::from)
 }
 
 /// Arguments of `kerb plot`.
 #[derive(Debug, Args)]
-pub struct PlotArgs {
+pub(crate) struct PlotArgs {
     /// Run directory written by `kerb train` (its `episodes.csv` is read).
     #[arg(long)]
     pub run: PathBuf,
@@ -277,7 +277,7 @@ pub struct PlotArgs {
 }
 
 /// Runs the parsed command line.
-pub fn run(cli: Cli) -> anyhow::Result<()> {
+pub(crate) fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         None => kerb_service::serve(kerb_service::config::ServiceConfig::from_env_and_defaults()),
         Some(Command::Serve(config)) => kerb_service::serve(config),

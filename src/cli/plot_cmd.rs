@@ -10,7 +10,7 @@ use serde::de::DeserializeOwned;
 use std::path::{Path, PathBuf};
 
 /// Draws the curve and writes it to `--out`.
-pub fn plot(args: &PlotArgs) -> anyhow::Result<()> {
+pub(super) fn plot(args: &PlotArgs) -> anyhow::Result<()> {
     let episodes = read_episodes(&args.run.join("episodes.csv"))?;
     let mut points = args
         .eval_csv

@@ -35,7 +35,7 @@ pub(super) const EPISODES_CSV: &str = "episodes.csv";
 pub(super) const EVALUATIONS_CSV: &str = "training_evaluations.csv";
 
 /// Trains from the command line.
-pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
+pub(super) fn train(args: &TrainArgs) -> anyhow::Result<()> {
     let (dir, run, resume) = match &args.resume {
         Some(dir) => (dir.clone(), resumed_run(dir, args.episodes)?, true),
         None => {

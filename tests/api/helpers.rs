@@ -11,7 +11,7 @@ use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
 
 /// The tiny training job the suite uses with the real runner.
-pub fn tiny_train() -> Value {
+pub(crate) fn tiny_train() -> Value {
     json!({
         "kind": "train",
         "preset": "seed",
@@ -40,7 +40,7 @@ fn init_logging() {
 /// `latest` checkpoint (the preset's interval is 100) and no periodic evaluation. An episode
 /// takes milliseconds, so a test that must act on a running job gives it many episodes and
 /// cancels it rather than waiting for a fixed time.
-pub fn short_train(episodes: u64, seed: u64) -> Value {
+pub(crate) fn short_train(episodes: u64, seed: u64) -> Value {
     json!({
         "kind": "train",
         "preset": "seed",
@@ -53,7 +53,7 @@ pub fn short_train(episodes: u64, seed: u64) -> Value {
 }
 
 /// How a test app differs from the defaults.
-pub struct Options {
+pub(crate) struct Options {
     /// The job runner: the real RL core, or a probe wrapped around it.
     pub runner: Arc<dyn JobRunner>,
     /// Concurrency limit.
@@ -82,7 +82,7 @@ impl Default for Options {
 }
 
 /// A running server.
-pub struct TestApp {
+pub(crate) struct TestApp {
     pub address: String,
     pub client: reqwest::Client,
     pub dir: Arc<tempfile::TempDir>,
@@ -92,12 +92,12 @@ pub struct TestApp {
 }
 
 /// A server with the real runner on a fresh data directory.
-pub async fn spawn_app() -> TestApp {
+pub(crate) async fn spawn_app() -> TestApp {
     spawn_app_with(Options::default()).await
 }
 
 /// A server with `options`.
-pub async fn spawn_app_with(options: Options) -> TestApp {
+pub(crate) async fn spawn_app_with(options: Options) -> TestApp {
     init_logging();
     let dir = options
         .data_dir
@@ -125,7 +125,7 @@ pub async fn spawn_app_with(options: Options) -> TestApp {
 }
 
 impl TestApp {
-    pub fn url(&self, path: &str) -> String {
+    pub(crate) fn url(&self, path: &str) -> String {
         format!("{}{}", self.address, path)
     }
 
@@ -136,7 +136,7 @@ impl TestApp {
         }
     }
 
-    pub async fn get(&self, path: &str) -> reqwest::Response {
+    pub(crate) async fn get(&self, path: &str) -> reqwest::Response {
         self.authed(self.client.get(self.url(path)))
             .send()
             .await
@@ -144,18 +144,18 @@ impl TestApp {
     }
 
     /// GET `path`, read as JSON.
-    pub async fn get_json(&self, path: &str) -> Value {
+    pub(crate) async fn get_json(&self, path: &str) -> Value {
         self.get(path).await.json().await.expect("JSON body")
     }
 
-    pub async fn post(&self, path: &str) -> reqwest::Response {
+    pub(crate) async fn post(&self, path: &str) -> reqwest::Response {
         self.authed(self.client.post(self.url(path)))
             .send()
             .await
             .expect("request")
     }
 
-    pub async fn delete(&self, path: &str) -> reqwest::Response {
+    pub(crate) async fn delete(&self, path: &str) -> reqwest::Response {
         self.authed(self.client.delete(self.url(path)))
             .send()
             .await
@@ -163,14 +163,14 @@ impl TestApp {
     }
 
     /// POSTs `body` as JSON to `path`.
-    pub async fn post_json(&self, path: &str, body: &Value) -> reqwest::Response {
+    pub(crate) async fn post_json(&self, path: &str, body: &Value) -> reqwest::Response {
         self.authed(self.client.post(self.url(path)).json(body))
             .send()
             .await
             .expect("request")
     }
 
-    pub async fn post_job(&self, body: &Value) -> reqwest::Response {
+    pub(crate) async fn post_job(&self, body: &Value) -> reqwest::Response {
         self.authed(self.client.post(self.url("/v1/jobs")).json(body))
             .send()
             .await
@@ -178,18 +178,18 @@ impl TestApp {
     }
 
     /// Submits and returns the created job's JSON.
-    pub async fn submit(&self, body: &Value) -> Value {
+    pub(crate) async fn submit(&self, body: &Value) -> Value {
         let response = self.post_job(body).await;
         assert_eq!(response.status(), 201, "submission refused");
         response.json().await.expect("job json")
     }
 
-    pub async fn job(&self, id: &str) -> Value {
+    pub(crate) async fn job(&self, id: &str) -> Value {
         self.get_json(&format!("/v1/jobs/{id}")).await
     }
 
     /// Polls until the job is in one of `statuses`.
-    pub async fn wait_for(&self, id: &str, statuses: &[&str], timeout: Duration) -> Value {
+    pub(crate) async fn wait_for(&self, id: &str, statuses: &[&str], timeout: Duration) -> Value {
         let deadline = Instant::now() + timeout;
         loop {
             let job = self.job(id).await;
@@ -205,7 +205,7 @@ impl TestApp {
     }
 
     /// Polls until the job has stored at least `n` episodes.
-    pub async fn wait_for_episodes(&self, id: &str, n: i64, timeout: Duration) {
+    pub(crate) async fn wait_for_episodes(&self, id: &str, n: i64, timeout: Duration) {
         let deadline = Instant::now() + timeout;
         loop {
             let job = self.job(id).await;
@@ -222,7 +222,7 @@ impl TestApp {
     }
 
     /// Row counts of (jobs, episodes, checkpoints, evaluations), read from the database.
-    pub async fn rows(&self) -> [i64; 4] {
+    pub(crate) async fn rows(&self) -> [i64; 4] {
         let url = format!("sqlite://{}", self.dir.path().join("kerb.db").display());
         let pool = sqlx::SqlitePool::connect(&url).await.expect("db");
         let mut out = [0; 4];
@@ -242,7 +242,7 @@ impl TestApp {
     /// When the job was first claimed and when it settled (stored timestamps, millisecond
     /// UTC text, so text order is time order). The slot is freed only after `finished_at`
     /// is written, so these spans cover each job's time in a slot.
-    pub async fn span(&self, id: &str) -> (String, String) {
+    pub(crate) async fn span(&self, id: &str) -> (String, String) {
         let job = self.job(id).await;
         let at = |key: &str| {
             job[key]
@@ -254,7 +254,7 @@ impl TestApp {
     }
 
     /// Cancels a job and waits until it is settled as cancelled.
-    pub async fn cancel(&self, id: &str) -> Value {
+    pub(crate) async fn cancel(&self, id: &str) -> Value {
         let response = self.post(&format!("/v1/jobs/{id}/cancel")).await;
         assert_eq!(response.status(), 200, "cancel refused");
         self.wait_for(id, &["cancelled"], Duration::from_secs(30))
@@ -262,7 +262,7 @@ impl TestApp {
     }
 
     /// Episode numbers stored for a job, straight from the database.
-    pub async fn stored_episodes(&self, id: &str) -> Vec<i64> {
+    pub(crate) async fn stored_episodes(&self, id: &str) -> Vec<i64> {
         self.episode_column(
             id,
             "SELECT episode FROM episodes WHERE job_id = ? ORDER BY episode",
@@ -272,7 +272,7 @@ impl TestApp {
 
     /// One column of a job's stored episodes, in episode order, read straight from SQLite
     /// (`query` selects it for `job_id = ?`).
-    pub async fn episode_column<T>(&self, id: &str, query: &'static str) -> Vec<T>
+    pub(crate) async fn episode_column<T>(&self, id: &str, query: &'static str) -> Vec<T>
     where
         T: Send + Unpin + for<'r> sqlx::Decode<'r, sqlx::Sqlite> + sqlx::Type<sqlx::Sqlite>,
         (T,): for<'r> sqlx::FromRow<'r, sqlx::sqlite::SqliteRow>,
@@ -289,7 +289,7 @@ impl TestApp {
     }
 
     /// Graceful shutdown, as on SIGTERM; returns the data directory for a restart.
-    pub async fn stop(self) -> Arc<tempfile::TempDir> {
+    pub(crate) async fn stop(self) -> Arc<tempfile::TempDir> {
         self.shutdown.cancel();
         tokio::time::timeout(Duration::from_secs(20), self.handle)
             .await
@@ -301,7 +301,7 @@ impl TestApp {
 }
 
 /// Asserts an error response's status and code; returns its body.
-pub async fn assert_error(response: reqwest::Response, status: u16, code: &str) -> Value {
+pub(crate) async fn assert_error(response: reqwest::Response, status: u16, code: &str) -> Value {
     assert_eq!(response.status(), status, "status");
     let body: Value = response.json().await.expect("error body is JSON");
     assert_eq!(body["error"]["code"], code, "{body}");
@@ -310,7 +310,7 @@ pub async fn assert_error(response: reqwest::Response, status: u16, code: &str) 
 }
 
 /// The `kerb` binary serving `data_dir` as a child process, so a test can signal or kill it.
-pub struct Server {
+pub(crate) struct Server {
     /// The process.
     pub child: Child,
     /// Its base URL.
@@ -319,7 +319,7 @@ pub struct Server {
 
 impl Server {
     /// Starts `kerb serve` on a free loopback port with a 2 s lease and a 100 ms tick.
-    pub fn start(data_dir: &Path) -> Server {
+    pub(crate) fn start(data_dir: &Path) -> Server {
         let mut child = Command::new(env!("CARGO_BIN_EXE_kerb"))
             .args([
                 "serve",
@@ -343,12 +343,12 @@ impl Server {
     }
 
     /// A job as the server shows it.
-    pub async fn job(&self, client: &reqwest::Client, id: &str) -> Value {
+    pub(crate) async fn job(&self, client: &reqwest::Client, id: &str) -> Value {
         self.get_json(client, &format!("/v1/jobs/{id}")).await
     }
 
     /// GET `path` as JSON.
-    pub async fn get_json(&self, client: &reqwest::Client, path: &str) -> Value {
+    pub(crate) async fn get_json(&self, client: &reqwest::Client, path: &str) -> Value {
         client
             .get(format!("{}{path}", self.address))
             .send()
@@ -360,7 +360,7 @@ impl Server {
     }
 
     /// Sends `signal` and waits for the process to end.
-    pub fn signal_and_wait(&mut self, signal: libc::c_int) -> std::process::ExitStatus {
+    pub(crate) fn signal_and_wait(&mut self, signal: libc::c_int) -> std::process::ExitStatus {
         // SAFETY: kill(2) on our own child's pid, which it keeps until we wait for it.
         assert_eq!(
             unsafe { libc::kill(self.child.id() as libc::pid_t, signal) },

@@ -4,7 +4,7 @@ use std::path::Path;
 
 /// A per-episode CSV file's rows without the wall-time column (the only one that is not
 /// reproducible).
-pub fn rows_without_wall_time(path: &Path) -> Vec<Vec<String>> {
+pub(crate) fn rows_without_wall_time(path: &Path) -> Vec<Vec<String>> {
     let mut reader = csv::Reader::from_path(path).unwrap();
     let headers = reader.headers().unwrap().clone();
     let wall = headers.iter().position(|h| h == "wall_time_s").unwrap();

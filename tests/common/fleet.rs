@@ -22,7 +22,7 @@ use std::time::{Duration, Instant};
 
 /// The services of a fleet: the database and the S3 server, and the relays namespaced
 /// workers reach them through.
-pub struct Services {
+pub(crate) struct Services {
     /// The private PostgreSQL server (stopped and started again by the restart case).
     pub database: ThrowawayPostgres,
     s3: S3Server,
@@ -30,7 +30,7 @@ pub struct Services {
 }
 
 /// The services' addresses for namespaced workers.
-pub struct Relays {
+pub(crate) struct Relays {
     /// The database's.
     pub database: Relay,
     /// The S3 server's (stopped for the S3 outage).
@@ -40,7 +40,7 @@ pub struct Relays {
 impl Services {
     /// Starts them, on loopback only; `None` (said on stderr) when PostgreSQL or moto is
     /// missing, unless services are required.
-    pub fn start(test: &str) -> Option<Services> {
+    pub(crate) fn start(test: &str) -> Option<Services> {
         Some(Services {
             database: ThrowawayPostgres::start(test)?,
             s3: S3Server::start(test)?,
@@ -50,7 +50,7 @@ impl Services {
 
     /// As [`Services::start`], with relays on [`SERVICES`] for workers behind links (make the
     /// links first: the address exists only while a link has it).
-    pub fn start_relayed(test: &str) -> Option<Services> {
+    pub(crate) fn start_relayed(test: &str) -> Option<Services> {
         let mut services = Self::start(test)?;
         let relay = |url: &str| {
             let upstream = SocketAddr::from(([127, 0, 0, 1], port_of(url)));
@@ -64,12 +64,12 @@ impl Services {
     }
 
     /// The relays (panics for services started without).
-    pub fn relays(&self) -> &Relays {
+    pub(crate) fn relays(&self) -> &Relays {
         self.relays.as_ref().expect("services started with relays")
     }
 
     /// The database URL: direct on loopback, or through the relay.
-    pub fn database_url(&self, relayed: bool) -> String {
+    pub(crate) fn database_url(&self, relayed: bool) -> String {
         if relayed {
             let address = self.relays().database.address();
             format!("postgres://postgres@{address}/postgres")
@@ -79,7 +79,7 @@ impl Services {
     }
 
     /// The AWS variables for a process: moto direct, or through the relay.
-    pub fn s3_env(&self, relayed: bool) -> Vec<(&'static str, String)> {
+    pub(crate) fn s3_env(&self, relayed: bool) -> Vec<(&'static str, String)> {
         let mut env = self.s3.env();
         if relayed {
             let endpoint = format!("http://{}", self.relays().s3.address());
@@ -93,7 +93,7 @@ impl Services {
     }
 
     /// The artifact store every process of the fleet names.
-    pub fn artifacts_url(&self) -> String {
+    pub(crate) fn artifacts_url(&self) -> String {
         self.s3.url("fleet")
     }
 }
@@ -106,7 +106,7 @@ fn port_of(url: &str) -> u16 {
 
 /// Settings every process of a fleet shares.
 #[derive(Clone, Debug)]
-pub struct Settings {
+pub(crate) struct Settings {
     /// Lease length, seconds.
     pub lease_secs: u64,
     /// Scheduler tick, milliseconds.
@@ -114,7 +114,7 @@ pub struct Settings {
 }
 
 /// A `kerb` process of the fleet; killed on drop.
-pub struct Member {
+pub(crate) struct Member {
     child: Child,
     /// Where its HTTP endpoint listens (in its namespace, for a worker behind a link).
     pub address: String,
@@ -124,7 +124,7 @@ pub struct Member {
 
 impl Member {
     /// The API: `kerb serve --workers 0`, on loopback, its connections direct.
-    pub fn api(services: &Services, settings: &Settings) -> Member {
+    pub(crate) fn api(services: &Services, settings: &Settings) -> Member {
         Self::start(
             "serve",
             None,
@@ -138,7 +138,7 @@ impl Member {
 
     /// A worker running one job at a time: in `link`'s namespace, through the relays, when
     /// given; else beside the test, direct.
-    pub fn worker(services: &Services, link: Option<&Link>, settings: &Settings) -> Member {
+    pub(crate) fn worker(services: &Services, link: Option<&Link>, settings: &Settings) -> Member {
         Self::start(
             "worker",
             link,
@@ -193,23 +193,23 @@ impl Member {
     }
 
     /// Its process id.
-    pub fn pid(&self) -> u32 {
+    pub(crate) fn pid(&self) -> u32 {
         self.child.id()
     }
 
     /// Sends it `signal`.
-    pub fn signal(&self, signal: libc::c_int) {
+    pub(crate) fn signal(&self, signal: libc::c_int) {
         // SAFETY: kill(2) on our own child, which keeps its pid until we wait for it.
         assert_eq!(unsafe { libc::kill(self.pid() as libc::pid_t, signal) }, 0);
     }
 
     /// What it has logged so far.
-    pub fn log(&self) -> String {
+    pub(crate) fn log(&self) -> String {
         std::fs::read_to_string(&self.log).unwrap_or_default()
     }
 
     /// Whether it has exited (and how), without waiting.
-    pub fn exited(&mut self) -> Option<std::process::ExitStatus> {
+    pub(crate) fn exited(&mut self) -> Option<std::process::ExitStatus> {
         self.child.try_wait().unwrap()
     }
 }
@@ -222,7 +222,7 @@ impl Drop for Member {
 }
 
 /// The worker process a lease owner name belongs to (`worker-<pid>-<id>`).
-pub fn owner_pid(owner: &str) -> u32 {
+pub(crate) fn owner_pid(owner: &str) -> u32 {
     owner
         .split('-')
         .nth(1)
@@ -233,7 +233,7 @@ pub fn owner_pid(owner: &str) -> u32 {
 /// A training job of the seed preset with `episodes` episodes of up to `frames` frames,
 /// learning from its 8th decision on batches of 4: a fraction of a second per episode, and
 /// about 1.9 MB of artifacts per episode (its `latest` checkpoint and replay segment).
-pub fn tiny_training(seed: u64, episodes: u64, frames: u64) -> Value {
+pub(crate) fn tiny_training(seed: u64, episodes: u64, frames: u64) -> Value {
     json!({
         "kind": "train",
         "preset": "seed",
@@ -247,7 +247,7 @@ pub fn tiny_training(seed: u64, episodes: u64, frames: u64) -> Value {
 
 /// Waits until every job of `ids` has succeeded (panicking on one that failed); the time it
 /// took.
-pub async fn wait_all_succeeded(store: &Store, ids: &[String], limit: Duration) -> Duration {
+pub(crate) async fn wait_all_succeeded(store: &Store, ids: &[String], limit: Duration) -> Duration {
     let started = Instant::now();
     wait_until("every job to succeed", limit, || async {
         let mut done = 0;
@@ -263,7 +263,7 @@ pub async fn wait_all_succeeded(store: &Store, ids: &[String], limit: Duration) 
 }
 
 /// Asserts that job `id` stored each of its `episodes` episodes once, in order.
-pub async fn assert_each_episode_once(store: &Store, id: &str, episodes: u64) {
+pub(crate) async fn assert_each_episode_once(store: &Store, id: &str, episodes: u64) {
     let numbers: Vec<u64> = store
         .episodes(id)
         .await
@@ -279,7 +279,7 @@ pub async fn assert_each_episode_once(store: &Store, id: &str, episodes: u64) {
 }
 
 /// The episode rows the API serves for job `id`, as CSV fields without the wall time.
-pub async fn served_rows(client: &reqwest::Client, api: &str, id: &str) -> Vec<Vec<String>> {
+pub(crate) async fn served_rows(client: &reqwest::Client, api: &str, id: &str) -> Vec<Vec<String>> {
     let body = client
         .get(format!("{api}/v1/jobs/{id}/episodes?format=csv"))
         .send()
@@ -295,7 +295,7 @@ pub async fn served_rows(client: &reqwest::Client, api: &str, id: &str) -> Vec<V
 
 /// The episode rows of training job `job` (as [`tiny_training`] makes them) run with no
 /// fault at all: `kerb train` on this machine, as CSV fields without the wall time.
-pub async fn reference_rows(job: &Value) -> Vec<Vec<String>> {
+pub(crate) async fn reference_rows(job: &Value) -> Vec<Vec<String>> {
     let job = job.clone();
     tokio::task::spawn_blocking(move || {
         let dir = tempfile::tempdir().unwrap();
@@ -322,7 +322,7 @@ pub async fn reference_rows(job: &Value) -> Vec<Vec<String>> {
 }
 
 /// Asserts that job `id`'s stored rows equal `reference` row for row.
-pub async fn assert_rows_equal(
+pub(crate) async fn assert_rows_equal(
     client: &reqwest::Client,
     api: &str,
     id: &str,

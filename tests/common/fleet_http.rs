@@ -5,7 +5,7 @@ use serde_json::Value;
 use std::time::{Duration, Instant};
 
 /// Submits a job to the API at `base`; its id.
-pub async fn submit(client: &reqwest::Client, base: &str, body: &Value) -> String {
+pub(crate) async fn submit(client: &reqwest::Client, base: &str, body: &Value) -> String {
     let response = client
         .post(format!("{base}/v1/jobs"))
         .json(body)
@@ -18,7 +18,7 @@ pub async fn submit(client: &reqwest::Client, base: &str, body: &Value) -> Strin
 }
 
 /// Polls until `check` gives a value, or panics with `what` after `limit`.
-pub async fn wait_until<T, F, Fut>(what: &str, limit: Duration, mut check: F) -> T
+pub(crate) async fn wait_until<T, F, Fut>(what: &str, limit: Duration, mut check: F) -> T
 where
     F: FnMut() -> Fut,
     Fut: std::future::Future<Output = Option<T>>,

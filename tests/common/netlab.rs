@@ -36,11 +36,11 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 /// The root namespace's end of every link, where the workers' services listen.
-pub const SERVICES: Ipv4Addr = Ipv4Addr::new(198, 18, 0, 1);
+pub(crate) const SERVICES: Ipv4Addr = Ipv4Addr::new(198, 18, 0, 1);
 
 /// What a link does to the packets it carries; the default passes them untouched.
 #[derive(Clone, Debug, Default)]
-pub struct Impairment {
+pub(crate) struct Impairment {
     /// Added to every packet, each way (so a round trip takes twice this longer).
     pub delay: Duration,
     /// The chance that a packet is dropped, each way.
@@ -67,7 +67,7 @@ struct Shared {
 
 /// A network namespace of the test's own and the link joining it to the root namespace.
 /// Dropping it stops the link and deletes the namespace.
-pub struct Link {
+pub(crate) struct Link {
     namespace: String,
     netns: File,
     address: Ipv4Addr,
@@ -81,7 +81,7 @@ static LINKS: AtomicU32 = AtomicU32::new(0);
 impl Link {
     /// A fresh namespace and its link, loss drawn from `seed`; `None` (said on stderr) when
     /// namespaces or TUN devices cannot be made here, unless services are required.
-    pub fn create(test: &str, seed: u64) -> Option<Link> {
+    pub(crate) fn create(test: &str, seed: u64) -> Option<Link> {
         needed(test, Self::try_create(seed))
     }
 
@@ -150,22 +150,22 @@ impl Link {
     }
 
     /// The namespace's address, as the services see it.
-    pub fn address(&self) -> Ipv4Addr {
+    pub(crate) fn address(&self) -> Ipv4Addr {
         self.address
     }
 
     /// The namespace's name (`ip netns exec <name> …` enters it by hand).
-    pub fn namespace(&self) -> &str {
+    pub(crate) fn namespace(&self) -> &str {
         &self.namespace
     }
 
     /// Changes what the link does, from the next packet on.
-    pub fn set(&self, impairment: Impairment) {
+    pub(crate) fn set(&self, impairment: Impairment) {
         *self.shared.impairment.lock().unwrap() = impairment;
     }
 
     /// (packets carried, packets dropped) so far, both ways together.
-    pub fn counts(&self) -> (u64, u64) {
+    pub(crate) fn counts(&self) -> (u64, u64) {
         let counters = &self.shared.counters;
         (
             counters.passed.load(Ordering::Relaxed),
@@ -174,7 +174,7 @@ impl Link {
     }
 
     /// `command`, to be started inside the namespace.
-    pub fn enter(&self, command: &mut Command) {
+    pub(crate) fn enter(&self, command: &mut Command) {
         let fd: RawFd = self.netns.as_raw_fd();
         // SAFETY: setns(2) is async-signal-safe and touches only the child's own state; the
         // descriptor stays open in the parent (and so in the child) while `self` lives.

@@ -31,7 +31,7 @@ struct State {
 }
 
 /// A TCP relay from an address of the services to a service on loopback.
-pub struct Relay {
+pub(crate) struct Relay {
     address: SocketAddr,
     upstream: SocketAddr,
     state: Arc<State>,
@@ -40,7 +40,7 @@ pub struct Relay {
 
 impl Relay {
     /// Relays a free port of `host` to `upstream`.
-    pub fn start(host: Ipv4Addr, upstream: SocketAddr) -> std::io::Result<Relay> {
+    pub(crate) fn start(host: Ipv4Addr, upstream: SocketAddr) -> std::io::Result<Relay> {
         let listener = TcpListener::bind((host, 0))?;
         let relay = Relay {
             address: listener.local_addr()?,
@@ -58,18 +58,18 @@ impl Relay {
     }
 
     /// Where the relay listens.
-    pub fn address(&self) -> SocketAddr {
+    pub(crate) fn address(&self) -> SocketAddr {
         self.address
     }
 
     /// Connections accepted so far.
-    pub fn accepted(&self) -> u64 {
+    pub(crate) fn accepted(&self) -> u64 {
         self.state.accepted.load(Ordering::Relaxed)
     }
 
     /// The service goes down: the listener closes (new connections are refused) and every
     /// open connection is cut.
-    pub fn stop(&self) {
+    pub(crate) fn stop(&self) {
         self.state.open.store(false, Ordering::Relaxed);
         if let Some(acceptor) = self.acceptor.lock().unwrap().take() {
             let _ = acceptor.join();
@@ -78,7 +78,7 @@ impl Relay {
     }
 
     /// The service is back, on the same address.
-    pub fn start_again(&self) -> std::io::Result<()> {
+    pub(crate) fn start_again(&self) -> std::io::Result<()> {
         // std sets SO_REUSEADDR on Unix, so the port is free again at once.
         let listener = TcpListener::bind(self.address)?;
         self.state.open.store(true, Ordering::Relaxed);

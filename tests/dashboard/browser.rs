@@ -38,7 +38,7 @@ fn free_port() -> u16 {
 
 /// A browser session of its own: chromedriver (in a process group of its own, so that its
 /// Chromium goes with it) and a fresh profile.
-pub struct Browser {
+pub(crate) struct Browser {
     session: Session,
     driver: Child,
     _profile: tempfile::TempDir,
@@ -47,7 +47,7 @@ pub struct Browser {
 impl Browser {
     /// A new headless session, or `None` (said on stderr) when Chromium or chromedriver is
     /// not installed and services are not required.
-    pub async fn start(test: &str) -> Option<Browser> {
+    pub(crate) async fn start(test: &str) -> Option<Browser> {
         let chromium = needed(test, program("KERB_TEST_CHROMIUM", &BROWSERS))?;
         let chromedriver = needed(test, program("KERB_TEST_CHROMEDRIVER", &["chromedriver"]))?;
         let port = free_port();
@@ -90,7 +90,7 @@ impl Browser {
     }
 
     /// Opens `url` and waits for the page's first view.
-    pub async fn open(&self, url: &str) {
+    pub(crate) async fn open(&self, url: &str) {
         self.session.goto(url).await.expect("navigate");
         self.wait(
             "document.getElementById('view')?.dataset.page",
@@ -100,7 +100,7 @@ impl Browser {
     }
 
     /// The value of the JavaScript expression `expr` in the page.
-    pub async fn js(&self, expr: &str) -> Value {
+    pub(crate) async fn js(&self, expr: &str) -> Value {
         self.session
             .execute(&format!("return {expr};"))
             .await
@@ -108,12 +108,12 @@ impl Browser {
     }
 
     /// Waits (up to 60 s) until `expr` is truthy in the page, and returns its value.
-    pub async fn wait(&self, expr: &str, what: &str) -> Value {
+    pub(crate) async fn wait(&self, expr: &str, what: &str) -> Value {
         self.wait_for(expr, what, Duration::from_secs(60)).await
     }
 
     /// Waits up to `timeout` until `expr` is truthy in the page.
-    pub async fn wait_for(&self, expr: &str, what: &str, timeout: Duration) -> Value {
+    pub(crate) async fn wait_for(&self, expr: &str, what: &str, timeout: Duration) -> Value {
         let started = Instant::now();
         loop {
             let value = self.js(expr).await;
@@ -130,7 +130,7 @@ impl Browser {
 
     /// Clicks the element `css` names; found again if the page redrew it meanwhile (the job
     /// page rewrites its header as the job moves on).
-    pub async fn click(&self, css: &str) {
+    pub(crate) async fn click(&self, css: &str) {
         for _ in 0..20 {
             let element = self.element(css).await;
             match self.session.click(&element).await {
@@ -142,14 +142,14 @@ impl Browser {
     }
 
     /// Types `text` into the element `css` names, after clearing it.
-    pub async fn type_into(&self, css: &str, text: &str) {
+    pub(crate) async fn type_into(&self, css: &str, text: &str) {
         let element = self.element(css).await;
         self.session.clear(&element).await.expect("clear");
         self.session.send_keys(&element, text).await.expect("type");
     }
 
     /// Accepts the page's `confirm()`.
-    pub async fn accept(&self) {
+    pub(crate) async fn accept(&self) {
         self.session
             .accept_alert()
             .await
@@ -157,7 +157,7 @@ impl Browser {
     }
 
     /// The element `css` names, once it is there (up to 30 s).
-    pub async fn element(&self, css: &str) -> String {
+    pub(crate) async fn element(&self, css: &str) -> String {
         let started = Instant::now();
         loop {
             match self.session.find(css).await {
@@ -172,7 +172,7 @@ impl Browser {
 
     /// Saves the viewport as `<KERB_DASHBOARD_SCREENSHOTS>/<name>.png`, when that is set
     /// (`docs/dashboard/` is made this way).
-    pub async fn screenshot(&self, name: &str) {
+    pub(crate) async fn screenshot(&self, name: &str) {
         let Some(dir) = std::env::var_os("KERB_DASHBOARD_SCREENSHOTS") else {
             return;
         };
@@ -184,7 +184,7 @@ impl Browser {
     }
 
     /// Ends the session, then chromedriver.
-    pub async fn close(self) {
+    pub(crate) async fn close(self) {
         self.session.close().await;
     }
 }

@@ -12,14 +12,14 @@ use serde_json::{Value, json};
 const ELEMENT: &str = "element-6066-11e4-a52e-4f735466cecf";
 
 /// A browser session on a WebDriver server.
-pub struct Session {
+pub(crate) struct Session {
     http: reqwest::Client,
     url: String,
 }
 
 /// A WebDriver error: its `error` code and message.
 #[derive(Debug)]
-pub struct WebDriverError {
+pub(crate) struct WebDriverError {
     pub code: String,
     pub message: String,
 }
@@ -53,7 +53,7 @@ async fn answer(response: reqwest::Result<reqwest::Response>) -> Result<Value, W
 
 impl Session {
     /// Opens a session with `capabilities` (matched always) on the server at `driver`.
-    pub async fn new(driver: &str, capabilities: Value) -> Result<Session, WebDriverError> {
+    pub(crate) async fn new(driver: &str, capabilities: Value) -> Result<Session, WebDriverError> {
         let http = reqwest::Client::new();
         let body = json!({ "capabilities": { "alwaysMatch": capabilities } });
         let value = answer(
@@ -76,18 +76,18 @@ impl Session {
     }
 
     /// Navigates to `url`.
-    pub async fn goto(&self, url: &str) -> Result<(), WebDriverError> {
+    pub(crate) async fn goto(&self, url: &str) -> Result<(), WebDriverError> {
         self.post("/url", json!({ "url": url })).await.map(drop)
     }
 
     /// Runs `script` (a function body) in the page and returns what it returns.
-    pub async fn execute(&self, script: &str) -> Result<Value, WebDriverError> {
+    pub(crate) async fn execute(&self, script: &str) -> Result<Value, WebDriverError> {
         self.post("/execute/sync", json!({ "script": script, "args": [] }))
             .await
     }
 
     /// The first element matching the CSS selector, if any.
-    pub async fn find(&self, css: &str) -> Result<String, WebDriverError> {
+    pub(crate) async fn find(&self, css: &str) -> Result<String, WebDriverError> {
         let value = self
             .post("/element", json!({ "using": "css selector", "value": css }))
             .await?;
@@ -95,21 +95,21 @@ impl Session {
     }
 
     /// Clicks an element.
-    pub async fn click(&self, element: &str) -> Result<(), WebDriverError> {
+    pub(crate) async fn click(&self, element: &str) -> Result<(), WebDriverError> {
         self.post(&format!("/element/{element}/click"), json!({}))
             .await
             .map(drop)
     }
 
     /// Empties an input.
-    pub async fn clear(&self, element: &str) -> Result<(), WebDriverError> {
+    pub(crate) async fn clear(&self, element: &str) -> Result<(), WebDriverError> {
         self.post(&format!("/element/{element}/clear"), json!({}))
             .await
             .map(drop)
     }
 
     /// Types `text` into an element, key by key.
-    pub async fn send_keys(&self, element: &str, text: &str) -> Result<(), WebDriverError> {
+    pub(crate) async fn send_keys(&self, element: &str, text: &str) -> Result<(), WebDriverError> {
         self.post(
             &format!("/element/{element}/value"),
             json!({ "text": text }),
@@ -119,12 +119,12 @@ impl Session {
     }
 
     /// Accepts the open `confirm()` or `alert()`.
-    pub async fn accept_alert(&self) -> Result<(), WebDriverError> {
+    pub(crate) async fn accept_alert(&self) -> Result<(), WebDriverError> {
         self.post("/alert/accept", json!({})).await.map(drop)
     }
 
     /// The viewport as PNG bytes.
-    pub async fn screenshot(&self) -> Result<Vec<u8>, WebDriverError> {
+    pub(crate) async fn screenshot(&self) -> Result<Vec<u8>, WebDriverError> {
         let url = format!("{}/screenshot", self.url);
         let encoded = answer(self.http.get(url).send().await).await?;
         decode_base64(encoded.as_str().unwrap_or_default()).ok_or_else(|| WebDriverError {
@@ -134,7 +134,7 @@ impl Session {
     }
 
     /// Ends the session (the browser closes).
-    pub async fn close(&self) {
+    pub(crate) async fn close(&self) {
         let _ = self.http.delete(&self.url).send().await;
     }
 }
