@@ -19,23 +19,6 @@ pub mod threads;
 
 pub use config::AgentConfig;
 
-/// `TryFrom<String>` for enums whose names `strum` derives (`FromStr`), for readers that hand
-/// over owned text, such as sqlx's `try_from` columns. The names stay spelled once, in the
-/// enum's `#[strum(serialize_all = …)]`.
-#[macro_export]
-macro_rules! try_from_name {
-    ($($name:ty),* $(,)?) => {$(
-        impl TryFrom<String> for $name {
-            type Error = strum::ParseError;
-            fn try_from(name: String) -> Result<Self, Self::Error> {
-                name.parse()
-            }
-        }
-    )*};
-}
-
-try_from_name!(run::EpisodeRules, run::CheckpointKind);
-
 /// A JSON Schema string enum of a strum-named enum's names (`VariantNames`), for enums that
 /// serde reads through `FromStr`, so schemars cannot see their variants.
 macro_rules! schema_from_names {

@@ -38,8 +38,6 @@ pub enum JobStatus {
     Cancelled,
 }
 
-kerb_agent::try_from_name!(JobKind, JobStatus);
-
 impl JobStatus {
     /// Whether the job will not run again by itself.
     pub fn is_finished(self) -> bool {

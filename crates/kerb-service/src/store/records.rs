@@ -277,7 +277,7 @@ impl Store {
         let jobs_by_status = counts
             .into_iter()
             .map(|(status, n)| {
-                let parsed = JobStatus::try_from(status.clone());
+                let parsed = status.parse::<JobStatus>();
                 parsed
                     .map(|s| (s, n))
                     .map_err(|_| StoreError::Corrupt(format!("a job's status is `{status}`")))

@@ -4,16 +4,37 @@ use super::super::jobs::{JobKind, JobStatus};
 use kerb_agent::run::{CheckpointKind, EpisodeRecord, EpisodeRules, ReturnSummary};
 use sqlx::FromRow;
 
+/// A text column that holds an enum's name: the rows' enum fields are read through it
+/// (`#[sqlx(try_from = "Name")]`) and parsed with the enum's `FromStr`, so each name stays
+/// spelled once, in the enum's `#[strum(serialize_all = …)]`.
+#[derive(sqlx::Type)]
+#[sqlx(transparent)]
+struct Name(String);
+
+/// `TryFrom<Name>` for enums that parse their names (strum's `EnumString`).
+macro_rules! parse_name {
+    ($($name:ty),* $(,)?) => {$(
+        impl TryFrom<Name> for $name {
+            type Error = strum::ParseError;
+            fn try_from(name: Name) -> Result<Self, Self::Error> {
+                name.0.parse()
+            }
+        }
+    )*};
+}
+
+parse_name!(JobKind, JobStatus, CheckpointKind, EpisodeRules);
+
 /// One row of `jobs`.
 #[derive(Clone, Debug, FromRow, PartialEq)]
 pub struct JobRow {
     /// Id (UUID).
     pub id: String,
     /// What the job does.
-    #[sqlx(try_from = "String")]
+    #[sqlx(try_from = "Name")]
     pub kind: JobKind,
     /// Where it is in its life.
-    #[sqlx(try_from = "String")]
+    #[sqlx(try_from = "Name")]
     pub status: JobStatus,
     /// Higher runs first.
     pub priority: i64,
@@ -69,7 +90,7 @@ pub struct CheckpointRow {
     /// Owning job.
     pub job_id: String,
     /// Which slot the file fills.
-    #[sqlx(try_from = "String")]
+    #[sqlx(try_from = "Name")]
     pub kind: CheckpointKind,
     /// Episodes completed when written.
     pub episode: i64,
@@ -91,7 +112,7 @@ pub struct EvaluationRow {
     /// Training episodes completed when it ran.
     pub episode: i64,
     /// Rules.
-    #[sqlx(try_from = "String")]
+    #[sqlx(try_from = "Name")]
     pub rules: EpisodeRules,
     /// Episodes evaluated.
     pub count: i64,
