@@ -3,7 +3,7 @@
 //! Frames are H×W×3 RGB bytes, row 0 at the top, as the renderer writes them.
 //!
 //! ```no_run
-//! use kerb_env::picture::{GifRecorder, write_png};
+//! use kerb_env::{GifRecorder, write_png};
 //! let frame = vec![0u8; 96 * 96 * 3];
 //! write_png("frame.png".as_ref(), 96, 96, &frame).unwrap();
 //! let mut gif = GifRecorder::create("episode.gif".as_ref(), 96, 96, 4).unwrap();
