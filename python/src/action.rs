@@ -12,7 +12,7 @@ use pyo3::prelude::*;
 
 /// Which of Gymnasium's two action spaces an env uses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum ActionKind {
+pub(crate) enum ActionKind {
     /// `Box(3)`: steer, gas, brake.
     Continuous,
     /// `Discrete(5)`: nothing, right, left, gas, brake.
@@ -20,11 +20,11 @@ pub enum ActionKind {
 }
 
 /// Size of Gymnasium's discrete action table.
-pub const DISCRETE_ACTIONS: i64 = 5;
+pub(crate) const DISCRETE_ACTIONS: i64 = 5;
 
 impl ActionKind {
     /// From Gymnasium's `continuous` constructor flag.
-    pub fn from_continuous(continuous: bool) -> ActionKind {
+    pub(crate) fn from_continuous(continuous: bool) -> ActionKind {
         if continuous {
             ActionKind::Continuous
         } else {
@@ -33,7 +33,7 @@ impl ActionKind {
     }
 
     /// Reads one action of this kind from a Python object.
-    pub fn parse(self, action: &Bound<'_, PyAny>) -> Result<Action, BindingError> {
+    pub(crate) fn parse(self, action: &Bound<'_, PyAny>) -> Result<Action, BindingError> {
         match self {
             ActionKind::Continuous => continuous(action).map(Action::Continuous),
             ActionKind::Discrete => discrete(action).map(Action::GymDiscrete),
@@ -42,7 +42,7 @@ impl ActionKind {
 }
 
 /// A `Discrete(5)` action: a Python or NumPy integer (a 0-d integer array included).
-pub fn discrete(action: &Bound<'_, PyAny>) -> Result<usize, BindingError> {
+pub(crate) fn discrete(action: &Bound<'_, PyAny>) -> Result<usize, BindingError> {
     let index: i64 = action.extract().map_err(|_| {
         BindingError::ActionType(format!(
             "discrete action must be an integer in 0..{DISCRETE_ACTIONS}, got {}",
@@ -53,7 +53,7 @@ pub fn discrete(action: &Bound<'_, PyAny>) -> Result<usize, BindingError> {
 }
 
 /// Checks a discrete index against the table.
-pub fn checked_index(index: i64) -> Result<usize, BindingError> {
+pub(crate) fn checked_index(index: i64) -> Result<usize, BindingError> {
     if (0..DISCRETE_ACTIONS).contains(&index) {
         Ok(index as usize)
     } else {
@@ -65,7 +65,7 @@ pub fn checked_index(index: i64) -> Result<usize, BindingError> {
 
 /// A `Box(3)` action: a NumPy array of shape (3,) with a real dtype, or a sequence of three
 /// numbers.
-pub fn continuous(action: &Bound<'_, PyAny>) -> Result<Controls, BindingError> {
+pub(crate) fn continuous(action: &Bound<'_, PyAny>) -> Result<Controls, BindingError> {
     let values = match action.cast::<PyUntypedArray>() {
         Ok(array) => array_values(array)?,
         Err(_) => sequence_values(action)?,
@@ -123,7 +123,7 @@ fn sequence_values(action: &Bound<'_, PyAny>) -> Result<[f64; 3], BindingError> 
 }
 
 /// Finite and inside the Box: steer in [−1, 1], gas and brake in [0, 1].
-pub fn checked_controls([steer, gas, brake]: [f64; 3]) -> Result<Controls, BindingError> {
+pub(crate) fn checked_controls([steer, gas, brake]: [f64; 3]) -> Result<Controls, BindingError> {
     let controls = Controls { steer, gas, brake }.validated()?;
     if controls != (Controls { steer, gas, brake }) {
         return Err(BindingError::ActionValue(format!(

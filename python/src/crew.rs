@@ -25,7 +25,7 @@ const HELPER_SPIN: Duration = Duration::from_micros(200);
 const CALLER_SPIN: Duration = Duration::from_micros(500);
 
 /// A job: called once on every thread of the crew with the thread's index (the caller's is 0).
-pub type Job = Arc<dyn Fn(usize) + Send + Sync>;
+pub(crate) type Job = Arc<dyn Fn(usize) + Send + Sync>;
 
 /// What the caller and the helpers share.
 struct Shared {
@@ -53,7 +53,7 @@ struct State {
 }
 
 /// The calling thread and `threads − 1` helpers.
-pub struct Crew {
+pub(crate) struct Crew {
     shared: Arc<Shared>,
     helpers: Vec<JoinHandle<()>>,
     /// The job started and not yet joined.
@@ -62,7 +62,7 @@ pub struct Crew {
 
 impl Crew {
     /// A crew of `threads` threads (the caller and `threads − 1` new ones named `name-i`).
-    pub fn new(threads: usize, name: &str) -> std::io::Result<Crew> {
+    pub(crate) fn new(threads: usize, name: &str) -> std::io::Result<Crew> {
         let shared = Arc::new(Shared {
             generation: AtomicU64::new(0),
             running: AtomicUsize::new(0),
@@ -93,14 +93,14 @@ impl Crew {
     }
 
     /// Threads in the crew, the caller's included.
-    pub fn threads(&self) -> usize {
+    pub(crate) fn threads(&self) -> usize {
         self.helpers.len() + 1
     }
 
     /// Hands `job` to the helpers, which start `job(i)` at once, each with its index `i`; the
     /// caller's share, `job(0)`, waits for [`Crew::join`]. A job started before and not joined
     /// is joined first.
-    pub fn start(&mut self, job: Job) {
+    pub(crate) fn start(&mut self, job: Job) {
         self.join();
         if !self.helpers.is_empty() {
             let shared = &*self.shared;
@@ -118,7 +118,7 @@ impl Crew {
 
     /// Runs the caller's share (index 0) of the started job, if any, and waits for the
     /// helpers' shares; a panic in any share is raised here after all have returned.
-    pub fn join(&mut self) {
+    pub(crate) fn join(&mut self) {
         let Some(job) = self.started.take() else {
             return;
         };

@@ -5,14 +5,14 @@ use numpy::{PyArray3, PyArray4, PyArrayMethods};
 use pyo3::prelude::*;
 
 /// A new zeroed H×W×3 `uint8` array.
-pub fn frame_array(py: Python<'_>, height: usize, width: usize) -> Bound<'_, PyArray3<u8>> {
+pub(crate) fn frame_array(py: Python<'_>, height: usize, width: usize) -> Bound<'_, PyArray3<u8>> {
     PyArray3::zeros(py, [height, width, 3], false)
 }
 
 /// A new (n, 96, 96, 3) `uint8` array for a batch of observations, left as the allocator gave
 /// it: zeroing it would be a serial pass over every byte (0.4 MB at 16 envs) that the envs
 /// overwrite anyway. The caller draws every frame before Python sees the array.
-pub fn unfilled_batch_array(py: Python<'_>, n: usize) -> Bound<'_, PyArray4<u8>> {
+pub(crate) fn unfilled_batch_array(py: Python<'_>, n: usize) -> Bound<'_, PyArray4<u8>> {
     // SAFETY: the bytes come from NumPy's allocator (C, across the FFI boundary) and are only
     // written before they are read: the renderer's resolve pass stores every pixel of a frame
     // (kerb-env's `Coverage::resolve`), and every caller draws every frame.
@@ -20,7 +20,7 @@ pub fn unfilled_batch_array(py: Python<'_>, n: usize) -> Bound<'_, PyArray4<u8>>
 }
 
 /// A new 96×96×3 array holding a copy of `frame`.
-pub fn frame_from<'py>(py: Python<'py>, frame: &[u8]) -> Bound<'py, PyArray3<u8>> {
+pub(crate) fn frame_from<'py>(py: Python<'py>, frame: &[u8]) -> Bound<'py, PyArray3<u8>> {
     let array = frame_array(py, STATE_H, STATE_W);
     array
         .readwrite()
@@ -31,14 +31,14 @@ pub fn frame_from<'py>(py: Python<'py>, frame: &[u8]) -> Bound<'py, PyArray3<u8>
 }
 
 /// Draws the env's current 96×96 observation into `out` (`FRAME_BYTES` long).
-pub fn draw_observation(env: &CarRacing, out: &mut [u8]) -> Result<(), EnvError> {
+pub(crate) fn draw_observation(env: &CarRacing, out: &mut [u8]) -> Result<(), EnvError> {
     debug_assert_eq!(out.len(), FRAME_BYTES);
     render_observation(&env.scene()?, out);
     Ok(())
 }
 
 /// The env's current observation as a new array.
-pub fn observation<'py>(
+pub(crate) fn observation<'py>(
     py: Python<'py>,
     env: &CarRacing,
 ) -> Result<Bound<'py, PyArray3<u8>>, EnvError> {
@@ -52,7 +52,7 @@ pub fn observation<'py>(
 }
 
 /// The env's current scene through `renderer` (any size) as a new array.
-pub fn video<'py>(
+pub(crate) fn video<'py>(
     py: Python<'py>,
     env: &CarRacing,
     renderer: &mut Renderer,

@@ -8,7 +8,7 @@ use kerb_env::{EnvOptions, LapRule};
 ///
 /// Observations are never rendered inside kerb-env: the bindings draw each frame straight
 /// into the NumPy array they return, which saves a copy per step.
-pub fn env_options(
+pub(crate) fn env_options(
     lap_rule: &str,
     lap_complete_percent: f64,
     max_episode_steps: Option<u32>,

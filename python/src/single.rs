@@ -155,7 +155,7 @@ impl Env {
 
 /// `info` as Gymnasium users expect it: kerb's counters, plus `lap_finished` on termination
 /// (Gymnasium's only key).
-pub fn info_dict<'py>(py: Python<'py>, info: &StepInfo) -> PyResult<Bound<'py, PyDict>> {
+pub(crate) fn info_dict<'py>(py: Python<'py>, info: &StepInfo) -> PyResult<Bound<'py, PyDict>> {
     let dict = PyDict::new(py);
     dict.set_item("tiles_visited", info.tiles_visited)?;
     dict.set_item("total_tiles", info.total_tiles)?;
