@@ -5,9 +5,7 @@ use crate::action::ActionKind;
 use crate::error::BindingError;
 use crate::frames;
 use crate::options::env_options;
-use kerb_env::constants::{WINDOW_H, WINDOW_W};
-use kerb_env::render::Renderer;
-use kerb_env::{CarRacing, StepInfo};
+use kerb_env::{CarRacing, Renderer, StepInfo, WINDOW_H, WINDOW_W};
 use numpy::{PyArray2, PyArray3};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -157,7 +155,7 @@ impl Env {
 
 /// `info` as Gymnasium users expect it: kerb's counters, plus `lap_finished` on termination
 /// (Gymnasium's only key).
-pub fn info_dict<'py>(py: Python<'py>, info: &StepInfo) -> PyResult<Bound<'py, PyDict>> {
+pub(crate) fn info_dict<'py>(py: Python<'py>, info: &StepInfo) -> PyResult<Bound<'py, PyDict>> {
     let dict = PyDict::new(py);
     dict.set_item("tiles_visited", info.tiles_visited)?;
     dict.set_item("total_tiles", info.total_tiles)?;

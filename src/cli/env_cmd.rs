@@ -7,10 +7,9 @@
 
 use super::{EnvBenchArgs, TracksArgs};
 use anyhow::{Context, bail};
-use kerb_env::render::render_observation;
-use kerb_env::rng::Pcg64;
-use kerb_env::track::Track;
-use kerb_env::{Action, CarRacing, Controls, EnvOptions, FRAME_BYTES};
+use kerb_env::{
+    Action, CarRacing, Controls, EnvOptions, FRAME_BYTES, Pcg64, Track, render_observation,
+};
 use std::ops::Range;
 use std::time::{Duration, Instant};
 
@@ -54,7 +53,7 @@ struct TrackRow {
 }
 
 /// Prints the track CSV.
-pub fn tracks(args: &TracksArgs) -> anyhow::Result<()> {
+pub(super) fn tracks(args: &TracksArgs) -> anyhow::Result<()> {
     let seeds = parse_seeds(&args.seeds)?;
     let mut out = csv::Writer::from_writer(std::io::stdout().lock());
     for seed in seeds {
@@ -282,7 +281,7 @@ fn measure(steps: u64, render: bool) -> anyhow::Result<BenchReport> {
 }
 
 /// Runs the env benchmark.
-pub fn bench(args: &EnvBenchArgs) -> anyhow::Result<()> {
+pub(super) fn bench(args: &EnvBenchArgs) -> anyhow::Result<()> {
     if args.steps == 0 {
         bail!("--steps must be at least 1");
     }

@@ -18,7 +18,7 @@ use std::process::{Child, Command, Stdio};
 
 /// The services of a fleet: the database and the S3 server, and the relays namespaced
 /// workers reach them through.
-pub struct Services {
+pub(crate) struct Services {
     /// The private PostgreSQL server (stopped and started again by the restart case).
     pub database: ThrowawayPostgres,
     s3: S3Server,
@@ -26,7 +26,7 @@ pub struct Services {
 }
 
 /// The services' addresses for namespaced workers.
-pub struct Relays {
+pub(crate) struct Relays {
     /// The database's.
     pub database: Relay,
     /// The S3 server's (stopped for the S3 outage).
@@ -36,7 +36,7 @@ pub struct Relays {
 impl Services {
     /// Starts them, on loopback only; `None` (said on stderr) when PostgreSQL or moto is
     /// missing, unless services are required.
-    pub fn start(test: &str) -> Option<Services> {
+    pub(crate) fn start(test: &str) -> Option<Services> {
         Some(Services {
             database: ThrowawayPostgres::start(test)?,
             s3: S3Server::start(test)?,
@@ -46,7 +46,7 @@ impl Services {
 
     /// As [`Services::start`], with relays on [`SERVICES`] for workers behind links (make the
     /// links first: the address exists only while a link has it).
-    pub fn start_relayed(test: &str) -> Option<Services> {
+    pub(crate) fn start_relayed(test: &str) -> Option<Services> {
         let mut services = Self::start(test)?;
         let relay = |url: &str| {
             let upstream = SocketAddr::from(([127, 0, 0, 1], port_of(url)));
@@ -60,12 +60,12 @@ impl Services {
     }
 
     /// The relays (panics for services started without).
-    pub fn relays(&self) -> &Relays {
+    pub(crate) fn relays(&self) -> &Relays {
         self.relays.as_ref().expect("services started with relays")
     }
 
     /// The database URL: direct on loopback, or through the relay.
-    pub fn database_url(&self, relayed: bool) -> String {
+    pub(crate) fn database_url(&self, relayed: bool) -> String {
         if relayed {
             let address = self.relays().database.address();
             format!("postgres://postgres@{address}/postgres")
@@ -75,7 +75,7 @@ impl Services {
     }
 
     /// The AWS variables for a process: moto direct, or through the relay.
-    pub fn s3_env(&self, relayed: bool) -> Vec<(&'static str, String)> {
+    pub(crate) fn s3_env(&self, relayed: bool) -> Vec<(&'static str, String)> {
         let mut env = self.s3.env();
         if relayed {
             let endpoint = format!("http://{}", self.relays().s3.address());
@@ -89,7 +89,7 @@ impl Services {
     }
 
     /// The artifact store every process of the fleet names.
-    pub fn artifacts_url(&self) -> String {
+    pub(crate) fn artifacts_url(&self) -> String {
         self.s3.url("fleet")
     }
 }
@@ -102,7 +102,7 @@ fn port_of(url: &str) -> u16 {
 
 /// Settings every process of a fleet shares.
 #[derive(Clone, Debug)]
-pub struct Settings {
+pub(crate) struct Settings {
     /// Lease length, seconds.
     pub lease_secs: u64,
     /// Scheduler tick, milliseconds.
@@ -110,7 +110,7 @@ pub struct Settings {
 }
 
 /// A `kerb` process of the fleet; killed on drop.
-pub struct Member {
+pub(crate) struct Member {
     child: Child,
     /// Where its HTTP endpoint listens (in its namespace, for a worker behind a link).
     pub address: String,
@@ -120,7 +120,7 @@ pub struct Member {
 
 impl Member {
     /// The API: `kerb serve --workers 0`, on loopback, its connections direct.
-    pub fn api(services: &Services, settings: &Settings) -> Member {
+    pub(crate) fn api(services: &Services, settings: &Settings) -> Member {
         Self::start(
             "serve",
             None,
@@ -134,7 +134,7 @@ impl Member {
 
     /// A worker running one job at a time: in `link`'s namespace, through the relays, when
     /// given; else beside the test, direct.
-    pub fn worker(services: &Services, link: Option<&Link>, settings: &Settings) -> Member {
+    pub(crate) fn worker(services: &Services, link: Option<&Link>, settings: &Settings) -> Member {
         Self::start(
             "worker",
             link,
@@ -189,23 +189,23 @@ impl Member {
     }
 
     /// Its process id.
-    pub fn pid(&self) -> u32 {
+    pub(crate) fn pid(&self) -> u32 {
         self.child.id()
     }
 
     /// Sends it `signal`.
-    pub fn signal(&self, signal: libc::c_int) {
+    pub(crate) fn signal(&self, signal: libc::c_int) {
         // SAFETY: kill(2) on our own child, which keeps its pid until we wait for it.
         assert_eq!(unsafe { libc::kill(self.pid() as libc::pid_t, signal) }, 0);
     }
 
     /// What it has logged so far.
-    pub fn log(&self) -> String {
+    pub(crate) fn log(&self) -> String {
         std::fs::read_to_string(&self.log).unwrap_or_default()
     }
 
     /// Whether it has exited (and how), without waiting.
-    pub fn exited(&mut self) -> Option<std::process::ExitStatus> {
+    pub(crate) fn exited(&mut self) -> Option<std::process::ExitStatus> {
         self.child.try_wait().unwrap()
     }
 }
@@ -218,7 +218,7 @@ impl Drop for Member {
 }
 
 /// The worker process a lease owner name belongs to (`worker-<pid>-<id>`).
-pub fn owner_pid(owner: &str) -> u32 {
+pub(crate) fn owner_pid(owner: &str) -> u32 {
     owner
         .split('-')
         .nth(1)
@@ -227,7 +227,7 @@ pub fn owner_pid(owner: &str) -> u32 {
 }
 
 /// The episode rows the API serves for job `id`, as CSV fields without the wall time.
-pub async fn served_rows(client: &reqwest::Client, api: &str, id: &str) -> Vec<Vec<String>> {
+pub(crate) async fn served_rows(client: &reqwest::Client, api: &str, id: &str) -> Vec<Vec<String>> {
     let body = client
         .get(format!("{api}/v1/jobs/{id}/episodes?format=csv"))
         .send()
@@ -243,7 +243,7 @@ pub async fn served_rows(client: &reqwest::Client, api: &str, id: &str) -> Vec<V
 
 /// The episode rows of training job `job` (as [`tiny_training`] makes them) run with no
 /// fault at all: `kerb train` on this machine, as CSV fields without the wall time.
-pub async fn reference_rows(job: &Value) -> Vec<Vec<String>> {
+pub(crate) async fn reference_rows(job: &Value) -> Vec<Vec<String>> {
     let job = job.clone();
     tokio::task::spawn_blocking(move || {
         let dir = tempfile::tempdir().unwrap();
@@ -270,7 +270,7 @@ pub async fn reference_rows(job: &Value) -> Vec<Vec<String>> {
 }
 
 /// Asserts that job `id`'s stored rows equal `reference` row for row.
-pub async fn assert_rows_equal(
+pub(crate) async fn assert_rows_equal(
     client: &reqwest::Client,
     api: &str,
     id: &str,

@@ -9,7 +9,7 @@ use serde_json::{Value, json};
 use std::time::{Duration, Instant};
 
 /// Submits a job to the API at `base`; its id.
-pub async fn submit(client: &reqwest::Client, base: &str, body: &Value) -> String {
+pub(crate) async fn submit(client: &reqwest::Client, base: &str, body: &Value) -> String {
     let response = client
         .post(format!("{base}/v1/jobs"))
         .json(body)
@@ -22,7 +22,7 @@ pub async fn submit(client: &reqwest::Client, base: &str, body: &Value) -> Strin
 }
 
 /// Polls until `check` gives a value, or panics with `what` after `limit`.
-pub async fn wait_until<T, F, Fut>(what: &str, limit: Duration, mut check: F) -> T
+pub(crate) async fn wait_until<T, F, Fut>(what: &str, limit: Duration, mut check: F) -> T
 where
     F: FnMut() -> Fut,
     Fut: std::future::Future<Output = Option<T>>,
@@ -40,7 +40,7 @@ where
 /// A training job of the seed preset with `episodes` episodes of up to `frames` frames,
 /// learning from its 8th decision on batches of 4: a fraction of a second per episode, and
 /// about 1.9 MB of artifacts per episode (its `latest` checkpoint and replay segment).
-pub fn tiny_training(seed: u64, episodes: u64, frames: u64) -> Value {
+pub(crate) fn tiny_training(seed: u64, episodes: u64, frames: u64) -> Value {
     json!({
         "kind": "train",
         "preset": "seed",
@@ -54,7 +54,7 @@ pub fn tiny_training(seed: u64, episodes: u64, frames: u64) -> Value {
 
 /// Waits until every job of `ids` has succeeded (panicking on one that failed); the time it
 /// took.
-pub async fn wait_all_succeeded(store: &Store, ids: &[String], limit: Duration) -> Duration {
+pub(crate) async fn wait_all_succeeded(store: &Store, ids: &[String], limit: Duration) -> Duration {
     let started = Instant::now();
     wait_until("every job to succeed", limit, || async {
         let mut done = 0;
@@ -70,7 +70,7 @@ pub async fn wait_all_succeeded(store: &Store, ids: &[String], limit: Duration) 
 }
 
 /// Asserts that job `id` stored each of its `episodes` episodes once, in order.
-pub async fn assert_each_episode_once(store: &Store, id: &str, episodes: u64) {
+pub(crate) async fn assert_each_episode_once(store: &Store, id: &str, episodes: u64) {
     let numbers: Vec<u64> = store
         .episodes(id)
         .await
