@@ -1,6 +1,6 @@
 //! End to end with kerb's real training and evaluation runners on tiny jobs.
 
-use crate::helpers::{assert_error, spawn_app, tiny_train};
+use crate::helpers::{TestApp, assert_error, spawn_app, tiny_train};
 use serde_json::{Value, json};
 use std::time::Duration;
 
@@ -275,6 +275,38 @@ fn cli_train_kerb(out: &std::path::Path, seed: u64, overrides: &Value) {
     assert!(command.status().unwrap().success());
 }
 
+/// The policy `kerb train` records for the kerb preset's seed 3 with `overrides`, trained into
+/// `out`.
+fn cli_policy(out: &std::path::Path, overrides: &Value) -> Value {
+    cli_train_kerb(out, 3, overrides);
+    serde_json::from_slice(&std::fs::read(out.join("policy.json")).unwrap()).unwrap()
+}
+
+/// An eval job of training job `id`'s policy on 2 held-out tracks, run to success: its id and
+/// its final state.
+async fn play_policy_on_heldout(app: &TestApp, id: &str) -> (String, Value) {
+    let eval =
+        json!({"kind": "eval", "policy": {"job_id": id}, "tracks": "heldout", "episodes": 2});
+    let eval_id = app.submit(&eval).await["id"].as_str().unwrap().to_string();
+    let played = app.wait_for(&eval_id, &["succeeded", "failed"], WAIT).await;
+    assert_eq!(played["status"], "succeeded", "{played}");
+    (eval_id, played)
+}
+
+/// `kerb eval --policy` of run `out` on the same 2 held-out tracks, its episodes to `csv`.
+fn cli_eval_policy_on_heldout(out: &std::path::Path, csv: &std::path::Path) -> Value {
+    cli_eval(&[
+        "--policy",
+        out.to_str().unwrap(),
+        "--tracks",
+        "heldout",
+        "--episodes",
+        "2",
+        "--out",
+        csv.to_str().unwrap(),
+    ])
+}
+
 /// `kerb eval` of the CLI with `args`, its JSON summary line.
 fn cli_eval(args: &[&str]) -> Value {
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_kerb"))
@@ -321,32 +353,16 @@ async fn a_distilling_job_has_the_cli_runs_student_and_an_eval_job_plays_it_alon
 
     let cli = tempfile::tempdir().unwrap();
     let out = cli.path().join("run");
-    cli_train_kerb(&out, 3, &overrides);
-    let recorded: Value =
-        serde_json::from_slice(&std::fs::read(out.join("policy.json")).unwrap()).unwrap();
+    let recorded = cli_policy(&out, &overrides);
     assert_eq!(&recorded, policy, "the job taught what the CLI run taught");
 
-    let eval =
-        json!({"kind": "eval", "policy": {"job_id": id}, "tracks": "heldout", "episodes": 2});
-    let eval_id = app.submit(&eval).await["id"].as_str().unwrap().to_string();
-    let played = app.wait_for(&eval_id, &["succeeded", "failed"], WAIT).await;
-    assert_eq!(played["status"], "succeeded", "{played}");
+    let (eval_id, played) = play_policy_on_heldout(&app, &id).await;
     assert_eq!(played["evaluation"]["checkpoint"]["which"], "distilled");
     let ensemble = played["evaluation"]["ensemble"].as_array();
     assert!(ensemble.is_none_or(Vec::is_empty), "one network: {played}");
     let page = app.get_json(&format!("/v1/jobs/{eval_id}/episodes")).await;
     let csv = cli.path().join("policy.csv");
-    let run = out.to_str().unwrap();
-    let args = [
-        "--policy",
-        run,
-        "--tracks",
-        "heldout",
-        "--episodes",
-        "2",
-        "--out",
-    ];
-    cli_eval(&[&args[..], &[csv.to_str().unwrap()]].concat());
+    cli_eval_policy_on_heldout(&out, &csv);
     assert_rows_are_the_page(&csv, &page);
     app.stop().await;
 }
@@ -374,16 +390,10 @@ async fn a_training_job_has_the_cli_runs_policy_and_an_eval_job_plays_it() {
 
     let cli = tempfile::tempdir().unwrap();
     let out = cli.path().join("run");
-    cli_train_kerb(&out, 3, &overrides);
-    let recorded: Value =
-        serde_json::from_slice(&std::fs::read(out.join("policy.json")).unwrap()).unwrap();
+    let recorded = cli_policy(&out, &overrides);
     assert_eq!(&recorded, policy, "the job chose what the CLI run recorded");
 
-    let eval =
-        json!({"kind": "eval", "policy": {"job_id": id}, "tracks": "heldout", "episodes": 2});
-    let eval_id = app.submit(&eval).await["id"].as_str().unwrap().to_string();
-    let played = app.wait_for(&eval_id, &["succeeded", "failed"], WAIT).await;
-    assert_eq!(played["status"], "succeeded", "{played}");
+    let (eval_id, played) = play_policy_on_heldout(&app, &id).await;
     let settings = &played["evaluation"];
     assert_eq!(settings["seed"], 2_000_300);
     let members = policy["members"].as_array().unwrap();
@@ -391,16 +401,7 @@ async fn a_training_job_has_the_cli_runs_policy_and_an_eval_job_plays_it() {
     assert_eq!(settings["ensemble"].as_array().unwrap().len(), 2);
     let page = app.get_json(&format!("/v1/jobs/{eval_id}/episodes")).await;
     let csv = cli.path().join("policy.csv");
-    let by_cli = cli_eval(&[
-        "--policy",
-        out.to_str().unwrap(),
-        "--tracks",
-        "heldout",
-        "--episodes",
-        "2",
-        "--out",
-        csv.to_str().unwrap(),
-    ]);
+    let by_cli = cli_eval_policy_on_heldout(&out, &csv);
     assert_eq!(by_cli["ensemble"].as_array().unwrap().len(), 2);
     assert_rows_are_the_page(&csv, &page);
 
