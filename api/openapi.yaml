@@ -171,7 +171,7 @@ paths:
         (`<episodes completed>.<rank>`); reconnecting with `Last-Event-ID`, or `?since=<id>`,
         sends exactly the events after it. Without either the stream starts at the beginning.
       parameters:
-        - { name: since, in: query, description: Resume after this event id (wins over Last-Event-ID)., schema: { type: string, pattern: '^[0-9]{1,19}\.[0-4]$' } }
+        - { name: since, in: query, description: Resume after this event id (wins over Last-Event-ID)., schema: { type: string, pattern: '^[0-9]{1,19}\.[0-5]$' } }
         - { name: Last-Event-ID, in: header, description: "The id of the last event the client saw. One that is not an event id of this server's cannot be followed, and the stream starts at the beginning.", schema: { type: string } }
       responses:
         "200":
@@ -188,7 +188,7 @@ paths:
                 required: [event, data, id]
                 properties:
                   event: { type: string, enum: [status, episode, checkpoint, evaluation] }
-                  id: { type: string, pattern: '^[0-9]{1,19}\.[0-4]$' }
+                  id: { type: string, pattern: '^[0-9]{1,19}\.[0-5]$' }
                   data: { type: string, contentMediaType: application/json }
         "400": { $ref: "#/components/responses/Error" }
         "404": { $ref: "#/components/responses/Error" }
