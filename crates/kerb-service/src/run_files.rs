@@ -17,7 +17,7 @@ use crate::artifacts::{
 use crate::scheduler::job_dir;
 use crate::store::CheckpointRow;
 use kerb_agent::run::eval::EvalRequest;
-use kerb_agent::run::policy::periodic_slot;
+use kerb_agent::run::policy::{periodic_slot, slot_path};
 use kerb_agent::run::train::{checkpoint_dir, latest_checkpoint, replay_log_dir};
 use kerb_agent::run::{CheckpointKind, CheckpointRecord};
 use std::collections::BTreeSet;
@@ -67,8 +67,7 @@ impl RunFiles {
             }
         }
         for row in periodic {
-            let local =
-                checkpoints.join(format!("{}.safetensors", periodic_slot(row.episode as u64)));
+            let local = slot_path(&self.dir, &periodic_slot(row.episode as u64));
             self.artifacts.download(&row.path, &local).await?;
         }
         let Some(row) = latest else {

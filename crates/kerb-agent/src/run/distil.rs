@@ -21,8 +21,8 @@
 
 use super::eval::{EvalSettings, evaluate_agent};
 use super::events::{CheckpointKind, CheckpointRecord};
-use super::policy::{Policy, PolicyMember, PolicyRule, Validation};
-use super::train::{checkpoint_dir, meta};
+use super::policy::{Policy, PolicyMember, PolicyRule, Validation, slot_path};
+use super::train::meta;
 use super::{CancelToken, Hyperparameters, RunEvent, RunObserver};
 use crate::ddqn::DdqnAgent;
 use crate::network::{N_ACTIONS, QNetwork};
@@ -34,7 +34,7 @@ use anyhow::{Context, ensure};
 use kerb_env::Pcg64;
 use std::collections::BTreeMap;
 use std::ops::Range;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// The student's first learning rate; it falls linearly to 0 over the updates.
 pub const LEARNING_RATE: f64 = 1e-4;
@@ -94,7 +94,7 @@ pub fn distil(
     let rule = PolicyRule::Distil(teachers);
     let members = rule.ranked_members(run.validations, run.episodes);
     let slot = student_slot(teachers, run.hyperparameters.run.distil_updates);
-    let path = checkpoint_dir(run.out_dir).join(format!("{slot}.safetensors"));
+    let path = slot_path(run.out_dir, &slot);
     let validation_mean = match saved_validation(&path)? {
         Some(mean) => mean,
         None => match teach_and_save(run, &members, &path, cancel)? {
@@ -142,14 +142,13 @@ fn teach_and_save(
     path: &Path,
     cancel: &CancelToken,
 ) -> anyhow::Result<Option<f64>> {
-    let paths: Vec<PathBuf> = members
+    let mut teachers = Vec::with_capacity(members.len());
+    for file in members
         .iter()
-        .map(|m| checkpoint_dir(run.out_dir).join(format!("{}.safetensors", m.checkpoint)))
-        .collect();
-    let mut teachers = Vec::with_capacity(paths.len());
-    for path in &paths {
+        .map(|m| slot_path(run.out_dir, &m.checkpoint))
+    {
         let (agent, metadata) =
-            DdqnAgent::load(path).with_context(|| format!("Failed to load {}", path.display()))?;
+            DdqnAgent::load(&file).with_context(|| format!("Failed to load {}", file.display()))?;
         teachers.push((agent, metadata));
     }
     let networks: Vec<QNetwork> = teachers.iter().map(|(a, _)| a.online().clone()).collect();

@@ -189,13 +189,18 @@ pub fn periodic_slot(episode: u64) -> String {
     format!("episode_{episode}")
 }
 
+/// The file of checkpoint slot `slot` (`best`, `latest`, `episode_N`, `distil-K-N`) in run
+/// directory `run_dir`.
+pub fn slot_path(run_dir: &Path, slot: &str) -> PathBuf {
+    checkpoint_dir(run_dir).join(format!("{slot}.safetensors"))
+}
+
 impl Policy {
     /// The members' checkpoint files in run directory `run_dir`, first member first.
     pub fn checkpoint_paths(&self, run_dir: &Path) -> Vec<PathBuf> {
-        let dir = checkpoint_dir(run_dir);
         self.members
             .iter()
-            .map(|m| dir.join(format!("{}.safetensors", m.checkpoint)))
+            .map(|m| slot_path(run_dir, &m.checkpoint))
             .collect()
     }
 
